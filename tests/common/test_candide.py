@@ -1,0 +1,96 @@
+"""Candide-3 loader, parameter vector and Eq. (3) projection."""
+import numpy as np
+import pytest
+
+from common.candide import ModelError, default_model, load_candide, unit_name
+from common.params import GLOBAL_NAMES, PAPER_AUS, FaceParams
+from common.projection import FaceShape, rotation_matrix, to_model_plane, to_pixels
+
+
+def test_counts_and_names():
+    m = default_model()
+    assert (m.n_vertices, len(m.triangles), len(m.animation_units), len(m.shape_units)) == (113, 184, 65, 14)
+    assert m.au_names[:3] == ["upper_lip_raiser", "jaw_drop", "lip_stretcher"]
+    assert set(PAPER_AUS) <= set(m.au_names)
+    assert {"eyes_closed", "lid_tightener", "nose_wrinkler", "lip_presser", "upper_lid_raiser"} <= set(m.au_names)
+    assert m.su_names[0] == "head_height" and "eyes_width" in m.su_names and m.su_names[-1] == "chin_width"
+    assert sum(u.auv_number is not None for u in m.animation_units) == 11
+    faps = [u for u in m.animation_units if u.fap_number is not None]
+    assert len(faps) == 54 and faps[0].name == "open_jaw" and faps[0].fapu == "MNS"
+    assert m.au("stretch_l_cornerlip").fapu == "MW" and m.au("close_t_l_eyelid").fapu == "IRISD"
+    assert m.au("yaw_l_eyeball").fapu is None
+    assert len(m.checksum) == 64
+
+
+def test_unused_vertices_and_accumulated_units():
+    m = default_model()
+    assert sorted(set(range(113)) - set(m.used_vertices().tolist())) == [4, 35, 36, 37, 38, 39, 41, 42, 43]
+    # inner-lip pairs share coordinates in the neutral shape but jaw drop separates them
+    jaw = m.shape(["jaw_drop"], [1.0])
+    assert np.allclose(m.vertices[87], m.vertices[40]) and jaw[40, 1] < jaw[87, 1] - 0.1
+
+
+def test_unit_name_convention():
+    assert unit_name("# AUV11 Jaw drop (AU26/27)") == "jaw_drop"
+    assert unit_name("# Eyes, width") == "eyes_width"
+    assert unit_name("# FAP10 raise_b_lip_lm") == "raise_b_lip_lm"
+
+
+def test_fapu_positive_and_plausible():
+    f = default_model().fapu
+    assert f["AU"] == 1e-5
+    for k in ("ES", "ENS", "MNS", "MW", "IRISD"):
+        assert 0 < f[k] * 1024 < 1.0
+    assert f["ES"] > f["MW"] > f["MNS"]
+
+
+def test_neutral_projection_convention():
+    shape = FaceShape()
+    v = shape.project(np.zeros(shape.n_params), 512, 512)
+    m = default_model()
+    assert np.allclose(v[:, 0], 256 + 128 * m.vertices[:, 0])
+    assert np.allclose(v[:, 1], 256 - 128 * m.vertices[:, 1])
+    # the face covers about half the image height, forehead (vertex 0) above the chin (vertex 10)
+    assert 0.4 < (v[10, 1] - v[0, 1]) / 512 < 0.6
+    # the face's left (model +x) is on the image right
+    assert v[m.au("stretch_l_cornerlip").displacement.any(1)][0, 0] > 256
+
+
+def test_rotation_order_and_pixels():
+    rx, ry, rz = 0.3, -0.2, 0.5
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    assert np.allclose(rotation_matrix(rx, ry, rz), Rz @ Ry @ Rx)
+    uv = np.array([[10.0, 20.0], [300.0, 5.0]])
+    assert np.allclose(to_pixels(to_model_plane(uv, 640, 480), 640, 480), uv)
+
+
+def test_scale_and_translation():
+    shape = FaceShape()
+    p = np.zeros(12)
+    base = shape.project(p, 512, 512)
+    p[3], p[4] = 0.5, 0.25
+    moved = shape.project(p, 512, 512)
+    assert np.allclose(moved - 256, 1.5 * (base - 256) + [0.25 * 128, 0])
+
+
+def test_face_params_named_access():
+    p = FaceParams(np.arange(12.0))
+    assert p.names[:6] == GLOBAL_NAMES and p.rx == 0 and p.ty == 5 and p["jaw_drop"] == 6
+    q = p.replace(rz=0.5, jaw_drop=-1)
+    assert q.rz == 0.5 and q["jaw_drop"] == -1 and p.rz == 2
+    r = q.with_aus(["jaw_drop", "eyes_closed"])
+    assert list(r.vector()) == [0, 1, 0.5, 3, 4, 5, -1, 0]
+    with pytest.raises(KeyError):
+        p["nope"]
+
+
+def test_bad_model_file(tmp_path):
+    with pytest.raises(ModelError):
+        load_candide(tmp_path / "missing.wfm")
+    bad = tmp_path / "bad.wfm"
+    bad.write_text("# VERTEX LIST:\n3\n0 0\n")
+    with pytest.raises(ModelError):
+        load_candide(bad)
