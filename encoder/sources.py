@@ -1,0 +1,136 @@
+"""Frame sources for the encoder: a video file, a folder of images or a camera, as RGB uint8 frames.
+
+Input edge of the tracker (Sec. V.B's "video sequences"); OpenCV's BGR is converted to RGB here and only here.
+"""
+from __future__ import annotations
+
+import os
+import re
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+
+from common.cli import InputError
+
+# FFmpeg's own log lines (e.g. "moov atom not found") would break the one-line error of a bad input; the
+# variable is read when OpenCV first opens a video, so setting it here (unless the user did) is enough.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
+_CAMERA = re.compile(r"^camera:(\d+)$")
+
+
+class FrameSource:
+    """Iterates RGB uint8 (H, W, 3) frames. `fps`, `size` (W, H) and `frame_count` (None for cameras)
+    are known as soon as the source is open; `close()` (or a `with` block) releases it."""
+
+    fps: float
+    size: tuple[int, int]
+    frame_count: int | None
+    name: str
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _rgb(frame: np.ndarray) -> np.ndarray:
+    if frame.ndim == 2:
+        return cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
+    if frame.shape[2] == 4:
+        return cv2.cvtColor(frame, cv2.COLOR_BGRA2RGB)
+    return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
+
+
+class VideoSource(FrameSource):
+    """A video file (or a camera, when `capture` is an int) read with OpenCV."""
+
+    def __init__(self, spec, name: str, is_camera: bool = False, default_fps: float = 25.0):
+        self.name = name
+        self._cap = cv2.VideoCapture(spec)
+        if not self._cap.isOpened():
+            raise InputError(f"cannot open {'camera' if is_camera else 'video'} {name}")
+        ok, first = self._cap.read()
+        if not ok or first is None:
+            self._cap.release()
+            raise InputError(f"cannot read a frame from {name}: not a readable video")
+        self._first = first
+        fps = self._cap.get(cv2.CAP_PROP_FPS)
+        self.fps = float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else default_fps
+        self.size = (int(first.shape[1]), int(first.shape[0]))
+        count = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+        self.frame_count = None if is_camera else (count if count > 0 else None)
+
+    def __iter__(self):
+        if self._first is not None:
+            first, self._first = self._first, None
+            yield _rgb(first)
+        while True:
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                return
+            yield _rgb(frame)
+
+    def close(self):
+        self._cap.release()
+
+
+class ImageFolderSource(FrameSource):
+    """A folder of images, read in sorted file-name order (or one image file); every image must have the
+    first one's size."""
+
+    def __init__(self, folder: str, fps: float = 25.0):
+        self.name = folder
+        if os.path.isfile(folder):
+            self._files = [folder]
+        else:
+            self._files = sorted(os.path.join(folder, f) for f in os.listdir(folder)
+                                 if f.lower().endswith(IMAGE_EXTENSIONS))
+        if not self._files:
+            raise InputError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in folder {folder}")
+        first = self._read(self._files[0])
+        self.size = (int(first.shape[1]), int(first.shape[0]))
+        self.fps = float(fps)
+        self.frame_count = len(self._files)
+
+    @staticmethod
+    def _read(path: str) -> np.ndarray:
+        img = cv2.imread(path, cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(f"cannot read image {path}")
+        return img
+
+    def __iter__(self):
+        for path in self._files:
+            img = self._read(path)
+            if (img.shape[1], img.shape[0]) != self.size:
+                raise InputError(f"{path} is {img.shape[1]}x{img.shape[0]}, the folder's first image "
+                                 f"{self.size[0]}x{self.size[1]}")
+            yield _rgb(img)
+
+
+def open_source(spec: str, fps: float | None = None) -> FrameSource:
+    """Open `spec`: `camera:N`, a folder of images, or a video file. Raises InputError when it cannot.
+    `fps` overrides the rate of folders and cameras (files keep their own)."""
+    spec = str(spec)
+    m = _CAMERA.match(spec)
+    if m:
+        return VideoSource(int(m.group(1)), spec, is_camera=True, default_fps=fps or 25.0)
+    if os.path.isdir(spec):
+        return ImageFolderSource(spec, fps or 25.0)
+    if not os.path.exists(spec):
+        raise InputError(f"no such file or folder: {spec}")
+    if not os.path.isfile(spec) or not os.access(spec, os.R_OK):
+        raise InputError(f"cannot read {spec}")
+    if spec.lower().endswith(IMAGE_EXTENSIONS):
+        return ImageFolderSource(spec, fps or 25.0)   # a single image: a one-frame sequence
+    return VideoSource(spec, spec, default_fps=fps or 25.0)
