@@ -1,0 +1,100 @@
+"""A small reorder buffer for the `frames` stream: releases frames in sequence order, waits a bounded time
+for a missing one, then gives it up and counts the gap (aiortc's JitterBuffer idea; transport, no paper section).
+
+The decoder hands released frames to the parameter decoder in order; a frame released with `missing > 0`
+follows a gap, so a predicted frame after it cannot be decoded (the face freezes until the next intra frame).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class Released:
+    """A frame leaving the buffer: its sequence number, the payload pushed with it, and how many frames
+    were given up just before it (0 when it follows its predecessor)."""
+
+    seq: int
+    item: Any
+    missing: int = 0
+
+
+class ReorderBuffer:
+    """Sequence numbers are integers modulo `modulus` (wrap-around handled). A frame waits in the buffer only
+    while an earlier one is missing, at most `max_wait` seconds and at most `capacity` frames deep; then the
+    missing ones are counted in `lost` and the buffer moves on. Frames older than the next expected one
+    (duplicates, or too late) are dropped and counted in `late`."""
+
+    def __init__(self, capacity: int = 8, max_wait: float = 0.1, modulus: int = 2 ** 32):
+        if capacity < 1 or max_wait < 0 or modulus < 2 * capacity:
+            raise ValueError(f"bad reorder buffer: capacity {capacity}, max_wait {max_wait}, modulus {modulus}")
+        self.capacity = capacity
+        self.max_wait = max_wait
+        self.modulus = modulus
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (a new encoder epoch: its numbering starts afresh). Counters are kept."""
+        self.expected: int | None = None
+        self._pending: dict[int, tuple[Any, float]] = {}   # offset from expected -> (item, arrival time)
+        if not hasattr(self, "lost"):
+            self.lost = 0
+            self.late = 0
+            self.released = 0
+
+    def __len__(self) -> int:
+        return len(self._pending)
+
+    def _offset(self, seq: int) -> int:
+        """seq - expected in (-modulus/2, modulus/2]."""
+        d = (seq - self.expected) % self.modulus
+        return d - self.modulus if d > self.modulus // 2 else d
+
+    def push(self, seq: int, item: Any, now: float) -> list[Released]:
+        """Add a frame that arrived at `now`; returns the frames that can leave, in order."""
+        seq %= self.modulus
+        if self.expected is None:
+            self.expected = seq           # joined mid-stream: earlier frames were never ours to lose
+        off = self._offset(seq)
+        if off < 0 or (off in self._pending):
+            self.late += 1
+            return []
+        self._pending[off] = (item, now)
+        out = self._release_ready()
+        while self._pending and max(self._pending) >= self.capacity:
+            out += self._skip_gap()
+        return out
+
+    def poll(self, now: float) -> list[Released]:
+        """Frames whose wait for a missing predecessor has run out (call this regularly)."""
+        out = []
+        while self._pending and now - min(t for _, t in self._pending.values()) >= self.max_wait:
+            out += self._skip_gap()
+        return out
+
+    def flush(self) -> list[Released]:
+        """Everything still waiting, in order, gaps counted (end of session)."""
+        out = []
+        while self._pending:
+            out += self._skip_gap()
+        return out
+
+    def _release_ready(self, missing: int = 0) -> list[Released]:
+        out = []
+        while 0 in self._pending:
+            item, _ = self._pending.pop(0)
+            out.append(Released(self.expected, item, missing))
+            missing = 0
+            self.released += 1
+            self.expected = (self.expected + 1) % self.modulus
+            self._pending = {k - 1: v for k, v in self._pending.items()}
+        return out
+
+    def _skip_gap(self) -> list[Released]:
+        """Give up the missing frames before the first pending one and release what follows."""
+        first = min(self._pending)
+        self.lost += first
+        self.expected = (self.expected + first) % self.modulus
+        self._pending = {k - first: v for k, v in self._pending.items()}
+        return self._release_ready(missing=first)
