@@ -1,0 +1,301 @@
+"""Zenoh sessions of the videophone: explicit configuration, the encoder's publishers, queryables and liveliness
+token, and the decoder's subscriptions (the transport of ARCHITECTURE.md's wire protocol; no paper section).
+
+Quality of service, chosen per key (`mbvp/<session>/...`):
+  frames   express, CongestionControl.DROP, Priority.INTERACTIVE_HIGH, reliable. A frame is worth nothing once
+           the next one exists, so a full transmission queue drops instead of stalling the encoder (the decoder
+           sees a gap, freezes the face until the next intra frame); express skips Zenoh's batching (no added
+           wait, ~tens of bytes per frame anyway). On a link with room (always, at ~1 kbit/s) nothing is dropped.
+  info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch, a decoder
+           cannot render without them, so they wait for room rather than vanish; also served by a queryable
+           (late joiners fetch them with `get`).
+  stats    CongestionControl.DROP, Priority.DATA_LOW: diagnostics, never allowed to delay frames.
+  alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
+           to learn that an encoder is present and when it leaves (session closed, process killed, link lost).
+Every frame sample carries a Zenoh timestamp taken just before `put`, so a receiver can measure the transport
+alone (`sent_time`); the capture timestamp inside the message measures the whole chain.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from common.cli import InputError
+
+MODES = ("peer", "client", "router")
+
+FRAMES_QOS = dict(express=True, congestion_control=zenoh.CongestionControl.DROP,
+                  priority=zenoh.Priority.INTERACTIVE_HIGH, reliability=zenoh.Reliability.RELIABLE)
+SETUP_QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH,
+                 reliability=zenoh.Reliability.RELIABLE)
+STATS_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW)
+
+# A peer that connects before the other side listens retries quickly (Zenoh's default backs off to 4 s),
+# so a decoder started first, or an encoder restarted, is picked up within about a second.
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
+# ---------------------------------------------------------------------------------------------- configuration
+
+def add_zenoh_arguments(parser) -> None:
+    """The Zenoh flags both programs share: --connect/--listen (repeatable), --mode, --scout, --zenoh-config."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--mode", choices=MODES, default=None,
+                   help="Zenoh mode (default peer; client when talking to a router)")
+    g.add_argument("--scout", action="store_true",
+                   help="turn multicast scouting on (off by default: endpoints are explicit)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a standard Zenoh JSON5 config file (TLS, authentication, routers), used unchanged; "
+                        "--connect/--listen/--mode are then not allowed")
+
+
+def config_from_args(args) -> zenoh.Config:
+    """The zenoh.Config the parsed flags describe; raises InputError for contradictory or missing endpoints."""
+    if args.zenoh_config:
+        if args.connect or args.listen or args.mode or args.scout:
+            raise InputError("--zenoh-config is used unchanged: give endpoints, mode and scouting in the file, "
+                             "not with --connect/--listen/--mode/--scout")
+        return config_from_file(args.zenoh_config)
+    if not (args.connect or args.listen or args.scout):
+        raise InputError("no Zenoh endpoint: give --listen EP or --connect EP (e.g. tcp/127.0.0.1:7447), "
+                         "or --scout, or --zenoh-config FILE")
+    return build_config(connect=args.connect, listen=args.listen, mode=args.mode or "peer", scout=args.scout)
+
+
+def config_from_file(path: str) -> zenoh.Config:
+    if not os.path.isfile(path):
+        raise InputError(f"no such Zenoh config file: {path}")
+    try:
+        return zenoh.Config.from_file(path)
+    except Exception as e:  # zenoh raises ZError (or ValueError) with its parser's message
+        raise InputError(f"bad Zenoh config file {path}: {str(e).splitlines()[0] if str(e) else e}") from None
+
+
+def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False) -> zenoh.Config:
+    """An explicit Zenoh config: these endpoints, this mode, multicast scouting on only when asked."""
+    if mode not in MODES:
+        raise InputError(f"unknown Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
+    c = zenoh.Config()
+    try:
+        c.insert_json5("mode", json.dumps(mode))
+        c.insert_json5("scouting/multicast/enabled", json.dumps(bool(scout)))
+        c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+    except Exception as e:
+        raise InputError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: "
+                         f"{str(e).splitlines()[0] if str(e) else e}") from None
+    return c
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    """zenoh.open with its failures (port in use, router unreachable) turned into one-line InputErrors."""
+    try:
+        return zenoh.open(config)
+    except Exception as e:
+        raise InputError(f"cannot open the Zenoh session: {str(e).splitlines()[0] if str(e) else e}") from None
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """`tcp/HOST:PORT` with a port that was free a moment ago (bind to port 0 and release it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return f"tcp/{host}:{s.getsockname()[1]}"
+
+
+# ------------------------------------------------------------------------------------------------ key expressions
+
+@dataclass(frozen=True)
+class SessionKeys:
+    """The key expressions of one videophone session `mbvp/<name>/...` (protocol/README.md)."""
+
+    name: str
+    info: str
+    texture: str
+    frames: str
+    stats: str
+    alive: str
+
+    @classmethod
+    def of(cls, name: str) -> "SessionKeys":
+        if not name or any(c in name for c in "/*$?#") or name != name.strip():
+            raise InputError(f"bad session name {name!r}: use letters, digits, '-', '_' or '.' (no / * $ ? #)")
+        base = f"mbvp/{name}"
+        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/frames", f"{base}/stats", f"{base}/alive")
+
+    def kind_of(self, key: str) -> str | None:
+        """'info' | 'texture' | 'frames' | 'stats' for one of this session's keys, else None."""
+        for kind in ("info", "texture", "frames", "stats"):
+            if key == getattr(self, kind):
+                return kind
+        return None
+
+
+def ntp_seconds(ts) -> float | None:
+    """A zenoh.Timestamp as Unix seconds (float), None when absent."""
+    if ts is None:
+        return None
+    return ts.get_time_as_ntp64().as_secs_f64()
+
+
+# ---------------------------------------------------------------------------------------------------- encoder
+
+class EncoderPublisher:
+    """The encoder's side of a session: publishes info/texture (and serves them to late joiners), frames and
+    stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close())."""
+
+    def __init__(self, zsession: zenoh.Session, name: str):
+        self.zsession = zsession
+        self.keys = SessionKeys.of(name)
+        self._lock = threading.Lock()
+        self._setup = {}          # kind -> bytes, the latest info / texture, served by the queryables
+        self.bytes_sent = {"info": 0, "texture": 0, "frames": 0, "stats": 0}
+        self._frames = zsession.declare_publisher(self.keys.frames, **FRAMES_QOS)
+        self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
+        self._info = zsession.declare_publisher(self.keys.info, **SETUP_QOS)
+        self._texture = zsession.declare_publisher(self.keys.texture, **SETUP_QOS)
+        self._queryables = [zsession.declare_queryable(key, self._serve(kind), complete=True)
+                            for kind, key in (("info", self.keys.info), ("texture", self.keys.texture))]
+        self._token = None
+        self._closed = False
+
+    def _serve(self, kind):
+        def reply(query):
+            with self._lock:
+                data = self._setup.get(kind)
+            if data is not None:
+                query.reply(getattr(self.keys, kind), data)   # a reply travels with the query's QoS
+            query.drop()
+        return reply
+
+    def announce(self, info: bytes, texture: bytes | None = None) -> None:
+        """Publish info (and texture), keep them for the queryables, then declare the liveliness token."""
+        self.publish_info(info)
+        if texture is not None:
+            self.publish_texture(texture)
+        if self._token is None:
+            self._token = self.zsession.liveliness().declare_token(self.keys.alive)
+
+    def publish_info(self, data: bytes) -> None:
+        with self._lock:
+            self._setup["info"] = bytes(data)
+        self._info.put(data)
+        self.bytes_sent["info"] += len(data)
+
+    def publish_texture(self, data: bytes) -> None:
+        """The one-time texture (or a refresh): published and served to whoever asks later."""
+        with self._lock:
+            self._setup["texture"] = bytes(data)
+        self._texture.put(data)
+        self.bytes_sent["texture"] += len(data)
+
+    def send_frame(self, data: bytes) -> None:
+        self._frames.put(data, timestamp=self.zsession.new_timestamp())
+        self.bytes_sent["frames"] += len(data)
+
+    def send_stats(self, data: bytes) -> None:
+        self._stats.put(data)
+        self.bytes_sent["stats"] += len(data)
+
+    def subscribers_present(self) -> bool:
+        """Whether some decoder currently subscribes to the frames."""
+        return bool(self._frames.matching_status)
+
+    def close(self, linger: float = 0.2) -> None:
+        """Let queued frames leave (`linger` seconds), then undeclare: decoders see the token go after the last
+        frame, which is how they know the session ended."""
+        if self._closed:
+            return
+        self._closed = True
+        time.sleep(linger)
+        if self._token is not None:
+            self._token.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+        for p in (self._frames, self._stats, self._info, self._texture):
+            p.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# ---------------------------------------------------------------------------------------------------- decoder
+
+@dataclass
+class Delivery:
+    """One sample on a session key as the decoder sees it: which key, its bytes, when the encoder sent it
+    (Zenoh timestamp, Unix seconds, None if absent) and when it arrived here."""
+
+    kind: str                 # info | texture | frames | stats | alive | gone
+    data: bytes
+    sent_time: float | None
+    recv_time: float
+    key: str = ""
+    via_query: bool = False
+
+
+class DecoderSubscription:
+    """The decoder's side of a session: subscribes to its keys and to the encoder's liveliness token and hands
+    every sample to `deliver(Delivery)` (called on Zenoh's threads: keep it short, e.g. queue.put)."""
+
+    def __init__(self, zsession: zenoh.Session, name: str, deliver):
+        self.zsession = zsession
+        self.keys = SessionKeys.of(name)
+        self._deliver = deliver
+        prefix = self.keys.frames.rsplit("/", 1)[0]
+        self._sub = zsession.declare_subscriber(prefix + "/**", self._on_sample)
+        self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
+
+    def _on_sample(self, sample) -> None:
+        now = time.time()
+        key = str(sample.key_expr)
+        kind = self.keys.kind_of(key) or "foreign"
+        if sample.kind == zenoh.SampleKind.DELETE:
+            return
+        self._deliver(Delivery(kind, sample.payload.to_bytes(), ntp_seconds(sample.timestamp), now, key))
+
+    def _on_token(self, sample) -> None:
+        kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
+        self._deliver(Delivery(kind, b"", None, time.time(), str(sample.key_expr)))
+
+    def request_setup(self, timeout: float = 2.0) -> int:
+        """Ask the encoder's queryables for info and texture (a late joiner); replies are delivered like
+        samples with via_query=True. Returns how many replies came back."""
+        n = 0
+        for kind in ("info", "texture"):
+            for reply in self.zsession.get(getattr(self.keys, kind), timeout=timeout,
+                                           priority=SETUP_QOS["priority"],
+                                           congestion_control=SETUP_QOS["congestion_control"]):
+                if reply.ok is not None:
+                    s = reply.ok
+                    self._deliver(Delivery(kind, s.payload.to_bytes(), None, time.time(), str(s.key_expr),
+                                           via_query=True))
+                    n += 1
+        return n
+
+    def encoder_alive(self, timeout: float = 1.0) -> bool:
+        """Whether an encoder's liveliness token exists now (a liveliness query)."""
+        return any(r.ok is not None for r in self.zsession.liveliness().get(self.keys.alive, timeout=timeout))
+
+    def close(self) -> None:
+        self._alive.undeclare()
+        self._sub.undeclare()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()

@@ -1,0 +1,125 @@
+"""protocol.session over real Zenoh on 127.0.0.1: explicit configs, publish/subscribe of the session keys,
+late-join queries, the encoder's liveliness token."""
+import argparse
+import json
+import queue
+import time
+
+import pytest
+import zenoh
+
+from common.cli import InputError
+from protocol.session import (DecoderSubscription, EncoderPublisher, SessionKeys, add_zenoh_arguments,
+                              build_config, config_from_args, free_tcp_endpoint, open_session)
+
+
+def parse(argv):
+    p = argparse.ArgumentParser()
+    add_zenoh_arguments(p)
+    return p.parse_args(argv)
+
+
+def wait_for(q, pred, timeout=5.0):
+    """Deliveries from `q` until one satisfies pred (returned) or timeout (AssertionError)."""
+    end = time.monotonic() + timeout
+    seen = []
+    while time.monotonic() < end:
+        try:
+            d = q.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        seen.append(d)
+        if pred(d):
+            return d, seen
+    raise AssertionError(f"timed out; saw {[x.kind for x in seen]}")
+
+
+def test_config_is_explicit_and_scouting_off():
+    ep = free_tcp_endpoint()
+    c = config_from_args(parse(["--listen", ep]))
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("listen/endpoints")) == [ep]
+    assert json.loads(c.get_json("mode")) == "peer"
+    c = config_from_args(parse(["--connect", ep, "--mode", "client", "--scout"]))
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is True
+    assert json.loads(c.get_json("mode")) == "client"
+
+
+def test_missing_or_contradictory_endpoints_are_input_errors(tmp_path):
+    with pytest.raises(InputError, match="no Zenoh endpoint"):
+        config_from_args(parse([]))
+    with pytest.raises(InputError, match="no such Zenoh config"):
+        config_from_args(parse(["--zenoh-config", str(tmp_path / "none.json5")]))
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer" }')
+    with pytest.raises(InputError, match="unchanged"):
+        config_from_args(parse(["--zenoh-config", str(f), "--listen", "tcp/127.0.0.1:1"]))
+    f.write_text("{ mode: ")
+    with pytest.raises(InputError, match="bad Zenoh config"):
+        config_from_args(parse(["--zenoh-config", str(f)]))
+    with pytest.raises(InputError, match="bad Zenoh endpoint"):
+        build_config(listen=["nonsense"])
+
+
+def test_zenoh_config_file_is_used_unchanged(tmp_path):
+    ep = free_tcp_endpoint()
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "peer", listen: { endpoints: ["%s"] }, scouting: { multicast: { enabled: false } },'
+                 ' // a comment, JSON5\n metadata: { name: "kept" } }' % ep)
+    c = config_from_args(parse(["--zenoh-config", str(f)]))
+    assert json.loads(c.get_json("listen/endpoints")) == [ep]
+    assert json.loads(c.get_json("metadata"))["name"] == "kept"
+
+
+def test_bad_session_names_are_refused():
+    for bad in ("", "a/b", "x*", "$y", " s"):
+        with pytest.raises(InputError):
+            SessionKeys.of(bad)
+    k = SessionKeys.of("room-1")
+    assert k.frames == "mbvp/room-1/frames" and k.kind_of(k.texture) == "texture" and k.kind_of("x") is None
+
+
+def test_port_in_use_is_an_input_error():
+    ep = free_tcp_endpoint()
+    with open_session(build_config(listen=[ep])):
+        with pytest.raises(InputError, match="cannot open the Zenoh session"):
+            open_session(build_config(listen=[ep]))
+
+
+def test_frames_setup_query_and_liveliness_over_loopback():
+    ep = free_tcp_endpoint()
+    q = queue.Queue()
+    with open_session(build_config(listen=[ep])) as enc_z, open_session(build_config(connect=[ep])) as dec_z:
+        with DecoderSubscription(dec_z, "t1", q.put) as sub:
+            with EncoderPublisher(enc_z, "t1") as pub:
+                deadline = time.monotonic() + 5
+                while not pub.subscribers_present() and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                assert pub.subscribers_present()
+                pub.announce(b"INFO", b"TEXTURE")
+                wait_for(q, lambda d: d.kind == "alive")
+                for i in range(20):
+                    pub.send_frame(bytes([i]))
+                pub.send_stats(b"S")
+                d, seen = wait_for(q, lambda d: d.kind == "stats")
+                frames = [x for x in seen if x.kind == "frames"]
+                while len(frames) < 20:
+                    d, more = wait_for(q, lambda d: d.kind == "frames")
+                    frames += [x for x in more if x.kind == "frames"]
+                assert [f.data for f in frames] == [bytes([i]) for i in range(20)]
+                assert all(f.sent_time is not None and abs(f.recv_time - f.sent_time) < 5 for f in frames)
+                # a late joiner asks the queryables
+                assert sub.request_setup(timeout=2.0) == 2
+                got = {}
+                while len(got) < 2:
+                    d, _ = wait_for(q, lambda d: d.via_query)
+                    got[d.kind] = d.data
+                assert got == {"info": b"INFO", "texture": b"TEXTURE"}
+                assert sub.encoder_alive()
+                pub.publish_texture(b"REFRESHED")          # a refresh replaces what is served
+                assert sub.request_setup(timeout=2.0) == 2
+                d, _ = wait_for(q, lambda d: d.via_query and d.kind == "texture")
+                assert d.data == b"REFRESHED"
+            wait_for(q, lambda d: d.kind == "gone")       # the encoder closed: its token went away
+            assert not sub.encoder_alive(timeout=0.5)
+            assert sub.request_setup(timeout=0.5) == 0
