@@ -1,0 +1,221 @@
+"""Geometric normalisation j(i, p), Eq. (7) of Sec. V.C / VI.A: the image mapped onto the model at p and
+reshaped to the standard shape s-bar, by a piecewise-affine warp with precomputed barycentric coordinates.
+
+Standard texture space: a frontal orthographic view of the neutral s-bar (x to image right, y up -> rows
+down) filling [0, 1]^2 with a small margin, so a texture coordinate (u, v) names the same face point at every
+destination size W x H (u = 0..1 left to right, v = 0..1 top to bottom; a destination pixel (c, r) has its
+centre at ((c + 0.5) / W, (r + 0.5) / H), the OpenGL texel convention the renderer uses).
+
+Pixel convention for `vertices` (everyone's (113, 2) projections): continuous coordinates with pixel (c, r)
+covering [c, c+1) x [r, r+1), its centre at (c + 0.5, r + 0.5) - the OpenGL window convention, so the
+renderer and the Normaliser are exact inverses. Sampling is bilinear, sub-pixel exact, 0 outside the image.
+"""
+from __future__ import annotations
+
+import functools
+import math
+
+import cv2
+import numpy as np
+import scipy.sparse
+
+from common.candide import Candide, default_model
+
+MARGIN = 0.02          # empty border of the standard texture space on each side, in texture units
+DEFAULT_SIZE = (40, 42)  # the paper's 40 x 42 normalised image (Sec. VIII.A); also 80x84, 160x168
+_DENSE_LIMIT = 2500    # below this many pixels a dense (n, 113) weight matrix is faster than a sparse one
+_MAX_MAP_COLS = 4096   # cv2.remap needs map sides below SHRT_MAX; long pixel lists are folded into rows
+
+
+def texture_coords(model: Candide | None = None) -> np.ndarray:
+    """Per-vertex texture coordinates (113, 2) in [0, 1]: (u right, v down) of the frontal s-bar.
+
+    The bounds are those of the vertices that belong to a triangle; the unused vertices (4, 35-39, 41-43
+    lie on the mid-line inside those bounds) get coordinates too, so every row is finite."""
+    model = model or default_model()
+    v = np.asarray(model.vertices, float)
+    used = v[model.used_vertices()]
+    lo, hi = used[:, :2].min(0), used[:, :2].max(0)
+    span = 1.0 - 2.0 * MARGIN
+    uv = np.empty((len(v), 2))
+    uv[:, 0] = MARGIN + span * (v[:, 0] - lo[0]) / (hi[0] - lo[0])
+    uv[:, 1] = MARGIN + span * (hi[1] - v[:, 1]) / (hi[1] - lo[1])
+    return uv
+
+
+class Normaliser:
+    """j(i, p) of Eq. (7) at a fixed destination size: `vector(image, vertices)` is the tracker's hot path.
+
+    In __init__ each destination pixel centre is assigned once to the front-most triangle of the frontal
+    s-bar that contains it (largest interpolated z, as a depth-tested render of s-bar shows: the eyeball
+    triangles lie behind the eye triangles) with its barycentric coordinates b. Per call only the 113
+    projected vertices V change: source position = sum_k b_k V[tri_k], one (n, 113) weight matrix product,
+    then one bilinear cv2.remap of a float32 crop of the image around the face.
+    """
+
+    def __init__(self, size=DEFAULT_SIZE, colour: bool = True, model: Candide | None = None):
+        self.size = (int(size[0]), int(size[1]))
+        self.colour = bool(colour)
+        self.channels = 3 if self.colour else 1
+        self.model = model or default_model()
+        width, height = self.size
+        if width < 2 or height < 2:
+            raise ValueError(f"normalised image size must be at least 2x2, got {size}")
+        self.uv = texture_coords(self.model)
+        tri_id, bary = self._rasterise_standard_shape()
+        self.mask = tri_id >= 0
+        self.rows, self.cols = np.nonzero(self.mask)          # mask order: row-major
+        self.n_pixels = int(len(self.rows))
+        self.vector_length = self.n_pixels * self.channels
+        self.triangle = tri_id[self.rows, self.cols]           # (n,) front-most triangle of each pixel
+        self.barycentric = bary[self.rows, self.cols]          # (n, 3) its barycentric coordinates
+        corners = self.model.triangles[self.triangle]          # (n, 3) vertex indices
+        n = self.n_pixels
+        weights = scipy.sparse.csr_matrix(
+            (self.barycentric.ravel(), (np.repeat(np.arange(n), 3), corners.ravel())),
+            shape=(n, len(self.model.vertices)), dtype=np.float32)   # duplicates are summed
+        self._weights = weights.toarray() if n <= _DENSE_LIMIT else weights
+        cols = min(max(n, 1), _MAX_MAP_COLS)
+        self._map_shape = (-(-max(n, 1) // cols), cols)
+        self._map_pad = self._map_shape[0] * self._map_shape[1] - n
+        self.mask.setflags(write=False)
+        for a in (self.rows, self.cols, self.triangle, self.barycentric, self.uv):
+            a.setflags(write=False)
+
+    # ---- precomputation ----------------------------------------------------------------------------
+    def _rasterise_standard_shape(self) -> tuple[np.ndarray, np.ndarray]:
+        """Z-buffered rasterisation of s-bar in texture space at pixel centres: (H, W) triangle index
+        (-1 = not covered) and (H, W, 3) barycentric coordinates. A loop over the 184 triangles, each
+        vectorised over its bounding box; zero-area triangles are skipped (they cover no pixel centre)."""
+        width, height = self.size
+        pts = self.uv * (width, height)             # vertex positions in destination pixel units
+        depth = np.asarray(self.model.vertices[:, 2], float)
+        zbuf = np.full((height, width), -np.inf)
+        tri_id = np.full((height, width), -1, np.int32)
+        bary = np.zeros((height, width, 3))
+        eps = 1e-9
+        for t, (ia, ib, ic) in enumerate(self.model.triangles):
+            a, b, c = pts[ia], pts[ib], pts[ic]
+            det = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+            if abs(det) < 1e-12:
+                continue
+            tri = np.array([a, b, c])
+            c0, c1 = np.clip(np.floor(tri[:, 0].min() - 0.5), 0, width), np.clip(np.ceil(tri[:, 0].max() - 0.5), -1, width - 1)
+            r0, r1 = np.clip(np.floor(tri[:, 1].min() - 0.5), 0, height), np.clip(np.ceil(tri[:, 1].max() - 0.5), -1, height - 1)
+            if c1 < c0 or r1 < r0:
+                continue
+            c0, c1, r0, r1 = int(c0), int(c1), int(r0), int(r1)
+            x = np.arange(c0, c1 + 1)[None, :] + 0.5
+            y = np.arange(r0, r1 + 1)[:, None] + 0.5
+            l1 = ((x - a[0]) * (c[1] - a[1]) - (y - a[1]) * (c[0] - a[0])) / det
+            l2 = ((b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])) / det
+            l0 = 1.0 - l1 - l2
+            z = l0 * depth[ia] + l1 * depth[ib] + l2 * depth[ic]
+            region = (slice(r0, r1 + 1), slice(c0, c1 + 1))
+            take = (l0 >= -eps) & (l1 >= -eps) & (l2 >= -eps) & (z > zbuf[region])
+            if not take.any():
+                continue
+            zbuf[region][take] = z[take]
+            tri_id[region][take] = t
+            bary[region][take] = np.stack([l0, l1, l2], -1)[take]
+        return tri_id, np.clip(bary, 0.0, 1.0)
+
+    # ---- per call ----------------------------------------------------------------------------------
+    def _sample(self, image: np.ndarray, vertices, coords_only: bool = False):
+        """Bilinear samples (n, C) float32 of `image` at the source positions of the masked pixels."""
+        v = np.asarray(vertices, dtype=np.float64)
+        if v.shape != (len(self.model.vertices), 2):
+            raise ValueError(f"vertices must be ({len(self.model.vertices)}, 2), got {v.shape}")
+        if coords_only:
+            return self._weights @ v.astype(np.float32)
+        image = np.asarray(image)
+        h, w = image.shape[:2]
+        # the crop around the face: the samples are convex combinations of the vertices (+1 px for bilinear)
+        (lx, ly), (hx, hy) = v.min(0).tolist(), v.max(0).tolist()
+        if not (-1e9 < lx <= hx < 1e9 and -1e9 < ly <= hy < 1e9):
+            raise ValueError("vertices must be finite")
+        x0, y0 = min(max(math.floor(lx - 0.5), 0), w), min(max(math.floor(ly - 0.5), 0), h)
+        x1, y1 = min(max(math.floor(hx - 0.5) + 2, 0), w), min(max(math.floor(hy - 0.5) + 2, 0), h)
+        if x1 <= x0 or y1 <= y0:
+            return np.zeros((self.n_pixels, self.channels), np.float32)   # the face is off the image
+        crop = image[y0:y1, x0:x1].astype(np.float32)
+        grey_in = crop.ndim == 2 or crop.shape[2] == 1
+        if not self.colour and not grey_in:
+            crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)     # luma 0.299 R + 0.587 G + 0.114 B
+        # Eq. (7): source position of every destination pixel; -0.5 turns pixel coordinates into indices
+        pos = self._weights @ (v - (x0 + 0.5, y0 + 0.5)).astype(np.float32)
+        if self._map_pad:
+            pos = np.concatenate([pos, np.full((self._map_pad, 2), -4.0, np.float32)])
+        out = cv2.remap(crop, pos.reshape(*self._map_shape, 2), None, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        out = out.reshape(-1, 1 if out.ndim == 2 else out.shape[2])[: self.n_pixels]
+        if self.colour and out.shape[1] == 1:
+            out = np.repeat(out, 3, axis=1)
+        return out
+
+    def vector(self, image: np.ndarray, vertices) -> np.ndarray:
+        """j(i, p), Eq. (7): the masked pixels as a flat float32 vector (vector_length,), channel-interleaved
+        (R, G, B of pixel 0, then pixel 1, ...) in mask order; values 0..255, 0 where the source is off-image.
+        `image` RGB uint8 (h, w, 3) or grey (h, w) (any real dtype); `vertices` (113, 2) pixels."""
+        return self._sample(image, vertices).reshape(-1)
+
+    def normalise(self, image: np.ndarray, vertices) -> np.ndarray:
+        """The normalised image (H, W, 3) float32 (or (H, W) when grey), zero outside the mask."""
+        return self.image_from_vector(self.vector(image, vertices))
+
+    def image_from_vector(self, vec) -> np.ndarray:
+        """Inverse layout of `vector`: (H, W, 3) float32 (or (H, W)), zero outside the mask."""
+        vec = np.asarray(vec, np.float32)
+        if vec.size != self.vector_length:
+            raise ValueError(f"vector must have {self.vector_length} values, got {vec.size}")
+        width, height = self.size
+        shape = (height, width, 3) if self.colour else (height, width)
+        out = np.zeros(shape, np.float32)
+        out[self.rows, self.cols] = vec.reshape(self.n_pixels, -1) if self.colour else vec
+        return out
+
+    def source_coords(self, vertices) -> np.ndarray:
+        """Where each masked destination pixel samples the source, (n_pixels, 2) in pixel coordinates."""
+        return np.asarray(self._sample(None, vertices, coords_only=True), np.float64)
+
+    def destination_coords(self) -> np.ndarray:
+        """The vertices of s-bar in this destination's pixel coordinates, (113, 2): `texture_coords * (W, H)`.
+        Normalising an image whose face lies at exactly these vertices is the identity inside the mask."""
+        return self.uv * self.size
+
+    def __repr__(self) -> str:
+        return f"Normaliser(size={self.size}, colour={self.colour}, n_pixels={self.n_pixels})"
+
+
+@functools.lru_cache(maxsize=None)
+def _cached(size: tuple[int, int], colour: bool) -> Normaliser:
+    return Normaliser(size, colour)
+
+
+def normaliser(size=DEFAULT_SIZE, colour: bool = True) -> Normaliser:
+    """The shared Normaliser of the default model for (size, colour), built once per process."""
+    return _cached((int(size[0]), int(size[1])), bool(colour))
+
+
+def extract_texture(image: np.ndarray, vertices, size=(256, 256)) -> tuple[np.ndarray, np.ndarray]:
+    """The one-time face texture in standard texture space (Sec. VI.A machinery at high resolution):
+    (texture RGB uint8 (H, W, 3), mask (H, W) bool). Pixels outside the mask take the colour of the nearest
+    masked pixel, so bilinear texture sampling at the triangle borders never pulls in black."""
+    image = np.asarray(image)
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    warp = normaliser(size, colour=True)
+    values = np.clip(np.rint(warp.vector(image, vertices)), 0, 255).astype(np.uint8).reshape(-1, 3)
+    width, height = warp.size
+    texture = np.empty((height, width, 3), np.uint8)
+    mask = warp.mask.copy()
+    if warp.n_pixels == 0:
+        texture[:] = 0
+        return texture, mask
+    # label of the nearest masked pixel for every pixel (labels number the masked pixels in raster order,
+    # which is exactly the mask order of `values`)
+    _, labels = cv2.distanceTransformWithLabels((~mask).astype(np.uint8), cv2.DIST_L2, 5,
+                                                labelType=cv2.DIST_LABEL_PIXEL)
+    texture[:] = values[labels - 1]
+    texture[mask] = values
+    return texture, mask
