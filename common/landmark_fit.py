@@ -178,6 +178,18 @@ LAMBDA_ALPHA = 0.01
 LAMBDA_ROTATION = 0.02
 
 
+# The mouth is a hole in the mesh, so lips pushed through each other overlap instead of flipping a
+# triangle: the inner-lip pairs (upper, lower) that coincide while the mouth is closed are checked apart.
+INNER_LIP_PAIRS = ((87, 40), (81, 83), (82, 84))
+
+
+def fold_free(points, model: Candide | None = None) -> bool:
+    """True when the shape `points` (113, 2|3, model units, frontal) neither folds a triangle nor pushes
+    the lower inner lip above the upper one."""
+    p = np.asarray(points, float)
+    lips_ok = all(p[lower, 1] <= p[upper, 1] + 1e-9 for upper, lower in INNER_LIP_PAIRS)
+    return lips_ok and len(folded_triangles(p, model)) == 0
+
 def _correspondence_matrix():
     c = np.zeros((68, 113))
     w = np.zeros(68)
