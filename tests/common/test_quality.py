@@ -1,0 +1,69 @@
+"""PSNR, SSIM and residual energy over the face mask: known values."""
+import math
+
+import numpy as np
+import pytest
+from skimage.metrics import structural_similarity
+
+from common.quality import SSIM_C1, psnr, residual_energy, ssim
+
+
+def test_identical_images():
+    rng = np.random.default_rng(0)
+    a = rng.integers(0, 256, (64, 80, 3), dtype=np.uint8)
+    assert psnr(a, a) == math.inf and ssim(a, a) == 1.0 and residual_energy(a, a) == 0.0
+
+
+def test_psnr_of_a_known_noise_level():
+    rng = np.random.default_rng(1)
+    a = rng.uniform(60, 200, (256, 256, 3))
+    for sigma in (2.0, 5.0, 20.0):
+        b = a + rng.normal(0, sigma, a.shape)
+        assert abs(psnr(a, b) - 20 * math.log10(255 / sigma)) < 0.1
+    # uint8 images: rounding adds 1/12 to the noise variance
+    a8 = np.rint(a).astype(np.uint8)
+    b8 = np.clip(np.rint(a8 + rng.normal(0, 5.0, a.shape)), 0, 255).astype(np.uint8)
+    assert abs(psnr(a8, b8) - 10 * math.log10(255 ** 2 / (25 + 1 / 12))) < 0.1
+
+
+def test_mask_selects_the_pixels():
+    a = np.zeros((40, 40, 3))
+    b = a.copy()
+    b[:, 20:] = 10.0                                   # the right half differs by 10
+    mask = np.zeros((40, 40), bool)
+    mask[:, :20] = True
+    assert psnr(a, b, mask) == math.inf
+    assert residual_energy(a, b, ~mask) == 100.0
+    assert psnr(a, b, ~mask) == pytest.approx(20 * math.log10(25.5))
+    assert residual_energy(a, b) == 50.0
+    assert psnr(a, b) == pytest.approx(10 * math.log10(255 ** 2 / residual_energy(a, b)))
+    with pytest.raises(ValueError):
+        psnr(a, b, np.zeros((40, 40), bool))
+    with pytest.raises(ValueError):
+        psnr(a, b[:10])
+
+
+def test_ssim_of_flat_images_is_the_luminance_term():
+    a, b = np.full((32, 32, 3), 100.0), np.full((32, 32, 3), 110.0)
+    expect = (2 * 100 * 110 + SSIM_C1) / (100 ** 2 + 110 ** 2 + SSIM_C1)
+    assert ssim(a, b) == pytest.approx(expect, abs=1e-9)
+
+
+def test_ssim_matches_the_reference_implementation():
+    """Grey images: the standard SSIM (skimage, Gaussian weights sigma 1.5, population statistics) over
+    the interior where both use full windows; RGB images use the BT.601 luma."""
+    rng = np.random.default_rng(2)
+    base = np.cumsum(np.cumsum(rng.normal(0, 1, (96, 96)), 0), 1)
+    a = np.clip(128 + 90 * base / np.abs(base).max(), 0, 255)
+    b = np.clip(a + rng.normal(0, 12, a.shape), 0, 255)
+    _, ref = structural_similarity(a, b, data_range=255, gaussian_weights=True, sigma=1.5,
+                                   use_sample_covariance=False, full=True)
+    interior = np.zeros(a.shape, bool)
+    interior[8:-8, 8:-8] = True
+    assert ssim(a, b, interior) == pytest.approx(ref[interior].mean(), abs=1e-9)
+    assert 0.2 < ssim(a, b) < 0.95
+    rgb_a = np.stack([a, a, a], -1)
+    rgb_b = np.stack([b, b, b], -1)
+    assert ssim(rgb_a, rgb_b, interior) == pytest.approx(ssim(a, b, interior), abs=1e-9)
+    # more noise, lower SSIM
+    assert ssim(a, np.clip(a + rng.normal(0, 30, a.shape), 0, 255)) < ssim(a, b)
