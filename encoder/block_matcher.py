@@ -58,44 +58,80 @@ class BlockMatcher:
     def has_reference(self) -> bool:
         return self._ref is not None
 
+    @property
+    def centre(self) -> tuple[float, float] | None:
+        """b: the centre of the reference block in the old frame (pixel coordinates)."""
+        if self._tl is None:
+            return None
+        return self._tl[0] + self.block / 2, self._tl[1] + self.block / 2
+
     def reset(self) -> None:
         self._ref = None
         self._tl = None
 
-    def set_reference(self, pyramid: list[np.ndarray], centre) -> bool:
-        """Sec. VII step 1: store the block centred (as nearly as alignment allows) on `centre` (x, y)
-        from the old frame's pyramid. Returns False (and forgets any reference) if it does not fit."""
+    def _crop_pyramid(self, frame: np.ndarray, x0: int, y0: int, x1: int, y1: int):
+        """Grey pyramid of frame[y0:y1, x0:x1] clipped to the frame, its origin aligned to the coarsest
+        level's pixel so every level indexes the same grid; returns (pyramid, origin)."""
         step = 2 ** (self.levels - 1)
-        h, w = pyramid[0].shape[:2]
-        x = int(round((centre[0] - self.block / 2) / step)) * step
-        y = int(round((centre[1] - self.block / 2) / step)) * step
-        if not np.all(np.isfinite(centre)) or x < 0 or y < 0 or x + self.block > w or y + self.block > h:
+        h, w = frame.shape[:2]
+        x0, y0 = max(0, x0) // step * step, max(0, y0) // step * step
+        x1, y1 = min(w, x1), min(h, y1)
+        if x1 - x0 < self.block or y1 - y0 < self.block:
+            return None, (x0, y0)
+        return grey_pyramid(frame[y0:y1, x0:x1], self.levels), (x0, y0)
+
+    def set_reference(self, frame: np.ndarray, centre) -> bool:
+        """Sec. VII step 1: store the grey block centred (as nearly as the pyramid's alignment allows) on
+        `centre` (x, y) of the old frame (RGB or grey). False (and no reference) if it does not fit."""
+        step = 2 ** (self.levels - 1)
+        h, w = frame.shape[:2]
+        if not np.all(np.isfinite(centre)):
             self.reset()
             return False
-        self._ref = [pyramid[l][(y >> l):(y >> l) + (self.block >> l), (x >> l):(x >> l) + (self.block >> l)].copy()
+        x = int(round((centre[0] - self.block / 2) / step)) * step
+        y = int(round((centre[1] - self.block / 2) / step)) * step
+        if x < 0 or y < 0 or x + self.block > w or y + self.block > h:
+            self.reset()
+            return False
+        pad = _PAD * step   # context so pyrDown's borders do not touch the block
+        pyr, (ox, oy) = self._crop_pyramid(frame, x - pad, y - pad, x + self.block + pad, y + self.block + pad)
+        bx, by = x - ox, y - oy
+        self._ref = [pyr[l][(by >> l):(by >> l) + (self.block >> l), (bx >> l):(bx >> l) + (self.block >> l)].copy()
                      for l in range(self.levels)]
         self._tl = (x, y)
         return True
 
-    def estimate(self, pyramid: list[np.ndarray]) -> MotionEstimate:
-        """Sec. VII steps 2-4: full search at the coarsest level, then 3x3 refinements up to full size."""
+    def estimate(self, frame: np.ndarray) -> MotionEstimate:
+        """Sec. VII steps 2-4 on the new frame: full search at the coarsest level within +-search_range
+        of b, then 3x3 refinements on the finer levels. The displacement m is in full-size pixels."""
         if self._ref is None:
             return MotionEstimate(0, 0, float("inf"), False)
+        step = 2 ** (self.levels - 1)
+        r = -(-self.search_range // step) * step                  # search range, whole coarse pixels
+        pad = _PAD * step
+        tx, ty = self._tl
+        pyr, (ox, oy) = self._crop_pyramid(frame, tx - r - pad, ty - r - pad,
+                                           tx + self.block + r + pad, ty + self.block + r + pad)
+        if pyr is None:
+            return MotionEstimate(0, 0, float("inf"), False)
+        tx, ty = tx - ox, ty - oy                                  # block position in the crop
         top = self.levels - 1
-        x0, y0 = self._tl[0] >> top, self._tl[1] >> top
-        r = -(-self.search_range // (2 ** top))                   # ceil: search range at the coarsest level
-        best = _search(pyramid[top], self._ref[top], x0 - r, y0 - r, x0 + r, y0 + r)
+        x0, y0, rc = tx >> top, ty >> top, r >> top
+        best = _search(pyr[top], self._ref[top], x0 - rc, y0 - rc, x0 + rc, y0 + rc)
         if best is None:
             return MotionEstimate(0, 0, float("inf"), False)
-        mx, my = best[0] - x0, best[1] - y0                         # m at the coarsest level
+        mx, my = best[0] - x0, best[1] - y0                         # m at the coarsest level (step 3)
         for level in range(top - 1, -1, -1):                       # step 4: 3x3 refinement per level
-            bx, by = (self._tl[0] >> level) + 2 * mx, (self._tl[1] >> level) + 2 * my
-            found = _search(pyramid[level], self._ref[level], bx - 1, by - 1, bx + 1, by + 1)
+            bx, by = (tx >> level) + 2 * mx, (ty >> level) + 2 * my
+            found = _search(pyr[level], self._ref[level], bx - 1, by - 1, bx + 1, by + 1)
             if found is None:
                 return MotionEstimate(0, 0, float("inf"), False)
-            mx, my = found[0] - (self._tl[0] >> level), found[1] - (self._tl[1] >> level)
+            mx, my = found[0] - (tx >> level), found[1] - (ty >> level)
             best = found
         return MotionEstimate(int(mx), int(my), float(best[2]) / self._ref[0].size, True)
+
+
+_PAD = 4   # coarse pixels of context around crops
 
 
 def _search(image: np.ndarray, block: np.ndarray, x0: int, y0: int, x1: int, y1: int):

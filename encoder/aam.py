@@ -1,0 +1,206 @@
+"""The AAM search: greedy adaptation of p' to a frame by Delta p = U r with halved fall-back steps.
+
+Paper Sec. IV.C, Eq. (7)-(15) (and App. A, Eq. 27-28); the analysis-synthesis of Eq. (8)-(11) and the
+update of Eq. (12) are fused into one precomputed matrix product per evaluation (Sec. VI.A).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.projection import FaceShape, focal_length
+
+DEFAULT_MAX_ITERATIONS = 20
+STEP_FRACTIONS = (1.0, 0.5, 0.25)       # Eq. (13): 1 / 2^(k-1), k = 1, 2, 3
+
+
+def rotation_rows(rx, ry, rz) -> np.ndarray:
+    """First two rows of R = Rz Ry Rx for arrays of angles: (..., 2, 3) (the only rows Eq. 3's weak
+    perspective projection needs)."""
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    r = np.empty(np.shape(rx) + (2, 3))
+    r[..., 0, 0] = cy * cz
+    r[..., 0, 1] = sx * sy * cz - cx * sz
+    r[..., 0, 2] = cx * sy * cz + sx * sz
+    r[..., 1, 0] = cy * sz
+    r[..., 1, 1] = sx * sy * sz + cx * cz
+    r[..., 1, 2] = cx * sy * sz - sx * cz
+    return r
+
+
+@dataclass
+class WorkingImage:
+    """The part of a frame the search samples: a crop around the face, area-downsampled by an integer
+    `factor` (so the 40x42 normalised image does not alias on a large face, and the resampling stays on
+    OpenCV's fast integer path). Coordinates are continuous pixels as in common.warp (pixel (c, r) covers
+    [c, c+1) x [r, r+1)), so frame -> working coordinates is (uv - origin) / factor."""
+
+    image: np.ndarray
+    origin: tuple[int, int]
+    factor: int
+    frame_size: tuple[int, int]
+
+    @classmethod
+    def from_frame(cls, frame: np.ndarray, factor: int = 1, box=None, grey: bool = False) -> "WorkingImage":
+        """Crop `box` (x0, y0, x1, y1 frame pixels; None = the whole frame) out of `frame`, aligned to
+        `factor`, and downsample it by `factor` (cv2.INTER_AREA)."""
+        h, w = frame.shape[:2]
+        f = max(1, int(factor))
+        if box is None:
+            x0, y0, x1, y1 = 0, 0, w, h
+        else:
+            x0, y0 = int(np.clip(np.floor(box[0]), 0, w - 1)), int(np.clip(np.floor(box[1]), 0, h - 1))
+            x1, y1 = int(np.clip(np.ceil(box[2]), x0 + 1, w)), int(np.clip(np.ceil(box[3]), y0 + 1, h))
+        if min(x1 - x0, y1 - y0) < f:
+            f = 1
+        x1, y1 = x0 + (x1 - x0) // f * f, y0 + (y1 - y0) // f * f     # whole blocks of f x f pixels
+        crop = frame[y0:y1, x0:x1]
+        if f > 1 and crop.shape[0] >= f and crop.shape[1] >= f:
+            crop = cv2.resize(crop, (crop.shape[1] // f, crop.shape[0] // f), interpolation=cv2.INTER_AREA)
+        if grey and crop.ndim == 3:
+            crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+        return cls(np.ascontiguousarray(crop), (x0, y0), f, (w, h))
+
+    def to_work(self, uv: np.ndarray) -> np.ndarray:
+        out = np.empty_like(uv)
+        out[..., 0] = (uv[..., 0] - self.origin[0]) / self.factor
+        out[..., 1] = (uv[..., 1] - self.origin[1]) / self.factor
+        return out
+
+
+class ModelProjection:
+    """Eq. (3) for a person's FaceShape, vectorised over a batch of parameter vectors p'."""
+
+    def __init__(self, shape: FaceShape, frame_size: tuple[int, int]):
+        self.shape = shape
+        self.frame_size = (int(frame_size[0]), int(frame_size[1]))
+        self.f = focal_length(self.frame_size[1])
+        self._standard = np.asarray(shape.standard, float)                     # s-bar' (Eq. 5)
+        self._modes = np.asarray(shape.modes, float).reshape(len(shape.au_names), -1)  # A
+
+    @property
+    def n_params(self) -> int:
+        return self.shape.n_params
+
+    def frame_vertices(self, p) -> np.ndarray:
+        """(113, 2) or (B, 113, 2) vertices in frame pixels for p' (Eq. 3 + ARCHITECTURE.md pixels)."""
+        p = np.asarray(p, float)
+        single = p.ndim == 1
+        p = np.atleast_2d(p)
+        pts = self._standard[None] + (p[:, 6:] @ self._modes).reshape(len(p), -1, 3)
+        rows = rotation_rows(p[:, 0], p[:, 1], p[:, 2])                          # (B, 2, 3)
+        xy = (1.0 + p[:, 3, None, None]) * np.einsum("bvk,bjk->bvj", pts, rows)
+        w, h = self.frame_size
+        uv = np.empty_like(xy)
+        uv[..., 0] = w / 2 + self.f * (xy[..., 0] + p[:, 4, None])
+        uv[..., 1] = h / 2 - self.f * (xy[..., 1] + p[:, 5, None])
+        return uv[0] if single else uv
+
+    def vertices(self, p, work: WorkingImage) -> np.ndarray:
+        """Working-image vertices for p' (what the normaliser samples, Eq. 7)."""
+        return work.to_work(self.frame_vertices(p))
+
+
+class AnalysisSynthesis:
+    """Eq. (8)-(12) for one normalised image j, fused: with j' = (j - mean j) / |j - mean j| (Sec. V.A)
+    and d = j' - x-bar, one product M j with M = [x-bar; X; U] gives x-bar.d, xi = X d (Eq. 8) and U d;
+    then e = |d|^2 - |xi|^2 (Eq. 9-11, X orthonormal) and Delta p = U r = U d - (U X^T) xi (Eq. 12)."""
+
+    def __init__(self, texture, update: np.ndarray):
+        mean = np.asarray(texture.mean, np.float64)
+        modes = np.asarray(texture.modes, np.float64)
+        update = np.asarray(update, np.float64)
+        self.n_modes = len(modes)
+        self.length = len(mean)
+        self.M = np.ascontiguousarray(np.vstack([mean[None], modes, update]))
+        self.M_ones = self.M.sum(1)
+        self.M_mean = self.M @ mean
+        self.mean_sq = float(mean @ mean)
+        self.UXt = update @ modes.T
+
+    def __call__(self, j: np.ndarray) -> tuple[float, np.ndarray]:
+        """(e, Delta p) for the raw normalised image vector j."""
+        j = np.asarray(j, np.float64)
+        n = self.length
+        s1 = j.sum()
+        var = float(j @ j) - s1 * s1 / n
+        if var <= 1e-12:                          # flat image: j' = 0, so d = -x-bar
+            md = -self.M_mean
+            dd = self.mean_sq
+        else:
+            mj = (self.M @ j - (s1 / n) * self.M_ones) / np.sqrt(var)
+            md = mj - self.M_mean
+            dd = 1.0 - 2.0 * mj[0] + self.mean_sq
+        xi = md[1:1 + self.n_modes]
+        e = max(0.0, dd - float(xi @ xi))
+        dp = md[1 + self.n_modes:] - self.UXt @ xi
+        return e, dp
+
+
+@dataclass
+class SearchResult:
+    """One AAM search (menpofit style): final p', its error e, the iteration count and the history."""
+
+    params: np.ndarray
+    error: float
+    iterations: int                                  # Delta p computations (Eq. 12), the last one included
+    errors_per_iter: list = field(default_factory=list)   # e before the search, then after each accepted step
+    params_per_iter: list = field(default_factory=list)
+    evaluations: int = 0                             # normalised images computed (Eq. 7)
+    converged: bool = True                           # False when the iteration cap stopped it
+    seconds: float = 0.0
+
+    @property
+    def initial_error(self) -> float:
+        return self.errors_per_iter[0]
+
+
+class AamSearch:
+    """Sec. IV.C's greedy search. Everything expensive is precomputed (the normaliser's barycentric
+    coordinates, the fused analysis-synthesis matrix); `run(image, p0)` is the loop of Eq. (12)-(15)."""
+
+    def __init__(self, projection: ModelProjection, normaliser, texture, update: np.ndarray,
+                 max_iterations: int = DEFAULT_MAX_ITERATIONS):
+        self.projection = projection
+        self.normaliser = normaliser
+        self.texture = texture
+        self.update = np.asarray(update)
+        self.max_iterations = int(max_iterations)
+        self._analyse = AnalysisSynthesis(texture, self.update)
+
+    def evaluate(self, work: WorkingImage, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """(e, Delta p) at p' on the working image: Eq. (7) then the fused Eq. (8)-(12)."""
+        j = self.normaliser.vector(work.image, self.projection.vertices(p, work))
+        return self._analyse(j)
+
+    def error(self, work: WorkingImage, p: np.ndarray) -> float:
+        return self.evaluate(work, p)[0]
+
+    def run(self, work: WorkingImage, p0, max_iterations: int | None = None) -> SearchResult:
+        """Sec. IV.C from p0 on `work`."""
+        t0 = time.perf_counter()
+        cap = self.max_iterations if max_iterations is None else int(max_iterations)
+        p = np.asarray(p0, float).copy()
+        e, dp = self.evaluate(work, p)
+        res = SearchResult(p, e, 0, [e], [p.copy()], 1)
+        converged = False
+        while res.iterations < cap:
+            res.iterations += 1
+            for frac in STEP_FRACTIONS:                      # Eq. (13), k = 1, 2, 3
+                pk = p + frac * dp
+                ek, dpk = self.evaluate(work, pk)
+                res.evaluations += 1
+                if ek < e:                                   # Eq. (14)-(15)
+                    p, e, dp = pk, ek, dpk
+                    res.errors_per_iter.append(e)
+                    res.params_per_iter.append(p.copy())
+                    break
+            else:
+                converged = True                             # e_k >= e for k = 1, 2, 3
+                break
+        res.params, res.error, res.converged = p, e, converged
+        res.seconds = time.perf_counter() - t0
+        return res
