@@ -24,7 +24,8 @@ from common.candide import Candide, default_model
 MARGIN = 0.02          # empty border of the standard texture space on each side, in texture units
 DEFAULT_SIZE = (40, 42)  # the paper's 40 x 42 normalised image (Sec. VIII.A); also 80x84, 160x168
 _DENSE_LIMIT = 2500    # below this many pixels a dense (n, 113) weight matrix is faster than a sparse one
-_MAX_MAP_COLS = 4096   # cv2.remap needs map sides below SHRT_MAX; long pixel lists are folded into rows
+_MAX_MAP_COLS = 4096
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)   # ITU-R BT.601 Y, as cv2.COLOR_RGB2GRAY   # cv2.remap needs map sides below SHRT_MAX; long pixel lists are folded into rows
 
 
 def texture_coords(model: Candide | None = None) -> np.ndarray:
@@ -139,9 +140,6 @@ class Normaliser:
         if x1 <= x0 or y1 <= y0:
             return np.zeros((self.n_pixels, self.channels), np.float32)   # the face is off the image
         crop = image[y0:y1, x0:x1].astype(np.float32)
-        grey_in = crop.ndim == 2 or crop.shape[2] == 1
-        if not self.colour and not grey_in:
-            crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)     # luma 0.299 R + 0.587 G + 0.114 B
         # Eq. (7): source position of every destination pixel; -0.5 turns pixel coordinates into indices
         pos = self._weights @ (v - (x0 + 0.5, y0 + 0.5)).astype(np.float32)
         if self._map_pad:
@@ -151,12 +149,15 @@ class Normaliser:
         out = out.reshape(-1, 1 if out.ndim == 2 else out.shape[2])[: self.n_pixels]
         if self.colour and out.shape[1] == 1:
             out = np.repeat(out, 3, axis=1)
+        elif not self.colour and out.shape[1] == 3:
+            out = out @ _LUMA          # bilinear sampling is linear: the luma of the samples = samples of luma
         return out
 
     def vector(self, image: np.ndarray, vertices) -> np.ndarray:
         """j(i, p), Eq. (7): the masked pixels as a flat float32 vector (vector_length,), channel-interleaved
         (R, G, B of pixel 0, then pixel 1, ...) in mask order; values 0..255, 0 where the source is off-image.
-        `image` RGB uint8 (h, w, 3) or grey (h, w) (any real dtype); `vertices` (113, 2) pixels."""
+        `image` RGB uint8 (h, w, 3) or grey (h, w) (any real dtype; a grey Normaliser takes the BT.601 luma
+        of an RGB image, a colour one repeats a grey image's value); `vertices` (113, 2) pixels."""
         return self._sample(image, vertices).reshape(-1)
 
     def normalise(self, image: np.ndarray, vertices) -> np.ndarray:
