@@ -1,0 +1,507 @@
+"""The four wire messages (`info`, `texture`, `frames`, `stats`) and their strict little-endian codec.
+
+What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description and texture,
+then per-frame animation parameters. Byte layouts are specified in protocol/README.md.
+"""
+from __future__ import annotations
+
+import math
+import numbers
+import re
+import secrets
+import struct
+import zlib
+from dataclasses import dataclass, field
+
+from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
+
+MAGIC = b"MBVP"
+VERSION = 1
+
+TYPE_INFO = 1
+TYPE_TEXTURE = 2
+TYPE_FRAME = 3
+TYPE_STATS = 4
+TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_FRAME: "frame", TYPE_STATS: "stats"}
+
+HEADER = struct.Struct("<4sBBI")     # magic, version, type, payload length
+TRAILER = struct.Struct("<I")        # CRC-32 (zlib / IEEE 802.3) of header + payload
+OVERHEAD = HEADER.size + TRAILER.size
+
+# Caps: anything larger is rejected before it is parsed.
+MAX_INFO_PAYLOAD = 64 * 1024
+MAX_TEXTURE_BYTES = 4 * 1024 * 1024   # compressed image bytes
+MAX_CODED_BYTES = 1024                # entropy-coded parameters of one frame
+MAX_TEXTURE_SIDE = 4096
+MAX_TEXTURE_PIXELS = 2048 * 2048      # declared width * height, checked before any image decoding
+MAX_IMAGE_SIDE = 16384
+MAX_NAME = 64
+MAX_AUS = 65
+MAX_SHAPE_UNITS = 64
+MAX_FPS = 1000.0
+MAX_SHAPE_VALUE = 100.0
+MAX_STEP = 1000.0
+PSNR_MAX = 200.0                      # the PSNR of identical images is sent as 200 dB
+
+# frame flags
+FLAG_INTRA = 0x01
+FLAG_FACE_LOST = 0x02
+FLAG_TEXTURE_REFRESH_PENDING = 0x04
+FRAME_FLAGS = FLAG_INTRA | FLAG_FACE_LOST | FLAG_TEXTURE_REFRESH_PENDING
+# stats flags
+STATS_LOST = 0x01
+STATS_REINITIALISED = 0x02
+STATS_TEXTURE_REFRESHED = 0x04
+STATS_FLAGS = STATS_LOST | STATS_REINITIALISED | STATS_TEXTURE_REFRESHED
+
+# texture codecs and texture-coordinate conventions
+CODEC_WEBP = 1
+CODEC_JPEG = 2
+CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg"}
+CONVENTION_NEUTRAL_FRONTAL_BOX = 1    # common.warp.texture_coords: frontal neutral s-bar, box + 2 % margin
+
+_NAME = re.compile(r"[a-z0-9_]{1,64}\Z")
+_MODEL_ID = re.compile(r"[ -~]{1,64}\Z")   # printable ASCII
+
+
+class ProtocolError(ValueError):
+    """A message that is malformed, foreign or inconsistent; the text says precisely why."""
+
+
+def new_epoch() -> int:
+    """A random 32-bit encoder epoch, drawn once per encoder start (never 0)."""
+    return secrets.randbelow(0xFFFFFFFF) + 1
+
+
+# ---- field validation ---------------------------------------------------------------------------
+def _need(cond: bool, reason: str) -> None:
+    if not cond:
+        raise ProtocolError(reason)
+
+
+def _u(value, bits: int, what: str) -> int:
+    _need(isinstance(value, numbers.Integral) and not isinstance(value, bool),
+          f"{what} must be an integer, got {value!r}")
+    value = int(value)
+    _need(0 <= value < (1 << bits), f"{what} {value} outside 0..{(1 << bits) - 1}")
+    return value
+
+
+def _set_u(obj, name: str, bits: int, what: str) -> None:
+    object.__setattr__(obj, name, _u(getattr(obj, name), bits, what))
+
+
+def _finite(value, what: str, lo: float, hi: float) -> float:
+    _need(isinstance(value, numbers.Real) and not isinstance(value, bool), f"{what} must be a number")
+    value = float(value)
+    _need(math.isfinite(value), f"{what} is not finite ({value})")
+    _need(lo <= value <= hi, f"{what} {value} outside [{lo}, {hi}]")
+    return value
+
+
+def _f32(value: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+def _names(names, what: str, cap: int) -> tuple[str, ...]:
+    names = tuple(str(n) for n in names)
+    _need(len(names) <= cap, f"{len(names)} {what} (at most {cap})")
+    for n in names:
+        _need(bool(_NAME.match(n)), f"bad {what[:-1]} name {n!r} (1-64 of a-z 0-9 _)")
+    _need(len(set(names)) == len(names), f"repeated {what[:-1]} names in {names}")
+    return names
+
+
+# ---- messages -----------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class InfoMessage:
+    """Session description (`mbvp/<session>/info`): everything a decoder needs besides the texture."""
+
+    epoch: int
+    model_id: str
+    model_checksum: str               # sha256 hex of the model file (64 lower-case hex digits)
+    au_names: tuple
+    shape_names: tuple
+    shape: tuple                      # sigma, float64 per shape unit (Eq. 5)
+    quantiser: Quantiser
+    image_size: tuple                 # (W, H) of the encoder's source images
+    fps: float
+    intra_period: int                 # an intra frame at least every `intra_period` frames
+    texture_size: tuple = (0, 0)      # (w, h) of the texture that will be sent; (0, 0) = none
+    protocol_version: int = VERSION
+
+    def __post_init__(self):
+        _set_u(self, "epoch", 32, "epoch")
+        _need(self.protocol_version == VERSION, f"info protocol version {self.protocol_version} != {VERSION}")
+        _need(isinstance(self.model_id, str) and bool(_MODEL_ID.match(self.model_id)),
+              f"bad model id {self.model_id!r} (1-64 printable ASCII)")
+        _need(isinstance(self.model_checksum, str) and bool(re.fullmatch(r"[0-9a-f]{64}", self.model_checksum)),
+              f"bad model checksum {self.model_checksum!r} (64 lower-case hex digits)")
+        object.__setattr__(self, "au_names", _names(self.au_names, "AUs", MAX_AUS))
+        object.__setattr__(self, "shape_names", _names(self.shape_names, "shape units", MAX_SHAPE_UNITS))
+        shape = tuple(_finite(v, "shape value", -MAX_SHAPE_VALUE, MAX_SHAPE_VALUE) for v in self.shape)
+        _need(len(shape) == len(self.shape_names), f"{len(shape)} shape values for {len(self.shape_names)} names")
+        object.__setattr__(self, "shape", shape)
+        _need(isinstance(self.quantiser, Quantiser), "quantiser must be a Quantiser")
+        _need(len(self.quantiser) == 6 + len(self.au_names),
+              f"quantiser has {len(self.quantiser)} rows for {6 + len(self.au_names)} parameters")
+        for i, e in enumerate(self.quantiser.entries):
+            _finite(e.step, f"quantiser step {i}", 0.0, MAX_STEP)
+            _need(e.step > 0.0, f"quantiser step {i} is not positive ({e.step})")
+            _need(isinstance(e.limit, int) and 1 <= e.limit <= MAX_LIMIT, f"quantiser limit {i} {e.limit} outside 1..{MAX_LIMIT}")
+            _need(isinstance(e.predictor, int) and 0 <= e.predictor <= 5, f"predictor {i} {e.predictor} outside 0..5")
+            _need(isinstance(e.intra_order, int) and 0 <= e.intra_order <= 24, f"intra order {i} {e.intra_order} outside 0..24")
+        _need(len(self.image_size) == 2, f"image size {self.image_size} is not (W, H)")
+        w, h = (_u(x, 16, "image side") for x in self.image_size)
+        _need(1 <= w <= MAX_IMAGE_SIDE and 1 <= h <= MAX_IMAGE_SIDE, f"image size {w}x{h} outside 1..{MAX_IMAGE_SIDE}")
+        object.__setattr__(self, "image_size", (w, h))
+        object.__setattr__(self, "fps", _finite(self.fps, "fps", 0.0, MAX_FPS))
+        _need(self.fps > 0, "fps is not positive")
+        _set_u(self, "intra_period", 16, "intra period")
+        _need(self.intra_period >= 1, "intra period is 0")
+        _need(len(self.texture_size) == 2, f"texture size {self.texture_size} is not (w, h)")
+        tw, th = (_u(x, 16, "texture side") for x in self.texture_size)
+        _need((tw, th) == (0, 0) or (1 <= tw <= MAX_TEXTURE_SIDE and 1 <= th <= MAX_TEXTURE_SIDE),
+              f"texture size {tw}x{th} outside 1..{MAX_TEXTURE_SIDE}")
+        _need(tw * th <= MAX_TEXTURE_PIXELS, f"texture size {tw}x{th} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
+        object.__setattr__(self, "texture_size", (tw, th))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        from common.params import GLOBAL_NAMES
+        return GLOBAL_NAMES + self.au_names
+
+    @property
+    def n_params(self) -> int:
+        return 6 + len(self.au_names)
+
+    @classmethod
+    def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
+               texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5) -> "InfoMessage":
+        """An info for the shipped model (or `model`) with the default quantiser; intra every 2 s."""
+        from common.candide import default_model
+        model = model or default_model()
+        au_names = tuple(au_names)
+        if intra_period is None:
+            intra_period = max(1, int(round(2.0 * float(fps))))
+        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor)
+        return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
+                   tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
+                   int(intra_period), tuple(texture_size))
+
+
+@dataclass(frozen=True)
+class TextureMessage:
+    """The one-time face texture (`mbvp/<session>/texture`): a compressed RGB image of the face in standard
+    texture space; `convention` 1 is common.warp.texture_coords (README "Texture coordinates")."""
+
+    epoch: int
+    codec: int
+    width: int
+    height: int
+    data: bytes
+    convention: int = CONVENTION_NEUTRAL_FRONTAL_BOX
+
+    def __post_init__(self):
+        _set_u(self, "epoch", 32, "epoch")
+        _need(self.convention == CONVENTION_NEUTRAL_FRONTAL_BOX, f"unknown texture convention {self.convention}")
+        _need(self.codec in CODEC_NAMES, f"unknown texture codec {self.codec}")
+        _set_u(self, "width", 16, "texture width")
+        _set_u(self, "height", 16, "texture height")
+        _need(1 <= self.width <= MAX_TEXTURE_SIDE and 1 <= self.height <= MAX_TEXTURE_SIDE,
+              f"texture size {self.width}x{self.height} outside 1..{MAX_TEXTURE_SIDE}")
+        _need(self.width * self.height <= MAX_TEXTURE_PIXELS,
+              f"texture {self.width}x{self.height} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
+        _need(isinstance(self.data, (bytes, bytearray)), "texture data must be bytes")
+        object.__setattr__(self, "data", bytes(self.data))
+        _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"texture of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+
+    @property
+    def codec_name(self) -> str:
+        return CODEC_NAMES[self.codec]
+
+
+@dataclass(frozen=True)
+class FrameMessage:
+    """One video frame (`mbvp/<session>/frames`): header fields and the entropy-coded parameters."""
+
+    seq: int
+    epoch: int
+    capture_ns: int          # time.time_ns() of the source frame's capture
+    flags: int
+    intra_pos: int           # frames since the last intra frame (0 on an intra frame)
+    coded: bytes = b""
+
+    def __post_init__(self):
+        _set_u(self, "seq", 32, "sequence number")
+        _set_u(self, "epoch", 32, "epoch")
+        _set_u(self, "capture_ns", 64, "capture timestamp")
+        _set_u(self, "flags", 8, "frame flags")
+        _need(self.flags & ~FRAME_FLAGS == 0, f"unknown frame flags 0x{self.flags & ~FRAME_FLAGS:02x}")
+        _set_u(self, "intra_pos", 16, "intra position")
+        _need(isinstance(self.coded, (bytes, bytearray)), "coded parameters must be bytes")
+        object.__setattr__(self, "coded", bytes(self.coded))
+        _need(len(self.coded) <= MAX_CODED_BYTES, f"{len(self.coded)} coded bytes (at most {MAX_CODED_BYTES})")
+        if self.face_lost:
+            _need(not self.intra, "a face-lost frame cannot be intra")
+            _need(not self.coded, "a face-lost frame carries no parameters")
+            _need(self.intra_pos == 0, "a face-lost frame has intra position 0")
+        elif self.intra:
+            _need(self.intra_pos == 0, f"intra frame with intra position {self.intra_pos}")
+        else:
+            _need(self.intra_pos >= 1, "predicted frame with intra position 0")
+
+    @property
+    def intra(self) -> bool:
+        return bool(self.flags & FLAG_INTRA)
+
+    @property
+    def face_lost(self) -> bool:
+        return bool(self.flags & FLAG_FACE_LOST)
+
+    @property
+    def texture_refresh_pending(self) -> bool:
+        return bool(self.flags & FLAG_TEXTURE_REFRESH_PENDING)
+
+
+@dataclass(frozen=True)
+class StatsMessage:
+    """Per-frame encoder report (`mbvp/<session>/stats`): the analysis-by-synthesis residual (Fig. 1).
+    Floats travel as float32 and are rounded to it on construction."""
+
+    seq: int
+    epoch: int
+    psnr_db: float
+    ssim: float
+    residual_energy: float
+    encoder_ms: float
+    iterations: int
+    flags: int = 0
+
+    def __post_init__(self):
+        _set_u(self, "seq", 32, "sequence number")
+        _set_u(self, "epoch", 32, "epoch")
+        object.__setattr__(self, "psnr_db", _f32(_finite(self.psnr_db, "PSNR", 0.0, PSNR_MAX)))
+        object.__setattr__(self, "ssim", _f32(_finite(self.ssim, "SSIM", -1.0, 1.0)))
+        object.__setattr__(self, "residual_energy", _f32(_finite(self.residual_energy, "residual energy", 0.0, 3.0e38)))
+        object.__setattr__(self, "encoder_ms", _f32(_finite(self.encoder_ms, "encoder ms", 0.0, 1.0e6)))
+        _set_u(self, "iterations", 16, "iterations")
+        _set_u(self, "flags", 8, "stats flags")
+        _need(self.flags & ~STATS_FLAGS == 0, f"unknown stats flags 0x{self.flags & ~STATS_FLAGS:02x}")
+
+    @property
+    def lost(self) -> bool:
+        return bool(self.flags & STATS_LOST)
+
+    @classmethod
+    def measured(cls, seq, epoch, psnr_db, ssim, residual_energy, encoder_ms, iterations, flags=0):
+        """From raw measurements: PSNR clipped to [0, 200] dB (identical images give inf), SSIM to [-1, 1];
+        NaN still raises."""
+        psnr = float(psnr_db)
+        if not math.isnan(psnr):
+            psnr = min(max(psnr, 0.0), PSNR_MAX)
+        s = float(ssim)
+        if not math.isnan(s):
+            s = min(max(s, -1.0), 1.0)
+        return cls(seq, epoch, psnr, s, residual_energy, encoder_ms, iterations, flags)
+
+
+Message = InfoMessage | TextureMessage | FrameMessage | StatsMessage
+
+
+# ---- payload codecs -----------------------------------------------------------------------------
+class _Reader:
+    """Sequential little-endian reads from a payload; running past its end is a ProtocolError."""
+
+    def __init__(self, data: bytes, kind: str):
+        self.data, self.pos, self.kind = data, 0, kind
+
+    def take(self, n: int) -> bytes:
+        if self.pos + n > len(self.data):
+            raise ProtocolError(f"truncated {self.kind} payload: needs {n} bytes at offset {self.pos}, "
+                                f"has {len(self.data) - self.pos}")
+        out = self.data[self.pos:self.pos + n]
+        self.pos += n
+        return out
+
+    def unpack(self, fmt: str):
+        s = struct.Struct("<" + fmt)
+        return s.unpack(self.take(s.size))
+
+    def string(self, what: str) -> str:
+        (n,) = self.unpack("B")
+        raw = self.take(n)
+        try:
+            return raw.decode("ascii")
+        except UnicodeDecodeError:
+            raise ProtocolError(f"{what} is not ASCII: {raw!r}") from None
+
+    def rest(self) -> bytes:
+        out = self.data[self.pos:]
+        self.pos = len(self.data)
+        return out
+
+    def done(self) -> None:
+        if self.pos != len(self.data):
+            raise ProtocolError(f"{len(self.data) - self.pos} trailing bytes in the {self.kind} payload")
+
+
+def _str8(s: str) -> bytes:
+    raw = s.encode("ascii")
+    return struct.pack("<B", len(raw)) + raw
+
+
+def _encode_info(m: InfoMessage) -> bytes:
+    out = [struct.pack("<BIHHdHHH", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+                       m.intra_period, m.texture_size[0], m.texture_size[1]),
+           _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
+    out += [_str8(n) for n in m.au_names]
+    out.append(struct.pack("<B", len(m.shape_names)))
+    for n, v in zip(m.shape_names, m.shape):
+        out += [_str8(n), struct.pack("<d", v)]
+    for e in m.quantiser.entries:
+        out.append(struct.pack("<dIBB", e.step, e.limit, e.predictor, e.intra_order))
+    return b"".join(out)
+
+
+def _decode_info(payload: bytes) -> InfoMessage:
+    r = _Reader(payload, "info")
+    version, epoch, w, h, fps, period, tw, th = r.unpack("BIHHdHHH")
+    _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
+    model_id = r.string("model id")
+    checksum = r.take(32).hex()
+    (n_aus,) = r.unpack("B")
+    _need(n_aus <= MAX_AUS, f"info declares {n_aus} AUs (at most {MAX_AUS})")
+    au_names = [r.string("AU name") for _ in range(n_aus)]
+    (n_su,) = r.unpack("B")
+    _need(n_su <= MAX_SHAPE_UNITS, f"info declares {n_su} shape units (at most {MAX_SHAPE_UNITS})")
+    shape_names, shape = [], []
+    for _ in range(n_su):
+        shape_names.append(r.string("shape unit name"))
+        shape.append(r.unpack("d")[0])
+    entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus)]
+    r.done()
+    return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
+                       Quantiser(entries), (w, h), fps, period, (tw, th), version)
+
+
+_TEXTURE_HEAD = struct.Struct("<IBBHH")
+
+
+def _encode_texture(m: TextureMessage) -> bytes:
+    return _TEXTURE_HEAD.pack(m.epoch, m.convention, m.codec, m.width, m.height) + m.data
+
+
+def _decode_texture(payload: bytes) -> TextureMessage:
+    r = _Reader(payload, "texture")
+    epoch, convention, codec, w, h = r.unpack("IBBHH")
+    return TextureMessage(epoch, codec, w, h, r.rest(), convention)
+
+
+_FRAME_HEAD = struct.Struct("<IIQBH")
+
+
+def _encode_frame(m: FrameMessage) -> bytes:
+    return _FRAME_HEAD.pack(m.seq, m.epoch, m.capture_ns, m.flags, m.intra_pos) + m.coded
+
+
+def _decode_frame(payload: bytes) -> FrameMessage:
+    r = _Reader(payload, "frame")
+    seq, epoch, ts, flags, pos = r.unpack("IIQBH")
+    return FrameMessage(seq, epoch, ts, flags, pos, r.rest())
+
+
+_STATS = struct.Struct("<IIffffHB")
+
+
+def _encode_stats(m: StatsMessage) -> bytes:
+    return _STATS.pack(m.seq, m.epoch, m.psnr_db, m.ssim, m.residual_energy, m.encoder_ms, m.iterations, m.flags)
+
+
+def _decode_stats(payload: bytes) -> StatsMessage:
+    r = _Reader(payload, "stats")
+    fields = r.unpack("IIffffHB")
+    r.done()
+    for name, v in zip(("PSNR", "SSIM", "residual energy", "encoder ms"), fields[2:6]):
+        _need(math.isfinite(v), f"stats {name} is not finite ({v})")
+    return StatsMessage(*fields)
+
+
+_CODECS = {
+    TYPE_INFO: (InfoMessage, _encode_info, _decode_info, MAX_INFO_PAYLOAD),
+    TYPE_TEXTURE: (TextureMessage, _encode_texture, _decode_texture, _TEXTURE_HEAD.size + MAX_TEXTURE_BYTES),
+    TYPE_FRAME: (FrameMessage, _encode_frame, _decode_frame, _FRAME_HEAD.size + MAX_CODED_BYTES),
+    TYPE_STATS: (StatsMessage, _encode_stats, _decode_stats, _STATS.size),
+}
+_TYPE_OF = {cls: t for t, (cls, _, _, _) in _CODECS.items()}
+
+
+def encode_message(msg) -> bytes:
+    """Header + payload + CRC-32 of a message object (README "Envelope")."""
+    t = _TYPE_OF.get(type(msg))
+    if t is None:
+        raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
+    payload = _CODECS[t][1](msg)
+    if len(payload) > _CODECS[t][3]:
+        raise ProtocolError(f"{TYPE_NAMES[t]} payload of {len(payload)} bytes passes the cap {_CODECS[t][3]}")
+    head = HEADER.pack(MAGIC, VERSION, t, len(payload)) + payload
+    return head + TRAILER.pack(zlib.crc32(head))
+
+
+def message_type(data: bytes) -> int:
+    """The type byte of an envelope after checking magic and version (cheap routing without parsing)."""
+    _check_envelope_head(data)
+    return data[5]
+
+
+def _check_envelope_head(data) -> None:
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError(f"message must be bytes, got {type(data).__name__}")
+    if len(data) < OVERHEAD:
+        raise ProtocolError(f"truncated message: {len(data)} bytes, an envelope has at least {OVERHEAD}")
+    if bytes(data[:4]) != MAGIC:
+        raise ProtocolError(f"bad magic {bytes(data[:4])!r} (expected {MAGIC!r})")
+    if data[4] != VERSION:
+        raise ProtocolError(f"unknown protocol version {data[4]} (this decoder speaks {VERSION})")
+    if data[5] not in _CODECS:
+        raise ProtocolError(f"unknown message type {data[5]}")
+
+
+def decode_message(data: bytes) -> Message:
+    """Parse one envelope strictly. Raises only ProtocolError, with the precise reason."""
+    _check_envelope_head(data)
+    data = bytes(data)
+    _, _, t, length = HEADER.unpack_from(data)
+    cap = _CODECS[t][3]
+    if length > cap:
+        raise ProtocolError(f"{TYPE_NAMES[t]} declares a payload of {length} bytes, past the cap of {cap}")
+    end = HEADER.size + length
+    if len(data) < end + TRAILER.size:
+        raise ProtocolError(f"truncated {TYPE_NAMES[t]}: declares {length} payload bytes, "
+                            f"message has {len(data) - OVERHEAD}")
+    if len(data) > end + TRAILER.size:
+        raise ProtocolError(f"{len(data) - end - TRAILER.size} trailing bytes after the {TYPE_NAMES[t]} message")
+    (crc,) = TRAILER.unpack_from(data, end)
+    if crc != zlib.crc32(data[:end]):
+        raise ProtocolError(f"CRC mismatch in {TYPE_NAMES[t]} message (corrupted)")
+    try:
+        return _CODECS[t][2](data[HEADER.size:end])
+    except ProtocolError:
+        raise
+    except (struct.error, ValueError, OverflowError) as e:  # defensive: the parsers above should not leak these
+        raise ProtocolError(f"malformed {TYPE_NAMES[t]} payload: {e}") from None
+
+
+def check_info(info: InfoMessage, model=None) -> None:
+    """Raise ProtocolError unless `info` was made for this decoder's model (checksum and unit names)."""
+    from common.candide import default_model
+    model = model or default_model()
+    if info.model_checksum != model.checksum:
+        raise ProtocolError(f"model checksum {info.model_checksum[:12]}... ({info.model_id}) does not match "
+                            f"this decoder's {model.checksum[:12]}... ({model.version})")
+    unknown = [n for n in info.au_names if n not in model.au_names]
+    if unknown:
+        raise ProtocolError(f"info names AUs {unknown} that {model.version} lacks")
+    unknown = [n for n in info.shape_names if n not in model.su_names]
+    if unknown:
+        raise ProtocolError(f"info names shape units {unknown} that {model.version} lacks")

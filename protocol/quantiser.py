@@ -1,0 +1,103 @@
+"""Uniform quantiser of the animation parameters p' (Eq. 6): one step per parameter, sent in `info`.
+
+Sec. II / IX of the paper (the parameters are what a model-based coder transmits). Dequantisation is an
+integer times a float64 step stored exactly in the message, so encoder and decoder agree bit for bit.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.params import GLOBAL_NAMES
+
+# Default steps, chosen well under tracking error (protocol/README.md, "Quantisation").
+ROTATION_STEP = 0.002        # rad (~0.11 degree)
+SCALE_STEP = 0.001           # relative size
+TRANSLATION_STEP_PX = 0.1    # pixels in the session's image: step = 0.1 / f model units, f = H/4 (Eq. 3)
+AU_STEP = 0.01               # per animation unit (Candide AU displacements are ~0.1-0.3 model units at 1.0)
+
+# Default magnitude limits (|q| <= limit), for robustness: a decoder rejects values beyond them.
+ROTATION_LIMIT = np.pi       # rad
+SCALE_LIMIT = 4.0            # 1 + scale in (-3, 5): covers any face size that fits an image
+TRANSLATION_LIMIT_PX = 2.0   # times max(W, H) pixels from the image centre
+AU_LIMIT = 4.0               # animation units beyond +-4 are meaningless for Candide
+
+MAX_LIMIT = 2 ** 24          # no quantised value needs more than 25 bits with its sign
+
+
+def translation_step(height: int, px: float = TRANSLATION_STEP_PX) -> float:
+    """Translation step in model units for `px` pixels in an image `height` high (f = H/4)."""
+    return 4.0 * px / float(height)
+
+
+@dataclass(frozen=True)
+class QuantiserEntry:
+    """One parameter's row of the quantiser table: step (float64), magnitude limit in steps, predictor
+    (0-4: fixed weight w, P frames predict q1 + floor(w (q1 - q0) / 4); 5: backward-adaptive choice of
+    w among 0, 2, 4) and the intra Exp-Golomb order."""
+
+    step: float
+    limit: int
+    predictor: int = 5
+    intra_order: int = 4
+
+
+class Quantiser:
+    """q = round(x / step) clipped to +-limit; x' = q * step (float64, exact on both sides)."""
+
+    def __init__(self, entries):
+        self.entries = tuple(entries)
+        self.steps = np.array([e.step for e in self.entries], dtype=np.float64)
+        self.limits = np.array([e.limit for e in self.entries], dtype=np.int64)
+        self.steps.setflags(write=False)
+        self.limits.setflags(write=False)
+
+    @classmethod
+    def default(cls, au_names, image_size, predictor: int = 5) -> "Quantiser":
+        """The default table for `au_names` in an image of `image_size` = (W, H)."""
+        w, h = int(image_size[0]), int(image_size[1])
+        t_step = translation_step(h)
+        t_limit = int(np.ceil(TRANSLATION_LIMIT_PX * max(w, h) / TRANSLATION_STEP_PX))
+        rows = []
+        for name in GLOBAL_NAMES:
+            if name in ("rx", "ry", "rz"):
+                rows.append(QuantiserEntry(ROTATION_STEP, int(np.ceil(ROTATION_LIMIT / ROTATION_STEP)), predictor, 5))
+            elif name == "scale":
+                rows.append(QuantiserEntry(SCALE_STEP, int(round(SCALE_LIMIT / SCALE_STEP)), predictor, 5))
+            else:
+                rows.append(QuantiserEntry(t_step, t_limit, predictor, 7))
+        for _ in au_names:
+            rows.append(QuantiserEntry(AU_STEP, int(round(AU_LIMIT / AU_STEP)), predictor, 3))
+        return cls(rows)
+
+    def __len__(self):
+        return len(self.entries)
+
+    def __eq__(self, other):
+        return isinstance(other, Quantiser) and self.entries == other.entries
+
+    def quantise(self, x) -> np.ndarray:
+        """Nearest integer multiple of the step (ties away from zero), clipped to the limits; int64."""
+        x = np.asarray(x, dtype=np.float64).reshape(len(self.entries))
+        if not np.all(np.isfinite(x)):
+            raise ValueError(f"cannot quantise non-finite parameters {x}")
+        r = x / self.steps
+        q = np.sign(r) * np.floor(np.abs(r) + 0.5)
+        return np.clip(q, -self.limits, self.limits).astype(np.int64)
+
+    def quantise_hysteresis(self, x, previous, width: float = 1.0) -> np.ndarray:
+        """Encoder-side noise gate: keep the previous value where |x/step - previous| <= width steps,
+        else the nearest step. Removes tracking jitter below `width` steps (error <= width steps);
+        the decoder needs nothing (it only sees integers)."""
+        q = self.quantise(x)
+        if previous is None:
+            return q
+        previous = np.asarray(previous, dtype=np.int64)
+        r = np.asarray(x, dtype=np.float64) / self.steps
+        keep = np.abs(r - previous) <= width
+        return np.where(keep, previous, q)
+
+    def dequantise(self, q) -> np.ndarray:
+        """x' = q * step in float64: the same bits on every machine (IEEE 754 multiply)."""
+        return np.asarray(q, dtype=np.int64).astype(np.float64) * self.steps

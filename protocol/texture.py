@@ -1,0 +1,206 @@
+"""The texture message's image: WebP/JPEG compression of the normalised face texture with an automatic
+quality choice, and a bomb-proof decoder (declared size checked before decoding, decoded size verified).
+
+The one-time texture of a model-based coder (paper Sec. II, Fig. 1; texture space of Sec. VI.A).
+"""
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
+                               ProtocolError, TextureMessage)
+
+TARGET_PSNR_DB = 38.0      # the texture's own PSNR (decoded vs original, over the mask)
+MAX_BYTES = 20_000         # size budget of the compressed texture
+_CODEC_IDS = {"webp": CODEC_WEBP, "jpeg": CODEC_JPEG, "jpg": CODEC_JPEG}
+
+
+@dataclass(frozen=True)
+class TextureChoice:
+    """The quality picked for a texture and what it gives."""
+
+    codec: str
+    quality: int
+    size_bytes: int
+    psnr_db: float
+    data: bytes
+    meets_target: bool      # psnr >= target and size <= budget
+
+
+def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of two uint8 images over `mask` (all pixels when None); 200 dB when identical."""
+    d = a.astype(np.float64) - b.astype(np.float64)
+    if mask is not None:
+        d = d[np.asarray(mask, bool)]
+    mse = float(np.mean(d * d)) if d.size else 0.0
+    return 200.0 if mse == 0 else float(10.0 * np.log10(255.0 ** 2 / mse))
+
+
+def texture_mask(width: int, height: int) -> np.ndarray:
+    """The pixels of standard texture space covered by the face (common.warp's Normaliser mask)."""
+    from common.warp import normaliser
+    return normaliser((width, height), colour=True).mask
+
+
+def _compress(rgb: np.ndarray, codec: str, quality: int) -> bytes:
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    if codec == "webp":
+        ok, buf = cv2.imencode(".webp", bgr, [cv2.IMWRITE_WEBP_QUALITY, int(quality)])
+    else:
+        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
+        raise ValueError(f"OpenCV could not encode a {codec} image")
+    return buf.tobytes()
+
+
+def _decompress(data: bytes) -> np.ndarray | None:
+    try:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    except cv2.error:
+        return None
+    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str = "webp",
+                   target_psnr: float = TARGET_PSNR_DB, max_bytes: int = MAX_BYTES) -> TextureChoice:
+    """The smallest quality whose PSNR over `mask` reaches `target_psnr` (binary search; PSNR grows with
+    quality), or, when that passes `max_bytes`, the best quality within `max_bytes`."""
+    codec = codec.lower()
+    if codec not in _CODEC_IDS:
+        raise ValueError(f"unknown texture codec {codec!r} (webp or jpeg)")
+    codec = "jpeg" if codec == "jpg" else codec
+    cache = {}
+
+    def trial(q):
+        if q not in cache:
+            data = _compress(rgb, codec, q)
+            cache[q] = (data, masked_psnr(rgb, _decompress(data), mask))
+        return cache[q]
+
+    lo, hi = 1, 100
+    if trial(hi)[1] < target_psnr:
+        lo = hi                       # even the best quality misses: take it (if it fits)
+    while lo < hi:                    # smallest q with psnr >= target
+        mid = (lo + hi) // 2
+        if trial(mid)[1] >= target_psnr:
+            hi = mid
+        else:
+            lo = mid + 1
+    q = lo
+    if len(trial(q)[0]) > max_bytes:  # best quality within the budget
+        lo, hi = 1, q
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if len(trial(mid)[0]) <= max_bytes:
+                lo = mid
+            else:
+                hi = mid - 1
+        q = lo
+    data, psnr = trial(q)
+    return TextureChoice(codec, q, len(data), psnr, data, psnr >= target_psnr and len(data) <= max_bytes)
+
+
+def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,
+                   mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
+                   max_bytes: int = MAX_BYTES) -> TextureMessage:
+    """A TextureMessage of an RGB uint8 texture in standard texture space (common.warp.extract_texture).
+    With `quality` None the quality is chosen by `choose_quality` over `mask` (default: the texture mask)."""
+    rgb = np.ascontiguousarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"texture must be RGB uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    h, w = rgb.shape[:2]
+    codec = codec.lower()
+    if codec not in _CODEC_IDS:
+        raise ValueError(f"unknown texture codec {codec!r} (webp or jpeg)")
+    if quality is None:
+        if mask is None:
+            mask = texture_mask(w, h)
+        data = choose_quality(rgb, mask, codec, target_psnr, max_bytes).data
+    else:
+        data = _compress(rgb, "jpeg" if codec == "jpg" else codec, quality)
+    return TextureMessage(int(epoch), _CODEC_IDS[codec], w, h, data)
+
+
+# ---- bomb-proof decoding ------------------------------------------------------------------------
+def image_dimensions(codec: int, data: bytes) -> tuple[int, int]:
+    """(width, height) from the compressed stream's own header, without decoding it. ProtocolError when
+    the header is missing or malformed."""
+    if codec == CODEC_WEBP:
+        return _webp_dimensions(data)
+    if codec == CODEC_JPEG:
+        return _jpeg_dimensions(data)
+    raise ProtocolError(f"unknown texture codec {codec}")
+
+
+def _webp_dimensions(d: bytes) -> tuple[int, int]:
+    if len(d) < 30 or d[:4] != b"RIFF" or d[8:12] != b"WEBP":
+        raise ProtocolError("texture is not a WebP stream (no RIFF/WEBP header)")
+    chunk = d[12:16]
+    if chunk == b"VP8 ":
+        if d[23:26] != b"\x9d\x01\x2a":
+            raise ProtocolError("WebP VP8 chunk without its start code")
+        w, h = struct.unpack_from("<HH", d, 26)
+        return w & 0x3FFF, h & 0x3FFF
+    if chunk == b"VP8L":
+        if d[20] != 0x2F:
+            raise ProtocolError("WebP VP8L chunk without its signature")
+        (bits,) = struct.unpack_from("<I", d, 21)
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8X":
+        w = int.from_bytes(d[24:27], "little") + 1
+        h = int.from_bytes(d[27:30], "little") + 1
+        return w, h
+    raise ProtocolError(f"WebP stream with an unknown first chunk {chunk!r}")
+
+
+_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+def _jpeg_dimensions(d: bytes) -> tuple[int, int]:
+    if d[:2] != b"\xff\xd8":
+        raise ProtocolError("texture is not a JPEG stream (no SOI marker)")
+    i = 2
+    while i + 4 <= len(d):
+        if d[i] != 0xFF:
+            raise ProtocolError(f"JPEG stream: expected a marker at byte {i}")
+        marker = d[i + 1]
+        if marker == 0xFF:            # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):
+            break
+        (length,) = struct.unpack_from(">H", d, i + 2)
+        if length < 2:
+            raise ProtocolError("JPEG stream: segment length below 2")
+        if marker in _SOF:
+            if i + 9 > len(d):
+                break
+            h, w = struct.unpack_from(">HH", d, i + 5)
+            return w, h
+        i += 2 + length
+    raise ProtocolError("JPEG stream without a frame header (SOF) before its scan")
+
+
+def decode_texture(msg: TextureMessage) -> np.ndarray:
+    """The texture as RGB uint8 (height, width, 3). The declared size is capped (TextureMessage), the
+    stream's own header must declare the same size before anything is decoded, and the decoded image
+    must have it: no decompression bombs. Raises only ProtocolError."""
+    if msg.width * msg.height > MAX_TEXTURE_PIXELS or len(msg.data) > MAX_TEXTURE_BYTES:
+        raise ProtocolError(f"texture {msg.width}x{msg.height} passes the caps")
+    w, h = image_dimensions(msg.codec, msg.data)
+    if (w, h) != (msg.width, msg.height):
+        raise ProtocolError(f"{CODEC_NAMES[msg.codec]} stream is {w}x{h}, the message declares "
+                            f"{msg.width}x{msg.height}")
+    rgb = _decompress(msg.data)
+    if rgb is None:
+        raise ProtocolError(f"undecodable {CODEC_NAMES[msg.codec]} texture")
+    if rgb.shape != (msg.height, msg.width, 3):
+        raise ProtocolError(f"decoded texture is {rgb.shape[1]}x{rgb.shape[0]}, declared {msg.width}x{msg.height}")
+    return rgb
