@@ -7,6 +7,8 @@ render at the same projected vertices (Eq. 7) gives T back. Pixel convention as 
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from common.candide import Candide, default_model
@@ -29,8 +31,7 @@ def egl_error_message(reason: object = "") -> str:
             + f"; install the EGL/Mesa packages: sudo apt-get install {' '.join(EGL_PACKAGES)}")
 
 
-_CONTEXT = None
-_PROGRAMS: dict[str, object] = {}
+_LOCAL = threading.local()   # the context of each rendering thread (an EGL context is current in one thread)
 
 _FACE_VS = """
 #version 330
@@ -76,23 +77,26 @@ void main() {
 
 
 def context():
-    """The process's one standalone moderngl context (EGL), created on first use and then reused."""
-    global _CONTEXT
-    if _CONTEXT is None:
+    """The standalone moderngl context (EGL) of the calling thread, created on its first use and then
+    reused by every Renderer of that thread: in the usual single rendering thread, one per process."""
+    ctx = getattr(_LOCAL, "context", None)
+    if ctx is None:
         try:
             import moderngl
-            _CONTEXT = moderngl.create_standalone_context(backend="egl", require=330)
+            ctx = moderngl.create_standalone_context(backend="egl", require=330)
         except Exception as exc:  # ImportError, moderngl.Error, OSError from a missing libEGL...
             raise RendererError(egl_error_message(exc)) from exc
-    return _CONTEXT
+        ctx.extra = {}              # compiled programs, shared by this context's Renderers
+        _LOCAL.context = ctx
+    return ctx
 
 
 def _program(name: str):
-    if name not in _PROGRAMS:
-        ctx = context()
+    ctx = context()
+    if name not in ctx.extra:
         vs, fs = {"face": (_FACE_VS, _FACE_FS), "background": (_BACKGROUND_VS, _BACKGROUND_FS)}[name]
-        _PROGRAMS[name] = ctx.program(vertex_shader=vs, fragment_shader=fs)
-    return _PROGRAMS[name]
+        ctx.extra[name] = ctx.program(vertex_shader=vs, fragment_shader=fs)
+    return ctx.extra[name]
 
 
 class Renderer:
@@ -100,6 +104,7 @@ class Renderer:
 
     Buffers, vertex arrays and the framebuffer are made once; per frame only the 113 vertex positions and
     depths are uploaded and the frame is read back into a fresh array. Deterministic: same inputs, same bytes.
+    A Renderer belongs to the thread that made it (its GL context is current there only).
     """
 
     def __init__(self, width: int, height: int, model: Candide | None = None):
@@ -109,6 +114,7 @@ class Renderer:
             raise ValueError(f"render size must be positive, got {width}x{height}")
         self.model = model or default_model()
         self.ctx = ctx = context()
+        self._thread = threading.get_ident()
         n = len(self.model.vertices)
         self._n_vertices = n
         self._positions = np.zeros((n, 3), np.float32)          # u, v, depth per vertex
@@ -130,12 +136,20 @@ class Renderer:
         self._background_tex = None
         self._background_vao = None
         self._linear = moderngl.LINEAR
-        self.set_texture(np.full((1, 1, 3), 128, np.uint8))     # mid grey until a face texture is set
         self._released = False
+        self.set_texture(np.full((1, 1, 3), 128, np.uint8))     # mid grey until a face texture is set
+
+    def _check(self) -> None:
+        if self._released:
+            raise RendererError("this Renderer has been released")
+        if threading.get_ident() != self._thread:
+            raise RendererError("a Renderer renders only in the thread that created it (its OpenGL context "
+                                "is current there); create one Renderer per rendering thread")
 
     # ---- inputs ------------------------------------------------------------------------------------
     def set_texture(self, texture: np.ndarray) -> None:
         """The face texture: RGB uint8 (h, w, 3) in standard texture space (row 0 = v 0 = top), any size."""
+        self._check()
         texture = np.ascontiguousarray(texture, dtype=np.uint8)
         if texture.ndim == 2:
             texture = np.ascontiguousarray(np.repeat(texture[:, :, None], 3, axis=2))
@@ -171,8 +185,7 @@ class Renderer:
         camera (larger = nearer; `FaceShape.project_with_depth`). `background`: None = black, or an RGB
         uint8 (H, W, 3) image behind the face. Returns (frame RGB uint8 (H, W, 3), face mask (H, W) bool)."""
         import moderngl
-        if self._released:
-            raise RendererError("render() on a released Renderer")
+        self._check()
         vertices = np.asarray(vertices, np.float64)
         depth = np.asarray(depth, np.float64)
         if vertices.shape != (self._n_vertices, 2) or depth.shape != (self._n_vertices,):

@@ -1,4 +1,6 @@
 """The moderngl renderer through real EGL: render and normalise (Eq. 7) are inverses, determinism, compositing."""
+import threading
+
 import cv2
 import numpy as np
 import pytest
@@ -198,6 +200,31 @@ def test_renderers_share_the_context_and_keep_their_own_size(renderer):
     renderer.set_texture(smooth_pattern(64))
     params = FaceParams(p)
     assert renderer.render_params(shape, params)[0].shape == (SIZE, SIZE, 3)
+
+
+def test_one_context_per_rendering_thread(renderer):
+    """A Renderer made in a worker thread renders there (the thread's own context) the same bytes; using a
+    Renderer from a thread other than its own is refused with a clear error instead of a black frame."""
+    shape, p = FaceShape(), np.array([0, 0.2, 0.1, 0, 0, 0, 0.3, 0, 0, 0, 0, 0])
+    renderer.set_texture(smooth_pattern())
+    here = renderer.render_params(shape, p)[0]
+    out = {}
+
+    def worker():
+        with Renderer(SIZE, SIZE) as own:
+            own.set_texture(smooth_pattern())
+            out["frame"] = own.render_params(shape, p)[0]
+            out["context"] = own.ctx is not renderer.ctx
+        try:
+            renderer.render_params(shape, p)
+        except RendererError as exc:
+            out["error"] = str(exc)
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert out["frame"].tobytes() == here.tobytes() and out["context"]
+    assert "thread" in out["error"]
 
 
 def test_bad_inputs(renderer):
