@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import zenoh
 
 from common.cli import InputError
+from protocol.keys import SessionKeys
 
 MODES = ("peer", "client", "router")
 
@@ -111,34 +112,6 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return f"tcp/{host}:{s.getsockname()[1]}"
-
-
-# ------------------------------------------------------------------------------------------------ key expressions
-
-@dataclass(frozen=True)
-class SessionKeys:
-    """The key expressions of one videophone session `mbvp/<name>/...` (protocol/README.md)."""
-
-    name: str
-    info: str
-    texture: str
-    frames: str
-    stats: str
-    alive: str
-
-    @classmethod
-    def of(cls, name: str) -> "SessionKeys":
-        if not name or any(c in name for c in "/*$?#") or name != name.strip():
-            raise InputError(f"bad session name {name!r}: use letters, digits, '-', '_' or '.' (no / * $ ? #)")
-        base = f"mbvp/{name}"
-        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/frames", f"{base}/stats", f"{base}/alive")
-
-    def kind_of(self, key: str) -> str | None:
-        """'info' | 'texture' | 'frames' | 'stats' for one of this session's keys, else None."""
-        for kind in ("info", "texture", "frames", "stats"):
-            if key == getattr(self, kind):
-                return kind
-        return None
 
 
 def ntp_seconds(ts) -> float | None:
@@ -255,8 +228,7 @@ class DecoderSubscription:
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self._deliver = deliver
-        prefix = self.keys.frames.rsplit("/", 1)[0]
-        self._sub = zsession.declare_subscriber(prefix + "/**", self._on_sample)
+        self._sub = zsession.declare_subscriber(self.keys.all, self._on_sample)
         self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
 
     def _on_sample(self, sample) -> None:

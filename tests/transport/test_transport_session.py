@@ -72,7 +72,7 @@ def test_zenoh_config_file_is_used_unchanged(tmp_path):
 
 
 def test_bad_session_names_are_refused():
-    for bad in ("", "a/b", "x*", "$y", " s"):
+    for bad in ("", "a/b", "x*", "$y", " s", ".."):
         with pytest.raises(InputError):
             SessionKeys.of(bad)
     k = SessionKeys.of("room-1")

@@ -1,0 +1,41 @@
+"""Face animation at the decoder: the person's Candide shape (Eq. 5) at the received parameters p' (Eq. 6),
+projected (Eq. 3) and drawn textured with the common Renderer - the synthesis half of Fig. 1.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from common.projection import FaceShape
+
+
+def texture_image(msg, info) -> np.ndarray:
+    """The RGB texture a TextureMessage carries (decoded by the protocol's texture codec, with its size cap)."""
+    from protocol.texture import decode_texture
+    return decode_texture(msg)
+
+
+class FaceAnimator:
+    """Renders one session's face: built from its info (AUs, shape sigma, image size), textured once the
+    texture arrives. `draw(params)` -> (frame RGB uint8 (H, W, 3), mask (H, W) bool)."""
+
+    def __init__(self, info, model=None):
+        from common.renderer import Renderer
+        self.info = info
+        self.width, self.height = info.image_size
+        self.shape = FaceShape(model, au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        self.renderer = Renderer(self.width, self.height, self.shape.model)
+        self.textured = False
+        self._blank = np.zeros((self.height, self.width, 3), np.uint8)
+
+    def set_texture(self, texture: np.ndarray) -> None:
+        self.renderer.set_texture(texture)
+        self.textured = True
+
+    def draw(self, params) -> tuple[np.ndarray, np.ndarray]:
+        if params is None:                              # nothing decodable yet in this epoch
+            return self._blank.copy(), np.zeros((self.height, self.width), bool)
+        vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
+        return self.renderer.render(vertices, depth)
+
+    def close(self) -> None:
+        self.renderer.release()

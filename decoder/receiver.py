@@ -1,0 +1,199 @@
+"""The decoder's receiving state machine: session setup (info, texture), encoder epochs, the reorder buffer and
+the parameter decoder, turning samples from Zenoh into decoded frames in order (the decoder half of Fig. 1).
+
+Every sample is checked: a message that does not parse, that arrived on the wrong key, that belongs to a
+different model, or to an encoder epoch we do not follow, is rejected with a logged reason; nothing stops it.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from decoder.jitter_buffer import ReorderBuffer
+from protocol.session import Delivery
+
+log = logging.getLogger("decoder")
+
+KIND_OF_MESSAGE = {"InfoMessage": "info", "TextureMessage": "texture", "FrameMessage": "frames",
+                   "StatsMessage": "stats"}
+
+
+@dataclass
+class DecodedFrame:
+    """A frame ready to draw: its parameters p' (dequantised, Eq. 6), or the last good ones when this frame
+    cannot be decoded (`frozen`: a gap before the next intra frame, or the encoder lost the face)."""
+
+    seq: int
+    epoch: int
+    params: np.ndarray | None         # None before the first decodable frame of the epoch
+    frozen: bool
+    face_lost: bool
+    intra: bool
+    intra_pos: int
+    capture_time: float               # Unix seconds
+    recv_time: float                  # Unix seconds, when the sample reached this process
+    missing_before: int = 0
+
+
+class Epoch:
+    """One encoder run, as described by its info message."""
+
+    def __init__(self, info, model=None):
+        from protocol.parameter_coder import ParameterDecoder
+        self.info = info
+        self.id = info.epoch
+        self.coder = ParameterDecoder(info)
+        self.texture = None            # RGB image, once the texture message came
+        self.last_params = None
+
+
+class Receiver:
+    """Feed it `Delivery`s (in arrival order) with `handle`; call `poll(now)` regularly. Both return the
+    DecodedFrames that are ready, in sequence order. `events` collects what the caller should act on:
+    'setup' (ask the queryables for info/texture), 'epoch' (a new encoder), 'texture', 'gone' (encoder left)."""
+
+    def __init__(self, report, model=None, reorder_capacity: int = 8, reorder_wait: float = 0.1):
+        from common.candide import default_model
+        self.model = model or default_model()
+        self.report = report
+        self.buffer = ReorderBuffer(reorder_capacity, reorder_wait)
+        self.epoch: Epoch | None = None
+        self.encoder_present = False
+        self.events: list[str] = []
+        self.lost_before = 0              # gaps counted in epochs already left
+        self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
+        self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
+        self._unknown_epochs = set()
+
+    # ---------------------------------------------------------------------------------------- intake
+    def handle(self, d: Delivery) -> list[DecodedFrame]:
+        if d.kind == "alive":
+            self.encoder_present = True
+            if self.epoch is None:
+                self.events.append("setup")
+            return []
+        if d.kind == "gone":
+            self.encoder_present = False
+            self.report.encoder_left += 1
+            self.events.append("gone")
+            return []
+        from protocol.messages import ProtocolError, decode_message
+        try:
+            msg = decode_message(d.data)
+        except ProtocolError as e:
+            return self._reject(d, str(e))
+        kind = KIND_OF_MESSAGE.get(type(msg).__name__)
+        if kind != d.kind:
+            return self._reject(d, f"a {kind} message on the {d.kind} key")
+        return getattr(self, f"_on_{kind}")(msg, d)
+
+    def poll(self, now: float) -> list[DecodedFrame]:
+        return self._decode(self.buffer.poll(now))
+
+    def flush(self) -> list[DecodedFrame]:
+        """Everything the reorder buffer still holds (end of session)."""
+        return self._decode(self.buffer.flush())
+
+    @property
+    def frames_lost(self) -> int:
+        return self.lost_before + self.buffer.lost
+
+    def _reject(self, d: Delivery, reason: str) -> list:
+        self.report.reject(reason)
+        n = sum(self.report.rejected.values())
+        if n <= 20 or n % 100 == 0:
+            log.warning("rejected a sample on %s: %s%s", d.key or d.kind, reason,
+                        f" ({n} rejected so far)" if n > 20 else "")
+        return []
+
+    # ------------------------------------------------------------------------------------- messages
+    def _on_info(self, info, d: Delivery) -> list:
+        from protocol.messages import ProtocolError, check_info
+        if self.epoch is not None and info.epoch == self.epoch.id:
+            return []                                   # the same session again (a query reply)
+        try:
+            check_info(info, self.model)
+        except ProtocolError as e:
+            return self._reject(d, str(e))
+        out = self.flush() if self.epoch is not None else []
+        self.lost_before += self.buffer.lost
+        self.buffer.lost = 0
+        self.buffer.reset()
+        self.epoch = Epoch(info, self.model)
+        self.stats = []
+        self.report.epochs += 1
+        self.report.setup_bytes += len(d.data)
+        self._unknown_epochs.discard(info.epoch)
+        self.events.append("epoch")
+        log.info("following encoder epoch %08x: %dx%d at %g fps, %d parameters, intra every %d frames",
+                 info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
+        tex = self._pending_textures.pop(info.epoch, None)
+        self._pending_textures.clear()
+        if tex is not None:
+            self._set_texture(*tex)
+        elif info.texture_size != (0, 0):
+            self.events.append("setup")                 # make sure the texture comes, by query if need be
+        return out
+
+    def _on_texture(self, msg, d: Delivery) -> list:
+        if self.epoch is None or msg.epoch != self.epoch.id:
+            self._pending_textures[msg.epoch] = (msg, d)   # its info may still be on the way
+            if len(self._pending_textures) > 4:
+                self._pending_textures.pop(next(iter(self._pending_textures)))
+            return []
+        self._set_texture(msg, d)
+        return []
+
+    def _set_texture(self, msg, d: Delivery) -> None:
+        from decoder.animator import texture_image
+        from protocol.messages import ProtocolError
+        try:
+            self.epoch.texture = texture_image(msg, self.epoch.info)
+        except ProtocolError as e:
+            self._reject(d, str(e))
+            return
+        self.report.setup_bytes += len(d.data)
+        self.events.append("texture")
+
+    def _on_stats(self, msg, d: Delivery) -> list:
+        if self.epoch is not None and msg.epoch == self.epoch.id:
+            self.stats.append(msg)
+            if len(self.stats) > 1024:
+                del self.stats[:512]
+        return []
+
+    def _on_frames(self, msg, d: Delivery) -> list:
+        if self.epoch is None or msg.epoch != self.epoch.id:
+            if msg.epoch not in self._unknown_epochs:
+                self._unknown_epochs.add(msg.epoch)
+                log.info("frames of encoder epoch %08x before its info: asking for the session setup", msg.epoch)
+            self.events.append("setup")
+            return self._reject(d, "frame of an encoder epoch without info")
+        transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
+        self.report.frame(msg.capture_ns * 1e-9, len(msg.coded), len(d.data), transport_ms)
+        return self._decode(self.buffer.push(msg.seq, (msg, d), d.recv_time))
+
+    # ------------------------------------------------------------------------------------- decoding
+    def _decode(self, released) -> list[DecodedFrame]:
+        from protocol.messages import ProtocolError
+        out = []
+        ep = self.epoch
+        for r in released:
+            msg, d = r.item
+            try:
+                params = ep.coder.decode(msg)
+            except ProtocolError as e:
+                self._reject(d, str(e))
+                params = None
+            frozen = params is None
+            if params is not None:
+                ep.last_params = params
+            else:
+                params = ep.last_params
+            if msg.face_lost:
+                self.report.frames_face_lost += 1
+            out.append(DecodedFrame(msg.seq, msg.epoch, params, frozen, msg.face_lost, msg.intra, msg.intra_pos,
+                                    msg.capture_ns * 1e-9, d.recv_time, r.missing))
+        return out

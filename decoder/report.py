@@ -1,0 +1,99 @@
+"""The decoder's measurements and its `--report` JSON: frames received/lost, frame rate, bit rate, latency
+capture -> rendered, transport time, decoder milliseconds per frame (ARCHITECTURE.md report keys).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+
+import numpy as np
+
+from common.cli import InputError
+
+
+def percentiles(values, qs=(50, 95, 99)) -> dict:
+    """{'p50':..,'p95':..,'p99':..,'max':..} of `values` (0.0 each when empty: the JSON stays finite)."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    out = {f"p{q}": (float(np.percentile(v, q)) if v.size else 0.0) for q in qs}
+    out["max"] = float(v.max()) if v.size else 0.0
+    return out
+
+
+class DecoderReport:
+    """Accumulates per-frame measurements of one decoder run (all epochs together)."""
+
+    def __init__(self):
+        self.frames_received = 0          # valid frame messages of a known epoch
+        self.frames_rendered = 0
+        self.frames_frozen = 0            # rendered with the last good face (gap before an intra, face lost)
+        self.frames_face_lost = 0
+        self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
+        self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
+        self.setup_bytes = 0              # info + texture messages accepted
+        self.latency_ms: list[float] = []     # capture -> frame rendered
+        self.transport_ms: list[float] = []   # encoder put -> sample here (Zenoh timestamp)
+        self.decode_ms: list[float] = []      # message in -> frame rendered, in this process
+        self.first_capture: float | None = None
+        self.last_capture: float | None = None
+        self.epochs = 0
+        self.encoder_left = 0
+        self.rejected: dict[str, int] = {}
+        self.first_rendered_intra_pos: int | None = None   # intra_pos of the first frame drawn with a face
+
+    def reject(self, reason: str) -> None:
+        key = reason.split(":")[0][:60]
+        self.rejected[key] = self.rejected.get(key, 0) + 1
+
+    def frame(self, capture: float, coded: int, wire: int, transport_ms: float | None) -> None:
+        self.frames_received += 1
+        self.coded_bytes += coded
+        self.wire_bytes += wire
+        if transport_ms is not None:
+            self.transport_ms.append(transport_ms)
+        self.first_capture = capture if self.first_capture is None else min(self.first_capture, capture)
+        self.last_capture = capture if self.last_capture is None else max(self.last_capture, capture)
+
+    def rendered(self, latency_ms: float, decode_ms: float, frozen: bool) -> None:
+        self.frames_rendered += 1
+        self.frames_frozen += int(frozen)
+        self.latency_ms.append(latency_ms)
+        self.decode_ms.append(decode_ms)
+
+    def as_dict(self, frames_lost: int, frames_late: int = 0, fps_nominal: float | None = None) -> dict:
+        n = self.frames_received
+        span = (self.last_capture - self.first_capture) if n > 1 else 0.0
+        fps = (n - 1) / span if span > 0 else (fps_nominal or 0.0)
+        duration = n / fps if fps > 0 else 0.0     # n frames cover n frame periods of capture time
+        finite = lambda x: float(x) if math.isfinite(x) else 0.0
+        return {
+            "frames_received": n,
+            "frames_lost": int(frames_lost),
+            "frames_late": int(frames_late),
+            "frames_rendered": self.frames_rendered,
+            "frames_frozen": self.frames_frozen,
+            "frames_face_lost": self.frames_face_lost,
+            "fps": finite(fps),
+            "bitrate_bps": finite(8.0 * self.coded_bytes / duration) if duration > 0 else 0.0,
+            "wire_bitrate_bps": finite(8.0 * self.wire_bytes / duration) if duration > 0 else 0.0,
+            "setup_bytes": self.setup_bytes,
+            "latency_ms": percentiles(self.latency_ms),
+            "transport_ms": percentiles(self.transport_ms),
+            "decoder_ms_per_frame": {k: v for k, v in percentiles(self.decode_ms).items() if k in ("p50", "p99")},
+            "epochs": self.epochs,
+            "encoder_left": self.encoder_left,
+            "rejected": dict(self.rejected),
+            "first_rendered_intra_pos": self.first_rendered_intra_pos,
+        }
+
+
+def write_report(path: str, report: dict) -> None:
+    tmp = f"{path}.tmp"
+    try:
+        with open(tmp, "w") as fh:
+            json.dump(report, fh, indent=2, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except OSError as e:
+        raise InputError(f"cannot write report {path}: {e.strerror}") from None
