@@ -143,3 +143,21 @@ def test_bad_points_are_rejected():
     bad[3, 0] = np.nan
     with pytest.raises(ValueError):
         fit_landmarks(bad, W, H)
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    from common.landmark_fit import _LandmarkModel
+    rng = np.random.default_rng(5)
+    lm = _LandmarkModel(default_model(), PAPER_AUS, FIT_SHAPE_UNITS, POINT_WEIGHTS)
+    pose, alpha, sigma = np.array([0.2, -0.3, 0.1, 0.15, 0.05, -0.1]), rng.uniform(0, 0.3, 6), rng.normal(0, 0.3, 11)
+    obs = rng.normal(0, 0.5, (len(lm.keep), 2))
+    theta = np.concatenate([pose, alpha, sigma])
+
+    def res(th):
+        return lm.evaluate(th[:6], th[6:12], th[12:], obs, 1.2)[0]
+
+    _, jp, ja, js = lm.evaluate(pose, alpha, sigma, obs, 1.2)
+    analytic = np.hstack([jp, ja, js])
+    h = 1e-6
+    numeric = np.stack([(res(theta + h * e) - res(theta - h * e)) / (2 * h) for e in np.eye(len(theta))], 1)
+    np.testing.assert_allclose(analytic, numeric, atol=1e-6)
