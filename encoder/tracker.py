@@ -158,6 +158,22 @@ class AamTracker:
             self._detector = LandmarkDetector()
         return self._detector
 
+    @property
+    def collecting(self) -> bool:
+        """A face was found and the enrolment window is filling."""
+        return bool(self._window) and not self.final
+
+    def finish(self) -> None:
+        """End of input: if the enrolment window never filled (a short video), enrol on what it holds."""
+        if self.final or not self._window:
+            return
+        if self.init is None:
+            self._enrol_from_landmarks()
+        else:
+            frames = [f for _, f, _, _ in self._window]
+            params = self._enrol(frames, [p for _, _, _, p in self._window], refine=self.config.refine_rounds)
+            self._finish_window(frames, params)
+
     def track(self, frame: np.ndarray) -> FrameResult:
         """Adapt the model to the next frame (RGB uint8 (H, W, 3))."""
         t0 = time.perf_counter()
@@ -310,7 +326,9 @@ class AamTracker:
             params = self._enrol(frames, params, refine=self.config.refine_rounds)
             self._finish_window(frames, params)
             if self.enrolment_indices and self.enrolment_indices[-1] == self._frame_index:
-                result = self.enrolment_results[-1]
+                final = self.enrolment_results[-1]
+                final.iterations, final.search = result.iterations, result.search
+                result = final
         return result
 
     def _set_shape(self, shape: FaceShape):

@@ -1,0 +1,40 @@
+"""Sec. VII's block motion estimator: a known integer displacement is recovered exactly."""
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from encoder.block_matcher import BlockMatcher
+
+
+def shifted(image, dx, dy):
+    return cv2.warpAffine(image, np.float32([[1, 0, dx], [0, 1, dy]]), (image.shape[1], image.shape[0]),
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+@pytest.mark.parametrize("dx,dy", [(0, 0), (1, 0), (0, -1), (7, -3), (-13, 5), (22, 17), (-31, -30), (30, 29)])
+def test_recovers_a_known_integer_shift_exactly(dx, dy):
+    image = skimage.data.astronaut()
+    bm = BlockMatcher(block=64, search_range=32)
+    assert bm.set_reference(image, (210, 130))                           # between the astronaut's eyes
+    m = bm.estimate(shifted(image, dx, dy))
+    assert m.ok and (m.dx, m.dy) == (dx, dy)
+    assert m.ssd < 1e-6
+
+
+def test_grey_frames_and_sizing_from_the_face():
+    image = cv2.cvtColor(skimage.data.astronaut(), cv2.COLOR_RGB2GRAY)
+    bm = BlockMatcher.for_face(160)
+    assert bm.block == 64 and bm.search_range == 32                     # the paper's 64 block, 128 area
+    assert bm.set_reference(image, (210, 130))
+    m = bm.estimate(shifted(image, -9, 14))
+    assert (m.dx, m.dy) == (-9, 14)
+
+
+def test_block_outside_the_frame_gives_no_reference_and_no_estimate():
+    image = skimage.data.astronaut()
+    bm = BlockMatcher(64, 32)
+    assert not bm.set_reference(image, (10, 10))
+    assert not bm.has_reference
+    m = bm.estimate(image)
+    assert not m.ok and (m.dx, m.dy) == (0, 0)

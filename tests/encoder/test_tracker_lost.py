@@ -1,0 +1,68 @@
+"""AamTracker end to end on a synthetic sequence: tracking, a blank frame flagged lost, recovery."""
+import functools
+
+import numpy as np
+
+from common.params import FaceParams
+from encoder.tracker import AamTracker, InitialFit, TrackerConfig
+
+SIZE = 320
+
+
+@functools.lru_cache(maxsize=1)
+def sequence():
+    from demo.synthetic import make_sequence
+    seq = make_sequence(frames=16, size=SIZE, seed=5)
+    frames = list(seq.frames)
+    seq.close()
+    return frames, seq.truth
+
+
+def tracker_from_truth(truth, **kw):
+    init = InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names), truth.shape)
+    return AamTracker(TrackerConfig(enrol_seconds=0.2, **kw), (SIZE, SIZE), truth.fps, init)
+
+
+def test_tracks_a_synthetic_sequence_from_frame_0_of_the_truth():
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth)
+    results = [tracker.track(f) for f in frames]
+    assert tracker.enrolled and tracker.final and tracker.enrolment_indices == [0, 1, 2, 3, 4]
+    assert not any(r.lost for r in results)
+    est = np.array([r.params.vector() for r in results])
+    err = np.abs(est - truth.params)[1:]
+    f = SIZE / 4
+    assert err[:, :3].mean() < 0.02 and err[:, 3].mean() < 0.01 and (err[:, 4:6] * f).mean() < 1.0
+    assert all(r.iterations >= 1 for r in results[1:]) and all(r.ms > 0 for r in results)
+    assert np.isfinite(tracker.threshold) and max(r.error for r in results) < tracker.threshold
+    frame, vertices = tracker.texture_frame
+    assert frame.shape == (SIZE, SIZE, 3) and vertices.shape == (113, 2)
+
+
+def test_blank_frame_is_lost_and_the_tracker_recovers_on_the_next_face_frame():
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth)
+    for f in frames[:8]:
+        assert not tracker.track(f).lost
+    held = tracker.track(frames[7]).params.vector()
+    blank = tracker.track(np.zeros_like(frames[0]))
+    assert blank.lost
+    assert np.allclose(blank.params.vector(), held)                      # the last good fit is held
+    back = tracker.track(frames[9])
+    assert not back.lost and back.recovered
+    err = np.abs(back.params.vector() - truth.params[9])
+    assert np.all(err[:3] < 0.05) and np.all(err[4:6] * SIZE / 4 < 3)
+    nxt = tracker.track(frames[10])
+    assert not nxt.lost and not nxt.recovered
+
+
+def test_automatic_initialisation_enrols_within_the_first_second():
+    frames, truth = sequence()
+    tracker = AamTracker(TrackerConfig(enrol_seconds=0.2), (SIZE, SIZE), truth.fps)
+    results = [tracker.track(f) for f in frames[:8]]
+    assert [r.enrolling for r in results] == [True] * 4 + [False] * 4
+    assert tracker.final and len(tracker.enrolment_results) == 5
+    assert tracker.su_names and len(tracker.sigma) == len(tracker.su_names)
+    assert not any(r.lost for r in results[4:])
+    err = np.abs(results[-1].params.vector() - truth.params[7])
+    assert np.all(err[:3] < 0.1) and np.all(err[4:6] * SIZE / 4 < 5)
