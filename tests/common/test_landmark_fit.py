@@ -18,10 +18,6 @@ MIRROR = (list(range(16, -1, -1)) + list(range(26, 16, -1)) + [27, 28, 29, 30] +
           + [64, 63, 62, 61, 60, 67, 66, 65])
 
 
-def truth(p, sigma, au=PAPER_AUS):
-    return FaceParams(p, au), np.asarray(sigma, float)
-
-
 def test_table_covers_every_point_once_with_convex_mixes():
     assert [row[0] for row in DLIB68_TO_CANDIDE] == list(range(68))
     for _, mix, weight, comment in DLIB68_TO_CANDIDE:
@@ -98,7 +94,8 @@ def test_vertices_and_face_shape_of_a_fit_agree_with_eq3():
     p = FaceParams([0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.2, 0, 0, 0, 0, 0])
     fit = fit_landmarks(project_points(p, W, H), W, H)
     v = fit.vertices(W, H)
-    np.testing.assert_allclose(v, FaceShape(None, PAPER_AUS, fit.su_names, fit.sigma).project(fit.params.vector(), W, H))
+    shape = FaceShape(None, PAPER_AUS, fit.su_names, fit.sigma)
+    np.testing.assert_allclose(v, shape.project(fit.params.vector(), W, H))
     np.testing.assert_allclose(candide_points(v), project_points(fit.params, W, H, fit.su_names, fit.sigma))
 
 
