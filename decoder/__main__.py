@@ -79,9 +79,17 @@ class Display:
         self.sink, self.report = sink, report
         self.animator = None
         self.size = None
-        self.rows = []           # (seq, epoch, params) of rendered frames, for --record
+        self.rows = []           # (seq, epoch, params, frozen, latency ms, decoder ms) per frame, for --record
         self._record = record
         self.info = None
+
+    @staticmethod
+    def warm_up() -> None:
+        """Create the GL context and compile the face program now, not when the first frame is due."""
+        from common.renderer import Renderer
+        from common.projection import FaceShape
+        with Renderer(64, 64) as r:
+            r.render_params(FaceShape(), np.zeros(12))
 
     def new_epoch(self, info) -> None:
         from decoder.animator import FaceAnimator
@@ -102,7 +110,8 @@ class Display:
             return
         frame, _ = self.animator.draw(f.params)
         done = time.time()
-        self.report.rendered((done - f.capture_time) * 1e3, (done - f.recv_time) * 1e3, f.frozen)
+        latency, decode = (done - f.capture_time) * 1e3, (done - f.recv_time) * 1e3
+        self.report.rendered(latency, decode, f.frozen)
         if self.report.first_rendered_intra_pos is None:
             self.report.first_rendered_intra_pos = f.intra_pos
         if self.sink.active:
@@ -111,7 +120,7 @@ class Display:
                 frame = cv2.resize(frame, self.size, interpolation=cv2.INTER_AREA)
             self.sink.write(frame)
         if self._record:
-            self.rows.append((f.seq, f.epoch, f.params.copy(), f.frozen))
+            self.rows.append((f.seq, f.epoch, f.params.copy(), f.frozen, latency, decode))
 
     def close(self) -> None:
         if self.animator is not None:
@@ -131,7 +140,9 @@ def write_record(path, rows, info) -> None:
     verts = np.array([shape.project(p, w, h) for p in params]).reshape(-1, 113, 2)
     track = ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float), verts,
                        (w, h), info.fps, {"seq": np.array([r[0] for r in rows], np.int64),
-                                          "frozen": np.array([r[3] for r in rows], bool)})
+                                          "frozen": np.array([r[3] for r in rows], bool),
+                                          "latency_ms": np.array([r[4] for r in rows], float),
+                                          "decoder_ms": np.array([r[5] for r in rows], float)})
     try:
         track.save(path)
     except ParamFileError as e:
@@ -150,6 +161,7 @@ def main(argv=None) -> int:
     report = DecoderReport()
     receiver = Receiver(report, reorder_capacity=args.reorder_frames, reorder_wait=args.reorder_ms / 1e3)
     display = Display(FrameSink(args.out, args.frames_dir), report, bool(args.record))
+    display.warm_up()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -1,11 +1,14 @@
 """`python -m encoder send INPUT --session NAME ...`: source -> tracker (or a recorded parameter file) ->
 quantise and code -> publish over Zenoh, paced at the source frame rate (the encoder half of Fig. 1, Sec. II).
 
-INPUT is a video file, an image folder or `camera:N` (tracked live), or a parameter file `.npz` (replayed;
-with `--video` its frames give the texture). `--params FILE` replays FILE's parameters against INPUT's frames.
+INPUT is a video file, an image folder or `camera:N` (tracked live with the AAM tracker, Sec. IV-VII), or a
+parameter file `.npz` (replayed; `--video` gives its frames). `--params FILE` replays FILE against INPUT's
+frames. The session's info and texture go out once the model is ready (after the tracker's enrolment
+window), then one frame message per frame; each frame's analysis-by-synthesis residual goes on `stats`.
 """
 from __future__ import annotations
 
+import re
 import signal
 import sys
 import threading
@@ -30,17 +33,20 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--session", required=True, help="session name: keys mbvp/NAME/...")
     add_zenoh_arguments(p)
     p.add_argument("--params", metavar="FILE", help="replay this parameter file against INPUT's frames "
-                   "instead of tracking (INPUT then only gives the texture and the pacing)")
-    p.add_argument("--video", metavar="FILE", help="with a .npz INPUT: the video whose first frame gives the texture")
+                   "instead of tracking (INPUT then gives the texture, the analysis and the pacing)")
+    p.add_argument("--video", metavar="FILE", help="with a .npz INPUT: its video (texture and analysis)")
+    p.add_argument("--init-from", metavar="FILE", help="tracking: initialise from frame 0 of this parameter file")
     p.add_argument("--as-fast-as-possible", action="store_true",
                    help="do not pace files at their frame rate (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
-    p.add_argument("--frames", type=int, default=None, metavar="N", help="stop after N frames")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="stop after sending N frames")
     p.add_argument("--intra-period", type=int, default=None, metavar="N",
                    help="an intra frame at least every N frames (default: 2 s of frames)")
     p.add_argument("--hysteresis", type=float, default=0.0, metavar="STEPS",
                    help="quantiser noise gate in steps (0 = plain rounding)")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
+    p.add_argument("--no-analysis", action="store_true",
+                   help="skip the per-frame analysis-by-synthesis (stats then carry PSNR 0 = not measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
     p.add_argument("--linger", type=float, default=0.3, metavar="SECONDS",
@@ -65,19 +71,24 @@ class FeedFrame:
 
 
 class Feed:
-    """Where parameters come from: names, shape sigma, image size and frame rate; `images()` yields the
-    source frames (None per frame for a bare parameter file), `analyse(i, image)` turns frame i into a
-    FeedFrame (tracking it, or reading the recorded row), `texture()` gives the one-time texture."""
+    """Where parameters come from. `images()` yields the source frames (None per frame for a bare parameter
+    file); `analyse(i, image)` turns frame i into a FeedFrame (tracking it, or reading the recorded row);
+    once `ready` (the tracker's model exists), `names`, `shape_names`, `shape` describe the session and
+    `texture()` gives the one-time texture in standard texture space (or None)."""
 
     live = False                      # a camera: paced by the device, not by us
+    ready = True
+    names: list
+    shape_names: list
+    shape: np.ndarray
+    image_size: tuple
+    fps: float
 
     def images(self):
         raise NotImplementedError
 
     def analyse(self, i: int, image) -> FeedFrame:
         raise NotImplementedError
-
-    has_texture = False
 
     def texture(self):
         return None
@@ -88,7 +99,7 @@ class Feed:
 
 class ReplayFeed(Feed):
     """A recorded parameter file (`demo synth` truth or `encoder track` output), frame by frame, with the
-    source's images alongside when there is a source (they give the texture and, later, the analysis)."""
+    source's images alongside when there is a source (texture and analysis-by-synthesis)."""
 
     def __init__(self, track: ParamTrack, source=None):
         self.track, self.source = track, source
@@ -96,7 +107,6 @@ class ReplayFeed(Feed):
         self.shape = np.asarray(track.shape, float)
         self.image_size, self.fps = tuple(track.image_size), float(track.fps)
         self._first = None
-        self.has_texture = source is not None
 
     def images(self):
         if self.source is None:
@@ -109,10 +119,10 @@ class ReplayFeed(Feed):
 
     def analyse(self, i, image) -> FeedFrame:
         t = self.track
-        if i == 0:
-            self._first = image
         lost = t.tracker.get("lost")
         is_lost = bool(lost[i]) if lost is not None else not np.all(np.isfinite(t.params[i]))
+        if self._first is None and image is not None and not is_lost:
+            self._first = (image, t.params[i])
         get = lambda k, d: t.tracker[k][i] if k in t.tracker else d
         return FeedFrame(None if is_lost else t.params[i], image, is_lost,
                          iterations=int(get("iterations", 0)), error=float(get("error", 0.0)))
@@ -121,40 +131,94 @@ class ReplayFeed(Feed):
         if self._first is None:
             return None
         from common.warp import extract_texture
-        t = self.track
-        shape = FaceShape(au_names=t.au_names, su_names=t.shape_names, sigma=t.shape)
-        return extract_texture(self._first, shape.project(t.params[0], *t.image_size))[0]
+        image, p = self._first
+        shape = FaceShape(au_names=self.names[6:], su_names=self.shape_names, sigma=self.shape)
+        return extract_texture(image, shape.project(p, *self.image_size), TEXTURE_SIZE)[0]
 
     def close(self):
         if self.source is not None:
             self.source.close()
 
 
-def _tracker_feed(source) -> Feed:
-    """Live tracking with the AAM tracker (Sec. IV-VII)."""
-    source.close()
-    raise InputError("live tracking is not wired in yet; replay a parameter file with --params FILE")
+class TrackerFeed(Feed):
+    """Live tracking with the AAM tracker (Sec. IV-VII). Frames of the enrolment window (the first second
+    with a face: sigma and the texture model are learnt there) are not sent; the session starts after it."""
+
+    def __init__(self, source, init=None):
+        from encoder.tracker import AamTracker
+        self.source = source
+        self.live = bool(re.match(r"camera:\d+$", getattr(source, "name", "") or ""))
+        self.image_size, self.fps = tuple(source.size), float(source.fps)
+        self.tracker = AamTracker(frame_size=source.size, fps=source.fps, init=init)
+        self.names = list(self.tracker.names)
+
+    @property
+    def ready(self) -> bool:
+        return bool(self.tracker.final)
+
+    @property
+    def shape_names(self):
+        return list(self.tracker.su_names)
+
+    @property
+    def shape(self):
+        return np.asarray(self.tracker.sigma, float)
+
+    def images(self):
+        return iter(self.source)
+
+    def analyse(self, i, image) -> FeedFrame:
+        r = self.tracker.track(image)
+        if r.lost or r.enrolling:
+            return FeedFrame(None, image, True, bool(r.recovered), int(r.iterations), float(np.nan_to_num(r.error)))
+        p = r.params if tuple(r.params.au_names) == tuple(self.tracker.au_names) \
+            else r.params.with_aus(self.tracker.au_names)
+        return FeedFrame(np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
+                         float(np.nan_to_num(r.error)))
+
+    def texture(self):
+        if self.tracker.texture_frame is None:
+            return None
+        from common.warp import extract_texture
+        frame, vertices = self.tracker.texture_frame
+        return extract_texture(frame, vertices, TEXTURE_SIZE)[0]
+
+    def close(self):
+        self.source.close()
 
 
 def open_feed(args) -> Feed:
     from encoder.sources import open_source
     if args.input.endswith(".npz"):
-        if args.params:
-            raise InputError("INPUT is already a parameter file: drop --params (or give a video as INPUT)")
+        if args.params or args.init_from:
+            raise InputError("INPUT is already a parameter file: drop --params/--init-from (or give a video)")
         track = _load(args.input)
         source = open_source(args.video) if args.video else None
+        _check_size(source, track, args.video)
         return ReplayFeed(track, source)
     if args.video:
         raise InputError("--video goes with a parameter-file INPUT (.npz)")
     source = open_source(args.input)
     if args.params:
         track = _load(args.params)
-        if tuple(source.size) != tuple(track.image_size):
-            source.close()
-            raise InputError(f"{args.params} was tracked on {track.image_size[0]}x{track.image_size[1]} images, "
-                             f"{args.input} is {source.size[0]}x{source.size[1]}")
+        _check_size(source, track, args.input)
         return ReplayFeed(track, source)
-    return _tracker_feed(source)
+    init = None
+    if args.init_from:
+        from encoder.track_cli import load_initial_fit
+        init = load_initial_fit(args.init_from, source.size)
+    try:
+        return TrackerFeed(source, init)
+    except Exception:
+        source.close()
+        raise
+
+
+def _check_size(source, track, name) -> None:
+    if source is not None and tuple(source.size) != tuple(track.image_size):
+        source.close()
+        raise InputError(f"the parameters are for {track.image_size[0]}x{track.image_size[1]} images, "
+                         f"{name} is {source.size[0]}x{source.size[1]}")
 
 
 def _load(path) -> ParamTrack:
@@ -167,15 +231,18 @@ def _load(path) -> ParamTrack:
 # ------------------------------------------------------------------------------------------------ the sender
 
 class Sender:
-    """Quantises and codes each frame's parameters, publishes frame and stats messages, keeps the totals."""
+    """Quantises and codes each frame's parameters, publishes frame and stats messages, keeps the totals.
+    With `analysis` (an AnalysisBySynthesis holding the decoder's texture) each frame's stats carry the
+    residual of what the decoder will draw against the source (Fig. 1), measured after the frame is out."""
 
-    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0):
+    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0, analysis=None):
         from protocol.parameter_coder import ParameterEncoder
         self.publisher = publisher
         self.info = info
         self.coder = ParameterEncoder(info)
         self.quantiser = info.quantiser
         self.hysteresis = float(hysteresis)
+        self.analysis = analysis
         self.frames = 0
         self.coded_bytes = 0
         self.wire_bytes = 0
@@ -186,12 +253,12 @@ class Sender:
         self.last_capture = None
         self._q = None
 
-    def send(self, f: FeedFrame, capture_ns: int, t_start: float) -> None:
+    def send(self, f: FeedFrame, capture_ns: int, t_capture: float) -> None:
         from protocol.messages import STATS_LOST, STATS_REINITIALISED, StatsMessage, encode_message
         if f.params is None:
             msg = self.coder.encode(None, capture_ns=capture_ns, face_lost=True)
             self._q = None
-            sent = np.full(self.info.n_params, np.nan)
+            sent = None
         else:
             x = np.asarray(f.params, float)
             q = (self.quantiser.quantise_hysteresis(x, self._q, self.hysteresis) if self.hysteresis > 0
@@ -201,17 +268,22 @@ class Sender:
             sent = self.quantiser.dequantise(q)
         data = encode_message(msg)
         self.publisher.send_frame(data)
-        ms = (time.perf_counter() - t_start) * 1e3     # capture -> published, tracking included
+        ms = (time.perf_counter() - t_capture) * 1e3     # capture -> published, tracking included
+        psnr = ssim = 0.0
+        energy = max(0.0, f.error) if np.isfinite(f.error) else 0.0
+        if self.analysis is not None and sent is not None and f.image is not None:
+            r = self.analysis.compare(f.image, sent)    # what the decoder draws, against the source
+            if r.valid:
+                psnr, ssim, energy = r.psnr_db, r.ssim, r.energy
         flags = (STATS_LOST if f.lost else 0) | (STATS_REINITIALISED if f.reinitialised else 0)
-        # PSNR/SSIM come from the analysis-by-synthesis loop (issue 6); 0 here means "not measured".
         self.publisher.send_stats(encode_message(StatsMessage.measured(
-            msg.seq, self.info.epoch, 0.0, 0.0, max(0.0, f.error), ms, f.iterations, flags)))
+            msg.seq, self.info.epoch, psnr, ssim, energy, ms, min(f.iterations, 65535), flags)))
         self.frames += 1
         self.coded_bytes += len(msg.coded)
         self.wire_bytes += len(data)
         self.encode_ms.append(ms)
         self.sent_seq.append(msg.seq)
-        self.sent_params.append(sent)
+        self.sent_params.append(np.full(self.info.n_params, np.nan) if sent is None else sent)
         t = capture_ns * 1e-9
         self.first_capture = t if self.first_capture is None else self.first_capture
         self.last_capture = t
@@ -225,25 +297,94 @@ class Sender:
         return (f"sent {self.frames} frames in {duration:.1f} s: {bps:.0f} bit/s coded parameters "
                 f"({wire:.0f} bit/s on the wire), {ms:.2f} ms per frame (mean)")
 
-    def record(self, path, feed: Feed) -> None:
-        shape = FaceShape(au_names=feed.names[6:], su_names=feed.shape_names, sigma=feed.shape)
-        w, h = feed.image_size
-        params = np.array(self.sent_params, float).reshape(-1, self.info.n_params)
+    def record(self, path) -> None:
+        info = self.info
+        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        w, h = info.image_size
+        params = np.array(self.sent_params, float).reshape(-1, info.n_params)
         verts = np.array([shape.project(p, w, h) if np.all(np.isfinite(p)) else np.full((113, 2), np.nan)
                           for p in params]).reshape(-1, 113, 2)
-        track = ParamTrack(list(feed.names), params, list(feed.shape_names), feed.shape, verts, (w, h), feed.fps,
-                           {"seq": np.array(self.sent_seq, np.int64),
-                            "lost": ~np.all(np.isfinite(params), axis=1)})
+        track = ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float),
+                           verts, (w, h), info.fps, {"seq": np.array(self.sent_seq, np.int64),
+                                                     "lost": ~np.all(np.isfinite(params), axis=1)})
         try:
             track.save(path)
         except ParamFileError as e:
             raise InputError(str(e)) from None
 
 
-def texture_message(image: np.ndarray, info):
-    """The protocol's texture message for a standard-texture-space image."""
-    from protocol.texture import encode_texture
-    return encode_texture(image, info.epoch)
+# ------------------------------------------------------------------------------------------------- the program
+
+def start_session(args, feed: Feed, pub: EncoderPublisher, fps: float) -> Sender:
+    """Describe the session (info), publish info and texture (also served to late joiners), declare the
+    liveliness token; returns the Sender for its frames."""
+    from protocol.messages import InfoMessage, ProtocolError, encode_message
+    from protocol.texture import decode_texture, encode_texture
+    texture = None if args.no_texture else feed.texture()
+    try:
+        info = InfoMessage.create(feed.names[6:], feed.image_size, fps, feed.shape_names, feed.shape,
+                                  intra_period=args.intra_period,
+                                  texture_size=TEXTURE_SIZE if texture is not None else (0, 0))
+    except ProtocolError as e:
+        raise InputError(f"cannot describe this session: {e}") from None
+    pub.publish_info(encode_message(info))
+    analysis = None
+    if texture is not None:
+        tex_msg = encode_texture(texture, info.epoch)
+        pub.publish_texture(encode_message(tex_msg))
+        if not args.no_analysis:
+            from encoder.analysis_by_synthesis import AnalysisBySynthesis
+            shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+            analysis = AnalysisBySynthesis(*info.image_size, shape, decode_texture(tex_msg))
+    pub.announce(encode_message(info))
+    if not args.quiet:
+        print(f"{PROG}: session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x"
+              f"{info.image_size[1]} at {fps:g} fps, {info.n_params} parameters, intra every "
+              f"{info.intra_period} frames, texture {'%d bytes' % len(tex_msg.data) if texture is not None else 'none'}",
+              file=sys.stderr, flush=True)
+    return Sender(pub, info, args.hysteresis, analysis)
+
+
+def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.Event):
+    """The frame loop: pace, capture, analyse (track or replay), code and publish. Returns the Sender (None
+    when the session never started: no face found before the input ended)."""
+    sender = None
+    images = feed.images()
+    t0 = None            # monotonic time of source frame 0
+    i = 0                # source frame index
+    told = False
+    while not stop.is_set() and (args.frames is None or sender is None or sender.frames < args.frames):
+        if t0 is not None and not (feed.live or args.as_fast_as_possible):
+            delay = t0 + i / fps - time.monotonic()
+            if delay > 0 and stop.wait(delay):
+                break
+        image = next(images, StopIteration)
+        if image is StopIteration:
+            break
+        capture_ns, t_capture = time.time_ns(), time.perf_counter()
+        if t0 is None:
+            t0 = time.monotonic()
+        f = feed.analyse(i, image)
+        i += 1
+        if sender is None:
+            if not feed.ready:
+                if not told and not args.quiet:
+                    print(f"{PROG}: enrolling the face (the session starts when the model is ready)",
+                          file=sys.stderr, flush=True)
+                    told = True
+                continue
+            sender = start_session(args, feed, pub, fps)
+            deadline = time.monotonic() + args.wait_for_decoder
+            while not pub.subscribers_present() and time.monotonic() < deadline and not stop.is_set():
+                time.sleep(0.01)
+            if args.wait_for_decoder > 0:
+                time.sleep(0.05)          # the subscriber is there; let its info/texture queries settle
+                t0 = time.monotonic() - (i - 1) / fps
+                capture_ns, t_capture = time.time_ns(), time.perf_counter()
+        sender.send(f, capture_ns, t_capture)
+        if not args.quiet and sender.frames % max(1, int(round(fps * 10))) == 0:
+            print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
+    return sender
 
 
 def main(argv=None) -> int:
@@ -253,71 +394,28 @@ def main(argv=None) -> int:
     if args.fps is not None and not (0 < args.fps <= 1000):
         raise InputError("--fps must be in (0, 1000]")
     config = config_from_args(args)
-    from protocol.messages import InfoMessage, ProtocolError
     feed = open_feed(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     try:
         fps = float(args.fps or feed.fps)
-        with_texture = feed.has_texture and not args.no_texture
-        try:
-            info = InfoMessage.create(feed.names[6:], feed.image_size, fps, feed.shape_names, feed.shape,
-                                      intra_period=args.intra_period,
-                                      texture_size=TEXTURE_SIZE if with_texture else (0, 0))
-        except ProtocolError as e:
-            raise InputError(f"cannot describe this session: {e}") from None
-        stop = threading.Event()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: stop.set())
         with open_session(config) as zs, EncoderPublisher(zs, args.session) as pub:
-            sender = Sender(pub, info, args.hysteresis)
-            if not args.quiet:
-                print(f"{PROG}: session {args.session!r}, epoch {info.epoch:08x}, {feed.image_size[0]}x"
-                      f"{feed.image_size[1]} at {fps:g} fps, {len(feed.names)} parameters",
-                      file=sys.stderr, flush=True)
-            stream(args, feed, pub, sender, info, with_texture, fps, stop)
+            sender = stream(args, feed, pub, fps, stop)
             pub.close(linger=args.linger)
     finally:
         feed.close()
+    if sender is None:
+        if stop.is_set():
+            print(f"{PROG}: stopped before the session started: nothing sent", file=sys.stderr, flush=True)
+            return 0
+        raise InputError("no face found: nothing was sent")
+    if sender.analysis is not None:
+        sender.analysis.close()
     print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
     if args.record:
-        sender.record(args.record, feed)
+        sender.record(args.record)
     return 0
-
-
-def stream(args, feed, pub, sender, info, with_texture, fps, stop) -> None:
-    """The frame loop: pace, capture, analyse (track or replay), code and publish; info and texture go out
-    with the first frame's analysis, the liveliness token then says the encoder is here."""
-    from protocol.messages import encode_message
-    t0 = None
-    images = feed.images()
-    i = 0
-    while not stop.is_set() and (args.frames is None or i < args.frames):
-        if t0 is not None and not (feed.live or args.as_fast_as_possible):
-            delay = t0 + i / fps - time.monotonic()
-            if delay > 0 and stop.wait(delay):
-                break
-        image = next(images, StopIteration)
-        if image is StopIteration:
-            break
-        capture_ns, t_capture = time.time_ns(), time.perf_counter()
-        f = feed.analyse(i, image)
-        if i == 0:
-            # session setup: published (and served to late joiners) before the first frame
-            pub.publish_info(encode_message(info))
-            texture = feed.texture() if with_texture else None
-            if texture is not None:
-                pub.publish_texture(encode_message(texture_message(texture, info)))
-            pub.announce(encode_message(info))
-            deadline = time.monotonic() + args.wait_for_decoder
-            while not pub.subscribers_present() and time.monotonic() < deadline and not stop.is_set():
-                time.sleep(0.01)
-            if args.wait_for_decoder > 0:
-                time.sleep(0.05)   # the subscriber is declared; let its queries for info/texture settle
-                capture_ns, t_capture = time.time_ns(), time.perf_counter()
-            t0 = time.monotonic()
-        sender.send(f, capture_ns, t_capture)
-        i += 1
-        if not args.quiet and i % max(1, int(round(fps * 10))) == 0:
-            print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":
