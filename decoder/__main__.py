@@ -49,27 +49,38 @@ def build_parser() -> ArgumentParser:
 
 
 class SetupRequester:
-    """Runs the info/texture queries on a worker thread (a Zenoh get blocks), one at a time, rate-limited."""
+    """Runs the info/texture queries on a worker thread (a Zenoh get blocks), one at a time: a request made
+    while one runs is done right after it; repeated requests are spaced by SETUP_RETRY seconds."""
 
     def __init__(self, sub: DecoderSubscription):
         self.sub = sub
-        self._busy = threading.Lock()
-        self._last = 0.0
+        self._lock = threading.Lock()
+        self._running = False
+        self._again = False
+        self._last = -SETUP_RETRY
 
-    def request(self) -> None:
-        now = time.monotonic()
-        if now - self._last < SETUP_RETRY or not self._busy.acquire(blocking=False):
-            return
-        self._last = now
+    def request(self, urgent: bool = False) -> None:
+        with self._lock:
+            if self._running:
+                self._again = True
+                return
+            if not urgent and time.monotonic() - self._last < SETUP_RETRY:
+                return
+            self._running = True
+        threading.Thread(target=self._work, name="setup-query", daemon=True).start()
 
-        def work():
+    def _work(self) -> None:
+        while True:
+            self._last = time.monotonic()
             try:
                 self.sub.request_setup(timeout=1.0)
             except Exception as e:   # a closing session: nothing to do
                 log.debug("setup query failed: %s", e)
-            finally:
-                self._busy.release()
-        threading.Thread(target=work, name="setup-query", daemon=True).start()
+            with self._lock:
+                if not self._again:
+                    self._running = False
+                    return
+                self._again = False
 
 
 class Display:
@@ -107,6 +118,7 @@ class Display:
 
     def show(self, f) -> None:
         if f.params is None:     # before the first decodable (intra) frame of this epoch
+            self.report.frames_waiting_intra += 1
             return
         frame, _ = self.animator.draw(f.params)
         done = time.time()
@@ -208,7 +220,7 @@ def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop,
             display.show(f)          # drawn before any epoch change this delivery caused
         for event in receiver.events:
             if event == "setup":
-                setup.request()
+                setup.request(urgent=receiver.epoch is None)
             elif event == "epoch":
                 display.new_epoch(receiver.epoch.info)
                 end_at = None

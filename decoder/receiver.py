@@ -16,6 +16,8 @@ from protocol.session import Delivery
 
 log = logging.getLogger("decoder")
 
+EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its info arrives
+
 KIND_OF_MESSAGE = {"InfoMessage": "info", "TextureMessage": "texture", "FrameMessage": "frames",
                    "StatsMessage": "stats"}
 
@@ -65,7 +67,7 @@ class Receiver:
         self.lost_before = 0              # gaps counted in epochs already left
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
-        self._unknown_epochs = set()
+        self._early: dict[int, list] = {}  # epoch id -> frames that came before its info
 
     # ---------------------------------------------------------------------------------------- intake
     def handle(self, d: Delivery) -> list[DecodedFrame]:
@@ -125,7 +127,6 @@ class Receiver:
         self.stats = []
         self.report.epochs += 1
         self.report.setup_bytes += len(d.data)
-        self._unknown_epochs.discard(info.epoch)
         self.events.append("epoch")
         log.info("following encoder epoch %08x: %dx%d at %g fps, %d parameters, intra every %d frames",
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
@@ -135,6 +136,10 @@ class Receiver:
             self._set_texture(*tex)
         elif info.texture_size != (0, 0):
             self.events.append("setup")                 # make sure the texture comes, by query if need be
+        early = self._early.pop(info.epoch, [])
+        self._early.clear()
+        for msg, fd in early:
+            out += self._on_frames(msg, fd)
         return out
 
     def _on_texture(self, msg, d: Delivery) -> list:
@@ -159,6 +164,7 @@ class Receiver:
 
     def _on_stats(self, msg, d: Delivery) -> list:
         if self.epoch is not None and msg.epoch == self.epoch.id:
+            self.report.encoder_stats(msg)
             self.stats.append(msg)
             if len(self.stats) > 1024:
                 del self.stats[:512]
@@ -166,11 +172,16 @@ class Receiver:
 
     def _on_frames(self, msg, d: Delivery) -> list:
         if self.epoch is None or msg.epoch != self.epoch.id:
-            if msg.epoch not in self._unknown_epochs:
-                self._unknown_epochs.add(msg.epoch)
+            # An epoch we have no info for (yet): a late joiner, or a new encoder whose info is still on its
+            # way. Keep a bounded number of its frames; they are decoded as soon as the info comes.
+            if msg.epoch not in self._early:
                 log.info("frames of encoder epoch %08x before its info: asking for the session setup", msg.epoch)
             self.events.append("setup")
-            return self._reject(d, "frame of an encoder epoch without info")
+            early = self._early.setdefault(msg.epoch, [])
+            if sum(len(v) for v in self._early.values()) >= EARLY_FRAMES:
+                return self._reject(d, "frame of an encoder epoch without info (early-frame buffer full)")
+            early.append((msg, d))
+            return []
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
         self.report.frame(msg.capture_ns * 1e-9, len(msg.coded), len(d.data), transport_ms)
         return self._decode(self.buffer.push(msg.seq, (msg, d), d.recv_time))

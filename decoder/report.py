@@ -29,6 +29,7 @@ class DecoderReport:
         self.frames_rendered = 0
         self.frames_frozen = 0            # rendered with the last good face (gap before an intra, face lost)
         self.frames_face_lost = 0
+        self.frames_waiting_intra = 0     # received before the first decodable frame of an epoch (late join)
         self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
         self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
         self.setup_bytes = 0              # info + texture messages accepted
@@ -38,9 +39,17 @@ class DecoderReport:
         self.first_capture: float | None = None
         self.last_capture: float | None = None
         self.epochs = 0
+        self.stats_received = 0
+        self.encoder_psnr_db: list[float] = []   # the encoder's predicted PSNR of what we draw (Fig. 1)
         self.encoder_left = 0
         self.rejected: dict[str, int] = {}
         self.first_rendered_intra_pos: int | None = None   # intra_pos of the first frame drawn with a face
+
+    def encoder_stats(self, msg) -> None:
+        """A stats message of the followed encoder: its analysis-by-synthesis PSNR (0 = not measured)."""
+        self.stats_received += 1
+        if msg.psnr_db > 0:
+            self.encoder_psnr_db.append(float(msg.psnr_db))
 
     def reject(self, reason: str) -> None:
         key = reason.split(":")[0][:60]
@@ -74,6 +83,7 @@ class DecoderReport:
             "frames_rendered": self.frames_rendered,
             "frames_frozen": self.frames_frozen,
             "frames_face_lost": self.frames_face_lost,
+            "frames_waiting_intra": self.frames_waiting_intra,
             "fps": finite(fps),
             "bitrate_bps": finite(8.0 * self.coded_bytes / duration) if duration > 0 else 0.0,
             "wire_bitrate_bps": finite(8.0 * self.wire_bytes / duration) if duration > 0 else 0.0,
@@ -81,6 +91,10 @@ class DecoderReport:
             "latency_ms": percentiles(self.latency_ms),
             "transport_ms": percentiles(self.transport_ms),
             "decoder_ms_per_frame": {k: v for k, v in percentiles(self.decode_ms).items() if k in ("p50", "p99")},
+            "stats_received": self.stats_received,
+            "encoder_residual_psnr_db": {"mean": float(np.mean(self.encoder_psnr_db)) if self.encoder_psnr_db
+                                         else 0.0, "min": float(np.min(self.encoder_psnr_db))
+                                         if self.encoder_psnr_db else 0.0},
             "epochs": self.epochs,
             "encoder_left": self.encoder_left,
             "rejected": dict(self.rejected),

@@ -182,7 +182,7 @@ class EncoderPublisher:
 
     def subscribers_present(self) -> bool:
         """Whether some decoder currently subscribes to the frames."""
-        return bool(self._frames.matching_status)
+        return bool(self._frames.matching_status.matching)
 
     def close(self, linger: float = 0.2) -> None:
         """Let queued frames leave (`linger` seconds), then undeclare: decoders see the token go after the last

@@ -79,6 +79,12 @@ def test_bad_session_names_are_refused():
     assert k.frames == "mbvp/room-1/frames" and k.kind_of(k.texture) == "texture" and k.kind_of("x") is None
 
 
+def test_no_subscriber_means_not_present():
+    with open_session(build_config(listen=[free_tcp_endpoint()])) as z, EncoderPublisher(z, "alone") as pub:
+        pub.announce(b"INFO")
+        assert not pub.subscribers_present()
+
+
 def test_port_in_use_is_an_input_error():
     ep = free_tcp_endpoint()
     with open_session(build_config(listen=[ep])):

@@ -1,0 +1,304 @@
+"""End to end over real Zenoh on 127.0.0.1 (free ports), encoder and decoders as separate processes:
+frames and parameters arrive exactly, late joiners start at the next intra frame, a killed encoder is noticed
+and its restart followed, garbage on the session's keys is rejected without stopping the decoder."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from common.param_file import ParamTrack
+from common.params import GLOBAL_NAMES, PAPER_AUS
+from common.projection import FaceShape
+from protocol.session import free_tcp_endpoint
+
+REPO = Path(__file__).resolve().parents[2]
+PY = sys.executable
+W, H = 160, 120
+
+
+def make_track(path, n, fps=50.0, seed=0):
+    """A smooth synthetic parameter track (head turns, jaw) in the contract layout."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / fps
+    p = np.zeros((n, 12))
+    p[:, 0] = 0.1 * np.sin(0.9 * t + rng.uniform(0, 6))
+    p[:, 1] = 0.2 * np.sin(1.3 * t + rng.uniform(0, 6))
+    p[:, 4] = 0.05 * np.sin(0.4 * t)
+    p[:, 6] = 0.5 + 0.5 * np.sin(4 * t)
+    shape = FaceShape(au_names=PAPER_AUS)
+    v = np.array([shape.project(x, W, H) for x in p])
+    ParamTrack(list(GLOBAL_NAMES + PAPER_AUS), p, [], np.zeros(0), v, (W, H), fps).save(path)
+    return p
+
+
+def make_video(path, n, fps=50.0):
+    """A small MJPG video of textured frames (the texture and the analysis read it)."""
+    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (W, H))
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.integers(0, 255, (H, W, 3), dtype=np.uint8), (9, 9), 3)
+    for i in range(n):
+        w.write(np.roll(base, i, axis=1))
+    w.release()
+
+
+class Proc:
+    """A child process with its output in a log file; always ended in `close` (terminate, then kill)."""
+
+    def __init__(self, args, log: Path):
+        self.log = log
+        self._fh = open(log, "w")
+        self.p = subprocess.Popen([PY, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT)
+
+    def text(self) -> str:
+        return self.log.read_text()
+
+    def wait_for(self, needle: str, timeout: float, count: int = 1) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.text().count(needle) >= count:
+                return
+            if self.p.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{needle!r} x{count} not seen in {timeout} s; log:\n{self.text()}")
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"still running after {timeout} s; log:\n{self.text()}") from None
+
+    def close(self):
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(5)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._fh.close()
+
+
+def encoder(ep_args, session, inp, log, *extra):
+    return Proc(["-m", "encoder", "send", str(inp), "--session", session, *ep_args, "--linger", "0.3", *extra], log)
+
+
+def decoder(ep_args, session, log, *extra):
+    return Proc(["-m", "decoder", "--session", session, *ep_args, *extra], log)
+
+
+def records_equal(sent_path, dec_path):
+    """Decoded rows (by sequence number) equal the encoder's dequantised rows, bit for bit."""
+    s, d = np.load(sent_path), np.load(dec_path)
+    sent = dict(zip(s["seq"].tolist(), s["params"]))
+    assert len(d["seq"]) > 0
+    for seq, row, frozen in zip(d["seq"].tolist(), d["params"], d["frozen"]):
+        if not frozen:
+            assert np.array_equal(row, sent[seq]), f"frame {seq} differs"
+    return s, d
+
+
+@pytest.mark.slow
+def test_decoder_started_first_gets_every_frame_and_exact_parameters(tmp_path):
+    n = 60
+    make_track(tmp_path / "truth.npz", n)
+    make_video(tmp_path / "video.avi", n)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--connect", ep], "pair", tmp_path / "dec.log", "--exit-on-end",
+                      "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"),
+                      "--out", str(tmp_path / "out.mp4"), "--frames-dir", str(tmp_path / "png"))
+        procs.append(dec)
+        dec.wait_for("waiting for session", 30)       # started before the encoder exists: it waits
+        time.sleep(0.5)
+        enc = encoder(["--listen", ep], "pair", tmp_path / "video.avi", tmp_path / "enc.log",
+                      "--params", str(tmp_path / "truth.npz"), "--wait-for-decoder", "20",
+                      "--record", str(tmp_path / "sent.npz"))
+        procs.append(enc)
+        assert enc.wait(60) == 0, enc.text()
+        assert dec.wait(30) == 0, dec.text()
+        assert f"sent {n} frames" in enc.text()
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert rep["frames_received"] == n and rep["frames_lost"] == 0 and rep["frames_rendered"] == n
+        assert rep["rejected"] == {} and rep["epochs"] == 1 and rep["encoder_left"] == 1
+        assert rep["stats_received"] == n and rep["encoder_residual_psnr_db"]["mean"] > 0
+        for key in ("fps", "bitrate_bps", "latency_ms", "decoder_ms_per_frame"):
+            assert key in rep
+        lat = rep["latency_ms"]
+        assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"] <= lat["max"]
+        s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
+        assert d["seq"].tolist() == s["seq"].tolist() == list(range(n))
+        truth = np.load(tmp_path / "truth.npz")["params"]
+        assert np.abs(d["params"] - truth).max() < 0.01            # within the quantiser steps
+        assert len(list((tmp_path / "png").glob("*.png"))) == n
+        cap = cv2.VideoCapture(str(tmp_path / "out.mp4"))
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
+        ok, frame = cap.read()
+        assert ok and frame.shape == (H, W, 3) and frame.max() > 0   # a textured face was drawn
+    finally:
+        for p in procs:
+            p.close()
+
+
+@pytest.mark.slow
+def test_late_joiner_renders_within_one_intra_period_next_to_a_first_decoder(tmp_path):
+    n, period = 200, 25
+    make_track(tmp_path / "truth.npz", n)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        enc = encoder(["--listen", ep], "late", tmp_path / "truth.npz", tmp_path / "enc.log", "--fps", "50",
+                      "--intra-period", str(period), "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
+        procs.append(enc)
+        a = decoder(["--connect", ep], "late", tmp_path / "a.log", "--exit-on-end",
+                    "--report", str(tmp_path / "a.json"), "--record", str(tmp_path / "a.npz"))
+        procs.append(a)
+        a.wait_for("following encoder epoch", 30)
+        time.sleep(1.0)                                   # about 50 frames into the stream
+        b = decoder(["--connect", ep], "late", tmp_path / "b.log", "--exit-on-end",
+                    "--report", str(tmp_path / "b.json"), "--record", str(tmp_path / "b.npz"))
+        procs.append(b)
+        assert enc.wait(60) == 0, enc.text()
+        assert a.wait(30) == 0 and b.wait(30) == 0, a.text() + b.text()
+        ra = json.loads((tmp_path / "a.json").read_text())
+        rb = json.loads((tmp_path / "b.json").read_text())
+        assert ra["frames_received"] == n and ra["frames_lost"] == 0
+        records_equal(tmp_path / "sent.npz", tmp_path / "a.npz")
+        assert 0 < rb["frames_received"] < n and rb["frames_lost"] == 0
+        assert rb["frames_waiting_intra"] < period           # drew within one intra period of joining
+        assert rb["first_rendered_intra_pos"] == 0           # ... starting at an intra frame
+        assert rb["frames_rendered"] == rb["frames_received"] - rb["frames_waiting_intra"]
+        s, d = records_equal(tmp_path / "sent.npz", tmp_path / "b.npz")
+        assert d["seq"][-1] == n - 1 and not d["frozen"].any()
+    finally:
+        for p in procs:
+            p.close()
+
+
+@pytest.mark.slow
+def test_killed_encoder_is_noticed_and_its_restart_followed(tmp_path):
+    make_track(tmp_path / "long.npz", 1000, seed=1)
+    make_track(tmp_path / "short.npz", 40, seed=2)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--connect", ep], "restart", tmp_path / "dec.log", "--report", str(tmp_path / "rep.json"),
+                      "--record", str(tmp_path / "dec.npz"))
+        procs.append(dec)
+        dec.wait_for("waiting for session", 30)
+        first = encoder(["--listen", ep], "restart", tmp_path / "long.npz", tmp_path / "enc1.log", "--fps", "50",
+                        "--wait-for-decoder", "20")
+        procs.append(first)
+        dec.wait_for("following encoder epoch", 30)
+        time.sleep(0.5)
+        first.p.send_signal(signal.SIGKILL)                 # no goodbye: the link just dies
+        first.p.wait(5)
+        dec.wait_for("the encoder left", 15)
+        second = encoder(["--listen", ep], "restart", tmp_path / "short.npz", tmp_path / "enc2.log", "--fps", "50",
+                         "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
+        procs.append(second)
+        assert second.wait(60) == 0, second.text()
+        dec.wait_for("the encoder left", 15, count=2)
+        dec.p.send_signal(signal.SIGTERM)                   # the report is written on SIGTERM
+        assert dec.wait(15) == 0, dec.text()
+        assert dec.text().count("following encoder epoch") == 2
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert rep["epochs"] == 2 and rep["encoder_left"] == 2
+        s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")   # the record holds the last epoch
+        assert d["seq"].tolist() == list(range(40))
+    finally:
+        for p in procs:
+            p.close()
+
+
+GARBAGE = r'''
+import os, sys, time, zlib, random
+from protocol.session import build_config, open_session
+from protocol.messages import InfoMessage, encode_message
+ep, session, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+rng = random.Random(7)
+info = InfoMessage.create(["jaw_drop"], (64, 48), 25.0)
+good_info = encode_message(info)
+# an info for another model: same layout, checksum bytes changed, CRC recomputed (valid envelope, foreign model)
+body = bytearray(good_info[:-4]); body[good_info.find(bytes.fromhex(info.model_checksum))] ^= 0xFF
+foreign = bytes(body) + zlib.crc32(bytes(body)).to_bytes(4, "little")
+with open_session(build_config(connect=[ep])) as z:
+    pubs = {k: z.declare_publisher(f"mbvp/{session}/{k}") for k in ("info", "texture", "frames", "stats", "x")}
+    print("garbage on", flush=True)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for k, p in pubs.items():
+            choice = rng.randrange(6)
+            if choice == 0:
+                p.put(os.urandom(rng.randrange(0, 64)))
+            elif choice == 1:
+                p.put(good_info[:rng.randrange(len(good_info))])              # truncated
+            elif choice == 2:
+                b = bytearray(good_info); b[rng.randrange(len(b))] ^= 1 << rng.randrange(8); p.put(bytes(b))
+            elif choice == 3:
+                p.put(b"MBVP" + os.urandom(30))
+            elif choice == 4 and k != "info":
+                p.put(good_info)                                             # a valid message, wrong key
+            else:
+                p.put(foreign)
+        time.sleep(0.01)
+'''
+
+
+@pytest.mark.slow
+def test_garbage_on_the_session_keys_does_not_stop_the_decoder(tmp_path):
+    n = 80
+    make_track(tmp_path / "truth.npz", n)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--listen", ep], "noisy", tmp_path / "dec.log", "--exit-on-end", "--quiet",
+                      "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"))
+        procs.append(dec)
+        junk = Proc(["-c", GARBAGE, ep, "noisy", "4"], tmp_path / "junk.log")
+        procs.append(junk)
+        junk.wait_for("garbage on", 30)
+        time.sleep(0.5)                                      # garbage before the session exists, then during it
+        enc = encoder(["--connect", ep], "noisy", tmp_path / "truth.npz", tmp_path / "enc.log", "--fps", "50",
+                      "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
+        procs.append(enc)
+        assert enc.wait(60) == 0, enc.text()
+        assert dec.wait(30) == 0, dec.text()
+        assert junk.wait(30) == 0, junk.text()
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert rep["frames_received"] == n and rep["frames_lost"] == 0 and rep["epochs"] == 1
+        assert sum(rep["rejected"].values()) > 50
+        reasons = " ".join(rep["rejected"])
+        for why in ("CRC", "truncated", "model checksum", "message on the"):
+            assert why in reasons, rep["rejected"]
+        records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
+        assert "rejected a sample" in dec.text()            # logged, with the reason
+    finally:
+        for p in procs:
+            p.close()
+
+
+def test_bad_command_lines_are_one_line_errors(tmp_path):
+    cases = [
+        (["-m", "decoder", "--session", "s"], "no Zenoh endpoint"),
+        (["-m", "decoder", "--session", "a/b", "--listen", free_tcp_endpoint()], "bad session name"),
+        (["-m", "decoder", "--session", "s", "--listen", free_tcp_endpoint(), "--out", str(tmp_path / "x.gif")],
+         "extension"),
+        (["-m", "encoder", "send", str(tmp_path / "none.npz"), "--session", "s", "--listen", free_tcp_endpoint()],
+         "no such parameter file"),
+        (["-m", "encoder", "send", str(tmp_path / "none.mp4"), "--session", "s", "--listen", free_tcp_endpoint()],
+         "no such file"),
+    ]
+    for args, needle in cases:
+        r = subprocess.run([PY, *args], cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2, (args, r.stderr)
+        assert needle in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, \
+            (args, r.stderr)
