@@ -1,0 +1,270 @@
+"""`python -m demo bench [--out DIR] [--quick] [--only S,...]`: every measurement of the project in one go,
+written to DIR/bench.json and DIR/bench.md beside the paper's figures (Tables I-II, Sec. VII-VIII).
+
+Each section is a module demo/benchmarks/<name>.py with `run(quick) -> dict` and `markdown(result) -> str`;
+a module that does not exist yet is reported "not built", one that raises has its error recorded, and the
+other sections still run.
+"""
+from __future__ import annotations
+
+import datetime
+import importlib
+import json
+import math
+import os
+import platform
+import sys
+import time
+import traceback
+
+from common.cli import ArgumentParser, InputError
+
+SECTIONS = ("foundation", "landmarks", "protocol", "tracker", "transport", "loopback", "codecs", "baseline",
+            "scaling")
+PACKAGE = "demo.benchmarks"
+DEFAULT_OUT = "bench-out"
+
+
+# ---- the machine --------------------------------------------------------------------------------
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _memory_gib() -> float | None:
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemTotal:"):
+                    return round(int(line.split()[1]) / 2 ** 20, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def _version(module: str) -> str | None:
+    try:
+        return str(getattr(importlib.import_module(module), "__version__", "unknown"))
+    except Exception:
+        return None
+
+
+def _gl_renderer() -> str:
+    try:
+        from common.renderer import context
+        info = context().info
+        return f"{info.get('GL_RENDERER', '?')} (OpenGL {info.get('GL_VERSION', '?')})"
+    except Exception as exc:      # RendererError without EGL: say so, the other figures still stand
+        return f"unavailable: {' '.join(str(exc).split())[:200]}"
+
+
+def machine() -> dict:
+    """What the figures were measured on."""
+    return {"cpu": _cpu_model(), "cores": os.cpu_count(), "memory_gib": _memory_gib(),
+            "platform": platform.platform(), "python": platform.python_version(),
+            "numpy": _version("numpy"), "opencv": _version("cv2"), "moderngl": _version("moderngl"),
+            "av": _version("av"), "gl_renderer": _gl_renderer()}
+
+
+# ---- JSON hygiene -------------------------------------------------------------------------------
+def clean(value, path: str = "", nonfinite: list | None = None):
+    """A JSON-safe copy: numpy scalars and arrays to Python, tuples to lists, non-finite floats to None
+    (their paths appended to `nonfinite`), other objects to their str()."""
+    import numpy as np
+    if isinstance(value, dict):
+        return {str(k): clean(v, f"{path}.{k}" if path else str(k), nonfinite) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [clean(v, f"{path}[{i}]", nonfinite) for i, v in enumerate(value)]
+    if isinstance(value, np.ndarray):
+        return clean(value.tolist(), path, nonfinite)
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        v = float(value)
+        if math.isfinite(v):
+            return v
+        if nonfinite is not None:
+            nonfinite.append(path)
+        return None
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+# ---- running the sections -----------------------------------------------------------------------
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text}"[:500] if text else type(exc).__name__
+
+
+def _import(name: str):
+    """The section's module; None when it does not exist (yet)."""
+    module = f"{PACKAGE}.{name}"
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name in (module, PACKAGE):
+            return None
+        raise
+
+
+def _loopback_report(result) -> dict:
+    """{clip name: loopback report} from the loopback section's result: the report itself (the embedded
+    synthetic default) or a dict of reports whose key names the input (a key containing 'franck')."""
+    def is_report(d):
+        return isinstance(d, dict) and isinstance(d.get("psnr_db"), dict) and "bitrate_bps" in d
+
+    if not isinstance(result, dict):
+        return {}
+    if is_report(result):
+        return {"synthetic": result}
+    out = {}
+    for key, value in result.items():
+        if is_report(value):
+            out["franck" if "franck" in str(key).lower() else "synthetic"] = value
+    return out
+
+
+def _codec_inputs(results: dict) -> dict:
+    """Our figures for the codec comparison from the loopback (face PSNR, parameter bitrate + texture
+    over 60 s); {} when the loopback did not run, so codecs measures its own."""
+    from demo.benchmarks.codecs import AMORTISE_S
+    ours = {}
+    for clip, report in _loopback_report(results.get("loopback")).items():
+        try:
+            psnr = float(report["psnr_db"]["mean"])
+            bps = float(report["bitrate_bps"]) + 8.0 * float(report.get("texture_bytes", 0)) / AMORTISE_S
+        except (KeyError, TypeError, ValueError):
+            continue
+        if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
+            entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
+                     "texture_bytes": int(report.get("texture_bytes", 0)),
+                     "source": "demo loopback (face PSNR, bitrate; SSIM measured by this bench)"}
+            if "ssim" in report and isinstance(report["ssim"], (int, float)):
+                entry["ssim"] = float(report["ssim"])
+            ours[clip] = entry
+    return {"ours": ours} if ours else {}
+
+
+def run_section(name: str, quick: bool, results: dict) -> dict:
+    """Run one section; its bench.json entry: status ok / not built / error, wall time, result or error."""
+    t0 = time.perf_counter()
+    entry: dict = {}
+    try:
+        module = _import(name)
+        if module is None:
+            entry = {"status": "not built", "reason": f"{PACKAGE}.{name} does not exist yet"}
+        else:
+            kwargs = _codec_inputs(results) if name == "codecs" else {}
+            result = module.run(quick, **kwargs)
+            if not isinstance(result, dict):
+                raise TypeError(f"{name}.run returned {type(result).__name__}, not a dict")
+            entry = {"status": "ok", "result": result}
+            results[name] = result
+    except KeyboardInterrupt:
+        raise
+    except BaseException as exc:          # any failure of one section (SystemExit included) is recorded
+        entry = {"status": "error", "error": _one_line(exc),
+                 "traceback": traceback.format_exc(limit=-4).splitlines()[-12:]}
+    entry["wall_s"] = time.perf_counter() - t0
+    return entry
+
+
+def section_markdown(name: str, entry: dict) -> str:
+    if entry["status"] == "not built":
+        return f"### {name}\n\nnot built ({entry['reason']})."
+    if entry["status"] == "error":
+        return f"### {name}\n\nerror: `{entry['error']}`"
+    try:
+        text = _import(name).markdown(entry["result"])
+    except Exception as exc:
+        text = f"### {name}\n\n(markdown failed: `{_one_line(exc)}`; the figures are in bench.json)"
+    if entry.get("nonfinite"):
+        text += f"\n\nNon-finite values (null in bench.json): {', '.join(entry['nonfinite'][:10])}"
+    return text
+
+
+def write_outputs(out: str, doc: dict) -> None:
+    with open(os.path.join(out, "bench.json"), "w") as fh:
+        json.dump(doc, fh, indent=1, allow_nan=False)
+        fh.write("\n")
+    m = doc["machine"]
+    lines = ["# Benchmarks", "",
+             f"Date: {doc['date']}{' (quick run)' if doc['quick'] else ''}. Machine: {m['cpu']}, {m['cores']} cores, "
+             f"{m['memory_gib']} GiB; Python {m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']}, "
+             f"moderngl {m['moderngl']}, PyAV {m['av']}; GL: {m['gl_renderer']}.", "",
+             "| section | status | wall s |", "|---|---|---|"]
+    for name, entry in doc["sections"].items():
+        status = entry["status"] if entry["status"] != "error" else f"error: {entry['error'][:80]}"
+        lines.append(f"| {name} | {status} | {entry['wall_s']:.1f} |")
+    lines.append("")
+    for name, entry in doc["sections"].items():
+        lines += [section_markdown(name, entry), ""]
+    with open(os.path.join(out, "bench.md"), "w") as fh:
+        fh.write("\n".join(lines))
+
+
+def _check_writable(out: str) -> None:
+    try:
+        os.makedirs(out, exist_ok=True)
+        probe = os.path.join(out, ".bench-write-test")
+        with open(probe, "w") as fh:
+            fh.write("")
+        os.remove(probe)
+    except OSError as exc:
+        raise InputError(f"cannot write to --out {out}: {exc.strerror or exc}") from None
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="python -m demo bench",
+                       description="Measure everything (tracker, protocol, transport, loopback, codecs, "
+                                   "baseline, scaling) and write DIR/bench.json and DIR/bench.md.")
+    p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default {DEFAULT_OUT}/)")
+    p.add_argument("--quick", action="store_true", help="the reduced set CI runs (about 2 minutes)")
+    p.add_argument("--only", metavar="SECTION[,SECTION]",
+                   help=f"run only these sections, of: {', '.join(SECTIONS)}")
+    p.add_argument("--strict", action="store_true", help="exit status 1 when a section raised an error")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    sections = SECTIONS
+    if args.only:
+        wanted = [s.strip() for s in args.only.split(",") if s.strip()]
+        unknown = [s for s in wanted if s not in SECTIONS]
+        if unknown or not wanted:
+            raise InputError(f"--only: unknown section {', '.join(unknown) or '(none given)'}; "
+                             f"choose from {', '.join(SECTIONS)}")
+        sections = tuple(s for s in SECTIONS if s in wanted)
+    _check_writable(args.out)
+    doc = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "quick": bool(args.quick),
+           "machine": machine(), "sections": {}, "wall_s": 0.0}
+    results: dict = {}
+    t0 = time.perf_counter()
+    for k, name in enumerate(sections, 1):
+        sys.stderr.write(f"bench [{k}/{len(sections)}] {name} ...\n")
+        sys.stderr.flush()
+        entry = run_section(name, args.quick, results)
+        nonfinite: list = []
+        entry = clean(entry, name, nonfinite)
+        if nonfinite:
+            entry["nonfinite"] = nonfinite
+        doc["sections"][name] = entry
+        doc["wall_s"] = time.perf_counter() - t0
+        detail = {"ok": "done", "not built": "not built"}.get(entry["status"], f"error: {entry.get('error')}")
+        sys.stderr.write(f"bench [{k}/{len(sections)}] {name}: {detail} ({entry['wall_s']:.1f} s)\n")
+        write_outputs(args.out, doc)          # after every section: an interrupted run keeps what it had
+    errors = [n for n, e in doc["sections"].items() if e["status"] == "error"]
+    sys.stderr.write(f"bench: {len(sections)} sections in {doc['wall_s']:.0f} s"
+                     + (f", errors in {', '.join(errors)}" if errors else "")
+                     + f"; wrote {os.path.join(args.out, 'bench.json')} and bench.md\n")
+    return 1 if errors and args.strict else 0
