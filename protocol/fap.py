@@ -128,6 +128,7 @@ class FapSequence:
         n = len(self.masks)
         self.masks = np.asarray(self.masks, bool).reshape(n, N_FAPS)
         self.values = np.where(self.masks, np.asarray(self.values, np.int64).reshape(n, N_FAPS), 0)
+        self.values[:, :2] = 0             # FAPs 1 and 2 live in `visemes` and `expressions`
         self.frame_numbers = (np.arange(n, dtype=np.int64) if self.frame_numbers is None
                               else np.asarray(self.frame_numbers, np.int64).reshape(n))
         self.visemes = (np.zeros((n, VISEME_VALUES), np.int64) if self.visemes is None

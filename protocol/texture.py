@@ -137,8 +137,11 @@ def image_dimensions(codec: int, data: bytes) -> tuple[int, int]:
 
 
 def _webp_dimensions(d: bytes) -> tuple[int, int]:
-    if len(d) < 30 or d[:4] != b"RIFF" or d[8:12] != b"WEBP":
+    if len(d) < 32 or d[:4] != b"RIFF" or d[8:12] != b"WEBP":
         raise ProtocolError("texture is not a WebP stream (no RIFF/WEBP header)")
+    (riff,) = struct.unpack_from("<I", d, 4)
+    if riff + 8 != len(d):
+        raise ProtocolError(f"WebP stream of {len(d)} bytes declares {riff + 8} (truncated or padded)")
     chunk = d[12:16]
     if chunk == b"VP8 ":
         if d[23:26] != b"\x9d\x01\x2a":
@@ -163,6 +166,8 @@ _SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 
 def _jpeg_dimensions(d: bytes) -> tuple[int, int]:
     if d[:2] != b"\xff\xd8":
         raise ProtocolError("texture is not a JPEG stream (no SOI marker)")
+    if d[-2:] != b"\xff\xd9":
+        raise ProtocolError("JPEG stream without its EOI marker (truncated)")
     i = 2
     while i + 4 <= len(d):
         if d[i] != 0xFF:
