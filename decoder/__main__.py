@@ -237,7 +237,7 @@ def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop,
             display.show(f)
         if end_at is not None and time.monotonic() >= end_at and deliveries.empty():
             break
-        if not args.quiet and time.monotonic() - last_progress >= 10.0:
+        if not args.quiet and receiver.report.frames_received and time.monotonic() - last_progress >= 10.0:
             last_progress = time.monotonic()
             r = receiver.report
             log.info("%d frames received, %d lost, %d rendered", r.frames_received, receiver.frames_lost,

@@ -364,6 +364,7 @@ def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.
         capture_ns, t_capture = time.time_ns(), time.perf_counter()
         if t0 is None:
             t0 = time.monotonic()
+        was_ready = feed.ready
         f = feed.analyse(i, image)
         i += 1
         if sender is None:
@@ -379,8 +380,11 @@ def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.
                 time.sleep(0.01)
             if args.wait_for_decoder > 0:
                 time.sleep(0.05)          # the subscriber is there; let its info/texture queries settle
-                t0 = time.monotonic() - (i - 1) / fps
-                capture_ns, t_capture = time.time_ns(), time.perf_counter()
+            # the schedule restarts here: enrolment and waiting took their time, frames are not owed for it
+            t0 = time.monotonic() - (i - 1) / fps
+            if not was_ready:
+                continue                  # this frame finished the enrolment (seconds ago): not a live frame
+            capture_ns, t_capture = time.time_ns(), time.perf_counter()
         sender.send(f, capture_ns, t_capture)
         if not args.quiet and sender.frames % max(1, int(round(fps * 10))) == 0:
             print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
