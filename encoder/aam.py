@@ -5,6 +5,7 @@ update of Eq. (12) are fused into one precomputed matrix product per evaluation 
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -100,8 +101,25 @@ class ModelProjection:
         return uv[0] if single else uv
 
     def vertices(self, p, work: WorkingImage) -> np.ndarray:
-        """Working-image vertices for p' (what the normaliser samples, Eq. 7)."""
-        return work.to_work(self.frame_vertices(p))
+        """Working-image vertices (113, 2) for one p' (what the normaliser samples, Eq. 7); for a batch
+        (B, P) of vectors, (B, 113, 2). The single case is the search's hot path: Eq. (3), the pixel
+        mapping and the working-image crop/downsampling folded into one (113, 3) x (3, 2) product."""
+        p = np.asarray(p, float)
+        if p.ndim != 1:
+            return work.to_work(self.frame_vertices(p))
+        pts = self._standard + (p[6:] @ self._modes).reshape(-1, 3) if len(p) > 6 else self._standard
+        cx, sx = math.cos(p[0]), math.sin(p[0])
+        cy, sy = math.cos(p[1]), math.sin(p[1])
+        cz, sz = math.cos(p[2]), math.sin(p[2])
+        k = (1.0 + p[3]) * self.f / work.factor
+        m = np.array([[cy * cz * k, -cy * sz * k],
+                      [(sx * sy * cz - cx * sz) * k, -(sx * sy * sz + cx * cz) * k],
+                      [(cx * sy * cz + sx * sz) * k, -(cx * sy * sz - sx * cz) * k]])
+        w, h = self.frame_size
+        out = pts @ m
+        out[:, 0] += (w / 2 + self.f * p[4] - work.origin[0]) / work.factor
+        out[:, 1] += (h / 2 - self.f * p[5] - work.origin[1]) / work.factor
+        return out
 
 
 class AnalysisSynthesis:
@@ -160,10 +178,15 @@ class SearchResult:
 
 class AamSearch:
     """Sec. IV.C's greedy search. Everything expensive is precomputed (the normaliser's barycentric
-    coordinates, the fused analysis-synthesis matrix); `run(image, p0)` is the loop of Eq. (12)-(15)."""
+    coordinates, the fused analysis-synthesis matrix); `run(image, p0)` is the loop of Eq. (12)-(15).
+
+    Convergence is the paper's (no k = 1, 2, 3 lowers e) or, with `tolerance` > 0, an accepted step that
+    lowered e by less than that fraction (Sec. VI.B's "stop when the update is small enough"): the tail
+    of ever smaller gains then costs neither its iterations nor the three failing evaluations."""
 
     def __init__(self, projection: ModelProjection, normaliser, texture, update: np.ndarray,
-                 max_iterations: int = DEFAULT_MAX_ITERATIONS):
+                 max_iterations: int = DEFAULT_MAX_ITERATIONS, tolerance: float = 0.0):
+        self.tolerance = float(tolerance)
         self.projection = projection
         self.normaliser = normaliser
         self.texture = texture
@@ -194,12 +217,16 @@ class AamSearch:
                 ek, dpk = self.evaluate(work, pk)
                 res.evaluations += 1
                 if ek < e:                                   # Eq. (14)-(15)
+                    gain = e - ek
                     p, e, dp = pk, ek, dpk
                     res.errors_per_iter.append(e)
                     res.params_per_iter.append(p.copy())
                     break
             else:
                 converged = True                             # e_k >= e for k = 1, 2, 3
+                break
+            if gain <= self.tolerance * (e + gain):          # the step bought (relatively) nothing
+                converged = True
                 break
         res.params, res.error, res.converged = p, e, converged
         res.seconds = time.perf_counter() - t0

@@ -39,20 +39,23 @@ class BlockMatcher:
     the paper's SAD: OpenCV computes it in one vectorised call, and both are minimised by the true
     displacement of a rigidly moved block."""
 
-    def __init__(self, block: int = 64, search_range: int = 32, levels: int = 3):
+    def __init__(self, block: int = 64, search_range: int = 32, levels: int = 3, base: int = 1):
         step = 2 ** (levels - 1)
+        self.base = max(1, int(base))            # the finest level is the frame area-downsampled by this
         self.block = max(step * 2, int(round(block / step)) * step)
         self.search_range = int(max(step, search_range))
         self.levels = int(levels)
         self._ref: list[np.ndarray] | None = None
         self._tl: tuple[int, int] | None = None   # top-left of the block at level 0, a multiple of `step`
+        self._cache = None                        # (frame, pyramid, origin) of the last estimate
 
     @classmethod
-    def for_face(cls, face_height_px: float, levels: int = 3) -> "BlockMatcher":
+    def for_face(cls, face_height_px: float, levels: int = 3, base: int = 1) -> "BlockMatcher":
         """Block and search range sized from the face: the paper's 64-pixel block and 128-pixel search
-        area (+-32) fit a face of about 160 pixels; scale both with the face."""
-        block = float(np.clip(0.4 * face_height_px, 16, 160))
-        return cls(int(block), int(round(block / 2)), levels)
+        area (+-32) fit a face of about 160 pixels; scale both with the face. `base` > 1 runs the
+        estimator on the frame downsampled by that factor (a large face needs no full-resolution block)."""
+        block = float(np.clip(0.4 * face_height_px / max(1, base), 16, 160))
+        return cls(int(block), int(round(block / 2)), levels, base)
 
     @property
     def has_reference(self) -> bool:
@@ -60,41 +63,59 @@ class BlockMatcher:
 
     @property
     def centre(self) -> tuple[float, float] | None:
-        """b: the centre of the reference block in the old frame (pixel coordinates)."""
+        """b: the centre of the reference block in the old frame (frame pixel coordinates)."""
         if self._tl is None:
             return None
-        return self._tl[0] + self.block / 2, self._tl[1] + self.block / 2
+        return (self._tl[0] + self.block / 2) * self.base, (self._tl[1] + self.block / 2) * self.base
 
     def reset(self) -> None:
         self._ref = None
         self._tl = None
+        self._cache = None
+
+    def _size(self, frame) -> tuple[int, int]:
+        return frame.shape[1] // self.base, frame.shape[0] // self.base
 
     def _crop_pyramid(self, frame: np.ndarray, x0: int, y0: int, x1: int, y1: int):
-        """Grey pyramid of frame[y0:y1, x0:x1] clipped to the frame, its origin aligned to the coarsest
-        level's pixel so every level indexes the same grid; returns (pyramid, origin)."""
+        """Grey pyramid of the region x0..x1, y0..y1 (finest-level pixels) clipped to the frame, its origin
+        aligned to the coarsest level's pixel so every level indexes the same grid; (pyramid, origin)."""
         step = 2 ** (self.levels - 1)
-        h, w = frame.shape[:2]
+        w, h = self._size(frame)
         x0, y0 = max(0, x0) // step * step, max(0, y0) // step * step
         x1, y1 = min(w, x1), min(h, y1)
         if x1 - x0 < self.block or y1 - y0 < self.block:
             return None, (x0, y0)
-        return grey_pyramid(frame[y0:y1, x0:x1], self.levels), (x0, y0)
+        b = self.base
+        crop = frame[y0 * b:y1 * b, x0 * b:x1 * b]
+        if b > 1:
+            if crop.ndim == 3:
+                crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
+            crop = cv2.resize(crop, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        return grey_pyramid(crop, self.levels), (x0, y0)
 
     def set_reference(self, frame: np.ndarray, centre) -> bool:
         """Sec. VII step 1: store the grey block centred (as nearly as the pyramid's alignment allows) on
         `centre` (x, y) of the old frame (RGB or grey). False (and no reference) if it does not fit."""
         step = 2 ** (self.levels - 1)
-        h, w = frame.shape[:2]
+        w, h = self._size(frame)
         if not np.all(np.isfinite(centre)):
             self.reset()
             return False
-        x = int(round((centre[0] - self.block / 2) / step)) * step
-        y = int(round((centre[1] - self.block / 2) / step)) * step
+        x = int(round((centre[0] / self.base - self.block / 2) / step)) * step
+        y = int(round((centre[1] / self.base - self.block / 2) / step)) * step
         if x < 0 or y < 0 or x + self.block > w or y + self.block > h:
             self.reset()
             return False
         pad = _PAD * step   # context so pyrDown's borders do not touch the block
-        pyr, (ox, oy) = self._crop_pyramid(frame, x - pad, y - pad, x + self.block + pad, y + self.block + pad)
+        cached = self._cache
+        if (cached is not None and cached[0] is frame and cached[2][0] + pad <= x and cached[2][1] + pad <= y
+                and x + self.block + pad <= cached[2][0] + cached[1][0].shape[1]
+                and y + self.block + pad <= cached[2][1] + cached[1][0].shape[0]):
+            pyr, (ox, oy) = cached[1], cached[2]        # the new frame's search pyramid covers the block
+        else:
+            pyr, (ox, oy) = self._crop_pyramid(frame, x - pad, y - pad, x + self.block + pad,
+                                               y + self.block + pad)
+        self._cache = None
         bx, by = x - ox, y - oy
         self._ref = [pyr[l][(by >> l):(by >> l) + (self.block >> l), (bx >> l):(bx >> l) + (self.block >> l)].copy()
                      for l in range(self.levels)]
@@ -103,7 +124,8 @@ class BlockMatcher:
 
     def estimate(self, frame: np.ndarray) -> MotionEstimate:
         """Sec. VII steps 2-4 on the new frame: full search at the coarsest level within +-search_range
-        of b, then 3x3 refinements on the finer levels. The displacement m is in full-size pixels."""
+        of b, then 3x3 refinements on the finer levels. The displacement m is in frame pixels (a
+        multiple of `base`)."""
         if self._ref is None:
             return MotionEstimate(0, 0, float("inf"), False)
         step = 2 ** (self.levels - 1)
@@ -114,6 +136,7 @@ class BlockMatcher:
                                            tx + self.block + r + pad, ty + self.block + r + pad)
         if pyr is None:
             return MotionEstimate(0, 0, float("inf"), False)
+        self._cache = (frame, pyr, (ox, oy))            # set_reference on this frame can reuse it
         tx, ty = tx - ox, ty - oy                                  # block position in the crop
         top = self.levels - 1
         x0, y0, rc = tx >> top, ty >> top, r >> top
@@ -128,7 +151,7 @@ class BlockMatcher:
                 return MotionEstimate(0, 0, float("inf"), False)
             mx, my = found[0] - (tx >> level), found[1] - (ty >> level)
             best = found
-        return MotionEstimate(int(mx), int(my), float(best[2]) / self._ref[0].size, True)
+        return MotionEstimate(int(mx) * self.base, int(my) * self.base, float(best[2]) / self._ref[0].size, True)
 
 
 _PAD = 4   # coarse pixels of context around crops

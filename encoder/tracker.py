@@ -39,6 +39,7 @@ class TrackerConfig:
     h: float = DEFAULT_STEP                  # App. A step size
     K: int = DEFAULT_STEPS                   # App. A number of steps
     max_iterations: int = DEFAULT_MAX_ITERATIONS
+    tolerance: float = 0.02                  # relative e gain below which a step ends the search (0: paper)
     motion_estimation: bool = True           # Sec. VII
     enrol_seconds: float = 1.0               # enrolment window: the first second of video
     max_enrol_frames: int = 30
@@ -237,7 +238,7 @@ class AamTracker:
         return self._inside(p)
 
     def _inside(self, p: np.ndarray) -> bool:
-        v = self.projection.frame_vertices(p)[self._used]
+        v = self.projection.vertices(p, self._identity)[self._used]
         w, h = self.frame_size
         inside = (v[:, 0] >= 0) & (v[:, 0] < w) & (v[:, 1] >= 0) & (v[:, 1] < h)
         height = np.ptp(v[:, 1])
@@ -312,7 +313,7 @@ class AamTracker:
             self._set_shape(FaceShape(None, self.au_names, init.su_names, init.sigma))
             p0 = init.params.with_aus(self.au_names).vector()
             self._enrol([frame], [p0], refine=0)
-            self._matcher = BlockMatcher.for_face(self._face_height(p0))
+            self._matcher = BlockMatcher.for_face(self._face_height(p0), base=self.factor)
             res = SearchResult(p0, self.search.error(self._work(frame, p0), p0), 0, [], [], 1)
             result = self._accept(frame, res)
             self.threshold_info["bootstrap"] = True
@@ -334,6 +335,7 @@ class AamTracker:
     def _set_shape(self, shape: FaceShape):
         self.shape = shape
         self.projection = ModelProjection(shape, self.frame_size)
+        self._identity = WorkingImage(np.zeros((1, 1), np.uint8), (0, 0), 1, self.frame_size)
         self._used = shape.model.used_vertices()
 
     def _face_height(self, p) -> float:
@@ -343,7 +345,7 @@ class AamTracker:
         """The working image for a search from p: a crop around the model, downsampled by `factor`."""
         v = self.projection.frame_vertices(p)[self._used]
         lo, hi = v.min(0), v.max(0)
-        m = 0.35 * float(max(hi - lo))
+        m = 0.25 * float(max(hi - lo))
         return WorkingImage.from_frame(frame, self.factor, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m),
                                        grey=not self.config.colour)
 
@@ -363,7 +365,7 @@ class AamTracker:
             self.update_matrix = UpdateMatrix.train(self.projection, self.normaliser, self.texture_model,
                                                     works, params, cfg.h, cfg.K)
             self.search = AamSearch(self.projection, self.normaliser, self.texture_model, self.update_matrix.U,
-                                    cfg.max_iterations)
+                                    cfg.max_iterations, cfg.tolerance)
             if round_ < refine:
                 params = [self.search.run(wk, p).params for wk, p in zip(works, params)]
         self._learn_threshold(frames, params)
@@ -417,7 +419,7 @@ class AamTracker:
                                                       False, 0.0))
         best = int(np.argmin([abs(p[0]) + abs(p[1]) + abs(p[2]) for p in params]))
         self.texture_frame = (frames[best], self.projection.frame_vertices(params[best]))
-        self._matcher = BlockMatcher.for_face(self._face_height(params[-1]))
+        self._matcher = BlockMatcher.for_face(self._face_height(params[-1]), base=self.factor)
         self._p = params[-1].copy()
         self._last_good = self._p.copy()
         self._lost = False

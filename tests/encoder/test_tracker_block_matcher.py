@@ -38,3 +38,14 @@ def test_block_outside_the_frame_gives_no_reference_and_no_estimate():
     assert not bm.has_reference
     m = bm.estimate(image)
     assert not m.ok and (m.dx, m.dy) == (0, 0)
+
+
+@pytest.mark.parametrize("dx,dy", [(4, -6), (-18, 10), (0, 2)])
+def test_on_a_downsampled_base_level_shifts_come_in_its_units(dx, dy):
+    image = skimage.data.astronaut()
+    bm = BlockMatcher.for_face(240, base=2)
+    assert bm.base == 2 and bm.block == 48
+    assert bm.set_reference(image, (210, 130))
+    assert abs(bm.centre[0] - 210) <= 4 and abs(bm.centre[1] - 130) <= 4
+    m = bm.estimate(shifted(image, dx, dy))
+    assert m.ok and (m.dx, m.dy) == (dx, dy)                             # even shifts: exact at base 2

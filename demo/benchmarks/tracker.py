@@ -1,0 +1,314 @@
+"""Benchmark of the AAM tracker against the paper: Table II accuracy on synthetic sequences (Sec. VIII),
+Table I iterations with and without motion estimation and the every-third-frame test (Sec. VII), speed
+(Sec. VI), U training time (App. A) and the real video ../shared/data/franck.mp4 against dlib's landmarks.
+
+`run(quick)` returns JSON-serialisable figures; `markdown(result)` prints them beside the paper's numbers.
+"""
+from __future__ import annotations
+
+import os
+import statistics
+import time
+
+import numpy as np
+
+from common.params import FaceParams
+from encoder.tracker import AamTracker, InitialFit, TrackerConfig
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+FRANCK = os.path.join(ROOT, "..", "shared", "data", "franck.mp4")
+
+# The paper's figures
+PAPER_TABLE2 = {"rx": (0.0789, 0.0651), "ry": (0.0706, 0.1446), "rz": (0.0433, 0.0213),
+                "scale": (0.0942, 0.0578), "tx": (0.0142, 0.0232), "ty": (0.0186, 0.0127)}
+PAPER_TABLE1 = {"without_me": (3.04, 2.38), "with_me": (2.21, 1.86)}
+TARGETS = {"rotation_rad": 0.02, "scale": 0.02, "translation_px": 1.0, "ms_per_iteration": 0.25,
+           "ms_per_frame": 1.5, "franck_nme": 0.05}
+
+
+# ---- material -----------------------------------------------------------------------------------
+def faces() -> list[tuple[str, np.ndarray]]:
+    """Three different people: skimage's astronaut (Eileen Collins), matplotlib's Grace Hopper portrait and
+    frame 0 of franck.mp4 (when the shared data is there)."""
+    import cv2
+    from demo.synthetic import default_face
+    out = [("astronaut", default_face())]
+    try:
+        import matplotlib.cbook
+        with matplotlib.cbook.get_sample_data("grace_hopper.jpg") as fh:
+            data = np.frombuffer(fh.read(), np.uint8)
+        out.append(("grace_hopper", cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)))
+    except Exception:          # matplotlib's sample data is optional
+        pass
+    if os.path.exists(FRANCK):
+        cap = cv2.VideoCapture(FRANCK)
+        ok, frame = cap.read()
+        cap.release()
+        if ok:
+            out.append(("franck_frame0", cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)))
+    return out
+
+
+def _initial(truth) -> InitialFit:
+    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names), truth.shape)
+
+
+def track_sequence(frames, size, fps, init=None, every=1, **config):
+    """Track `frames` (every `every`-th); returns (params (N, P), FrameResults, tracker)."""
+    tracker = AamTracker(TrackerConfig(**config), size, fps, init)
+    results = []
+    for i, frame in enumerate(frames):
+        if i % every == 0:
+            results.append(tracker.track(frame))
+    tracker.finish()
+    for k, final in zip(tracker.enrolment_indices, tracker.enrolment_results):
+        final.iterations, final.ms, final.search = results[k].iterations, results[k].ms, results[k].search
+        results[k] = final
+    return np.array([r.params.vector() for r in results]), results, tracker
+
+
+def pose_errors(est: np.ndarray, truth: np.ndarray, height: int, skip_first: bool) -> dict:
+    """Mean absolute errors of the global parameters; translation also in pixels (f = H/4)."""
+    d = np.abs(est[:, :6] - truth[:, :6])
+    if skip_first:
+        d = d[1:]
+    f = height / 4
+    out = {n: float(d[:, i].mean()) for i, n in enumerate(("rx", "ry", "rz", "scale", "tx", "ty"))}
+    out["tx_px"], out["ty_px"] = out["tx"] * f, out["ty"] * f
+    out["max_rotation"] = float(d[:, :3].max())
+    return out
+
+
+def _after_enrolment(results, tracker):
+    start = (max(tracker.enrolment_indices) + 1) if tracker.enrolment_indices else 0
+    return [r for r in results[start:] if r.search is not None and not r.lost]
+
+
+# ---- the measurements ---------------------------------------------------------------------------
+def accuracy_and_iterations(quick: bool) -> dict:
+    """Table II protocol (gentle synthetic 512x512 sequences) from frame 0 of the truth and from automatic
+    initialisation; Table I iterations with and without motion estimation; the every-third-frame test on
+    fast motion."""
+    from demo.synthetic import make_sequence
+    n = 60 if quick else 120
+    out = {"frames": n, "faces": {}, "fast": {}}
+    for name, photo in faces():
+        seq = make_sequence(photo, frames=n, size=512, seed=0, motion="gentle")
+        frames = list(seq.frames)
+        seq.close()
+        truth = seq.truth
+        entry = {"landmark_residual_px": float(seq.residual_px)}
+        for label, init, me in (("truth_me", _initial(truth), True), ("truth_no_me", _initial(truth), False),
+                                ("auto_me", None, True)):
+            est, results, tracker = track_sequence(frames, (512, 512), truth.fps, init, motion_estimation=me)
+            after = _after_enrolment(results, tracker)
+            entry[label] = {"errors": pose_errors(est, truth.params, 512, init is not None),
+                            "lost": int(sum(r.lost for r in results)),
+                            "iterations": float(np.mean([r.iterations for r in after])) if after else 0.0,
+                            "ms_per_frame_median": float(np.median([r.ms for r in after])) if after else 0.0,
+                            "training_s": float(tracker.training_seconds)}
+        out["faces"][name] = entry
+        if quick and len(out["faces"]) >= 2:
+            break
+    for name, photo in faces()[: (1 if quick else 3)]:
+        seq = make_sequence(photo, frames=n * 3 // 2, size=512, seed=1, motion="fast")
+        frames = list(seq.frames)
+        seq.close()
+        truth = seq.truth
+        entry = {}
+        for label, me in (("me", True), ("no_me", False)):
+            est, results, _ = track_sequence(frames, (512, 512), truth.fps, _initial(truth), every=3,
+                                             motion_estimation=me)
+            entry[label] = {"lost": int(sum(r.lost for r in results)), "frames": len(results),
+                            "errors": pose_errors(est, truth.params[::3], 512, True),
+                            "iterations": float(np.mean([r.iterations for r in results[1:]]))}
+        out["fast"][name] = entry
+    return out
+
+
+def speed(quick: bool) -> dict:
+    """ms per iteration and per frame (search + motion estimation + resampling; no decoding) on a gentle
+    synthetic sequence, 10 RGB modes at 40x42 and 80x84 (and grey 40x42)."""
+    from demo.synthetic import make_sequence
+    seq = make_sequence(frames=60 if quick else 150, size=512, seed=4, motion="gentle")
+    frames = list(seq.frames)
+    seq.close()
+    truth = seq.truth
+    out = {}
+    for label, cfg in (("40x42 rgb", {}), ("80x84 rgb", {"size": (80, 84)}), ("40x42 grey", {"colour": False})):
+        runs = []
+        for _ in range(1 if quick else 3):
+            _, results, tracker = track_sequence(frames, (512, 512), truth.fps, _initial(truth), **cfg)
+            after = _after_enrolment(results, tracker)
+            per_iter = [r.search.seconds * 1e3 / max(1, r.search.iterations) for r in after]
+            runs.append({"ms_per_frame": float(np.median([r.ms for r in after])),
+                         "ms_per_frame_mean": float(np.mean([r.ms for r in after])),
+                         "ms_per_iteration": float(np.median(per_iter)),
+                         "ms_per_evaluation": float(np.median([r.search.seconds * 1e3 / r.search.evaluations
+                                                               for r in after])),
+                         "iterations": float(np.mean([r.iterations for r in after]))})
+        out[label] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+        out[label]["runs"] = len(runs)
+    return out
+
+
+def training(quick: bool) -> dict:
+    """U training time (App. A, K = 40, h = 0.01, Np = 12) against the number of enrolment frames."""
+    from common.projection import FaceShape
+    from common.warp import normaliser
+    from demo.synthetic import make_sequence
+    from encoder.aam import ModelProjection, WorkingImage
+    from encoder.texture_model import TextureModel, mirror_permutation
+    from encoder.update_matrix import UpdateMatrix
+    seq = make_sequence(frames=25, size=512, seed=5, motion="gentle")
+    frames = list(seq.frames)
+    seq.close()
+    truth = seq.truth
+    shape = FaceShape(None, truth.au_names, truth.shape_names, truth.shape)
+    proj = ModelProjection(shape, (512, 512))
+    norm = normaliser((40, 42))
+    works = [WorkingImage.from_frame(f, 2) for f in frames]
+    tex = np.stack([norm.vector(w.image, proj.vertices(p, w)) for w, p in zip(works, truth.params)])
+    tm = TextureModel.train(tex, 10, mirror_permutation(norm))
+    out = {}
+    for n in ((1, 5) if quick else (1, 5, 10, 25)):
+        times = []
+        for _ in range(1 if quick else 3):
+            um = UpdateMatrix.train(proj, norm, tm, works[:n], list(truth.params[:n]))
+            times.append(um.seconds)
+        out[str(n)] = {"seconds": statistics.median(times), "residual_images": um.n_residuals * 2}
+    return out
+
+
+def franck(quick: bool) -> dict:
+    """The real video: automatic initialisation, every frame tracked; lost frames, ms per frame, mean
+    residual, and the normalised mean error of the tracked Candide points against dlib's 68 landmarks on
+    every 10th frame (inter-ocular distance, common.landmark_fit.normalised_mean_error)."""
+    if not os.path.exists(FRANCK):
+        return {"skipped": f"{FRANCK} not found"}
+    from common.landmark_fit import candide_points, normalised_mean_error
+    from encoder.landmarks import LandmarkDetector
+    from encoder.sources import open_source
+    limit = 400 if quick else None
+    detector = LandmarkDetector()
+    with open_source(FRANCK) as src:
+        tracker = AamTracker(TrackerConfig(), src.size, src.fps, detector=detector)
+        results, checks = [], []
+        t_decode = 0.0
+        it = iter(src)
+        i = 0
+        while limit is None or i < limit:
+            t0 = time.perf_counter()
+            frame = next(it, None)
+            t_decode += time.perf_counter() - t0
+            if frame is None:
+                break
+            results.append(tracker.track(frame))
+            if i % 10 == 0:
+                found = detector.detect(frame)
+                if found:
+                    checks.append((i, found[0].points))
+            i += 1
+        tracker.finish()
+    for k, final in zip(tracker.enrolment_indices, tracker.enrolment_results):
+        final.iterations, final.ms = results[k].iterations, results[k].ms
+        results[k] = final
+    nme = [normalised_mean_error(candide_points(results[i].vertices), pts) for i, pts in checks]
+    after = _after_enrolment(results, tracker)
+    errors = [r.error for r in results if np.isfinite(r.error)]
+    return {"frames": len(results), "lost": int(sum(r.lost for r in results)),
+            "recovered": int(sum(r.recovered for r in results)),
+            "ms_per_frame_median": float(np.median([r.ms for r in after])),
+            "ms_per_frame_mean": float(np.mean([r.ms for r in after])),
+            "iterations": float(np.mean([r.iterations for r in after])),
+            "mean_residual": float(np.mean(errors)), "threshold": float(tracker.threshold),
+            "nme_mean": float(np.mean(nme)), "nme_median": float(np.median(nme)),
+            "nme_p95": float(np.percentile(nme, 95)), "nme_frames": len(nme),
+            "enrolment_s": float(tracker.training_seconds), "decode_ms_per_frame": t_decode / max(1, i) * 1e3}
+
+
+def run(quick: bool = False) -> dict:
+    t0 = time.perf_counter()
+    result = {"quick": bool(quick), "synthetic": accuracy_and_iterations(quick), "speed": speed(quick),
+              "training": training(quick), "franck": franck(quick)}
+    result["seconds"] = time.perf_counter() - t0
+    return result
+
+
+# ---- report -------------------------------------------------------------------------------------
+def markdown(result: dict) -> str:
+    syn = result["synthetic"]
+    lines = ["### AAM tracker (Sec. IV-VIII, App. A)", "",
+             f"Table II protocol: mean absolute error of the global parameters, gentle synthetic 512x512 "
+             f"sequences of {syn['frames']} frames (rotations rad, translation px; paper: seq. 1 / seq. 2).", "",
+             "| face | init | ME | rx | ry | rz | scale | tx px | ty px | lost | iterations/frame |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for face, entry in syn["faces"].items():
+        for label, init, me in (("truth_me", "truth frame 0", "on"), ("truth_no_me", "truth frame 0", "off"),
+                                ("auto_me", "automatic", "on")):
+            e = entry[label]["errors"]
+            lines.append(f"| {face} | {init} | {me} | {e['rx']:.4f} | {e['ry']:.4f} | {e['rz']:.4f} | "
+                         f"{e['scale']:.4f} | {e['tx_px']:.2f} | {e['ty_px']:.2f} | {entry[label]['lost']} | "
+                         f"{entry[label]['iterations']:.2f} |")
+    p = PAPER_TABLE2
+    lines.append(f"| paper (Table II) | manual | - | {p['rx'][0]} / {p['rx'][1]} | {p['ry'][0]} / {p['ry'][1]} | "
+                 f"{p['rz'][0]} / {p['rz'][1]} | {p['scale'][0]} / {p['scale'][1]} | "
+                 f"{p['tx'][0] / 0.007:.1f} / {p['tx'][1] / 0.007:.1f} | {p['ty'][0] / 0.007:.1f} / "
+                 f"{p['ty'][1] / 0.007:.1f} | | |")
+    lines.append(f"| target | | | <= {TARGETS['rotation_rad']} | <= {TARGETS['rotation_rad']} | "
+                 f"<= {TARGETS['rotation_rad']} | <= {TARGETS['scale']} | <= {TARGETS['translation_px']} | "
+                 f"<= {TARGETS['translation_px']} | | |")
+    lines += ["", "Table I: iterations per frame (after enrolment), from frame 0 of the truth:", "",
+              "| face | without ME | with ME | improvement |", "|---|---|---|---|"]
+    for face, entry in syn["faces"].items():
+        a, b = entry["truth_no_me"]["iterations"], entry["truth_me"]["iterations"]
+        lines.append(f"| {face} | {a:.2f} | {b:.2f} | {a - b:.2f} |")
+    t1 = PAPER_TABLE1
+    lines.append(f"| paper seq. 1 / seq. 2 | {t1['without_me'][0]} / {t1['without_me'][1]} | "
+                 f"{t1['with_me'][0]} / {t1['with_me'][1]} | 0.83 / 0.52 |")
+    lines += ["", "Sec. VII robustness: fast synthetic motion, every third frame kept:", "",
+              "| face | frames | lost with ME | lost without ME | rot. err with ME (max) | tx px with ME |",
+              "|---|---|---|---|---|---|"]
+    for face, entry in syn["fast"].items():
+        e = entry["me"]["errors"]
+        lines.append(f"| {face} | {entry['me']['frames']} | {entry['me']['lost']} | {entry['no_me']['lost']} | "
+                     f"{(e['rx'] + e['ry'] + e['rz']) / 3:.4f} ({e['max_rotation']:.3f}) | {e['tx_px']:.2f} |")
+    lines.append("| paper | | 0 (\"correctly tracked\") | \"a few times\" | | |")
+    lines += ["", "Speed (Sec. VI; median over post-enrolment frames; decoding excluded; 10 modes):", "",
+              "| normalised image | ms/iteration | ms/evaluation | ms/frame median (mean) | iterations | target |",
+              "|---|---|---|---|---|---|"]
+    for label, s in result["speed"].items():
+        target = (f"<= {TARGETS['ms_per_iteration']} ms/it, <= {TARGETS['ms_per_frame']} ms/frame"
+                  if label == "40x42 rgb" else "")
+        lines.append(f"| {label} | {s['ms_per_iteration']:.3f} | {s['ms_per_evaluation']:.3f} | "
+                     f"{s['ms_per_frame']:.2f} ({s['ms_per_frame_mean']:.2f}) | {s['iterations']:.2f} | {target} |")
+    lines.append("| paper (500 MHz P-III) | ~7 ms (\"a few\") | | ~30 ms | < 10 | |")
+    lines += ["", "U training time (App. A: K = 40, h = 0.01, Np = 12, 40x42 RGB):", "",
+              "| enrolment frames | residual images (Eq. 16, x2 for +-) | seconds |", "|---|---|---|"]
+    for n, t in result["training"].items():
+        lines.append(f"| {n} | {t['residual_images']} | {t['seconds']:.3f} |")
+    lines.append("| paper | 79 200 (330 images) | |")
+    fr = result["franck"]
+    lines += ["", "Real video ../shared/data/franck.mp4 (automatic initialisation, every frame):", ""]
+    if "skipped" in fr:
+        lines.append(f"skipped: {fr['skipped']}")
+    else:
+        lines += ["| frames | lost | recovered | ms/frame median (mean) | iterations | mean residual e | "
+                  "NME vs dlib (mean / median / p95, every 10th frame) | target NME |",
+                  "|---|---|---|---|---|---|---|---|",
+                  f"| {fr['frames']} | {fr['lost']} | {fr['recovered']} | {fr['ms_per_frame_median']:.2f} "
+                  f"({fr['ms_per_frame_mean']:.2f}) | {fr['iterations']:.2f} | {fr['mean_residual']:.4f} | "
+                  f"{fr['nme_mean']:.4f} / {fr['nme_median']:.4f} / {fr['nme_p95']:.4f} ({fr['nme_frames']} "
+                  f"frames) | <= {TARGETS['franck_nme']} |"]
+    lines += ["", f"{'Quick' if result['quick'] else 'Full'} run, {result['seconds']:.0f} s; timings on a "
+              f"shared, contended machine."]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    import json
+    import sys
+    res = run(quick="--quick" in sys.argv[1:])
+    print(markdown(res))
+    if "--json" in sys.argv[1:]:
+        print(json.dumps(res, indent=1))
