@@ -302,3 +302,57 @@ def test_bad_command_lines_are_one_line_errors(tmp_path):
         assert r.returncode == 2, (args, r.stderr)
         assert needle in r.stderr and "Traceback" not in r.stderr and len(r.stderr.strip().splitlines()) == 1, \
             (args, r.stderr)
+
+
+@pytest.mark.slow
+def test_sigint_stops_the_encoder_cleanly_and_the_decoder_sees_the_end(tmp_path):
+    make_track(tmp_path / "long.npz", 2000)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--listen", ep], "stop", tmp_path / "dec.log", "--exit-on-end", "--report",
+                      str(tmp_path / "rep.json"))
+        procs.append(dec)
+        enc = encoder(["--connect", ep], "stop", tmp_path / "long.npz", tmp_path / "enc.log", "--fps", "50",
+                      "--wait-for-decoder", "20")
+        procs.append(enc)
+        dec.wait_for("following encoder epoch", 30)
+        time.sleep(0.5)
+        enc.p.send_signal(signal.SIGINT)
+        assert enc.wait(20) == 0, enc.text()
+        last = enc.text().strip().splitlines()[-1]
+        assert "sent" in last and "bit/s" in last and "ms per frame" in last, last
+        sent = int(last.split("sent ")[1].split()[0])
+        assert dec.wait(20) == 0, dec.text()                 # --exit-on-end: the token went away
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert 0 < sent < 2000 and rep["frames_received"] == sent and rep["frames_lost"] == 0
+    finally:
+        for p in procs:
+            p.close()
+
+
+FRANCK = REPO.parent / "shared" / "data" / "franck.mp4"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not FRANCK.exists(), reason=f"test video {FRANCK} not present")
+def test_live_tracking_of_a_real_video_reaches_the_decoder(tmp_path):
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--listen", ep], "live", tmp_path / "dec.log", "--exit-on-end",
+                      "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"))
+        procs.append(dec)
+        enc = encoder(["--connect", ep], "live", FRANCK, tmp_path / "enc.log", "--frames", "30",
+                      "--as-fast-as-possible", "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
+        procs.append(enc)
+        assert enc.wait(240) == 0, enc.text()
+        assert dec.wait(30) == 0, dec.text()
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert rep["frames_received"] == 30 and rep["frames_lost"] == 0
+        assert rep["encoder_residual_psnr_db"]["mean"] > 20          # the tracked face matches the video
+        s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
+        assert len(s["shape_names"]) > 0 and np.array_equal(s["shape"], d["shape"])   # sigma travelled in info
+    finally:
+        for p in procs:
+            p.close()
