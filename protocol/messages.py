@@ -177,14 +177,16 @@ class InfoMessage:
 
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
-               texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5) -> "InfoMessage":
-        """An info for the shipped model (or `model`) with the default quantiser; intra every 2 s."""
+               texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
+               step_scale=1.0) -> "InfoMessage":
+        """An info for the shipped model (or `model`) with the default quantiser (steps times
+        `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
         from common.candide import default_model
         model = model or default_model()
         au_names = tuple(au_names)
         if intra_period is None:
             intra_period = max(1, int(round(2.0 * float(fps))))
-        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor)
+        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
                    int(intra_period), tuple(texture_size))

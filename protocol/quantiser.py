@@ -54,21 +54,26 @@ class Quantiser:
         self.limits.setflags(write=False)
 
     @classmethod
-    def default(cls, au_names, image_size, predictor: int = 5) -> "Quantiser":
-        """The default table for `au_names` in an image of `image_size` = (W, H)."""
+    def default(cls, au_names, image_size, predictor: int = 5, step_scale: float = 1.0) -> "Quantiser":
+        """The default table for `au_names` in an image of `image_size` = (W, H); `step_scale` multiplies
+        every step (0.5: finer, ~4 dB more rendered PSNR for ~10-20 % more bits)."""
         w, h = int(image_size[0]), int(image_size[1])
-        t_step = translation_step(h)
-        t_limit = int(np.ceil(TRANSLATION_LIMIT_PX * max(w, h) / TRANSLATION_STEP_PX))
+        k = float(step_scale)
+        if not (np.isfinite(k) and 1e-3 <= k <= 1e3):
+            raise ValueError(f"step scale {step_scale} outside [0.001, 1000]")
+        t_px = TRANSLATION_STEP_PX * k
         rows = []
         for name in GLOBAL_NAMES:
             if name in ("rx", "ry", "rz"):
-                rows.append(QuantiserEntry(ROTATION_STEP, int(np.ceil(ROTATION_LIMIT / ROTATION_STEP)), predictor, 5))
+                step, limit, order = ROTATION_STEP * k, ROTATION_LIMIT, 5
             elif name == "scale":
-                rows.append(QuantiserEntry(SCALE_STEP, int(round(SCALE_LIMIT / SCALE_STEP)), predictor, 5))
+                step, limit, order = SCALE_STEP * k, SCALE_LIMIT, 5
             else:
-                rows.append(QuantiserEntry(t_step, t_limit, predictor, 7))
+                step, limit, order = translation_step(h, t_px), TRANSLATION_LIMIT_PX * max(w, h) * 4.0 / h, 7
+            rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(limit / step))), predictor, order))
         for _ in au_names:
-            rows.append(QuantiserEntry(AU_STEP, int(round(AU_LIMIT / AU_STEP)), predictor, 3))
+            step = AU_STEP * k
+            rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(AU_LIMIT / step))), predictor, 3))
         return cls(rows)
 
     def __len__(self):

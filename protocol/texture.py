@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.quality import psnr
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
                                ProtocolError, TextureMessage)
 
@@ -29,15 +30,6 @@ class TextureChoice:
     psnr_db: float
     data: bytes
     meets_target: bool      # psnr >= target and size <= budget
-
-
-def masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
-    """PSNR in dB of two uint8 images over `mask` (all pixels when None); 200 dB when identical."""
-    d = a.astype(np.float64) - b.astype(np.float64)
-    if mask is not None:
-        d = d[np.asarray(mask, bool)]
-    mse = float(np.mean(d * d)) if d.size else 0.0
-    return 200.0 if mse == 0 else float(10.0 * np.log10(255.0 ** 2 / mse))
 
 
 def texture_mask(width: int, height: int) -> np.ndarray:
@@ -78,7 +70,7 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
     def trial(q):
         if q not in cache:
             data = _compress(rgb, codec, q)
-            cache[q] = (data, masked_psnr(rgb, _decompress(data), mask))
+            cache[q] = (data, psnr(rgb, _decompress(data), mask))
         return cache[q]
 
     lo, hi = 1, 100
@@ -100,8 +92,8 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
             else:
                 hi = mid - 1
         q = lo
-    data, psnr = trial(q)
-    return TextureChoice(codec, q, len(data), psnr, data, psnr >= target_psnr and len(data) <= max_bytes)
+    data, quality_db = trial(q)
+    return TextureChoice(codec, q, len(data), quality_db, data, quality_db >= target_psnr and len(data) <= max_bytes)
 
 
 def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,

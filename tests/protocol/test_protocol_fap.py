@@ -6,7 +6,7 @@ from hypothesis import strategies as st
 
 from common.candide import default_model
 from common.cli import run
-from common.param_file import load_track
+from common.param_file import ParamTrack, load_track
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
 from protocol.__main__ import main as protocol_main
@@ -93,8 +93,14 @@ def test_fap_reader_skips_comments_and_rejects_malformed():
 
 
 def test_cli_round_trip(tmp_path, capsys):
-    from demo.benchmarks.protocol import synthetic_track
-    track = synthetic_track(30)
+    rng = np.random.default_rng(1)
+    params = np.zeros((30, 12))
+    params[:, :3] = rng.uniform(-0.2, 0.2, (30, 3))
+    params[:, 3:6] = rng.uniform(-0.1, 0.1, (30, 3))
+    params[:, 6:] = rng.uniform(0.0, 0.8, (30, 6))
+    shape = FaceShape(au_names=PAPER_AUS)
+    track = ParamTrack(list(GLOBAL_NAMES + PAPER_AUS), params, [], np.zeros(0),
+                       np.stack([shape.project(p, 512, 512) for p in params]), (512, 512), 25.0)
     track.save(tmp_path / "p.npz")
     assert run(protocol_main, ["fap", str(tmp_path / "p.npz"), "--out", str(tmp_path / "p.fap")]) == 0
     text = (tmp_path / "p.fap").read_text()

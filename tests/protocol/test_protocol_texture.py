@@ -8,8 +8,8 @@ from skimage import data
 
 from protocol import ProtocolError, decode_message, encode_message
 from protocol.messages import CODEC_JPEG, CODEC_WEBP, TextureMessage
-from protocol.texture import (choose_quality, decode_texture, encode_texture, image_dimensions, masked_psnr,
-                              texture_mask)
+from common.quality import psnr
+from protocol.texture import choose_quality, decode_texture, encode_texture, image_dimensions, texture_mask
 
 
 @pytest.fixture(scope="module")
@@ -33,10 +33,10 @@ def test_encode_decode_round_trip(face):
     assert (msg.codec, msg.width, msg.height, msg.epoch) == (CODEC_WEBP, 256, 256, 42)
     back = decode_texture(decode_message(encode_message(msg)))
     assert back.shape == (256, 256, 3) and back.dtype == np.uint8
-    assert masked_psnr(face, back, texture_mask(256, 256)) >= 38.0
+    assert psnr(face, back, texture_mask(256, 256)) >= 38.0
     jpg = encode_texture(face, 42, codec="jpeg", quality=90)
     assert jpg.codec == CODEC_JPEG and image_dimensions(CODEC_JPEG, jpg.data) == (256, 256)
-    assert masked_psnr(face, decode_texture(jpg)) > 30
+    assert psnr(face, decode_texture(jpg)) > 30
 
 
 def test_declared_size_must_match_the_stream(face):
