@@ -88,7 +88,7 @@ class Receiver:
             return self._reject(d, str(e))
         kind = KIND_OF_MESSAGE.get(type(msg).__name__)
         if kind != d.kind:
-            return self._reject(d, f"a {kind} message on the {d.kind} key")
+            return self._reject(d, f"{'an' if kind[0] in 'aeiou' else 'a'} {kind} message on the {d.kind} key")
         return getattr(self, f"_on_{kind}")(msg, d)
 
     def poll(self, now: float) -> list[DecodedFrame]:

@@ -1,0 +1,131 @@
+"""The decoder's receiving state machine on real protocol messages: in-order decoding, reordering, gaps
+frozen until the next intra frame, epochs, early frames, rejections - no network needed."""
+import numpy as np
+import pytest
+
+from decoder.receiver import Receiver
+from decoder.report import DecoderReport
+from protocol.messages import InfoMessage, encode_message
+from protocol.parameter_coder import ParameterEncoder
+from protocol.session import Delivery
+
+AUS = ("jaw_drop", "lip_stretcher")
+
+
+def session(period=10, epoch=None, n=40, seed=0):
+    """info bytes, [(frame bytes, dequantised params)] for n frames of a smooth random walk."""
+    info = InfoMessage.create(AUS, (64, 48), 25.0, intra_period=period, texture_size=(0, 0), epoch=epoch)
+    enc = ParameterEncoder(info)
+    rng = np.random.default_rng(seed)
+    x = np.zeros(info.n_params)
+    frames = []
+    for i in range(n):
+        x = x + rng.normal(0, 0.01, x.shape)
+        q = info.quantiser.quantise(x)
+        frames.append((encode_message(enc.encode(q, capture_ns=1_000_000_000 + i)), info.quantiser.dequantise(q)))
+    return info, encode_message(info), frames
+
+
+def d(kind, data, t=0.0):
+    return Delivery(kind, data, t, t, key=f"mbvp/s/{kind}")
+
+
+def feed(rx, deliveries):
+    out = []
+    for x in deliveries:
+        out += rx.handle(x)
+    return out
+
+
+def test_in_order_frames_decode_to_the_encoders_dequantised_values():
+    info, info_b, frames = session()
+    rx = Receiver(DecoderReport())
+    assert feed(rx, [d("info", info_b)]) == [] and rx.events == ["epoch"]
+    out = feed(rx, [d("frames", f) for f, _ in frames])
+    assert [f.seq for f in out] == list(range(40))
+    for f, (_, want) in zip(out, frames):
+        assert not f.frozen and np.array_equal(f.params, want)
+    assert rx.frames_lost == 0 and rx.report.frames_received == 40
+
+
+def test_reordered_frames_are_put_back_before_decoding():
+    info, info_b, frames = session()
+    rx = Receiver(DecoderReport())
+    order = [0, 2, 1, 3, 5, 4] + list(range(6, 40))
+    out = feed(rx, [d("info", info_b)] + [d("frames", frames[i][0]) for i in order])
+    assert [f.seq for f in out] == list(range(40)) and not any(f.frozen for f in out)
+
+
+def test_a_lost_frame_freezes_the_face_until_the_next_intra_frame():
+    info, info_b, frames = session(period=10)
+    rx = Receiver(DecoderReport(), reorder_wait=0.0)
+    out = feed(rx, [d("info", info_b)] + [d("frames", f, t=i * 0.04) for i, (f, _) in enumerate(frames) if i != 13])
+    out += rx.flush()
+    assert [f.seq for f in out] == [i for i in range(40) if i != 13]
+    frozen = [f.seq for f in out if f.frozen]
+    assert frozen == list(range(14, 20))                  # up to the intra frame at 20
+    assert all(np.array_equal(f.params, frames[12][1]) for f in out if f.frozen)   # the last good face
+    assert all(np.array_equal(f.params, frames[f.seq][1]) for f in out if not f.frozen)
+    assert rx.frames_lost == 1
+
+
+def test_frames_before_their_info_are_kept_and_decoded_when_it_comes():
+    info, info_b, frames = session()
+    rx = Receiver(DecoderReport())
+    assert feed(rx, [d("frames", f) for f, _ in frames[:5]]) == []
+    assert "setup" in rx.events
+    out = feed(rx, [d("info", info_b)])
+    assert [f.seq for f in out] == [0, 1, 2, 3, 4] and not any(f.frozen for f in out)
+
+
+def test_late_joiner_waits_for_an_intra_frame():
+    info, info_b, frames = session(period=10)
+    rx = Receiver(DecoderReport())
+    out = feed(rx, [d("info", info_b)] + [d("frames", f) for f, _ in frames[15:]])
+    assert [f.params is None for f in out[:5]] == [True] * 5 and out[5].seq == 20 and out[5].intra
+    assert all(f.params is not None for f in out[5:])
+
+
+def test_a_new_epoch_replaces_the_old_one():
+    _, info1, frames1 = session(epoch=1)
+    _, info2, frames2 = session(epoch=2, seed=1)
+    rx = Receiver(DecoderReport())
+    out = feed(rx, [d("info", info1)] + [d("frames", f) for f, _ in frames1[:10]])
+    out2 = feed(rx, [d("info", info2)] + [d("frames", f) for f, _ in frames2[:10]])
+    assert [f.epoch for f in out2] == [2] * 10 and [f.seq for f in out2] == list(range(10))
+    assert np.array_equal(out2[3].params, frames2[3][1]) and rx.report.epochs == 2
+    assert feed(rx, [d("frames", frames1[10][0])]) == []   # the old encoder's stragglers are not drawn
+
+
+def test_rejections_are_counted_with_their_reasons_and_change_nothing():
+    info, info_b, frames = session()
+    rx = Receiver(DecoderReport())
+    feed(rx, [d("info", info_b)])
+    bad = bytearray(frames[0][0]); bad[-6] ^= 0x10
+    feed(rx, [d("frames", b"nonsense, not a message"), d("frames", bytes(bad)), d("frames", info_b), d("info", frames[0][0]),
+              d("stats", b"MBVP\x01\x04" + b"\x00" * 30)])
+    out = feed(rx, [d("frames", f) for f, _ in frames[:5]])
+    assert [f.seq for f in out] == list(range(5))
+    reasons = " ".join(rx.report.rejected)
+    assert sum(rx.report.rejected.values()) == 5
+    for why in ("bad magic", "CRC", "an info message on the frames key", "frames message on the info key"):
+        assert why in reasons, rx.report.rejected
+
+
+def test_info_for_another_model_is_rejected():
+    info, info_b, _ = session()
+    body = bytearray(info_b[:-4])
+    body[info_b.find(bytes.fromhex(info.model_checksum))] ^= 0xFF
+    import zlib
+    forged = bytes(body) + zlib.crc32(bytes(body)).to_bytes(4, "little")
+    rx = Receiver(DecoderReport())
+    feed(rx, [d("info", forged)])
+    assert rx.epoch is None and any("model checksum" in r for r in rx.report.rejected)
+
+
+def test_liveliness_events():
+    rx = Receiver(DecoderReport())
+    feed(rx, [d("alive", b"")])
+    assert rx.encoder_present and rx.events == ["setup"]
+    feed(rx, [d("gone", b"")])
+    assert not rx.encoder_present and rx.report.encoder_left == 1
