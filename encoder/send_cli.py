@@ -342,7 +342,9 @@ def start_session(args, feed: Feed, pub: EncoderPublisher, fps: float) -> Sender
               f"{info.image_size[1]} at {fps:g} fps, {info.n_params} parameters, intra every "
               f"{info.intra_period} frames, texture {'%d bytes' % len(tex_msg.data) if texture is not None else 'none'}",
               file=sys.stderr, flush=True)
-    return Sender(pub, info, args.hysteresis, analysis)
+    sender = Sender(pub, info, args.hysteresis, analysis)
+    pub.on_setup_query = sender.coder.request_intra    # a late joiner gets an intra frame at once
+    return sender
 
 
 def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.Event):

@@ -125,7 +125,8 @@ def ntp_seconds(ts) -> float | None:
 
 class EncoderPublisher:
     """The encoder's side of a session: publishes info/texture (and serves them to late joiners), frames and
-    stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close())."""
+    stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
+    `on_setup_query`, when set, is called after each info query it answered (a decoder joining)."""
 
     def __init__(self, zsession: zenoh.Session, name: str):
         self.zsession = zsession
@@ -141,6 +142,7 @@ class EncoderPublisher:
                             for kind, key in (("info", self.keys.info), ("texture", self.keys.texture))]
         self._token = None
         self._closed = False
+        self.on_setup_query = None    # called (on a Zenoh thread) after a late joiner fetched the info
 
     def _serve(self, kind):
         def reply(query):
@@ -149,6 +151,8 @@ class EncoderPublisher:
             if data is not None:
                 query.reply(getattr(self.keys, kind), data)   # a reply travels with the query's QoS
             query.drop()
+            if kind == "info" and data is not None and self.on_setup_query is not None:
+                self.on_setup_query()    # a decoder is joining: e.g. send an intra frame next
         return reply
 
     def announce(self, info: bytes, texture: bytes | None = None) -> None:

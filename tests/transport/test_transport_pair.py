@@ -119,7 +119,10 @@ def test_decoder_started_first_gets_every_frame_and_exact_parameters(tmp_path):
         procs.append(dec)
         dec.wait_for("waiting for session", 30)       # started before the encoder exists: it waits
         time.sleep(0.5)
-        enc = encoder(["--listen", ep], "pair", tmp_path / "video.avi", tmp_path / "enc.log",
+        cfg = tmp_path / "zenoh.json5"                 # a standard Zenoh config file, used unchanged
+        cfg.write_text('{\n  // the encoder listens; the decoder connects\n  mode: "peer",\n'
+                       f'  listen: {{ endpoints: ["{ep}"] }},\n  scouting: {{ multicast: {{ enabled: false }} }},\n}}\n')
+        enc = encoder(["--zenoh-config", str(cfg)], "pair", tmp_path / "video.avi", tmp_path / "enc.log",
                       "--params", str(tmp_path / "truth.npz"), "--wait-for-decoder", "20",
                       "--record", str(tmp_path / "sent.npz"))
         procs.append(enc)
