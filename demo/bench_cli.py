@@ -105,13 +105,13 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}"[:500] if text else type(exc).__name__
 
 
-def _import(name: str):
+def _import(name: str, package: str = PACKAGE):
     """The section's module; None when it does not exist (yet)."""
-    module = f"{PACKAGE}.{name}"
+    module = f"{package}.{name}"
     try:
         return importlib.import_module(module)
     except ModuleNotFoundError as exc:
-        if exc.name in (module, PACKAGE):
+        if exc.name in (module, package):
             return None
         raise
 
@@ -154,14 +154,15 @@ def _codec_inputs(results: dict) -> dict:
     return {"ours": ours} if ours else {}
 
 
-def run_section(name: str, quick: bool, results: dict) -> dict:
-    """Run one section; its bench.json entry: status ok / not built / error, wall time, result or error."""
+def run_section(name: str, quick: bool, results: dict, package: str = PACKAGE) -> dict:
+    """Run one section; its bench.json entry: status ok / not built / error, wall time, result or error.
+    A successful result is also put in `results` (later sections read earlier ones: codecs the loopback)."""
     t0 = time.perf_counter()
     entry: dict = {}
     try:
-        module = _import(name)
+        module = _import(name, package)
         if module is None:
-            entry = {"status": "not built", "reason": f"{PACKAGE}.{name} does not exist yet"}
+            entry = {"status": "not built", "reason": f"{package}.{name} does not exist yet"}
         else:
             kwargs = _codec_inputs(results) if name == "codecs" else {}
             result = module.run(quick, **kwargs)
@@ -178,13 +179,13 @@ def run_section(name: str, quick: bool, results: dict) -> dict:
     return entry
 
 
-def section_markdown(name: str, entry: dict) -> str:
+def section_markdown(name: str, entry: dict, package: str = PACKAGE) -> str:
     if entry["status"] == "not built":
         return f"### {name}\n\nnot built ({entry['reason']})."
     if entry["status"] == "error":
         return f"### {name}\n\nerror: `{entry['error']}`"
     try:
-        text = _import(name).markdown(entry["result"])
+        text = _import(name, package).markdown(entry["result"])
     except Exception as exc:
         text = f"### {name}\n\n(markdown failed: `{_one_line(exc)}`; the figures are in bench.json)"
     if entry.get("nonfinite"):
