@@ -6,8 +6,12 @@ Measures paper Sec. II's claim that model-based coding needs only a few hundred 
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import math
+import os
 import statistics
+import tempfile
 import time
 
 import numpy as np
@@ -22,6 +26,8 @@ BITRATE_TARGET_BPS = 1000.0      # issue 4, at 25 fps for the 12-parameter set
 BITRATE_STRETCH_BPS = 500.0
 PSNR_LOSS_TARGET_DB = 0.3
 TEXTURE_TARGET = (20_000, 38.0)   # bytes, dB
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
+FRANCK = os.path.join(ROOT, "..", "shared", "data", "franck.mp4")
 # Tracking jitter of the stand-in "tracked" track (white, per frame): a guess at an AAM tracker's, to be
 # replaced by the real tracked franck video when it exists.
 JITTER = {"rotation": 0.003, "scale": 0.002, "translation_px": 0.25, "au": 0.02}
@@ -127,9 +133,10 @@ def render_loss(track: ParamTrack, texture: np.ndarray, frames: int = 50, seed: 
     `quantised_vs_original_db`: PSNR(render(Q(x)), render(x)) over the union of both face masks;
     `loss_db`: for an estimate x' of the truth (`estimate`, e.g. `encoder track` on the synthetic video;
     default x + JITTER as a stand-in): PSNR(render(x'), source) - PSNR(render(Q(x')), source) over the
-    source's face mask, i.e. what quantising costs the decoder's picture on top of the tracking error
-    (issue 4: <= 0.3 dB)."""
-    from common.quality import psnr
+    source's face mask, PSNR of the sequence (mean squared error over the sampled frames; the per-frame
+    differences' median and 90th percentile beside), i.e. what quantising costs the decoder's picture on
+    top of the tracking error (issue 4: <= 0.3 dB)."""
+    from common.quality import psnr, residual_energy
     from common.renderer import Renderer
     w, h = track.image_size
     shape = FaceShape(au_names=track.au_names, su_names=track.shape_names, sigma=track.shape)
@@ -138,7 +145,7 @@ def render_loss(track: ParamTrack, texture: np.ndarray, frames: int = 50, seed: 
     _, xq = code_track(track, deadzone=deadzone, step_scale=step_scale)
     _, jq = code_track(jittered, deadzone=deadzone, step_scale=step_scale)
     idx = np.linspace(0, len(track) - 1, min(frames, len(track))).astype(int)
-    quant_db, loss_db, tracked_db = [], [], []
+    quant_db, e_est, e_q = [], [], []
     with Renderer(w, h) as r:
         r.set_texture(texture)
         for i in idx:
@@ -147,13 +154,17 @@ def render_loss(track: ParamTrack, texture: np.ndarray, frames: int = 50, seed: 
             quant_db.append(_finite_db(psnr(qimg, src, m_src | m_q)))
             est, _ = r.render_params(shape, jittered.params[i])
             est_q, _ = r.render_params(shape, jq[i])
-            a, b = psnr(est, src, m_src), psnr(est_q, src, m_src)
-            tracked_db.append(_finite_db(a))
-            loss_db.append(_finite_db(a) - _finite_db(b))
+            e_est.append(residual_energy(est, src, m_src))
+            e_q.append(residual_energy(est_q, src, m_src))
+    e_est, e_q = np.array(e_est), np.array(e_q)
+    frame_loss = 10 * np.log10(np.maximum(e_q, 1e-6) / np.maximum(e_est, 1e-6))
+    seq = lambda e: 10 * math.log10(255.0 ** 2 / max(float(np.mean(e)), 1e-12))
     return {"frames": len(idx), "deadzone": deadzone, "step_scale": step_scale,
+            "estimate": "given" if estimate is not None else "truth + jitter",
             "quantised_vs_original_db": {"mean": float(np.mean(quant_db)), "min": float(np.min(quant_db))},
-            "tracked_psnr_db": float(np.mean(tracked_db)),
-            "loss_db": {"mean": float(np.mean(loss_db)), "max": float(np.max(loss_db))}}
+            "tracked_psnr_db": seq(e_est), "tracked_quantised_psnr_db": seq(e_q),
+            "loss_db": {"sequence": seq(e_est) - seq(e_q), "frame_median": float(np.median(frame_loss)),
+                        "frame_p90": float(np.percentile(frame_loss, 90))}}
 
 
 def texture_report(texture: np.ndarray, mask: np.ndarray) -> dict:
@@ -180,29 +191,80 @@ def _face():
     return fit_face(default_face(), texture_size=256)
 
 
+def _quiet(main, argv) -> int:
+    """Run a project CLI's main(argv) in-process with its output swallowed."""
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+        return main(argv)
+
+
+def real_tracks(n: int, workdir: str, notes: list) -> dict:
+    """Tracker output where the tracker exists: `demo synth` (gentle, n frames, default face) tracked with
+    `encoder track --init-from` frame 0 of its truth (returns truth too), and franck.mp4 tracked from its
+    automatic initialisation (n frames at full size, when ../shared/data is there)."""
+    out = {}
+    try:
+        from demo.synth_cli import main as synth_main
+        from demo.synthetic import default_face
+        from encoder.track_cli import main as track_main
+    except ImportError as e:
+        notes.append(f"no tracker ({e}); tracked tracks skipped")
+        return out
+    try:
+        import cv2
+        face = os.path.join(workdir, "face.png")
+        cv2.imwrite(face, cv2.cvtColor(default_face(), cv2.COLOR_RGB2BGR))
+        synth = os.path.join(workdir, "synth")
+        if _quiet(synth_main, ["--face", face, "--out", synth, "--frames", str(n)]) == 0 and \
+                _quiet(track_main, [os.path.join(synth, "video.avi"), "--out", os.path.join(synth, "tracked.npz"),
+                                    "--init-from", os.path.join(synth, "truth.npz"), "--quiet"]) == 0:
+            out["synth gentle, tracked"] = (load_track(os.path.join(synth, "tracked.npz")),
+                                            load_track(os.path.join(synth, "truth.npz")))
+    except Exception as e:
+        notes.append(f"synthetic video not tracked ({type(e).__name__}: {e})")
+    if os.path.exists(FRANCK):
+        try:
+            path = os.path.join(workdir, "franck.npz")
+            if _quiet(track_main, [FRANCK, "--out", path, "--frames", str(n), "--quiet"]) == 0:
+                out["franck.mp4, tracked"] = (load_track(path), None)
+        except Exception as e:
+            notes.append(f"franck.mp4 not tracked ({type(e).__name__}: {e})")
+    else:
+        notes.append("../shared/data/franck.mp4 absent: no real-video track")
+    return out
+
+
 def run(quick: bool = False, paths=()) -> dict:
-    """Bitrate of the demo-synth gentle and fast truth tracks, the gentle track with tracking jitter and
-    any parameter files in `paths`, each at 25 fps with the default 2 s intra period (with and without the
-    encoder's dead-zone rate control); the rendered quantisation loss; the texture message."""
+    """Bitrate of the demo-synth gentle and fast truth tracks, the tracker's output on the synthetic video
+    and on franck.mp4 (where the tracker and the video exist), the gentle truth with white jitter, and any
+    parameter files in `paths`, each at 25 fps with the default 2 s intra period (also with the encoder's
+    dead zone and with halved steps); the rendered quantisation loss; the texture message."""
     n = 250 if quick else 1500
     out = {"frames": n, "tracks": {}, "notes": []}
     try:
         face = _face()
         shape = FaceShape(au_names=PAPER_AUS, su_names=face.fit.su_names, sigma=face.fit.sigma)
-    except Exception as e:   # no dlib model or no face: the mean face and a flat texture
+    except Exception as e:   # no dlib model or no face: the mean face and no texture
         face, shape = None, FaceShape(au_names=PAPER_AUS)
         out["notes"].append(f"default face not fitted ({type(e).__name__}: {e}); mean face used")
     tracks = {"synth gentle (truth)": synthetic_track(n, motion="gentle", shape=shape),
-              "synth fast (truth)": synthetic_track(n, motion="fast", shape=shape),
-              "synth gentle + tracking jitter": synthetic_track(n, motion="gentle", jitter=True, shape=shape)}
+              "synth fast (truth)": synthetic_track(n, motion="fast", shape=shape)}
+    with tempfile.TemporaryDirectory() as tmp:
+        real = real_tracks(n, tmp, out["notes"])
+    for name, (track, _) in real.items():
+        tracks[name] = track
+    tracks["synth gentle + white jitter (stand-in)"] = synthetic_track(n, motion="gentle", jitter=True, shape=shape)
     for path in paths:
         tracks[str(path)] = load_track(path)
     for name, track in tracks.items():
         out["tracks"][name] = {mode: measure_track(track, fps=25.0, **kw) for mode, kw in CODINGS.items()}
     if face is not None:
         try:
-            gentle = tracks["synth gentle (truth)"]
-            out["render_loss"] = {mode: render_loss(gentle, face.texture, 25 if quick else 100, **kw)
+            if "synth gentle, tracked" in real:
+                estimate, truth = real["synth gentle, tracked"]
+            else:
+                estimate, truth = None, tracks["synth gentle (truth)"]
+            frames = 50 if quick else 150
+            out["render_loss"] = {mode: render_loss(truth, face.texture, frames, estimate=estimate, **kw)
                                   for mode, kw in CODINGS.items()}
         except Exception as e:   # no EGL
             out["render_loss_error"] = f"{type(e).__name__}: {e}"
@@ -224,13 +286,18 @@ def markdown(result: dict) -> str:
                          f"{r['bits_per_intra_frame']:.0f} | {r['bitrate_bps']:.0f} | {r['intra_share']:.1%} | "
                          f"{r['wire_bitrate_bps']:.0f} | {r['vertex_error_px']['max']:.2f} px |")
     if "render_loss" in result:
-        lines += ["", f"| quantisation, rendered with the face texture | PSNR Q(x) vs x (mean / min) | "
-                      f"loss on top of tracking jitter (mean / max; target <= {PSNR_LOSS_TARGET_DB} dB) |",
-                  "|---|---|---|"]
+        est = next(iter(result["render_loss"].values()))["estimate"]
+        lines += ["", f"Quantisation loss, rendered with the face texture over the source's face mask; estimate x' = "
+                      f"{'the tracker on the synthetic video' if est == 'given' else 'truth + white jitter'}, "
+                      "source = render(truth):", "",
+                      f"| coding | PSNR render(Q(x)) vs render(x), mean / min | PSNR x' / Q(x') vs source (sequence) | "
+                      f"loss (sequence; target <= {PSNR_LOSS_TARGET_DB} dB) | per-frame loss median / p90 |",
+                  "|---|---|---|---|---|"]
         for mode, r in result["render_loss"].items():
             q, l = r["quantised_vs_original_db"], r["loss_db"]
             lines.append(f"| {LABELS[mode]} ({r['frames']} frames) | {q['mean']:.1f} / {q['min']:.1f} dB | "
-                         f"{l['mean']:.3f} / {l['max']:.3f} dB (tracked PSNR {r['tracked_psnr_db']:.1f} dB) |")
+                         f"{r['tracked_psnr_db']:.2f} / {r['tracked_quantised_psnr_db']:.2f} dB | "
+                         f"{l['sequence']:.2f} dB | {l['frame_median']:.2f} / {l['frame_p90']:.2f} dB |")
     elif "render_loss_error" in result:
         lines.append(f"\nRendered loss unavailable: {result['render_loss_error']}")
     if "texture" in result:
