@@ -6,7 +6,7 @@ An AUV's vertex displacement is written in the basis of the model's FAP units by
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

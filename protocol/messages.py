@@ -11,7 +11,7 @@ import re
 import secrets
 import struct
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 

@@ -3,7 +3,6 @@ valid messages, raises nothing but ProtocolError (and never hangs or crashes).""
 import struct
 import zlib
 
-import cv2
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
