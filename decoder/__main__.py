@@ -17,7 +17,7 @@ import time
 import numpy as np
 
 from common.cli import ArgumentParser, InputError, run
-from decoder.receiver import Receiver
+from decoder.receiver import DecodedFrame, Receiver
 from decoder.report import DecoderReport, write_report
 from decoder.sink import FrameSink, check_video_path
 from protocol.session import DecoderSubscription, add_zenoh_arguments, config_from_args, open_session
@@ -117,6 +117,8 @@ class Display:
         self.animator.set_texture(texture)
 
     def show(self, f) -> None:
+        if self.info is None or f.epoch != self.info.epoch:
+            return               # not this epoch's (cannot happen in the Receiver's order; defensive)
         if f.params is None:     # before the first decodable (intra) frame of this epoch
             self.report.frames_waiting_intra += 1
             return
@@ -185,9 +187,8 @@ def main(argv=None) -> int:
             setup = SetupRequester(sub)
             setup.request()
             receive(args, receiver, display, deliveries, setup, stop, started)
-            frames = receiver.flush()
-            for f in frames:
-                display.show(f)
+            for item in receiver.flush():
+                display.show(item)
     finally:
         display.close()
     result = report.as_dict(receiver.frames_lost, receiver.buffer.late)
@@ -216,25 +217,22 @@ def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop,
             d = deliveries.get(timeout=0.01)
         except queue.Empty:
             d = None
-        for f in (receiver.handle(d) if d is not None else []):
-            display.show(f)          # drawn before any epoch change this delivery caused
-        for event in receiver.events:
-            if event == "setup":
+        items = receiver.handle(d) if d is not None else []
+        items += receiver.poll(time.time())
+        for item in items:                       # frames and events, in the order they happened
+            if isinstance(item, DecodedFrame):
+                display.show(item)
+            elif item.kind == "setup":
                 setup.request(urgent=receiver.epoch is None)
-            elif event == "epoch":
-                display.new_epoch(receiver.epoch.info)
+            elif item.kind == "epoch":
+                display.new_epoch(item.value)
                 end_at = None
-                if receiver.epoch.texture is not None:
-                    display.set_texture(receiver.epoch.texture)
-            elif event == "texture":
-                display.set_texture(receiver.epoch.texture)
-            elif event == "gone":
+            elif item.kind == "texture":
+                display.set_texture(item.value)
+            elif item.kind == "gone":
                 log.info("the encoder left")
-                if args.exit_on_end and report_has_frames(receiver):
+                if args.exit_on_end and receiver.report.frames_received > 0:
                     end_at = time.monotonic() + END_GRACE
-        receiver.events.clear()
-        for f in receiver.poll(time.time()):
-            display.show(f)
         if end_at is not None and time.monotonic() >= end_at and deliveries.empty():
             break
         if not args.quiet and receiver.report.frames_received and time.monotonic() - last_progress >= 10.0:
@@ -242,10 +240,6 @@ def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop,
             r = receiver.report
             log.info("%d frames received, %d lost, %d rendered", r.frames_received, receiver.frames_lost,
                      r.frames_rendered)
-
-
-def report_has_frames(receiver: Receiver) -> bool:
-    return receiver.report.frames_received > 0
 
 
 if __name__ == "__main__":

@@ -22,6 +22,16 @@ KIND_OF_MESSAGE = {"InfoMessage": "info", "TextureMessage": "texture", "FrameMes
                    "StatsMessage": "stats"}
 
 
+@dataclass(frozen=True)
+class Event:
+    """Something the caller acts on, in order with the frames: 'setup' (ask the queryables for info and
+    texture), 'epoch' (a new encoder: value = its InfoMessage), 'texture' (value = the RGB texture of the
+    current epoch), 'gone' (the encoder's liveliness token went away)."""
+
+    kind: str
+    value: object = None
+
+
 @dataclass
 class DecodedFrame:
     """A frame ready to draw: its parameters p' (dequantised, Eq. 6), or the last good ones when this frame
@@ -52,9 +62,9 @@ class Epoch:
 
 
 class Receiver:
-    """Feed it `Delivery`s (in arrival order) with `handle`; call `poll(now)` regularly. Both return the
-    DecodedFrames that are ready, in sequence order. `events` collects what the caller should act on:
-    'setup' (ask the queryables for info/texture), 'epoch' (a new encoder), 'texture', 'gone' (encoder left)."""
+    """Feed it `Delivery`s (in arrival order) with `handle`; call `poll(now)` regularly. Both return, in the
+    order they happen, the DecodedFrames that are ready (in sequence order) and the Events to act on; a
+    frame always follows the 'epoch' event of its encoder, so draw and switch in the order given."""
 
     def __init__(self, report, model=None, reorder_capacity: int = 8, reorder_wait: float = 0.1):
         from common.candide import default_model
@@ -63,24 +73,28 @@ class Receiver:
         self.buffer = ReorderBuffer(reorder_capacity, reorder_wait)
         self.epoch: Epoch | None = None
         self.encoder_present = False
-        self.events: list[str] = []
+        self._out: list = []
         self.lost_before = 0              # gaps counted in epochs already left
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
         self._early: dict[int, list] = {}  # epoch id -> frames that came before its info
 
     # ---------------------------------------------------------------------------------------- intake
-    def handle(self, d: Delivery) -> list[DecodedFrame]:
+    def handle(self, d: Delivery) -> list:
+        self._out = []
         if d.kind == "alive":
             self.encoder_present = True
             if self.epoch is None:
-                self.events.append("setup")
-            return []
-        if d.kind == "gone":
+                self._out.append(Event("setup"))
+        elif d.kind == "gone":
             self.encoder_present = False
             self.report.encoder_left += 1
-            self.events.append("gone")
-            return []
+            self._out.append(Event("gone"))
+        else:
+            self._message(d)
+        return self._out
+
+    def _message(self, d: Delivery) -> None:
         from protocol.messages import ProtocolError, decode_message
         try:
             msg = decode_message(d.data)
@@ -89,37 +103,41 @@ class Receiver:
         kind = KIND_OF_MESSAGE.get(type(msg).__name__)
         if kind != d.kind:
             return self._reject(d, f"{'an' if kind[0] in 'aeiou' else 'a'} {kind} message on the {d.kind} key")
-        return getattr(self, f"_on_{kind}")(msg, d)
+        getattr(self, f"_on_{kind}")(msg, d)
 
-    def poll(self, now: float) -> list[DecodedFrame]:
-        return self._decode(self.buffer.poll(now))
+    def poll(self, now: float) -> list:
+        self._out = []
+        self._decode(self.buffer.poll(now))
+        return self._out
 
-    def flush(self) -> list[DecodedFrame]:
+    def flush(self) -> list:
         """Everything the reorder buffer still holds (end of session)."""
-        return self._decode(self.buffer.flush())
+        self._out = []
+        self._decode(self.buffer.flush())
+        return self._out
 
     @property
     def frames_lost(self) -> int:
         return self.lost_before + self.buffer.lost
 
-    def _reject(self, d: Delivery, reason: str) -> list:
+    def _reject(self, d: Delivery, reason: str) -> None:
         self.report.reject(reason)
         n = sum(self.report.rejected.values())
         if n <= 20 or n % 100 == 0:
             log.warning("rejected a sample on %s: %s%s", d.key or d.kind, reason,
                         f" ({n} rejected so far)" if n > 20 else "")
-        return []
 
     # ------------------------------------------------------------------------------------- messages
-    def _on_info(self, info, d: Delivery) -> list:
+    def _on_info(self, info, d: Delivery) -> None:
         from protocol.messages import ProtocolError, check_info
         if self.epoch is not None and info.epoch == self.epoch.id:
-            return []                                   # the same session again (a query reply)
+            return                                      # the same session again (a query reply)
         try:
             check_info(info, self.model)
         except ProtocolError as e:
             return self._reject(d, str(e))
-        out = self.flush() if self.epoch is not None else []
+        if self.epoch is not None:
+            self._decode(self.buffer.flush())           # the old encoder's last frames, before the switch
         self.lost_before += self.buffer.lost
         self.buffer.lost = 0
         self.buffer.reset()
@@ -127,7 +145,7 @@ class Receiver:
         self.stats = []
         self.report.epochs += 1
         self.report.setup_bytes += len(d.data)
-        self.events.append("epoch")
+        self._out.append(Event("epoch", info))
         log.info("following encoder epoch %08x: %dx%d at %g fps, %d parameters, intra every %d frames",
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
         tex = self._pending_textures.pop(info.epoch, None)
@@ -135,21 +153,19 @@ class Receiver:
         if tex is not None:
             self._set_texture(*tex)
         elif info.texture_size != (0, 0):
-            self.events.append("setup")                 # make sure the texture comes, by query if need be
+            self._out.append(Event("setup"))            # make sure the texture comes, by query if need be
         early = self._early.pop(info.epoch, [])
         self._early.clear()
         for msg, fd in early:
-            out += self._on_frames(msg, fd)
-        return out
+            self._on_frames(msg, fd)
 
-    def _on_texture(self, msg, d: Delivery) -> list:
+    def _on_texture(self, msg, d: Delivery) -> None:
         if self.epoch is None or msg.epoch != self.epoch.id:
             self._pending_textures[msg.epoch] = (msg, d)   # its info may still be on the way
             if len(self._pending_textures) > 4:
                 self._pending_textures.pop(next(iter(self._pending_textures)))
-            return []
+            return
         self._set_texture(msg, d)
-        return []
 
     def _set_texture(self, msg, d: Delivery) -> None:
         from decoder.animator import texture_image
@@ -157,39 +173,37 @@ class Receiver:
         try:
             self.epoch.texture = texture_image(msg, self.epoch.info)
         except ProtocolError as e:
-            self._reject(d, str(e))
-            return
+            return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
-        self.events.append("texture")
+        self._out.append(Event("texture", self.epoch.texture))
 
-    def _on_stats(self, msg, d: Delivery) -> list:
+    def _on_stats(self, msg, d: Delivery) -> None:
         if self.epoch is not None and msg.epoch == self.epoch.id:
             self.report.encoder_stats(msg)
             self.stats.append(msg)
             if len(self.stats) > 1024:
                 del self.stats[:512]
-        return []
 
-    def _on_frames(self, msg, d: Delivery) -> list:
+    def _on_frames(self, msg, d: Delivery) -> None:
         if self.epoch is None or msg.epoch != self.epoch.id:
             # An epoch we have no info for (yet): a late joiner, or a new encoder whose info is still on its
             # way. Keep a bounded number of its frames; they are decoded as soon as the info comes.
             if msg.epoch not in self._early:
                 log.info("frames of encoder epoch %08x before its info: asking for the session setup", msg.epoch)
-            self.events.append("setup")
+            self._out.append(Event("setup"))
             early = self._early.setdefault(msg.epoch, [])
             if sum(len(v) for v in self._early.values()) >= EARLY_FRAMES:
                 return self._reject(d, "frame of an encoder epoch without info (early-frame buffer full)")
             early.append((msg, d))
-            return []
+            return
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
         self.report.frame(msg.capture_ns * 1e-9, len(msg.coded), len(d.data), transport_ms)
-        return self._decode(self.buffer.push(msg.seq, (msg, d), d.recv_time))
+        self._decode(self.buffer.push(msg.seq, (msg, d), d.recv_time))
 
     # ------------------------------------------------------------------------------------- decoding
-    def _decode(self, released) -> list[DecodedFrame]:
+    def _decode(self, released) -> None:
         from protocol.messages import ProtocolError
-        out = []
+        out = self._out
         ep = self.epoch
         for r in released:
             msg, d = r.item
@@ -207,4 +221,3 @@ class Receiver:
                 self.report.frames_face_lost += 1
             out.append(DecodedFrame(msg.seq, msg.epoch, params, frozen, msg.face_lost, msg.intra, msg.intra_pos,
                                     msg.capture_ns * 1e-9, d.recv_time, r.missing))
-        return out

@@ -37,6 +37,12 @@ SETUP_QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zeno
                  reliability=zenoh.Reliability.RELIABLE)
 STATS_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW)
 
+# Zenoh queues 2 batches per priority before a DROP message is dropped (after waiting 1 ms); an express
+# message is a batch of its own, so a sender thread descheduled for 2 frame periods (a loaded machine) would
+# drop frames although the link has room. 16 frames (0.6 s at 25 fps) ride out such stalls; real congestion
+# (a link slower than the stream) still drops instead of stalling the encoder.
+FRAME_QUEUE = 16
+
 # A peer that connects before the other side listens retries quickly (Zenoh's default backs off to 4 s),
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
@@ -93,6 +99,7 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
         c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
+        c.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(FRAME_QUEUE))
     except Exception as e:
         raise InputError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: "
                          f"{str(e).splitlines()[0] if str(e) else e}") from None

@@ -78,7 +78,8 @@ def probe_run(track: str, n: int, seconds: float, workdir: str) -> dict:
         codes = _finish([enc, sub], seconds + 60)
     r = json.load(open(out)) if os.path.exists(out) else {"transport_ms": [], "seqs": []}
     seqs = r["seqs"]
-    return {"frames_sent": n, "frames_received": len(seqs), "frames_lost": n - len(set(seqs) & set(range(n))),
+    missing = sorted(set(range(n)) - set(seqs))
+    return {"frames_sent": n, "frames_received": len(seqs), "frames_lost": len(missing), "missing": missing[:20],
             "transport_ms": _stats(r["transport_ms"]), "exit_codes": codes}
 
 

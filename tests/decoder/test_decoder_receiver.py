@@ -3,7 +3,7 @@ frozen until the next intra frame, epochs, early frames, rejections - no network
 import numpy as np
 import pytest
 
-from decoder.receiver import Receiver
+from decoder.receiver import DecodedFrame, Event, Receiver
 from decoder.report import DecoderReport
 from protocol.messages import InfoMessage, encode_message
 from protocol.parameter_coder import ParameterEncoder
@@ -30,17 +30,27 @@ def d(kind, data, t=0.0):
     return Delivery(kind, data, t, t, key=f"mbvp/s/{kind}")
 
 
-def feed(rx, deliveries):
+def feed_all(rx, deliveries):
+    """Frames and events in the order the receiver gave them."""
     out = []
     for x in deliveries:
         out += rx.handle(x)
     return out
 
 
+def feed(rx, deliveries):
+    """Just the frames."""
+    return [x for x in feed_all(rx, deliveries) if isinstance(x, DecodedFrame)]
+
+
+def kinds(items):
+    return [x.kind if isinstance(x, Event) else "frame" for x in items]
+
+
 def test_in_order_frames_decode_to_the_encoders_dequantised_values():
     info, info_b, frames = session()
     rx = Receiver(DecoderReport())
-    assert feed(rx, [d("info", info_b)]) == [] and rx.events == ["epoch"]
+    assert kinds(feed_all(rx, [d("info", info_b)])) == ["epoch"]
     out = feed(rx, [d("frames", f) for f, _ in frames])
     assert [f.seq for f in out] == list(range(40))
     for f, (_, want) in zip(out, frames):
@@ -60,7 +70,7 @@ def test_a_lost_frame_freezes_the_face_until_the_next_intra_frame():
     info, info_b, frames = session(period=10)
     rx = Receiver(DecoderReport(), reorder_wait=0.0)
     out = feed(rx, [d("info", info_b)] + [d("frames", f, t=i * 0.04) for i, (f, _) in enumerate(frames) if i != 13])
-    out += rx.flush()
+    out += [x for x in rx.flush() if isinstance(x, DecodedFrame)]
     assert [f.seq for f in out] == [i for i in range(40) if i != 13]
     frozen = [f.seq for f in out if f.frozen]
     assert frozen == list(range(14, 20))                  # up to the intra frame at 20
@@ -72,9 +82,11 @@ def test_a_lost_frame_freezes_the_face_until_the_next_intra_frame():
 def test_frames_before_their_info_are_kept_and_decoded_when_it_comes():
     info, info_b, frames = session()
     rx = Receiver(DecoderReport())
-    assert feed(rx, [d("frames", f) for f, _ in frames[:5]]) == []
-    assert "setup" in rx.events
-    out = feed(rx, [d("info", info_b)])
+    items = feed_all(rx, [d("frames", f) for f, _ in frames[:5]])
+    assert set(kinds(items)) == {"setup"}
+    items = feed_all(rx, [d("info", info_b)])
+    assert kinds(items) == ["epoch"] + ["frame"] * 5          # the new epoch first, then its frames
+    out = [x for x in items if isinstance(x, DecodedFrame)]
     assert [f.seq for f in out] == [0, 1, 2, 3, 4] and not any(f.frozen for f in out)
 
 
@@ -90,8 +102,10 @@ def test_a_new_epoch_replaces_the_old_one():
     _, info1, frames1 = session(epoch=1)
     _, info2, frames2 = session(epoch=2, seed=1)
     rx = Receiver(DecoderReport())
-    out = feed(rx, [d("info", info1)] + [d("frames", f) for f, _ in frames1[:10]])
-    out2 = feed(rx, [d("info", info2)] + [d("frames", f) for f, _ in frames2[:10]])
+    feed(rx, [d("info", info1)] + [d("frames", f) for f, _ in frames1[:10]])
+    items = feed_all(rx, [d("info", info2)] + [d("frames", f) for f, _ in frames2[:10]])
+    assert kinds(items) == ["epoch"] + ["frame"] * 10
+    out2 = [x for x in items if isinstance(x, DecodedFrame)]
     assert [f.epoch for f in out2] == [2] * 10 and [f.seq for f in out2] == list(range(10))
     assert np.array_equal(out2[3].params, frames2[3][1]) and rx.report.epochs == 2
     assert feed(rx, [d("frames", frames1[10][0])]) == []   # the old encoder's stragglers are not drawn
@@ -125,7 +139,6 @@ def test_info_for_another_model_is_rejected():
 
 def test_liveliness_events():
     rx = Receiver(DecoderReport())
-    feed(rx, [d("alive", b"")])
-    assert rx.encoder_present and rx.events == ["setup"]
-    feed(rx, [d("gone", b"")])
+    assert kinds(feed_all(rx, [d("alive", b"")])) == ["setup"] and rx.encoder_present
+    assert kinds(feed_all(rx, [d("gone", b"")])) == ["gone"]
     assert not rx.encoder_present and rx.report.encoder_left == 1
