@@ -48,16 +48,16 @@ def test_declared_size_must_match_the_stream(face):
 
 
 def test_decompression_bomb_is_refused_before_decoding():
-    # a real 4000 x 4000 WebP (of a flat colour it is 34 KB for 48 MB of pixels) declared as 64 x 64: refused from its header
-    big = cv2.imencode(".webp", np.zeros((4000, 4000, 3), np.uint8), [cv2.IMWRITE_WEBP_QUALITY, 10])[1].tobytes()
-    assert len(big) < 4000 * 4000 // 400 and image_dimensions(CODEC_WEBP, big) == (4000, 4000)
-    with pytest.raises(ProtocolError, match="4000x4000"):
+    # a real 2200 x 2200 WebP (14.5 MB of pixels, a few KB compressed) declared as 64 x 64: refused from its header
+    big = cv2.imencode(".webp", np.zeros((2200, 2200, 3), np.uint8), [cv2.IMWRITE_WEBP_QUALITY, 10])[1].tobytes()
+    assert len(big) < 2200 * 2200 // 100 and image_dimensions(CODEC_WEBP, big) == (2200, 2200)
+    with pytest.raises(ProtocolError, match="2200x2200"):
         decode_texture(TextureMessage(1, CODEC_WEBP, 64, 64, big))
     with pytest.raises(ProtocolError, match="passes the cap"):
-        TextureMessage(1, CODEC_WEBP, 4000, 4000, big)
+        TextureMessage(1, CODEC_WEBP, 2200, 2200, big)
     # the cap also holds for a message edited on the wire
     wire = bytearray(encode_message(TextureMessage(1, CODEC_WEBP, 64, 64, big)))
-    struct.pack_into("<HH", wire, 16, 4000, 4000)
+    struct.pack_into("<HH", wire, 16, 2200, 2200)
     import zlib
     struct.pack_into("<I", wire, len(wire) - 4, zlib.crc32(bytes(wire[:-4])))
     with pytest.raises(ProtocolError, match="passes the cap"):
