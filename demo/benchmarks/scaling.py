@@ -144,61 +144,85 @@ def _write_clip(folder: str, frames: int, fps: float) -> tuple[str, str]:
     return video, truth
 
 
+def _session_batch(n: int, video: str, truth: str, tmp: str, env: dict, enrol: int, deadline_s: float) -> dict:
+    """Start n `encoder track` processes at once and reap them with os.wait4 (their own rusage); those still
+    running after `deadline_s` are killed and the batch is reported as timed out."""
+    procs = []
+    t0 = time.perf_counter()
+    for k in range(n):
+        params = os.path.join(tmp, f"params-{n}-{k}.npz")
+        cmd = [sys.executable, "-m", "encoder", "track", video, "--out", params, "--init-from", truth, "--quiet"]
+        log = open(os.path.join(tmp, f"stderr-{n}-{k}.txt"), "w+")
+        procs.append({"proc": subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=log),
+                      "params": params, "log": log})
+    pending = {p["proc"].pid: p for p in procs}
+    while pending:
+        for pid, p in list(pending.items()):
+            done_pid, status, usage = os.wait4(pid, os.WNOHANG)
+            if done_pid:
+                p.update(status=os.waitstatus_to_exitcode(status), usage=usage, wall=time.perf_counter() - t0)
+                p["proc"].returncode = p["status"]
+                del pending[pid]
+        if pending and time.perf_counter() - t0 > deadline_s:
+            for pid, p in pending.items():          # only the processes this batch started
+                p["proc"].kill()
+                p["proc"].wait()
+            return {"processes": n, "timed_out": True, "deadline_s": deadline_s,
+                    "finished": n - len(pending)}
+        if pending:
+            time.sleep(0.05)
+    rows = []
+    for p in procs:
+        p["log"].seek(0)
+        err = p["log"].read().strip().splitlines()
+        p["log"].close()
+        if p["status"] != 0:
+            return {"processes": n, "error": f"encoder track exited {p['status']}: {err[-1] if err else ''}"}
+        ms = np.load(p["params"])["ms"]
+        cpu = p["usage"].ru_utime + p["usage"].ru_stime
+        rows.append({"cpu_s": cpu, "wall_s": p["wall"], "cpu_ms_per_frame": cpu / len(ms) * 1e3,
+                     "track_ms_per_frame": float(np.median(ms[enrol:])),
+                     "max_rss_mib": p["usage"].ru_maxrss / 1024.0, "frames": len(ms)})
+    total_wall = time.perf_counter() - t0
+    entry = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    entry.update(processes=n, timed_out=False, all_wall_s=total_wall,
+                 steady_fps_per_session=1e3 / entry["track_ms_per_frame"])
+    entry["steady_fps_total"] = n * entry["steady_fps_per_session"]
+    entry["frames_per_s_overall"] = sum(r["frames"] for r in rows) / total_wall   # start-up and enrolment in
+    return entry
+
+
 def sessions(quick: bool) -> dict:
     """N simultaneous `python -m encoder track` processes on one synthetic video (initialised from its
-    truth, so no detector start-up): per process CPU seconds (user + sys, os.wait4), wall seconds, CPU per
-    frame (start-up and enrolment included), and the median wall ms per frame after the enrolment window
-    from the file's `ms` column (the steady-state cost under that contention)."""
+    truth, so no detector start-up), with the inherited environment and with one BLAS thread per process:
+    per process CPU seconds (user + sys, os.wait4), wall seconds, CPU per frame (start-up and enrolment
+    included), and the median wall ms per frame after the enrolment window from the file's `ms` column
+    (the steady-state cost under that contention)."""
     # quick: a 5 fps clip, so the one-second enrolment window is 5 frames
     fps, frames = (5.0, 15) if quick else (25.0, 125)
+    deadline = 60.0 if quick else 600.0
     enrol = int(round(fps))
     out = {"clip": {"frames": frames, "fps": fps, "size": 512, "enrolment_frames": enrol},
-           "cores": os.cpu_count(), "sessions": {}}
+           "cores": os.cpu_count(), "deadline_s": deadline, "environments": {}}
+    envs = {"inherited": dict(os.environ), "one BLAS thread": {**os.environ, **SINGLE_THREAD_ENV}}
     with tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp:
         video, truth = _write_clip(tmp, frames, fps)
-        for n in SESSIONS:
-            procs = []
-            t0 = time.perf_counter()
-            for k in range(n):
-                params = os.path.join(tmp, f"params-{n}-{k}.npz")
-                cmd = [sys.executable, "-m", "encoder", "track", video, "--out", params, "--init-from", truth,
-                       "--quiet"]
-                log = open(os.path.join(tmp, f"stderr-{n}-{k}.txt"), "w+")
-                procs.append((subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=log), params, log))
-            rows = []
-            for proc, params, log in procs:
-                _, status, usage = os.wait4(proc.pid, 0)
-                wall = time.perf_counter() - t0
-                proc.returncode = os.waitstatus_to_exitcode(status)
-                log.seek(0)
-                err = log.read().strip().splitlines()
-                log.close()
-                if proc.returncode != 0:
-                    raise RuntimeError(f"encoder track exited {proc.returncode}: {err[-1] if err else ''}")
-                ms = np.load(params)["ms"]
-                cpu = usage.ru_utime + usage.ru_stime
-                rows.append({"cpu_s": cpu, "wall_s": wall, "cpu_ms_per_frame": cpu / len(ms) * 1e3,
-                             "track_ms_per_frame": float(np.median(ms[enrol:])),
-                             "max_rss_mib": usage.ru_maxrss / 1024.0})
-            total_wall = time.perf_counter() - t0
-            entry = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-            entry["processes"] = n
-            entry["all_wall_s"] = total_wall
-            entry["steady_fps_per_session"] = 1e3 / entry["track_ms_per_frame"]
-            entry["steady_fps_total"] = n * entry["steady_fps_per_session"]
-            entry["frames_per_s_overall"] = n * frames / total_wall   # start-up and enrolment included
-            out["sessions"][str(n)] = entry
+        for label, env in envs.items():
+            out["environments"][label] = {str(n): _session_batch(n, video, truth, tmp, env, enrol, deadline)
+                                          for n in SESSIONS}
     return out
 
 
 def run(quick: bool = False) -> dict:
-    result = {"quick": bool(quick)}
+    """Each part on its own: one that fails records {"error": ...} and the others still run."""
+    result = {"quick": bool(quick), "blas_threads_env": {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}}
     t0 = time.perf_counter()
-    result["tracker"] = tracker_scaling(quick)
-    result["blas_threads_env"] = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
-    result["tracker_single_thread"] = tracker_single_thread(quick)
-    result["render"] = render_scaling(quick)
-    result["sessions"] = sessions(quick)
+    for key, part in (("tracker", tracker_scaling), ("tracker_single_thread", tracker_single_thread),
+                      ("render", render_scaling), ("sessions", sessions)):
+        try:
+            result[key] = part(quick)
+        except Exception as exc:
+            result[key] = {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"}
     result["seconds"] = time.perf_counter() - t0
     return result
 
@@ -210,8 +234,13 @@ def markdown(result: dict) -> str:
              + "; default BLAS threads, then one BLAS thread in a child process):", "",
              "| normalised image, modes | ms/frame | ms/iteration | iterations/frame | U + model training s | "
              "rotation error rad |", "|---|---|---|---|---|---|"]
-    rows = [(label, e) for label, e in result["tracker"].items()]
-    rows += [(f"{label}, 1 BLAS thread", e) for label, e in result.get("tracker_single_thread", {}).items()]
+    rows = []
+    for key, suffix in (("tracker", ""), ("tracker_single_thread", ", 1 BLAS thread")):
+        part = result.get(key, {})
+        if "error" in part:
+            lines.append(f"| {key}: error: {part['error']} | | | | | |")
+            continue
+        rows += [(label + suffix, e) for label, e in part.items()]
     for label, e in rows:
         lines.append(f"| {label} | {e['ms_per_frame']:.2f} | {e['ms_per_iteration']:.3f} | {e['iterations']:.2f} | "
                      f"{e['training_s']:.2f} | {e['rotation_error']:.4f} |")
@@ -223,16 +252,27 @@ def markdown(result: dict) -> str:
         for label, e in result["render"].items():
             lines.append(f"| {label} | {e['fps']:.0f} | {e['ms']:.2f} |")
     s = result["sessions"]
+    if "error" in s:
+        lines += ["", f"Encoder sessions: error: {s['error']}"]
+        return "\n".join(lines)
     c = s["clip"]
     lines += ["", f"Encoder sessions: N `python -m encoder track --init-from` processes at once on a "
               f"{c['size']}x{c['size']} {c['fps']:g} fps clip of {c['frames']} frames, {s['cores']} cores:", "",
-              "| sessions | CPU s/process | wall s/process | CPU ms/frame (incl. start-up + enrolment) | "
-              "track ms/frame after enrolment | steady fps per session (total) | frames/s overall | max RSS MiB |",
-              "|---|---|---|---|---|---|---|---|"]
-    for n, e in s["sessions"].items():
-        lines.append(f"| {n} | {e['cpu_s']:.1f} | {e['wall_s']:.1f} | {e['cpu_ms_per_frame']:.0f} | "
-                     f"{e['track_ms_per_frame']:.2f} | {e['steady_fps_per_session']:.0f} "
-                     f"({e['steady_fps_total']:.0f}) | {e['frames_per_s_overall']:.1f} | {e['max_rss_mib']:.0f} |")
+              "| BLAS threads | sessions | CPU s/process | wall s/process | CPU ms/frame (incl. start-up + "
+              "enrolment) | track ms/frame after enrolment | steady fps per session (total) | frames/s overall | "
+              "max RSS MiB |", "|---|---|---|---|---|---|---|---|---|"]
+    for label, batches in s["environments"].items():
+        for n, e in batches.items():
+            if e.get("timed_out"):
+                lines.append(f"| {label} | {n} | timed out: {e['finished']} of {n} done in {e['deadline_s']:.0f} s, "
+                             "the rest killed | | | | | | |")
+            elif "error" in e:
+                lines.append(f"| {label} | {n} | error: {e['error']} | | | | | | |")
+            else:
+                lines.append(f"| {label} | {n} | {e['cpu_s']:.1f} | {e['wall_s']:.1f} | {e['cpu_ms_per_frame']:.0f} | "
+                             f"{e['track_ms_per_frame']:.2f} | {e['steady_fps_per_session']:.0f} "
+                             f"({e['steady_fps_total']:.0f}) | {e['frames_per_s_overall']:.1f} | "
+                             f"{e['max_rss_mib']:.0f} |")
     lines += ["", "Medians over runs/processes; timings on a shared, contended machine."]
     return "\n".join(lines)
 

@@ -88,7 +88,8 @@ def test_bench_quick_is_complete_and_finite(tmp_path):
     assert "astronaut" in baseline["faces"]
     assert {"pnp", "fit"} <= set(baseline["faces"]["astronaut"])
     scaling = doc["sections"]["scaling"]["result"]
-    assert set(scaling["sessions"]["sessions"]) == {"1", "2", "4"}
+    for batches in scaling["sessions"]["environments"].values():
+        assert set(batches) == {"1", "2", "4"}
     assert set(scaling["render"]) == {"256x256", "512x512", "1024x1024"}
 
 
