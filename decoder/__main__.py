@@ -146,7 +146,8 @@ def write_record(path, rows, info) -> None:
     from common.param_file import ParamFileError, ParamTrack
     from common.projection import FaceShape
     if info is None:
-        raise InputError(f"nothing to record in {path}: no session was received")
+        sys.stderr.write(f"{PROG}: warning: no session was received, {path} not written\n")
+        return
     shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
     w, h = info.image_size
     rows = [r for r in rows if r[1] == info.epoch]     # the last epoch (its parameter names)
@@ -213,8 +214,8 @@ def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop,
         now = time.monotonic()
         if args.max_seconds is not None and now - started >= args.max_seconds:
             break
-        try:
-            d = deliveries.get(timeout=0.01)
+        try:   # wake often only while the reorder buffer waits for a missing frame or the end is near
+            d = deliveries.get(timeout=0.005 if len(receiver.buffer) or end_at is not None else 0.1)
         except queue.Empty:
             d = None
         items = receiver.handle(d) if d is not None else []
