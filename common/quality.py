@@ -18,9 +18,9 @@ SSIM_C2 = (0.03 * PEAK) ** 2
 LUMA = np.array([0.299, 0.587, 0.114])   # ITU-R BT.601 Y from RGB
 
 
-def _pair(a, b, mask):
-    a = np.asarray(a, np.float64)
-    b = np.asarray(b, np.float64)
+def _pair(a, b, mask, dtype=np.float64):
+    a = np.asarray(a, dtype)
+    b = np.asarray(b, dtype)
     if a.shape != b.shape:
         raise ValueError(f"images differ in shape: {a.shape} vs {b.shape}")
     if mask is None:
@@ -36,6 +36,20 @@ def _pair(a, b, mask):
 
 def residual_energy(a, b, mask=None) -> float:
     """Mean squared error over the masked pixels and all their channels (the MSE behind `psnr`)."""
+    if (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype == np.uint8
+            and a.shape == b.shape and a.ndim in (2, 3) and (a.ndim == 2 or a.shape[2] <= 4)):
+        # uint8 images: OpenCV sums the integer squares (~10x faster); the sum is an integer, so rounding
+        # OpenCV's last-bit error away gives the float path's value exactly
+        m = np.ones(a.shape[:2], np.uint8) if mask is None else np.asarray(mask, bool)
+        if m.shape != a.shape[:2]:
+            raise ValueError(f"mask must be {a.shape[:2]}, got {m.shape}")
+        n = int(np.count_nonzero(m))
+        if n == 0:
+            raise ValueError("the mask selects no pixels")
+        channels = 1 if a.ndim == 2 else a.shape[2]
+        sq = cv2.norm(np.ascontiguousarray(a), np.ascontiguousarray(b), cv2.NORM_L2SQR,
+                      np.ascontiguousarray(m, np.uint8))
+        return float(round(sq)) / (n * channels)
     a, b, mask = _pair(a, b, mask)
     d = (a - b)[mask]
     return float(np.mean(d * d))
@@ -48,15 +62,15 @@ def psnr(a, b, mask=None) -> float:
 
 
 def _luma(x: np.ndarray) -> np.ndarray:
-    return x @ LUMA if x.ndim == 3 and x.shape[2] == 3 else (x[:, :, 0] if x.ndim == 3 else x)
+    return x @ LUMA.astype(x.dtype) if x.ndim == 3 and x.shape[2] == 3 else (x[:, :, 0] if x.ndim == 3 else x)
 
 
-def ssim_map(a, b) -> np.ndarray:
+def ssim_map(a, b, dtype=np.float64) -> np.ndarray:
     """The SSIM index at every pixel of the luma (BT.601 Y of RGB, or the grey image itself): Gaussian
     window sigma 1.5 (11 x 11), C1 = (0.01 * 255)^2, C2 = (0.03 * 255)^2, population (co)variances,
-    reflected borders."""
-    x = np.ascontiguousarray(_luma(np.asarray(a, np.float64)))
-    y = np.ascontiguousarray(_luma(np.asarray(b, np.float64)))
+    reflected borders. `dtype` float32 computes it about 2.5x faster (values within ~1e-5)."""
+    x = np.ascontiguousarray(_luma(np.asarray(a, dtype)), dtype)
+    y = np.ascontiguousarray(_luma(np.asarray(b, dtype)), dtype)
     blur = lambda z: cv2.GaussianBlur(z, SSIM_WINDOW, SSIM_SIGMA, borderType=cv2.BORDER_REFLECT)
     mx, my = blur(x), blur(y)
     sxx = blur(x * x) - mx * mx
@@ -65,8 +79,9 @@ def ssim_map(a, b) -> np.ndarray:
     return ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
 
 
-def ssim(a, b, mask=None) -> float:
+def ssim(a, b, mask=None, dtype=np.float64) -> float:
     """Structural similarity (Wang et al. 2004) on the luma, averaged over the masked pixels; 1.0 when
-    equal. Windows centred on the mask's edge pixels also see the pixels just outside it."""
-    a, b, mask = _pair(a, b, mask)
-    return float(ssim_map(a, b)[mask].mean())
+    equal. Windows centred on the mask's edge pixels also see the pixels just outside it. `dtype`: the
+    arithmetic (float64 by default; float32 for speed, see `ssim_map`)."""
+    a, b, mask = _pair(a, b, mask, dtype)
+    return float(ssim_map(a, b, dtype)[mask].mean(dtype=np.float64))

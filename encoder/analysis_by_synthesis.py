@@ -1,18 +1,43 @@
-"""Analysis-by-synthesis (paper Sec. II.A, Fig. 1): the encoder's copy of the decoder.
+"""Analysis-by-synthesis (paper Sec. II.A, Fig. 1): the encoder's copy of the decoder, and what it acts on.
 
 Renders exactly what the decoder will show - dequantised parameters, the texture after its compression,
 the common Renderer - and compares it with the source frame over the face mask (PSNR, SSIM, residual energy).
+The QualityLoop turns that residual into actions: re-initialise the tracker, or refresh the texture.
+
+How the loop decides (per frame, after the frame is published):
+  * threshold: learnt at enrolment from the residual PSNR of the enrolment frames (their final fits,
+    quantised, rendered with the decoded texture): `T = mean - max(k * std, min_margin_db)` with k = 3 and
+    min_margin_db = 3 dB (a floor, because a one-second window has a small spread - the texture was cut
+    from one of those frames). A replayed parameter file, which has no enrolment, learns T from its first
+    second of frames instead; no action is taken before T exists.
+  * fit good: the tracker's own AAM residual e (Eq. 11, photometrically normalised, so blind to a global
+    lighting change) is at most `e_good_max + fit_margin * (e_bad_p10 - e_good_max)` (the tracker's
+    enrolment figures: worst out-of-sample good fit, 10th percentile of deliberately wrong fits), with
+    fit_margin = 0.1, i.e. a tenth of the way from good to wrong; without tracker figures (a replay) the
+    fit counts as good.
+  * PSNR < T and the fit is not good -> re-initialise the tracker on the next frame (detector + fit + AAM
+    search, the tracker's recovery path), at most once per `reinit_cooldown` frames (one second).
+  * PSNR < T while the fit is good for `refresh_after` consecutive frames (N = 10, 0.4 s at 25 fps): the
+    model fits but the texture no longer matches (lighting) -> a texture refresh when enabled
+    (`--texture-refresh`), at most once per `refresh_cooldown` frames (two seconds); otherwise counted.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import psnr, residual_energy, ssim
+from common.quality import PEAK, residual_energy, ssim
 from common.renderer import Renderer
+
+SSIM_MARGIN = 6          # pixels around the mask's bounding box kept for SSIM's 11 x 11 window (radius 5)
+
+DEFAULT_K = 3.0
+DEFAULT_MIN_MARGIN_DB = 3.0
+DEFAULT_FIT_MARGIN = 0.1
+DEFAULT_REFRESH_AFTER = 10
 
 
 @dataclass(frozen=True)
@@ -30,6 +55,33 @@ class SynthesisResidual:
 
 
 NO_FACE = SynthesisResidual(0.0, 0.0, math.inf, 0)
+
+
+def mask_box(mask: np.ndarray, margin: int = SSIM_MARGIN) -> tuple[slice, slice] | None:
+    """The bounding box of `mask` grown by `margin` pixels and clipped to the image, as (rows, cols) slices;
+    None when the mask is empty. PSNR over the mask is the same on this crop, and so is SSIM (every window
+    centred on a mask pixel lies inside the crop, or meets the image border where the reflection is the same)."""
+    rows = np.flatnonzero(mask.any(axis=1))
+    if rows.size == 0:
+        return None
+    cols = np.flatnonzero(mask.any(axis=0))
+    h, w = mask.shape
+    return (slice(max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)),
+            slice(max(0, cols[0] - margin), min(w, cols[-1] + 1 + margin)))
+
+
+def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray,
+                  min_face_pixels: int = 1) -> SynthesisResidual:
+    """PSNR, SSIM and residual energy of `rendered` against `source_rgb` over `mask` (common.quality on the
+    mask's bounding box, which gives the full-frame figures at a fraction of the cost)."""
+    n = int(mask.sum())
+    if n < max(1, min_face_pixels):
+        return NO_FACE
+    box = mask_box(mask)
+    a, b, m = source_rgb[box], rendered[box], mask[box]
+    mse = residual_energy(a, b, m)
+    db = math.inf if mse == 0.0 else 10.0 * math.log10(PEAK * PEAK / mse)     # = common.quality.psnr
+    return SynthesisResidual(db, ssim(a, b, m, np.float32), mse, n)
 
 
 class AnalysisBySynthesis:
@@ -62,11 +114,133 @@ class AnalysisBySynthesis:
     def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
         """Render `params` and measure the residual against `source_rgb` over the rendered face mask."""
         rendered, mask = self.synthesise(params)
-        n = int(mask.sum())
-        if n < self.min_face_pixels:
-            return NO_FACE
-        return SynthesisResidual(psnr(source_rgb, rendered, mask), ssim(source_rgb, rendered, mask),
-                                 residual_energy(source_rgb, rendered, mask), n)
+        return face_residual(source_rgb, rendered, mask, self.min_face_pixels)
 
     def close(self) -> None:
         self.renderer.release()
+
+
+# --------------------------------------------------------------------------------------- acting on it
+
+@dataclass(frozen=True)
+class ResidualThreshold:
+    """The residual PSNR below which the decoder's picture is judged wrong, learnt from enrolment frames."""
+
+    psnr_db: float
+    mean_db: float
+    std_db: float
+    frames: int
+    k: float = DEFAULT_K
+    min_margin_db: float = DEFAULT_MIN_MARGIN_DB
+
+    @classmethod
+    def learn(cls, psnrs, k: float = DEFAULT_K, min_margin_db: float = DEFAULT_MIN_MARGIN_DB) -> "ResidualThreshold":
+        """T = mean - max(k * std, min_margin_db) over the finite, measured (> 0) PSNRs."""
+        v = np.asarray([x for x in psnrs if x is not None and math.isfinite(x) and x > 0], float)
+        if v.size == 0:
+            raise ValueError("no measured residual to learn a threshold from")
+        mean, std = float(v.mean()), float(v.std())
+        return cls(mean - max(k * std, min_margin_db), mean, std, int(v.size), float(k), float(min_margin_db))
+
+    def as_dict(self) -> dict:
+        return {"psnr_db": self.psnr_db, "mean_db": self.mean_db, "std_db": self.std_db, "frames": self.frames,
+                "k": self.k, "min_margin_db": self.min_margin_db}
+
+
+def good_fit_error(threshold_info: dict | None, fit_margin: float = DEFAULT_FIT_MARGIN) -> float:
+    """The AAM residual e up to which a fit counts as good, from the tracker's enrolment figures
+    (`AamTracker.threshold_info`); inf (every fit good) when they are missing."""
+    info = threshold_info or {}
+    good, bad = info.get("e_good_max"), info.get("e_bad_p10")
+    if good is None or bad is None or not (math.isfinite(good) and math.isfinite(bad)):
+        return math.inf
+    return float(good) + fit_margin * max(0.0, float(bad) - float(good))
+
+
+OK, BELOW, REINITIALISE, REFRESH = "ok", "below", "reinitialise", "refresh"
+
+
+@dataclass
+class QualityLoop:
+    """Per-frame decisions from the analysis-by-synthesis residual (see the module docstring).
+
+    `observe(psnr_db, error, lost)` -> OK (at or above T, or not measured), BELOW (below T, no action),
+    REINITIALISE or REFRESH. `learn_frames` > 0 with no threshold: T is learnt from that many first frames."""
+
+    threshold: ResidualThreshold | None = None
+    good_error: float = math.inf
+    texture_refresh: bool = False
+    refresh_after: int = DEFAULT_REFRESH_AFTER
+    reinit_cooldown: int = 25
+    refresh_cooldown: int = 50
+    learn_frames: int = 0
+    can_reinitialise: bool = True
+    # counters
+    frames: int = 0
+    below: int = 0
+    reinitialisations: int = 0
+    refreshes: int = 0
+    mismatch_frames: int = 0          # below T with a good fit (texture mismatch), refreshed or not
+    _run: int = 0
+    _since_reinit: int = 10 ** 9
+    _since_refresh: int = 10 ** 9
+    _learning: list = field(default_factory=list)
+
+    @classmethod
+    def for_session(cls, fps: float, enrolment_psnrs=None, threshold_info=None, texture_refresh: bool = False,
+                    can_reinitialise: bool = True) -> "QualityLoop":
+        """A loop for a session at `fps`: T from `enrolment_psnrs` when given (else learnt from the first
+        second of frames), the good-fit bound from the tracker's `threshold_info`."""
+        second = max(1, int(round(fps)))
+        threshold = None
+        if enrolment_psnrs is not None:
+            try:
+                threshold = ResidualThreshold.learn(enrolment_psnrs)
+            except ValueError:
+                threshold = None
+        return cls(threshold, good_fit_error(threshold_info), bool(texture_refresh),
+                   reinit_cooldown=second, refresh_cooldown=2 * second,
+                   learn_frames=0 if threshold is not None else second, can_reinitialise=can_reinitialise)
+
+    def observe(self, psnr_db: float, error: float = math.nan, lost: bool = False) -> str:
+        self.frames += 1
+        self._since_reinit += 1
+        self._since_refresh += 1
+        measured = psnr_db is not None and math.isfinite(psnr_db) and psnr_db > 0
+        if lost or not measured:
+            self._run = 0
+            return OK
+        if self.threshold is None:
+            if self.learn_frames > 0:
+                self._learning.append(float(psnr_db))
+                if len(self._learning) >= self.learn_frames:
+                    self.threshold = ResidualThreshold.learn(self._learning)
+            return OK
+        if psnr_db >= self.threshold.psnr_db:
+            self._run = 0
+            return OK
+        self.below += 1
+        fit_good = not (math.isfinite(error) and error > self.good_error)
+        if not fit_good:
+            self._run = 0
+            if self.can_reinitialise and self._since_reinit >= self.reinit_cooldown:
+                self._since_reinit = 0
+                self.reinitialisations += 1
+                return REINITIALISE
+            return BELOW
+        self.mismatch_frames += 1
+        self._run += 1
+        if (self.texture_refresh and self._run >= self.refresh_after
+                and self._since_refresh >= self.refresh_cooldown):
+            self._run = 0
+            self._since_refresh = 0
+            self.refreshes += 1
+            return REFRESH
+        return BELOW
+
+    def as_dict(self) -> dict:
+        return {"threshold": self.threshold.as_dict() if self.threshold is not None else None,
+                "good_error": self.good_error if math.isfinite(self.good_error) else None,
+                "texture_refresh": self.texture_refresh, "refresh_after": self.refresh_after,
+                "frames": self.frames, "below": self.below, "reinitialisations": self.reinitialisations,
+                "refreshes": self.refreshes, "mismatch_frames": self.mismatch_frames}

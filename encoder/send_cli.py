@@ -51,7 +51,13 @@ def build_parser() -> ArgumentParser:
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
     p.add_argument("--linger", type=float, default=0.3, metavar="SECONDS",
                    help="after the last frame, wait this long before leaving so late packets flush")
-    p.add_argument("--record", metavar="FILE", help="write the dequantised parameters sent (.npz) at the end")
+    p.add_argument("--record", metavar="FILE", help="write the dequantised parameters sent (.npz) at the end, "
+                   "with each frame's source index, analysis-by-synthesis residual, timings and bytes")
+    p.add_argument("--texture-refresh", action="store_true",
+                   help="send a new texture when the analysis-by-synthesis residual stays past its learnt "
+                        "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
+    p.add_argument("--enrol-seconds", type=float, default=None, metavar="S",
+                   help="tracking: length of the enrolment window (default 1 s; shorter for short inputs)")
     p.add_argument("--quiet", action="store_true", help="only the final summary line")
     return p
 
@@ -92,6 +98,16 @@ class Feed:
 
     def texture(self):
         return None
+
+    def enrolment(self):
+        """[(image, p')] of the frames the model was learnt on, or None (no enrolment: a replay)."""
+        return None
+
+    threshold_info: dict = {}
+
+    def reinitialise(self) -> bool:
+        """Ask for a re-initialisation on the next frame; False when this feed cannot (a replay)."""
+        return False
 
     def close(self) -> None:
         pass
@@ -144,13 +160,15 @@ class TrackerFeed(Feed):
     """Live tracking with the AAM tracker (Sec. IV-VII). Frames of the enrolment window (the first second
     with a face: sigma and the texture model are learnt there) are not sent; the session starts after it."""
 
-    def __init__(self, source, init=None):
-        from encoder.tracker import AamTracker
+    def __init__(self, source, init=None, enrol_seconds=None):
+        from encoder.tracker import AamTracker, TrackerConfig
         self.source = source
         self.live = bool(re.match(r"camera:\d+$", getattr(source, "name", "") or ""))
         self.image_size, self.fps = tuple(source.size), float(source.fps)
-        self.tracker = AamTracker(frame_size=source.size, fps=source.fps, init=init)
+        config = TrackerConfig() if enrol_seconds is None else TrackerConfig(enrol_seconds=float(enrol_seconds))
+        self.tracker = AamTracker(config, frame_size=source.size, fps=source.fps, init=init)
         self.names = list(self.tracker.names)
+        self._enrol_images: dict[int, np.ndarray] = {}    # source index -> frame, while enrolling
 
     @property
     def ready(self) -> bool:
@@ -168,13 +186,37 @@ class TrackerFeed(Feed):
         return iter(self.source)
 
     def analyse(self, i, image) -> FeedFrame:
+        if not self.tracker.final:
+            self._enrol_images[i] = image
         r = self.tracker.track(image)
+        if not self.tracker.final and not self.tracker.collecting and self.tracker.init is None:
+            self._enrol_images.clear()                   # no face yet: nothing of the window to keep
+        while len(self._enrol_images) > 4 * self.tracker.n_enrol + 8:
+            self._enrol_images.pop(next(iter(self._enrol_images)))
         if r.lost or r.enrolling:
             return FeedFrame(None, image, True, bool(r.recovered), int(r.iterations), float(np.nan_to_num(r.error)))
         p = r.params if tuple(r.params.au_names) == tuple(self.tracker.au_names) \
             else r.params.with_aus(self.tracker.au_names)
         return FeedFrame(np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
                          float(np.nan_to_num(r.error)))
+
+    def enrolment(self):
+        """[(source frame, final fit p')] of the enrolment window (the analysis learns its threshold there)."""
+        out = [(self._enrol_images[i], r.params.vector())
+               for i, r in zip(self.tracker.enrolment_indices, self.tracker.enrolment_results)
+               if i in self._enrol_images]
+        self._enrol_images = {}
+        return out
+
+    @property
+    def threshold_info(self) -> dict:
+        return dict(self.tracker.threshold_info)
+
+    def reinitialise(self) -> bool:
+        """Re-initialise the tracker on the next frame: it takes its recovery path (detector, landmark fit
+        with sigma kept, AAM search) as after a lost frame."""
+        self.tracker._lost = True      # AamTracker._step runs _recover when _lost (no public hook yet)
+        return True
 
     def texture(self):
         if self.tracker.texture_frame is None:
@@ -208,7 +250,7 @@ def open_feed(args) -> Feed:
         from encoder.track_cli import load_initial_fit
         init = load_initial_fit(args.init_from, source.size)
     try:
-        return TrackerFeed(source, init)
+        return TrackerFeed(source, init, args.enrol_seconds)
     except Exception:
         source.close()
         raise
@@ -233,9 +275,10 @@ def _load(path) -> ParamTrack:
 class Sender:
     """Quantises and codes each frame's parameters, publishes frame and stats messages, keeps the totals.
     With `analysis` (an AnalysisBySynthesis holding the decoder's texture) each frame's stats carry the
-    residual of what the decoder will draw against the source (Fig. 1), measured after the frame is out."""
+    residual of what the decoder will draw against the source (Fig. 1), measured after the frame is out;
+    with `loop` (a QualityLoop) that residual decides re-initialisations and texture refreshes."""
 
-    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0, analysis=None):
+    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0, analysis=None, loop=None):
         from protocol.parameter_coder import ParameterEncoder
         self.publisher = publisher
         self.info = info
@@ -243,27 +286,39 @@ class Sender:
         self.quantiser = info.quantiser
         self.hysteresis = float(hysteresis)
         self.analysis = analysis
+        self.loop = loop
         self.frames = 0
         self.coded_bytes = 0
         self.wire_bytes = 0
-        self.encode_ms: list[float] = []
+        self.encode_ms: list[float] = []          # capture -> published (tracking and coding)
         self.sent_seq: list[int] = []
         self.sent_params: list[np.ndarray] = []   # dequantised, NaN rows for face-lost frames
         self.first_capture = None
         self.last_capture = None
+        self.setup = {"info_bytes": 0, "texture_bytes": 0}    # the session's one-time messages (wire bytes)
+        self.refresh_bytes = 0                    # texture messages sent after the setup (refreshes)
+        self.refreshes: list[int] = []            # seq of the frames after which a refresh went out
+        self.rows: dict[str, list] = {k: [] for k in (
+            "source_index", "capture_ns", "coded_bytes", "wire_bytes", "psnr_db", "ssim", "energy",
+            "analysis_ms", "total_ms", "iterations", "error", "flags", "intra", "verdict")}
         self._q = None
+        self._pending_flags = 0                   # stats flags of the next frame (a texture refresh)
 
-    def send(self, f: FeedFrame, capture_ns: int, t_capture: float) -> None:
+    def send(self, f: FeedFrame, capture_ns: int, t_capture: float, index: int = -1) -> str:
+        """Code, publish and analyse one frame; returns the QualityLoop's verdict ('ok' without a loop)."""
         from protocol.messages import STATS_LOST, STATS_REINITIALISED, StatsMessage, encode_message
+        refreshed = self._pending_flags
+        self._pending_flags = 0
         if f.params is None:
-            msg = self.coder.encode(None, capture_ns=capture_ns, face_lost=True)
+            msg = self.coder.encode(None, capture_ns=capture_ns, face_lost=True,
+                                    texture_refresh_pending=bool(refreshed))
             self._q = None
             sent = None
         else:
             x = np.asarray(f.params, float)
             q = (self.quantiser.quantise_hysteresis(x, self._q, self.hysteresis) if self.hysteresis > 0
                  else self.quantiser.quantise(x))
-            msg = self.coder.encode(q, capture_ns=capture_ns)
+            msg = self.coder.encode(q, capture_ns=capture_ns, texture_refresh_pending=bool(refreshed))
             self._q = q
             sent = self.quantiser.dequantise(q)
         data = encode_message(msg)
@@ -271,11 +326,16 @@ class Sender:
         ms = (time.perf_counter() - t_capture) * 1e3     # capture -> published, tracking included
         psnr = ssim = 0.0
         energy = max(0.0, f.error) if np.isfinite(f.error) else 0.0
+        t_analysis = time.perf_counter()
         if self.analysis is not None and sent is not None and f.image is not None:
             r = self.analysis.compare(f.image, sent)    # what the decoder draws, against the source
             if r.valid:
                 psnr, ssim, energy = r.psnr_db, r.ssim, r.energy
-        flags = (STATS_LOST if f.lost else 0) | (STATS_REINITIALISED if f.reinitialised else 0)
+        analysis_ms = (time.perf_counter() - t_analysis) * 1e3
+        verdict = "ok"
+        if self.loop is not None and self.analysis is not None:
+            verdict = self.loop.observe(psnr, f.error, f.lost or sent is None)
+        flags = (STATS_LOST if f.lost else 0) | (STATS_REINITIALISED if f.reinitialised else 0) | refreshed
         self.publisher.send_stats(encode_message(StatsMessage.measured(
             msg.seq, self.info.epoch, psnr, ssim, energy, ms, min(f.iterations, 65535), flags)))
         self.frames += 1
@@ -284,9 +344,36 @@ class Sender:
         self.encode_ms.append(ms)
         self.sent_seq.append(msg.seq)
         self.sent_params.append(np.full(self.info.n_params, np.nan) if sent is None else sent)
+        for k, v in (("source_index", index), ("capture_ns", capture_ns), ("coded_bytes", len(msg.coded)),
+                     ("wire_bytes", len(data)), ("psnr_db", psnr), ("ssim", ssim), ("energy", energy),
+                     ("analysis_ms", analysis_ms), ("total_ms", (time.perf_counter() - t_capture) * 1e3),
+                     ("iterations", f.iterations), ("error", f.error), ("flags", flags), ("intra", msg.intra),
+                     ("verdict", verdict)):
+            self.rows[k].append(v)
         t = capture_ns * 1e-9
         self.first_capture = t if self.first_capture is None else self.first_capture
         self.last_capture = t
+        return verdict
+
+    def refresh_texture(self, image: np.ndarray) -> int:
+        """Send a new texture cut from `image` at the parameters just sent (what the decoder has now), and
+        draw with it from the next frame on, here and at the decoder. Returns the message's bytes."""
+        from common.warp import extract_texture
+        from protocol.messages import STATS_TEXTURE_REFRESHED, encode_message
+        from protocol.texture import decode_texture, encode_texture
+        p = self.sent_params[-1]
+        if self.analysis is None or image is None or not np.all(np.isfinite(p)):
+            return 0
+        w, h = self.info.image_size
+        texture = extract_texture(image, self.analysis.shape.project(p, w, h), TEXTURE_SIZE)[0]
+        msg = encode_texture(texture, self.info.epoch)
+        data = encode_message(msg)
+        self.publisher.publish_texture(data)
+        self.analysis.set_texture(decode_texture(msg))
+        self.refresh_bytes += len(data)
+        self.refreshes.append(self.sent_seq[-1])
+        self._pending_flags = STATS_TEXTURE_REFRESHED
+        return len(data)
 
     def summary(self) -> str:
         span = (self.last_capture - self.first_capture) if self.frames > 1 else 0.0
@@ -294,8 +381,14 @@ class Sender:
         bps = 8.0 * self.coded_bytes / duration if duration > 0 else 0.0
         wire = 8.0 * self.wire_bytes / duration if duration > 0 else 0.0
         ms = float(np.mean(self.encode_ms)) if self.encode_ms else 0.0
-        return (f"sent {self.frames} frames in {duration:.1f} s: {bps:.0f} bit/s coded parameters "
+        text = (f"sent {self.frames} frames in {duration:.1f} s: {bps:.0f} bit/s coded parameters "
                 f"({wire:.0f} bit/s on the wire), {ms:.2f} ms per frame (mean)")
+        if self.refreshes:
+            rate = 8.0 * self.refresh_bytes / duration if duration > 0 else 0.0
+            text += f", {len(self.refreshes)} texture refreshes ({self.refresh_bytes} bytes, {rate:.0f} bit/s)"
+        if self.loop is not None and self.loop.reinitialisations:
+            text += f", {self.loop.reinitialisations} re-initialisations asked by the analysis"
+        return text
 
     def record(self, path) -> None:
         info = self.info
@@ -304,9 +397,22 @@ class Sender:
         params = np.array(self.sent_params, float).reshape(-1, info.n_params)
         verts = np.array([shape.project(p, w, h) if np.all(np.isfinite(p)) else np.full((113, 2), np.nan)
                           for p in params]).reshape(-1, 113, 2)
+        extra = {"seq": np.array(self.sent_seq, np.int64), "lost": ~np.all(np.isfinite(params), axis=1)}
+        kinds = {"source_index": np.int64, "capture_ns": np.int64, "coded_bytes": np.int64, "wire_bytes": np.int64,
+                 "iterations": np.int64, "flags": np.int64, "intra": bool, "verdict": str}
+        for k, v in self.rows.items():
+            extra[k] = np.array(v, kinds.get(k, float))
+        extra["encode_ms"] = np.array(self.encode_ms, float)
+        extra["refresh_seq"] = np.array(self.refreshes, np.int64)
+        extra["info_bytes"] = np.int64(self.setup["info_bytes"])
+        extra["texture_bytes"] = np.int64(self.setup["texture_bytes"])
+        extra["refresh_bytes"] = np.int64(self.refresh_bytes)
+        extra["epoch"] = np.int64(info.epoch)
+        if self.loop is not None:
+            import json
+            extra["quality_loop"] = np.array(json.dumps(self.loop.as_dict()))
         track = ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float),
-                           verts, (w, h), info.fps, {"seq": np.array(self.sent_seq, np.int64),
-                                                     "lost": ~np.all(np.isfinite(params), axis=1)})
+                           verts, (w, h), info.fps, extra)
         try:
             track.save(path)
         except ParamFileError as e:
@@ -327,24 +433,57 @@ def start_session(args, feed: Feed, pub: EncoderPublisher, fps: float) -> Sender
                                   texture_size=TEXTURE_SIZE if texture is not None else (0, 0))
     except ProtocolError as e:
         raise InputError(f"cannot describe this session: {e}") from None
-    pub.publish_info(encode_message(info))
-    analysis = None
+    info_data = encode_message(info)
+    pub.publish_info(info_data)
+    analysis = loop = None
+    tex_data = b""
     if texture is not None:
         tex_msg = encode_texture(texture, info.epoch)
-        pub.publish_texture(encode_message(tex_msg))
+        tex_data = encode_message(tex_msg)
+        pub.publish_texture(tex_data)
         if not args.no_analysis:
-            from encoder.analysis_by_synthesis import AnalysisBySynthesis
-            shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
-            analysis = AnalysisBySynthesis(*info.image_size, shape, decode_texture(tex_msg))
-    pub.announce(encode_message(info))
+            analysis, loop = start_analysis(args, feed, info, decode_texture(tex_msg), fps)
+    pub.announce(info_data)
     if not args.quiet:
         print(f"{PROG}: session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x"
               f"{info.image_size[1]} at {fps:g} fps, {info.n_params} parameters, intra every "
               f"{info.intra_period} frames, texture {'%d bytes' % len(tex_msg.data) if texture is not None else 'none'}",
               file=sys.stderr, flush=True)
-    sender = Sender(pub, info, args.hysteresis, analysis)
+    sender = Sender(pub, info, args.hysteresis, analysis, loop)
+    sender.setup.update(info_bytes=len(info_data), texture_bytes=len(tex_data))
     pub.on_setup_query = sender.coder.request_intra    # a late joiner gets an intra frame at once
     return sender
+
+
+def start_analysis(args, feed: Feed, info, decoded_texture, fps: float):
+    """The encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual, its threshold
+    learnt from the enrolment frames (quantised fits, decoded texture: what the decoder would have drawn)."""
+    from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop
+    shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+    analysis = AnalysisBySynthesis(*info.image_size, shape, decoded_texture)
+    enrolment = feed.enrolment()
+    psnrs = None
+    if enrolment:
+        q = info.quantiser
+        psnrs = [analysis.compare(image, q.dequantise(q.quantise(p))).psnr_db for image, p in enrolment]
+    loop = QualityLoop.for_session(fps, psnrs, feed.threshold_info, args.texture_refresh,
+                                   can_reinitialise=isinstance(feed, TrackerFeed))
+    if not args.quiet and loop.threshold is not None:
+        t = loop.threshold
+        print(f"{PROG}: analysis-by-synthesis threshold {t.psnr_db:.2f} dB (enrolment residual PSNR "
+              f"{t.mean_db:.2f} +- {t.std_db:.2f} dB over {t.frames} frames)", file=sys.stderr, flush=True)
+    return analysis, loop
+
+
+def act(verdict: str, sender: Sender, feed: Feed, image, quiet: bool) -> None:
+    """What the analysis-by-synthesis asked for: re-initialise the tracker, or refresh the texture."""
+    if verdict == "reinitialise":
+        feed.reinitialise()
+    elif verdict == "refresh":
+        n = sender.refresh_texture(image)
+        if n and not quiet:
+            print(f"{PROG}: texture refresh after frame {sender.sent_seq[-1]} ({n} bytes): the residual stayed "
+                  f"below {sender.loop.threshold.psnr_db:.2f} dB with a good fit", file=sys.stderr, flush=True)
 
 
 def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.Event):
@@ -387,7 +526,7 @@ def stream(args, feed: Feed, pub: EncoderPublisher, fps: float, stop: threading.
             if not was_ready:
                 continue                  # this frame finished the enrolment (seconds ago): not a live frame
             capture_ns, t_capture = time.time_ns(), time.perf_counter()
-        sender.send(f, capture_ns, t_capture)
+        act(sender.send(f, capture_ns, t_capture, i - 1), sender, feed, image, args.quiet)
         if not args.quiet and sender.frames % max(1, int(round(fps * 10))) == 0:
             print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
     return sender
@@ -399,6 +538,8 @@ def main(argv=None) -> int:
         raise InputError("--frames must be at least 1")
     if args.fps is not None and not (0 < args.fps <= 1000):
         raise InputError("--fps must be in (0, 1000]")
+    if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
+        raise InputError("--enrol-seconds must be in (0, 60]")
     config = config_from_args(args)
     feed = open_feed(args)
     stop = threading.Event()

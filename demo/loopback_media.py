@@ -1,0 +1,171 @@
+"""What the loopback shows: a side-by-side video (source | decoded | residual) and PNG plots - parameter
+tracks against the truth like the paper's Fig. 12, the latency histogram, bits per frame, PSNR per frame.
+
+The residual panel is |source - decoded| over the face mask, amplified RESIDUAL_GAIN times (black: equal).
+"""
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+
+import cv2
+import numpy as np
+
+from common.cli import InputError
+
+RESIDUAL_GAIN = 4
+GLOBALS = ("rx", "ry", "rz", "scale", "tx", "ty")
+
+
+def residual_image(source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    d = cv2.absdiff(source, decoded).astype(np.uint16) * RESIDUAL_GAIN
+    out = np.minimum(d, 255).astype(np.uint8)
+    out[~mask] = 0
+    return out
+
+
+def _label(panel: np.ndarray, text: str) -> None:
+    scale = max(0.4, panel.shape[0] / 700.0)
+    cv2.putText(panel, text, (8, int(24 * scale) + 4), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255),
+                max(1, int(round(2 * scale))), cv2.LINE_AA)
+
+
+class SideBySide:
+    """Writes source | decoded | residual frames to an H.264 .mp4 (PyAV, yuv420p: plays everywhere)."""
+
+    def __init__(self, path: str, fps: float):
+        import av
+        self.path = str(path)
+        self._av = av
+        try:
+            self._c = av.open(self.path, "w")
+        except Exception as e:
+            raise InputError(f"cannot write video {path}: {e}") from None
+        self._s = self._c.add_stream("libx264", rate=Fraction(round(fps * 1000), 1000))
+        self._s.pix_fmt = "yuv420p"
+        self._s.options = {"crf": "20", "preset": "veryfast"}
+        self._size = None
+        self.frames = 0
+
+    def write(self, source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> None:
+        panels = [source.copy(), decoded.copy(), residual_image(source, decoded, mask)]
+        for p, text in zip(panels, ("source", "decoded", f"residual x{RESIDUAL_GAIN}")):
+            _label(p, text)
+        frame = np.ascontiguousarray(np.concatenate(panels, axis=1))
+        if self._size is None:
+            self._size = ((frame.shape[1] + 1) // 2 * 2, (frame.shape[0] + 1) // 2 * 2)
+            self._s.width, self._s.height = self._size
+        w, h = self._size
+        if frame.shape[:2] != (h, w):
+            frame = np.pad(frame, ((0, h - frame.shape[0]), (0, w - frame.shape[1]), (0, 0)), mode="edge")
+        for packet in self._s.encode(self._av.VideoFrame.from_ndarray(frame, format="rgb24")):
+            self._c.mux(packet)
+        self.frames += 1
+
+    def close(self) -> None:
+        if self._size is not None:
+            for packet in self._s.encode():
+                self._c.mux(packet)
+        self._c.close()
+
+
+# ------------------------------------------------------------------------------------------------ plots
+
+def _pyplot():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    return plt
+
+
+def plot_parameters(series, path: str) -> None:
+    """rx, ry, rz (degrees), scale, tx, ty (model units) against the frame number: the decoded track solid,
+    the truth dotted where it exists (the paper's Fig. 12)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(3, 2, figsize=(11, 8), sharex=True)
+    x = series.source_index
+    for ax, name in zip(axes.T.ravel(), GLOBALS):
+        k = 180.0 / math.pi if name.startswith("r") else 1.0
+        if name in series.names:
+            ax.plot(x, series.decoded_params[:, series.names.index(name)] * k, "-", color="C0", lw=1.4,
+                    label="decoded (estimated)")
+        if series.truth is not None and name in series.truth_names:
+            ax.plot(x, series.truth[:, series.truth_names.index(name)] * k, ":", color="k", lw=1.4, label="truth")
+        ax.set_ylabel(f"{name} ({'deg' if name.startswith('r') else 'model units' if name[0] == 't' else ''})")
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("source frame")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    fig.suptitle("Global parameters: estimated (solid) against truth (dotted)" if series.truth is not None
+                 else "Global parameters as decoded")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_latency(series, report: dict, path: str, targets: dict) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    v = series.latency_ms[np.isfinite(series.latency_ms)]
+    if v.size:
+        ax.hist(v, bins=min(60, max(10, v.size // 5)), color="C0", alpha=0.8)
+    lat = report["latency_ms"]
+    for q, style in (("p50", "-"), ("p99", "--")):
+        ax.axvline(lat[q], color="C1", ls=style, label=f"{q} {lat[q]:.2f} ms")
+    ax.axvline(targets["latency_p50_ms"], color="C2", ls="-", alpha=0.6, label=f"target p50 {targets['latency_p50_ms']:g} ms")
+    ax.axvline(targets["latency_p99_ms"], color="C2", ls="--", alpha=0.6, label=f"target p99 {targets['latency_p99_ms']:g} ms")
+    ax.set_xlabel("capture -> decoder frame rendered (ms)")
+    ax.set_ylabel("frames")
+    ax.legend(fontsize=8)
+    ax.set_title("Latency")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_bits(series, report: dict, path: str) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4))
+    x = series.seq
+    ax.bar(x[~series.intra], series.coded_bits[~series.intra], width=1.0, color="C0", label="predicted")
+    ax.bar(x[series.intra], series.coded_bits[series.intra], width=1.0, color="C3", label="intra")
+    mean = series.coded_bits.mean() if series.coded_bits.size else 0.0
+    ax.axhline(mean, color="k", lw=1, ls="--", label=f"mean {mean:.1f} bit/frame = {report['bitrate_bps']:.0f} bit/s")
+    for s in series.refresh_seq:
+        ax.axvline(s + 0.5, color="C2", lw=1, alpha=0.7)
+    ax.set_xlabel("frame (sequence number)")
+    ax.set_ylabel("coded bits")
+    ax.set_title("Bits per frame (entropy-coded parameters)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_psnr(series, path: str) -> None:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(series.seq, series.decoder_psnr, "-", color="C0", lw=1.6, label="decoder output vs source")
+    ax.plot(series.seq, series.encoder_psnr, ":", color="C3", lw=1.6, label="encoder prediction (analysis-by-synthesis)")
+    if series.threshold_db:
+        ax.axhline(series.threshold_db, color="k", ls="--", lw=1, label=f"learnt threshold {series.threshold_db:.1f} dB")
+    for s in series.refresh_seq:
+        ax.axvline(s + 0.5, color="C2", lw=1, alpha=0.7)
+    ax.set_xlabel("frame (sequence number)")
+    ax.set_ylabel("face-region PSNR (dB)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_plots(series, report: dict, folder, targets: dict) -> dict:
+    """All plots into `folder`; {name: path}."""
+    import os
+    paths = {k: os.path.join(folder, f"{k}.png") for k in ("parameters", "latency", "bits", "psnr")}
+    plot_parameters(series, paths["parameters"])
+    plot_latency(series, report, paths["latency"], targets)
+    plot_bits(series, report, paths["bits"])
+    plot_psnr(series, paths["psnr"])
+    return paths

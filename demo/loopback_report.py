@@ -1,0 +1,283 @@
+"""The loopback's measurements: the decoder's rendered frames against the source over the face mask, the
+encoder's analysis-by-synthesis prediction of the same (Sec. II.A, Fig. 1), bit rates, latency, timings.
+
+`measure(files, source, ...)` walks the source once, matching every decoded frame to its source frame by
+sequence number (the encoder records each frame's source index), and returns the report (ARCHITECTURE.md's
+keys plus extras) and the per-frame series the plots and the side-by-side video use.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from decoder.report import percentiles
+
+REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",
+               "texture_bytes", "setup_bytes", "latency_ms", "psnr_db", "encoder_residual_psnr_db",
+               "encoder_ms_per_frame", "decoder_ms_per_frame", "iterations_per_frame")
+
+# Issue 6's targets, on the embedded default at 25 fps
+TARGETS = {"latency_p50_ms": 8.0, "latency_p99_ms": 20.0, "bitrate_bps": 1000.0, "psnr_db": 30.0,
+           "encoder_ms_per_frame": 5.0}
+FIDELITY_DB = 0.1          # decoder PSNR = encoder prediction within this (same renderer, parameters, texture)
+
+
+@dataclass
+class Series:
+    """Per-frame figures, for plots: one entry per sent frame (index by seq order) and per decoded frame."""
+
+    seq: np.ndarray
+    source_index: np.ndarray
+    coded_bits: np.ndarray
+    intra: np.ndarray
+    encoder_psnr: np.ndarray         # NaN where not measured
+    decoder_psnr: np.ndarray         # NaN where the frame was not rendered
+    latency_ms: np.ndarray           # per rendered frame
+    sent_params: np.ndarray          # (N, P) dequantised
+    decoded_params: np.ndarray       # (N, P) NaN where not rendered
+    names: list
+    truth: np.ndarray | None = None  # (N, P') truth rows at the source indices (when truth exists)
+    truth_names: list = field(default_factory=list)
+    threshold_db: float | None = None
+    refresh_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _stat(values) -> dict:
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return {"mean": float(v.mean()) if v.size else 0.0, "min": float(v.min()) if v.size else 0.0}
+
+
+def _p50_p99(values) -> dict:
+    p = percentiles(values)
+    return {"p50": p["p50"], "p99": p["p99"]}
+
+
+def decoded_frame_paths(folder) -> list:
+    import os
+    if not os.path.isdir(folder):
+        return []
+    return sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.startswith("frame_") and f.endswith(".png"))
+
+
+def measure(files, source, truth=None, on_frame=None, live: bool = False, initialisation: str = "automatic"):
+    """The report and Series of one loopback run. `source`: an open FrameSource of the input (read once,
+    from its first frame); `truth`: a ParamTrack of the input or None; `on_frame(source_rgb, decoded_rgb,
+    mask)` is called for every decoded frame in order (the side-by-side video)."""
+    from common.projection import FaceShape
+    from common.renderer import Renderer
+    from encoder.analysis_by_synthesis import face_residual
+
+    sent = np.load(files.sent, allow_pickle=False)
+    dec = np.load(files.decoded, allow_pickle=False)
+    with open(files.decoder_report) as fh:
+        drep = json.load(fh)
+    names = [str(x) for x in sent["names"]]
+    w, h = (int(x) for x in sent["image_size"])
+    nominal_fps = float(sent["fps"])
+    seq = sent["seq"].astype(np.int64)
+    n_sent = int(seq.size)
+    src_of = dict(zip(seq.tolist(), sent["source_index"].tolist()))
+    row_of = {s: k for k, s in enumerate(seq.tolist())}
+
+    # ---- decoder frames against the source, matched by sequence number
+    dseq = dec["seq"].astype(np.int64)
+    dparams = np.asarray(dec["params"], float)
+    paths = decoded_frame_paths(files.frames)
+    if len(paths) != len(dseq):
+        raise ValueError(f"{len(paths)} decoded frames on disk for {len(dseq)} rendered frames recorded")
+    shape = FaceShape(au_names=names[6:], su_names=[str(x) for x in sent["shape_names"]],
+                      sigma=np.asarray(sent["shape"], float))
+    decoder_psnr = np.full(n_sent, np.nan)
+    decoder_ssim = np.full(n_sent, np.nan)
+    decoded_params = np.full((n_sent, len(names)), np.nan)
+    order = sorted(range(len(dseq)), key=lambda k: src_of.get(int(dseq[k]), -1))
+    renderer = Renderer(w, h, shape.model)
+    try:
+        frames = iter(source)
+        j, image = -1, None
+        for k in order:
+            s = int(dseq[k])
+            if s not in src_of:
+                continue
+            target = src_of[s]
+            while j < target:
+                image = next(frames, None)
+                j += 1
+                if image is None:
+                    break
+            if image is None:
+                break
+            decoded = cv2.cvtColor(cv2.imread(paths[k], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            vertices, depth = shape.project_with_depth(dparams[k], w, h)
+            _, mask = renderer.render(vertices, depth)        # where the decoder drew the face
+            r = face_residual(image, decoded, mask)
+            if r.valid:
+                decoder_psnr[row_of[s]] = min(r.psnr_db, 200.0)
+                decoder_ssim[row_of[s]] = r.ssim
+            decoded_params[row_of[s]] = dparams[k]
+            if on_frame is not None:
+                on_frame(image, decoded, mask)
+    finally:
+        renderer.release()
+
+    # ---- the encoder's own figures
+    enc_psnr = np.where(sent["psnr_db"] > 0, sent["psnr_db"], np.nan)
+    enc_ssim = np.where(sent["psnr_db"] > 0, sent["ssim"], np.nan)
+    both = np.isfinite(enc_psnr) & np.isfinite(decoder_psnr)
+    diff = np.abs(decoder_psnr[both] - enc_psnr[both])
+    coded_bytes = int(sent["coded_bytes"].sum())
+    wire_bytes = int(sent["wire_bytes"].sum())
+    capture = sent["capture_ns"].astype(np.float64) * 1e-9
+    span = float(capture[-1] - capture[0]) if n_sent > 1 else 0.0
+    measured_fps = (n_sent - 1) / span if span > 0 else nominal_fps
+    # bit rates per second of video: the source's own clock for files (so an encoder that fell behind real
+    # time does not look cheaper), the capture clock for a camera
+    rate = measured_fps if live else nominal_fps
+    duration = n_sent / rate if rate > 0 else 0.0
+    per_s = (lambda b: 8.0 * b / duration) if duration > 0 else (lambda b: 0.0)
+    refresh_bytes = int(sent["refresh_bytes"])
+    tracked = ~sent["lost"].astype(bool)
+    loop = json.loads(str(sent["quality_loop"])) if "quality_loop" in sent.files else None
+    flags = sent["flags"].astype(np.int64)
+
+    report = {
+        "frames_sent": n_sent,
+        "frames_received": int(drep["frames_received"]),
+        "frames_lost": int(drep["frames_lost"]),
+        "fps": float(drep["fps"]),
+        "bitrate_bps": per_s(coded_bytes),
+        "wire_bitrate_bps": per_s(wire_bytes),
+        "texture_bytes": int(sent["texture_bytes"]),
+        "setup_bytes": int(sent["info_bytes"]) + int(sent["texture_bytes"]),
+        "latency_ms": dict(drep["latency_ms"]),
+        "psnr_db": _stat(decoder_psnr),
+        "encoder_residual_psnr_db": _stat(enc_psnr),
+        "encoder_ms_per_frame": _p50_p99(sent["total_ms"]),
+        "decoder_ms_per_frame": dict(drep["decoder_ms_per_frame"]),
+        "iterations_per_frame": float(sent["iterations"][tracked].mean()) if tracked.any() else 0.0,
+        # ---- extras
+        "duration_s": duration,
+        "coded_bytes": coded_bytes,
+        "wire_bytes": wire_bytes,
+        "nominal_fps": nominal_fps,
+        "sent_fps": measured_fps,
+        "frames_rendered": int(drep.get("frames_rendered", len(dseq))),
+        "frames_compared": int(np.isfinite(decoder_psnr).sum()),
+        "frames_face_lost": int((~tracked).sum()),
+        "ssim": float(np.nanmean(decoder_ssim)) if np.isfinite(decoder_ssim).any() else 0.0,
+        "encoder_residual_ssim": float(np.nanmean(enc_ssim)) if np.isfinite(enc_ssim).any() else 0.0,
+        "psnr_fidelity_db": {"max_abs_diff": float(diff.max()) if diff.size else 0.0,
+                             "mean_abs_diff": float(diff.mean()) if diff.size else 0.0,
+                             "frames": int(both.sum()), "tolerance": FIDELITY_DB},
+        "encoder_track_ms_per_frame": _p50_p99(sent["encode_ms"]),
+        "encoder_analysis_ms_per_frame": _p50_p99(sent["analysis_ms"]),
+        "transport_ms": dict(drep.get("transport_ms", {})),
+        "texture_refreshes": int(sent["refresh_seq"].size),
+        "texture_refresh_bytes": refresh_bytes,
+        "total_bitrate_bps": per_s(coded_bytes + refresh_bytes),
+        "reinitialisations": int(np.count_nonzero(flags & 0x02)),
+        "quality_loop": loop,
+        "initialisation": initialisation,
+        "image_size": [w, h],
+        "rejected": dict(drep.get("rejected", {})),
+    }
+    truth_rows = None
+    truth_names: list = []
+    if truth is not None:
+        idx = sent["source_index"].astype(np.int64)
+        ok = (idx >= 0) & (idx < len(truth.params))
+        truth_names = list(truth.names)
+        truth_rows = np.full((n_sent, len(truth_names)), np.nan)
+        truth_rows[ok] = np.asarray(truth.params, float)[idx[ok]]
+        report["pose_error_vs_truth"] = pose_errors(decoded_params, names, truth_rows, truth_names)
+    threshold = (loop or {}).get("threshold")
+    series = Series(seq, sent["source_index"].astype(np.int64), 8 * sent["coded_bytes"].astype(np.int64),
+                    sent["intra"].astype(bool), enc_psnr, decoder_psnr,
+                    np.asarray(dec["latency_ms"], float) if "latency_ms" in dec.files else np.zeros(0),
+                    np.asarray(sent["params"], float), decoded_params, names, truth_rows, truth_names,
+                    threshold["psnr_db"] if threshold else None,
+                    sent["refresh_seq"].astype(np.int64))
+    return report, series
+
+
+def pose_errors(est, est_names, truth, truth_names) -> dict:
+    """RMS error of the six global parameters of the decoded track against the truth (rotations in
+    degrees, scale as is, translations in model units), over frames where both exist."""
+    out = {}
+    for name in ("rx", "ry", "rz", "scale", "tx", "ty"):
+        if name not in est_names or name not in truth_names:
+            continue
+        d = est[:, est_names.index(name)] - truth[:, truth_names.index(name)]
+        d = d[np.isfinite(d)]
+        if d.size:
+            out[name] = float(np.sqrt(np.mean(d * d)) * (180.0 / math.pi if name in ("rx", "ry", "rz") else 1.0))
+    return out
+
+
+# ------------------------------------------------------------------------------------------- the table
+
+def _check(ok: bool) -> str:
+    return "ok" if ok else "MISSED"
+
+
+def target_checks(report: dict) -> dict:
+    """{target: (figure, limit, met)} for issue 6's targets."""
+    lat = report["latency_ms"]
+    return {
+        "latency p50 (ms)": (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"]),
+        "latency p99 (ms)": (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"]),
+        "bit rate (bit/s)": (report["bitrate_bps"], f"<= {TARGETS['bitrate_bps']:g}",
+                             report["bitrate_bps"] <= TARGETS["bitrate_bps"]),
+        "face PSNR (dB)": (report["psnr_db"]["mean"], f">= {TARGETS['psnr_db']:g}",
+                           report["psnr_db"]["mean"] >= TARGETS["psnr_db"]),
+        "encoder ms/frame p50": (report["encoder_ms_per_frame"]["p50"], f"<= {TARGETS['encoder_ms_per_frame']:g}",
+                                 report["encoder_ms_per_frame"]["p50"] <= TARGETS["encoder_ms_per_frame"]),
+        "decoder = encoder PSNR (dB)": (report["psnr_fidelity_db"]["max_abs_diff"], f"<= {FIDELITY_DB:g}",
+                                        report["psnr_fidelity_db"]["max_abs_diff"] <= FIDELITY_DB),
+    }
+
+
+def summary_table(report: dict, title: str = "") -> str:
+    """The one-screen summary printed at the end of `demo loopback`."""
+    r = report
+    lat, enc, dec = r["latency_ms"], r["encoder_ms_per_frame"], r["decoder_ms_per_frame"]
+    fid = r["psnr_fidelity_db"]
+    rows = [
+        ("frames sent / received / lost", f"{r['frames_sent']} / {r['frames_received']} / {r['frames_lost']}"),
+        ("frame rate (fps)", f"{r['fps']:.2f} received, {r['nominal_fps']:g} nominal"),
+        ("bit rate, coded parameters", f"{r['bitrate_bps']:.0f} bit/s ({r['coded_bytes']} bytes in "
+                                        f"{r['duration_s']:.2f} s)"),
+        ("bit rate on the wire (headers)", f"{r['wire_bitrate_bps']:.0f} bit/s"),
+        ("texture / setup bytes", f"{r['texture_bytes']} / {r['setup_bytes']}"),
+        ("texture refreshes", f"{r['texture_refreshes']} ({r['texture_refresh_bytes']} bytes; params + "
+                              f"refreshes {r['total_bitrate_bps']:.0f} bit/s)"),
+        ("latency capture->rendered (ms)", f"p50 {lat['p50']:.2f}  p95 {lat['p95']:.2f}  p99 {lat['p99']:.2f}  "
+                                          f"max {lat['max']:.2f}"),
+        ("face PSNR, decoder (dB)", f"mean {r['psnr_db']['mean']:.2f}  min {r['psnr_db']['min']:.2f}  "
+                                    f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
+        ("face PSNR, encoder predicted (dB)", f"mean {r['encoder_residual_psnr_db']['mean']:.2f}  "
+                                              f"min {r['encoder_residual_psnr_db']['min']:.2f}"),
+        ("decoder vs prediction (dB)", f"max |diff| {fid['max_abs_diff']:.4f} over {fid['frames']} frames"),
+        ("encoder ms/frame (track+code+A-b-S)", f"p50 {enc['p50']:.2f}  p99 {enc['p99']:.2f}  (analysis "
+                                                f"p50 {r['encoder_analysis_ms_per_frame']['p50']:.2f})"),
+        ("decoder ms/frame (in->rendered)", f"p50 {dec['p50']:.2f}  p99 {dec['p99']:.2f}"),
+        ("AAM iterations per frame", f"{r['iterations_per_frame']:.2f}"),
+        ("re-initialisations / face lost", f"{r['reinitialisations']} / {r['frames_face_lost']} frames"),
+        ("initialisation", r["initialisation"]),
+    ]
+    if r.get("pose_error_vs_truth"):
+        e = r["pose_error_vs_truth"]
+        rows.append(("pose RMS vs truth", "  ".join(f"{k} {v:.3g}{'deg' if k[0] == 'r' else ''}"
+                                                    for k, v in e.items())))
+    width = max(len(k) for k, _ in rows)
+    lines = [title] if title else []
+    lines += [f"  {k:<{width}}  {v}" for k, v in rows]
+    lines.append("  targets (issue 6, embedded default at 25 fps):")
+    for name, (value, limit, met) in target_checks(r).items():
+        lines.append(f"    {name:<28} {value:10.3f}   {limit:<8} {_check(met)}")
+    return "\n".join(lines)

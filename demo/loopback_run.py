@@ -1,0 +1,231 @@
+"""The loopback pair: a decoder process and an encoder process over Zenoh on 127.0.0.1, watched by a stats
+monitor for the progress bar (the whole of Fig. 1 on one machine: encoder, channel, decoder).
+
+The decoder listens on a free port and the encoder connects to it; the monitor (this process) listens on a
+second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
+their own process group and get SIGTERM if this process dies; `PairRun.close()` ends whatever still runs.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from common.cli import InputError
+
+PY = sys.executable
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _die_with_parent() -> None:   # pragma: no cover - runs in the child between fork and exec
+    """Linux: the child gets SIGTERM when the loopback process dies, however it dies."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+    except Exception:
+        pass
+    os.setpgrp()                  # Ctrl-C in a terminal reaches the loopback, which stops the encoder first
+
+
+class Child:
+    """One child process, its output (stdout and stderr together) in a log file."""
+
+    def __init__(self, name: str, args: list[str], log: Path):
+        self.name, self.log = name, Path(log)
+        self._fh = open(self.log, "w")
+        kwargs = {"preexec_fn": _die_with_parent} if os.name == "posix" else {}
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.p = subprocess.Popen([PY, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, env=env, **kwargs)
+
+    def text(self) -> str:
+        try:
+            return self.log.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def last_line(self) -> str:
+        lines = [ln for ln in self.text().splitlines() if ln.strip()]
+        return lines[-1] if lines else f"{self.name} exited without a word"
+
+    @property
+    def returncode(self):
+        return self.p.poll()
+
+    def interrupt(self) -> None:
+        if self.p.poll() is None:
+            self.p.send_signal(signal.SIGINT)
+
+    def close(self, grace: float = 5.0) -> None:
+        """Terminate, then kill; always reaps the process and closes the log."""
+        if self.p.poll() is None:
+            self.p.terminate()
+            try:
+                self.p.wait(grace)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(grace)
+        self._fh.close()
+
+
+class StatsMonitor:
+    """Subscribes to the session's `stats` (a third Zenoh peer, listening on its own port): frames reported
+    so far and the latest residual PSNR, for the progress bar. Never on the encoder -> decoder path."""
+
+    def __init__(self, session: str, endpoint: str):
+        from protocol.keys import SessionKeys
+        from protocol.session import build_config, open_session
+        self.frames = 0
+        self.psnr_db = 0.0
+        self._lock = threading.Lock()
+        self._z = open_session(build_config(listen=[endpoint]))
+        self._sub = self._z.declare_subscriber(SessionKeys.of(session).stats, self._on_sample)
+
+    def _on_sample(self, sample) -> None:
+        from protocol.messages import ProtocolError, StatsMessage, decode_message
+        try:
+            msg = decode_message(sample.payload.to_bytes())
+        except ProtocolError:
+            return
+        if isinstance(msg, StatsMessage):
+            with self._lock:
+                self.frames += 1
+                if msg.psnr_db > 0:
+                    self.psnr_db = float(msg.psnr_db)
+
+    def snapshot(self) -> tuple[int, float]:
+        with self._lock:
+            return self.frames, self.psnr_db
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        finally:
+            self._z.close()
+
+
+@dataclass
+class PairFiles:
+    """What the pair leaves in its work folder."""
+
+    work: Path
+    sent: Path = field(init=False)          # encoder --record (parameters, residuals, timings, bytes)
+    decoded: Path = field(init=False)       # decoder --record (parameters, latency per rendered frame)
+    decoder_report: Path = field(init=False)
+    frames: Path = field(init=False)        # decoder --frames-dir: every rendered frame, lossless PNG
+    encoder_log: Path = field(init=False)
+    decoder_log: Path = field(init=False)
+
+    def __post_init__(self):
+        w = Path(self.work)
+        self.sent, self.decoded, self.decoder_report = w / "sent.npz", w / "decoded.npz", w / "decoder.json"
+        self.frames, self.encoder_log, self.decoder_log = w / "decoded_frames", w / "encoder.log", w / "decoder.log"
+
+
+@dataclass
+class PairOptions:
+    input: str
+    init_from: str | None = None
+    frames: int | None = None               # frames to send (after the enrolment)
+    enrol_seconds: float | None = None
+    texture_refresh: bool = False
+    fps: float | None = None
+    timeout: float | None = None            # seconds for the whole run (None: no limit, e.g. a camera)
+    extra_encoder_args: tuple = ()
+
+
+def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event | None = None) -> PairFiles:
+    """Run decoder and encoder to the end of the input (or until `stop` is set: the encoder is interrupted
+    and the decoder drains). `progress(frames_reported, psnr_db)` is called about ten times a second.
+    Raises InputError with the child's own line when a child fails; children never outlive this call."""
+    from protocol.session import free_tcp_endpoint
+    files = PairFiles(Path(work))
+    session = f"loopback-{os.getpid()}-{int(time.time() * 1000) % 100000}"
+    dec_ep, mon_ep = free_tcp_endpoint(), free_tcp_endpoint()
+    stop = stop or threading.Event()
+    children: list[Child] = []
+    monitor = None
+    try:
+        decoder = Child("decoder", ["-m", "decoder", "--session", session, "--listen", dec_ep, "--exit-on-end",
+                                    "--report", str(files.decoder_report), "--record", str(files.decoded),
+                                    "--frames-dir", str(files.frames)], files.decoder_log)
+        children.append(decoder)
+        _wait_for(decoder, "waiting for session", 60.0)
+        enc_args = ["-m", "encoder", "send", opts.input, "--session", session, "--connect", dec_ep,
+                    "--connect", mon_ep, "--wait-for-decoder", "30", "--record", str(files.sent), "--linger", "0.5"]
+        if opts.init_from:
+            enc_args += ["--init-from", opts.init_from]
+        if opts.frames:
+            enc_args += ["--frames", str(int(opts.frames))]
+        if opts.enrol_seconds:
+            enc_args += ["--enrol-seconds", f"{opts.enrol_seconds:g}"]
+        if opts.texture_refresh:
+            enc_args.append("--texture-refresh")
+        if opts.fps:
+            enc_args += ["--fps", f"{opts.fps:g}"]
+        enc_args += list(opts.extra_encoder_args)
+        encoder = Child("encoder", enc_args, files.encoder_log)
+        children.append(encoder)
+        # Zenoh's threads start here, after both children were forked (preexec_fn and threads do not mix);
+        # the encoder's connection to the monitor is retried until it listens.
+        monitor = StatsMonitor(session, mon_ep)
+        deadline = None if opts.timeout is None else time.monotonic() + opts.timeout
+        interrupted = False
+        while encoder.returncode is None:
+            if stop.is_set() and not interrupted:
+                encoder.interrupt()
+                interrupted = True
+            if deadline is not None and time.monotonic() > deadline:
+                raise InputError(f"the loopback did not finish within {opts.timeout:.0f} s "
+                                 f"(encoder log: {files.encoder_log})")
+            if decoder.returncode is not None:
+                raise InputError(f"the decoder stopped early: {decoder.last_line()}")
+            if progress is not None:
+                progress(*monitor.snapshot())
+            time.sleep(0.1)
+        if encoder.returncode != 0:
+            raise InputError(_child_error(encoder))
+        end = time.monotonic() + 30.0
+        while decoder.returncode is None and time.monotonic() < end:
+            time.sleep(0.05)
+        if progress is not None:
+            progress(*monitor.snapshot())
+        if decoder.returncode is None:
+            decoder.interrupt()                    # it writes its report on SIGINT too
+            try:
+                decoder.p.wait(10)
+            except subprocess.TimeoutExpired:
+                pass
+        if decoder.returncode not in (0, None):
+            raise InputError(_child_error(decoder))
+        for path in (files.sent, files.decoded, files.decoder_report):
+            if not path.exists():
+                raise InputError(f"the loopback left no {path.name}: see {files.encoder_log} and {files.decoder_log}")
+        return files
+    finally:
+        for child in reversed(children):
+            child.close()
+        if monitor is not None:
+            monitor.close()
+
+
+def _child_error(child: Child) -> str:
+    line = child.last_line()
+    prefix = "python -m "
+    return line if line.startswith(prefix) else f"{child.name}: {line}"
+
+
+def _wait_for(child: Child, needle: str, timeout: float) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if needle in child.text():
+            return
+        if child.returncode is not None:
+            raise InputError(_child_error(child))
+        time.sleep(0.05)
+    raise InputError(f"the {child.name} did not start within {timeout:.0f} s (log: {child.log})")

@@ -1,0 +1,123 @@
+"""The encoder's analysis-by-synthesis (Sec. II.A, Fig. 1): the face residual over the mask's bounding box equals
+the full-frame measures, the learnt threshold, and the QualityLoop's re-initialise / texture-refresh decisions."""
+import math
+
+import cv2
+import numpy as np
+import pytest
+import skimage.data
+
+from common.params import PAPER_AUS
+from common.projection import FaceShape
+from common.quality import psnr, residual_energy, ssim
+from encoder.analysis_by_synthesis import (BELOW, OK, REFRESH, REINITIALISE, AnalysisBySynthesis, QualityLoop,
+                                           ResidualThreshold, face_residual, good_fit_error, mask_box)
+
+W = H = 256
+
+
+def face_texture():
+    return cv2.resize(skimage.data.astronaut()[30:230, 150:320], (128, 128), interpolation=cv2.INTER_AREA)
+
+
+def pose(ry=0.1, jaw=0.3):
+    p = np.zeros(6 + len(PAPER_AUS))
+    p[1], p[6] = ry, jaw
+    return p
+
+
+@pytest.fixture(scope="module")
+def analysis():
+    a = AnalysisBySynthesis(W, H, FaceShape(au_names=PAPER_AUS), face_texture())
+    yield a
+    a.close()
+
+
+def test_residual_on_the_mask_box_equals_the_full_frame_measures(analysis):
+    rng = np.random.default_rng(0)
+    rendered, mask = analysis.synthesise(pose())
+    source = np.clip(rendered.astype(int) + rng.integers(-20, 21, rendered.shape), 0, 255).astype(np.uint8)
+    source[:40] = 255                       # outside the face: must not count
+    r = face_residual(source, rendered, mask)
+    assert r.valid and r.face_pixels == int(mask.sum())
+    assert r.psnr_db == pytest.approx(psnr(source, rendered, mask), abs=1e-9)
+    assert r.energy == pytest.approx(residual_energy(source.astype(float), rendered.astype(float), mask), rel=1e-12)
+    assert r.ssim == pytest.approx(ssim(source, rendered, mask), abs=1e-5)      # float32 SSIM
+    rows, cols = mask_box(mask)
+    assert mask[rows, cols].sum() == mask.sum()
+
+
+def test_uint8_residual_energy_is_the_float_one_exactly():
+    rng = np.random.default_rng(1)
+    a, b = (rng.integers(0, 256, (37, 53, 3), dtype=np.uint8) for _ in range(2))
+    mask = rng.random((37, 53)) > 0.4
+    assert residual_energy(a, b, mask) == residual_energy(a.astype(float), b.astype(float), mask)
+    assert residual_energy(a[5:30, 7:40], b[5:30, 7:40], mask[5:30, 7:40]) == \
+        residual_energy(a[5:30, 7:40].astype(float), b[5:30, 7:40].astype(float), mask[5:30, 7:40])
+    with pytest.raises(ValueError):
+        residual_energy(a, b, np.zeros((37, 53), bool))
+
+
+def test_compare_renders_what_the_decoder_draws(analysis):
+    rendered, mask = analysis.synthesise(pose(0.2, 0.5))
+    same = analysis.compare(rendered, pose(0.2, 0.5))
+    assert same.valid and math.isinf(same.psnr_db) and same.ssim == pytest.approx(1.0)
+    moved = analysis.compare(rendered, pose(0.25, 0.5))
+    assert moved.valid and 10 < moved.psnr_db < 60
+    off = analysis.compare(rendered, np.r_[0, 0, 0, 0, 50.0, 0, np.zeros(6)])   # far outside the image
+    assert not off.valid
+
+
+def test_threshold_is_mean_minus_k_std_with_a_floor():
+    t = ResidualThreshold.learn([30, 32, 34, 0, float("nan")])     # 0 = not measured, NaN ignored
+    assert t.frames == 3 and t.mean_db == pytest.approx(32)
+    assert t.psnr_db == pytest.approx(32 - max(3 * t.std_db, 3.0))
+    wide = ResidualThreshold.learn([20, 30, 40], k=3, min_margin_db=1.0)
+    assert wide.psnr_db == pytest.approx(30 - 3 * np.std([20, 30, 40]))
+    with pytest.raises(ValueError):
+        ResidualThreshold.learn([0, float("nan")])
+
+
+def test_good_fit_bound_from_the_tracker_figures():
+    assert good_fit_error({"e_good_max": 0.01, "e_bad_p10": 0.51}) == pytest.approx(0.06)
+    assert math.isinf(good_fit_error({})) and math.isinf(good_fit_error(None))
+
+
+def test_bad_fit_below_threshold_reinitialises_once_per_cooldown():
+    loop = QualityLoop.for_session(25, [30.0] * 25, {"e_good_max": 0.01, "e_bad_p10": 0.51})
+    assert loop.threshold.psnr_db == pytest.approx(27.0)
+    assert loop.observe(29.0, 0.5) == OK                       # above T: fine whatever the fit
+    assert loop.observe(20.0, 0.5) == REINITIALISE             # below T, fit bad
+    assert [loop.observe(20.0, 0.5) for _ in range(24)] == [BELOW] * 24    # one second of cooldown
+    assert loop.observe(20.0, 0.5) == REINITIALISE
+    assert loop.observe(20.0, 0.5, lost=True) == OK            # the tracker's own lost path handles it
+    assert loop.observe(0.0, 0.5) == OK                        # not measured
+    assert loop.reinitialisations == 2
+
+
+def test_lasting_mismatch_with_a_good_fit_refreshes_the_texture_only_when_enabled():
+    for enabled in (False, True):
+        loop = QualityLoop.for_session(25, [30.0] * 25, {"e_good_max": 0.01, "e_bad_p10": 0.51},
+                                       texture_refresh=enabled)
+        verdicts = [loop.observe(20.0, 0.02) for _ in range(9)]
+        assert verdicts == [BELOW] * 9 and loop.reinitialisations == 0
+        assert loop.observe(20.0, 0.02) == (REFRESH if enabled else BELOW)      # the 10th in a row
+        assert loop.mismatch_frames == 10
+        later = [loop.observe(20.0, 0.02) for _ in range(60)]
+        assert later.count(REFRESH) == (1 if enabled else 0)                   # two seconds of cooldown
+
+
+def test_a_dip_shorter_than_the_run_does_not_refresh():
+    loop = QualityLoop.for_session(25, [30.0] * 25, None, texture_refresh=True)
+    for _ in range(5):
+        assert [loop.observe(20.0) for _ in range(9)] == [BELOW] * 9
+        assert loop.observe(29.0) == OK                        # the run is broken
+    assert loop.refreshes == 0
+
+
+def test_a_replay_learns_its_threshold_from_its_first_second():
+    loop = QualityLoop.for_session(10, None, None, texture_refresh=True, can_reinitialise=False)
+    assert loop.threshold is None
+    assert [loop.observe(30.0 + (i % 2)) for i in range(10)] == [OK] * 10
+    assert loop.threshold is not None and loop.threshold.frames == 10
+    assert loop.observe(10.0, 1e9) == BELOW                   # cannot re-initialise a replay
