@@ -93,7 +93,7 @@ class ModelProjection:
         p = np.atleast_2d(p)
         pts = self._standard[None] + (p[:, 6:] @ self._modes).reshape(len(p), -1, 3)
         rows = rotation_rows(p[:, 0], p[:, 1], p[:, 2])                          # (B, 2, 3)
-        xy = (1.0 + p[:, 3, None, None]) * np.einsum("bvk,bjk->bvj", pts, rows)
+        xy = (1.0 + p[:, 3, None, None]) * np.matmul(pts, rows.transpose(0, 2, 1))
         w, h = self.frame_size
         uv = np.empty_like(xy)
         uv[..., 0] = w / 2 + self.f * (xy[..., 0] + p[:, 4, None])

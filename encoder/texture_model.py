@@ -86,10 +86,16 @@ class TextureModel:
         t = photometric_normalise(t)
         mean = t.mean(0)
         centred = t - mean
-        _, s, vt = np.linalg.svd(centred, full_matrices=False)
-        var = s ** 2 / max(1, len(t) - 1)
-        keep = int(min(n_modes, np.sum(s > 1e-9 * max(1.0, s[0] if len(s) else 1.0))))
-        return cls(mean, vt[:keep].copy(), var[:keep].copy(), len(t))
+        # PCA through the small (N, N) Gram matrix: N textures << L values
+        evals, evecs = np.linalg.eigh(centred @ centred.T)
+        order = np.argsort(evals)[::-1]
+        evals, evecs = np.clip(evals[order], 0.0, None), evecs[:, order]
+        s_ = np.sqrt(evals)
+        keep = int(min(n_modes, np.sum(s_ > 1e-6 * max(1.0, s_[0] if len(s_) else 1.0))))
+        modes = (evecs[:, :keep].T @ centred) / s_[:keep, None]
+        modes /= np.linalg.norm(modes, axis=1, keepdims=True)
+        var = evals[:keep] / max(1, len(t) - 1)
+        return cls(mean, modes, var, len(t))
 
     # ---- Eq. (8)-(11), the plain way (the search uses the fused form in encoder.aam) ----------------
     def analyse(self, j: np.ndarray) -> np.ndarray:

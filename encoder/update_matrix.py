@@ -24,10 +24,9 @@ def parameter_steps(p: np.ndarray, h: float = DEFAULT_STEP) -> np.ndarray:
     return steps
 
 
-def residuals(texture, vectors: np.ndarray) -> np.ndarray:
-    """Eq. (9)-(10) for a stack (B, L) of raw normalised images: r = j' - x-bar - X X^T (j' - x-bar)."""
-    d = photometric_normalise(vectors) - texture.mean
-    return d - (d @ texture.modes.T) @ texture.modes
+def project_out_modes(texture, vectors: np.ndarray) -> np.ndarray:
+    """(I - X X^T) applied to each row: the linear part of Eq. (9)-(10), r = (I - X X^T)(j' - x-bar)."""
+    return vectors - (vectors @ texture.modes.T) @ texture.modes
 
 
 @dataclass
@@ -57,7 +56,9 @@ class UpdateMatrix:
         j, perturb p_n by +-k h_j q_j, k = 1..K/2, take the residuals (Eq. 10) and average the central
         differences. Eq. (26) as printed divides every difference by 2h; each term here is divided by its
         own 2 k h_j, so each is a derivative estimate like Eq. (25) and G is their mean. All perturbed
-        vertex sets of a frame are projected in one batch; the normaliser is reused."""
+        vertex sets of a frame are projected in one batch; the normaliser is reused. Since
+        r = (I - X X^T)(j' - x-bar) is linear in the normalised image j', the differences of the j' are
+        averaged first and (I - X X^T) is applied once to the mean, which gives the same G."""
         t0 = time.perf_counter()
         params = [np.asarray(p, float) for p in params]
         n_p = len(params[0])
@@ -72,9 +73,9 @@ class UpdateMatrix:
             P[np.arange(n_p), :, :, np.arange(n_p)] += delta
             verts = projection.vertices(P.reshape(-1, n_p), work)
             J = np.stack([normaliser.vector(work.image, v) for v in verts])
-            R = residuals(texture, J).reshape(n_p, half, 2, -1)
-            diff = (R[:, :, 0] - R[:, :, 1]) / (2.0 * delta[:, :, 0, None])    # Eq. (25) per k
+            Jn = photometric_normalise(J).reshape(n_p, half, 2, -1)               # j' (Sec. V.A)
+            diff = (Jn[:, :, 0] - Jn[:, :, 1]) / (2.0 * delta[:, :, 0, None])   # Eq. (25) per k
             G += diff.mean(1).T
-        G /= len(params)
+        G = project_out_modes(texture, (G / len(params)).T).T                     # Eq. (26)
         U = -np.linalg.pinv(G)                                                   # Eq. (23)
         return cls(G, U, float(h), int(K), len(params), time.perf_counter() - t0)

@@ -53,9 +53,9 @@ def _initial(truth) -> InitialFit:
     return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names), truth.shape)
 
 
-def track_sequence(frames, size, fps, init=None, every=1, **config):
+def track_sequence(frames, frame_size, fps, init=None, every=1, detector=None, **config):
     """Track `frames` (every `every`-th); returns (params (N, P), FrameResults, tracker)."""
-    tracker = AamTracker(TrackerConfig(**config), size, fps, init)
+    tracker = AamTracker(TrackerConfig(**config), frame_size, fps, init, detector=detector)
     results = []
     for i, frame in enumerate(frames):
         if i % every == 0:
@@ -77,6 +77,13 @@ def pose_errors(est: np.ndarray, truth: np.ndarray, height: int, skip_first: boo
     out["tx_px"], out["ty_px"] = out["tx"] * f, out["ty"] * f
     out["max_rotation"] = float(d[:, :3].max())
     return out
+
+
+def off_track(est: np.ndarray, truth: np.ndarray, height: int, rotation=0.1, pixels=5.0) -> int:
+    """Frames visibly off track by the truth: a rotation off by more than `rotation` rad or the model
+    displaced by more than `pixels`."""
+    d = np.abs(est[:, :6] - truth[:, :6])
+    return int(np.sum((d[:, :3].max(1) > rotation) | (np.hypot(d[:, 4], d[:, 5]) * height / 4 > pixels)))
 
 
 def _after_enrolment(results, tracker):
@@ -120,6 +127,7 @@ def accuracy_and_iterations(quick: bool) -> dict:
             est, results, _ = track_sequence(frames, (512, 512), truth.fps, _initial(truth), every=3,
                                              motion_estimation=me)
             entry[label] = {"lost": int(sum(r.lost for r in results)), "frames": len(results),
+                            "off_track": off_track(est, truth.params[::3], 512),
                             "errors": pose_errors(est, truth.params[::3], 512, True),
                             "iterations": float(np.mean([r.iterations for r in results[1:]]))}
         out["fast"][name] = entry
@@ -181,50 +189,43 @@ def training(quick: bool) -> dict:
 
 
 def franck(quick: bool) -> dict:
-    """The real video: automatic initialisation, every frame tracked; lost frames, ms per frame, mean
-    residual, and the normalised mean error of the tracked Candide points against dlib's 68 landmarks on
-    every 10th frame (inter-ocular distance, common.landmark_fit.normalised_mean_error)."""
+    """The real video: automatic initialisation, every frame tracked, with and without motion estimation;
+    lost frames, ms per frame (decoding excluded), iterations, mean residual, and the normalised mean error
+    of the tracked Candide points against dlib's 68 landmarks on every 10th frame (inter-ocular distance,
+    common.landmark_fit.normalised_mean_error)."""
     if not os.path.exists(FRANCK):
         return {"skipped": f"{FRANCK} not found"}
+    import itertools
     from common.landmark_fit import candide_points, normalised_mean_error
     from encoder.landmarks import LandmarkDetector
     from encoder.sources import open_source
     limit = 400 if quick else None
     detector = LandmarkDetector()
     with open_source(FRANCK) as src:
-        tracker = AamTracker(TrackerConfig(), src.size, src.fps, detector=detector)
-        results, checks = [], []
-        t_decode = 0.0
-        it = iter(src)
-        i = 0
-        while limit is None or i < limit:
-            t0 = time.perf_counter()
-            frame = next(it, None)
-            t_decode += time.perf_counter() - t0
-            if frame is None:
-                break
-            results.append(tracker.track(frame))
-            if i % 10 == 0:
-                found = detector.detect(frame)
-                if found:
-                    checks.append((i, found[0].points))
-            i += 1
-        tracker.finish()
-    for k, final in zip(tracker.enrolment_indices, tracker.enrolment_results):
-        final.iterations, final.ms = results[k].iterations, results[k].ms
-        results[k] = final
-    nme = [normalised_mean_error(candide_points(results[i].vertices), pts) for i, pts in checks]
-    after = _after_enrolment(results, tracker)
-    errors = [r.error for r in results if np.isfinite(r.error)]
-    return {"frames": len(results), "lost": int(sum(r.lost for r in results)),
-            "recovered": int(sum(r.recovered for r in results)),
-            "ms_per_frame_median": float(np.median([r.ms for r in after])),
-            "ms_per_frame_mean": float(np.mean([r.ms for r in after])),
-            "iterations": float(np.mean([r.iterations for r in after])),
-            "mean_residual": float(np.mean(errors)), "threshold": float(tracker.threshold),
-            "nme_mean": float(np.mean(nme)), "nme_median": float(np.median(nme)),
-            "nme_p95": float(np.percentile(nme, 95)), "nme_frames": len(nme),
-            "enrolment_s": float(tracker.training_seconds), "decode_ms_per_frame": t_decode / max(1, i) * 1e3}
+        size, fps = src.size, src.fps
+        t0 = time.perf_counter()
+        frames = list(itertools.islice(src, limit))
+        decode_ms = (time.perf_counter() - t0) / max(1, len(frames)) * 1e3
+    checks = []
+    for i in range(0, len(frames), 10):
+        found = detector.detect(frames[i])
+        if found:
+            checks.append((i, found[0].points))
+    out = {"frames": len(frames), "decode_ms_per_frame": decode_ms, "nme_frames": len(checks)}
+    for label, me in (("me", True), ("no_me", False)):
+        _, results, tracker = track_sequence(frames, size, fps, None, motion_estimation=me, detector=None)
+        nme = [normalised_mean_error(candide_points(results[i].vertices), pts) for i, pts in checks]
+        after = _after_enrolment(results, tracker)
+        errors = [r.error for r in results if np.isfinite(r.error)]
+        out[label] = {"lost": int(sum(r.lost for r in results)),
+                      "recovered": int(sum(r.recovered for r in results)),
+                      "ms_per_frame_median": float(np.median([r.ms for r in after])),
+                      "ms_per_frame_mean": float(np.mean([r.ms for r in after])),
+                      "iterations": float(np.mean([r.iterations for r in after])),
+                      "mean_residual": float(np.mean(errors)), "threshold": float(tracker.threshold),
+                      "nme_mean": float(np.mean(nme)), "nme_median": float(np.median(nme)),
+                      "nme_p95": float(np.percentile(nme, 95)), "enrolment_s": float(tracker.training_seconds)}
+    return out
 
 
 def run(quick: bool = False) -> dict:
@@ -258,22 +259,36 @@ def markdown(result: dict) -> str:
     lines.append(f"| target | | | <= {TARGETS['rotation_rad']} | <= {TARGETS['rotation_rad']} | "
                  f"<= {TARGETS['rotation_rad']} | <= {TARGETS['scale']} | <= {TARGETS['translation_px']} | "
                  f"<= {TARGETS['translation_px']} | | |")
-    lines += ["", "Table I: iterations per frame (after enrolment), from frame 0 of the truth:", "",
-              "| face | without ME | with ME | improvement |", "|---|---|---|---|"]
+    lines += ["", "Table I: iterations per frame (after enrolment) without and with motion estimation:", "",
+              "| sequence | without ME | with ME | improvement |", "|---|---|---|---|"]
     for face, entry in syn["faces"].items():
         a, b = entry["truth_no_me"]["iterations"], entry["truth_me"]["iterations"]
-        lines.append(f"| {face} | {a:.2f} | {b:.2f} | {a - b:.2f} |")
+        lines.append(f"| {face} gentle, from truth | {a:.2f} | {b:.2f} | {a - b:.2f} |")
+    for face, entry in syn["fast"].items():
+        a, b = entry["no_me"]["iterations"], entry["me"]["iterations"]
+        lines.append(f"| {face} fast, every 3rd frame, from truth | {a:.2f} | {b:.2f} | {a - b:.2f} |")
+    fr = result["franck"]
+    if "skipped" not in fr:
+        a, b = fr["no_me"]["iterations"], fr["me"]["iterations"]
+        lines.append(f"| franck.mp4 ({fr['frames']} frames), automatic | {a:.2f} | {b:.2f} | {a - b:.2f} |")
     t1 = PAPER_TABLE1
     lines.append(f"| paper seq. 1 / seq. 2 | {t1['without_me'][0]} / {t1['without_me'][1]} | "
                  f"{t1['with_me'][0]} / {t1['with_me'][1]} | 0.83 / 0.52 |")
     lines += ["", "Sec. VII robustness: fast synthetic motion, every third frame kept:", "",
-              "| face | frames | lost with ME | lost without ME | rot. err with ME (max) | tx px with ME |",
-              "|---|---|---|---|---|---|"]
+              "| face | frames | lost with / without ME | off track (truth) with / without ME | "
+              "mean rot. err (max) with ME | without ME | tx px with / without ME |",
+              "|---|---|---|---|---|---|---|"]
     for face, entry in syn["fast"].items():
-        e = entry["me"]["errors"]
-        lines.append(f"| {face} | {entry['me']['frames']} | {entry['me']['lost']} | {entry['no_me']['lost']} | "
-                     f"{(e['rx'] + e['ry'] + e['rz']) / 3:.4f} ({e['max_rotation']:.3f}) | {e['tx_px']:.2f} |")
-    lines.append("| paper | | 0 (\"correctly tracked\") | \"a few times\" | | |")
+        e, n = entry["me"]["errors"], entry["no_me"]["errors"]
+        lines.append(f"| {face} | {entry['me']['frames']} | {entry['me']['lost']} / {entry['no_me']['lost']} | "
+                     f"{entry['me']['off_track']} / {entry['no_me']['off_track']} | "
+                     f"{(e['rx'] + e['ry'] + e['rz']) / 3:.4f} ({e['max_rotation']:.3f}) | "
+                     f"{(n['rx'] + n['ry'] + n['rz']) / 3:.4f} ({n['max_rotation']:.3f}) | "
+                     f"{e['tx_px']:.2f} / {n['tx_px']:.2f} |")
+    lines.append("| paper | | 0 with ME; \"a few times\" without | | | | |")
+    lines.append("")
+    lines.append("Off track: a rotation error > 0.1 rad or a translation error > 5 px against the truth "
+                 "(lost: the tracker's own flag).")
     lines += ["", "Speed (Sec. VI; median over post-enrolment frames; decoding excluded; 10 modes):", "",
               "| normalised image | ms/iteration | ms/evaluation | ms/frame median (mean) | iterations | target |",
               "|---|---|---|---|---|---|"]
@@ -288,18 +303,20 @@ def markdown(result: dict) -> str:
     for n, t in result["training"].items():
         lines.append(f"| {n} | {t['residual_images']} | {t['seconds']:.3f} |")
     lines.append("| paper | 79 200 (330 images) | |")
-    fr = result["franck"]
-    lines += ["", "Real video ../shared/data/franck.mp4 (automatic initialisation, every frame):", ""]
+    lines += ["", f"Real video ../shared/data/franck.mp4 (automatic initialisation, every frame; decoding "
+              f"{fr.get('decode_ms_per_frame', 0):.2f} ms/frame excluded):", ""]
     if "skipped" in fr:
         lines.append(f"skipped: {fr['skipped']}")
     else:
-        lines += ["| frames | lost | recovered | ms/frame median (mean) | iterations | mean residual e | "
-                  "NME vs dlib (mean / median / p95, every 10th frame) | target NME |",
-                  "|---|---|---|---|---|---|---|---|",
-                  f"| {fr['frames']} | {fr['lost']} | {fr['recovered']} | {fr['ms_per_frame_median']:.2f} "
-                  f"({fr['ms_per_frame_mean']:.2f}) | {fr['iterations']:.2f} | {fr['mean_residual']:.4f} | "
-                  f"{fr['nme_mean']:.4f} / {fr['nme_median']:.4f} / {fr['nme_p95']:.4f} ({fr['nme_frames']} "
-                  f"frames) | <= {TARGETS['franck_nme']} |"]
+        lines += ["| ME | frames | lost | recovered | ms/frame median (mean) | iterations | mean residual e | "
+                  "NME vs dlib mean / median / p95 (every 10th frame) | target NME |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for label, me in (("me", "on"), ("no_me", "off")):
+            f = fr[label]
+            lines.append(f"| {me} | {fr['frames']} | {f['lost']} | {f['recovered']} | "
+                         f"{f['ms_per_frame_median']:.2f} ({f['ms_per_frame_mean']:.2f}) | {f['iterations']:.2f} | "
+                         f"{f['mean_residual']:.4f} | {f['nme_mean']:.4f} / {f['nme_median']:.4f} / "
+                         f"{f['nme_p95']:.4f} ({fr['nme_frames']} frames) | <= {TARGETS['franck_nme']} |")
     lines += ["", f"{'Quick' if result['quick'] else 'Full'} run, {result['seconds']:.0f} s; timings on a "
               f"shared, contended machine."]
     return "\n".join(lines)

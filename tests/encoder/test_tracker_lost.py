@@ -2,6 +2,7 @@
 import functools
 
 import numpy as np
+import pytest
 
 from common.params import FaceParams
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
@@ -18,9 +19,9 @@ def sequence():
     return frames, seq.truth
 
 
-def tracker_from_truth(truth, **kw):
+def tracker_from_truth(truth, enrol_seconds=0.2, **kw):
     init = InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names), truth.shape)
-    return AamTracker(TrackerConfig(enrol_seconds=0.2, **kw), (SIZE, SIZE), truth.fps, init)
+    return AamTracker(TrackerConfig(enrol_seconds=enrol_seconds, **kw), (SIZE, SIZE), truth.fps, init)
 
 
 def test_tracks_a_synthetic_sequence_from_frame_0_of_the_truth():
@@ -66,3 +67,16 @@ def test_automatic_initialisation_enrols_within_the_first_second():
     assert not any(r.lost for r in results[4:])
     err = np.abs(results[-1].params.vector() - truth.params[7])
     assert np.all(err[:3] < 0.1) and np.all(err[4:6] * SIZE / 4 < 5)
+
+
+@pytest.mark.parametrize("config", [dict(colour=False, n_modes=5), dict(size=(80, 84), n_modes=20),
+                                    dict(au_names=("jaw_drop", "lip_stretcher", "eyes_closed"))])
+def test_other_design_choices_track_too(config):
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth, enrol_seconds=0.12, **config)
+    results = [tracker.track(f) for f in frames[:8]]
+    assert not any(r.lost for r in results)
+    assert tracker.texture_model.n_modes <= config.get("n_modes", 10)
+    assert tracker.update_matrix.U.shape == (6 + len(tracker.au_names), tracker.normaliser.vector_length)
+    err = np.abs(results[-1].params.vector()[:6] - truth.params[7, :6])
+    assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.5)
