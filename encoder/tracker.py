@@ -128,6 +128,7 @@ class AamTracker:
         self._p: np.ndarray | None = None
         self._last_good: np.ndarray | None = None
         self._lost = False
+        self._reinitialise = False
         self._matcher: BlockMatcher | None = None
         self._prev_points = None
 
@@ -158,6 +159,13 @@ class AamTracker:
             from encoder.landmarks import LandmarkDetector
             self._detector = LandmarkDetector()
         return self._detector
+
+    def reinitialise(self) -> None:
+        """Ask for a re-initialisation from the detector on the next frame (e.g. when the encoder's
+        analysis-by-synthesis sees a poor match): that frame's search from the previous fit and a search
+        from a fresh landmark fit compete, the better acceptable one is kept."""
+        if self.final:
+            self._reinitialise = True
 
     @property
     def collecting(self) -> bool:
@@ -208,7 +216,8 @@ class AamTracker:
                 p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
         res = self.search.run(self._work(frame, p), p)
-        if not self._acceptable(res.params, res.error):
+        if self._reinitialise or not self._acceptable(res.params, res.error):
+            self._reinitialise = False
             return self._recover(frame, res, motion)
         return self._accept(frame, res, motion)
 
@@ -245,15 +254,16 @@ class AamTracker:
         return bool(inside.mean() >= self.config.min_inside and 8 <= height <= 4 * h)
 
     def _recover(self, frame, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
-        """Re-initialise from the detector (pose and AUs, sigma fixed); lost when that fails too."""
+        """Re-initialise from the detector (pose and AUs, sigma fixed) and search from there; the better
+        acceptable one of that and `res` (the tracked search, if any) is kept; lost when neither is."""
         p0 = self._detect_params(frame, sigma=self.sigma)
-        if p0 is not None:
-            again = self.search.run(self._work(frame, p0), p0)
-            if self._acceptable(again.params, again.error):
-                return self._accept(frame, again, motion, recovered=True)
-            if res is None or again.error < res.error:
-                res = again
-        return self._lost_result(res, motion)
+        again = self.search.run(self._work(frame, p0), p0) if p0 is not None else None
+        good = [r for r in (res, again) if r is not None and self._acceptable(r.params, r.error)]
+        if good:
+            best = min(good, key=lambda r: r.error)
+            return self._accept(frame, best, motion, recovered=best is again)
+        tried = [r for r in (res, again) if r is not None]
+        return self._lost_result(min(tried, key=lambda r: r.error) if tried else None, motion)
 
     # ---- detection and landmark fits (the automatic replacement of the paper's hand fitting) -------
     def _landmarks(self, frame) -> np.ndarray | None:

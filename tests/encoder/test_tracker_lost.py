@@ -80,3 +80,16 @@ def test_other_design_choices_track_too(config):
     assert tracker.update_matrix.U.shape == (6 + len(tracker.au_names), tracker.normaliser.vector_length)
     err = np.abs(results[-1].params.vector()[:6] - truth.params[7, :6])
     assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.5)
+
+
+def test_requested_reinitialisation_keeps_the_better_fit():
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth)
+    for f in frames[:8]:
+        tracker.track(f)
+    tracker.reinitialise()
+    r = tracker.track(frames[8])
+    assert not r.lost
+    err = np.abs(r.params.vector()[:6] - truth.params[8, :6])
+    assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.0)
+    assert not tracker.track(frames[9]).recovered                          # one request, one try
