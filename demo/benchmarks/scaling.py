@@ -144,6 +144,19 @@ def _write_clip(folder: str, frames: int, fps: float) -> tuple[str, str]:
     return video, truth
 
 
+def _peak_rss_mib(pid: int) -> float:
+    """VmHWM of a running process (its own peak; rusage's ru_maxrss of a child starts from the forking
+    parent's size), 0 when it has gone."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except (OSError, ValueError, IndexError):
+        pass
+    return 0.0
+
+
 def _session_batch(n: int, video: str, truth: str, tmp: str, env: dict, enrol: int, deadline_s: float) -> dict:
     """Start n `encoder track` processes at once and reap them with os.wait4 (their own rusage); those still
     running after `deadline_s` are killed and the batch is reported as timed out."""
@@ -158,6 +171,7 @@ def _session_batch(n: int, video: str, truth: str, tmp: str, env: dict, enrol: i
     pending = {p["proc"].pid: p for p in procs}
     while pending:
         for pid, p in list(pending.items()):
+            p["peak_rss_mib"] = max(p.get("peak_rss_mib", 0.0), _peak_rss_mib(pid))
             done_pid, status, usage = os.wait4(pid, os.WNOHANG)
             if done_pid:
                 p.update(status=os.waitstatus_to_exitcode(status), usage=usage, wall=time.perf_counter() - t0)
@@ -182,7 +196,7 @@ def _session_batch(n: int, video: str, truth: str, tmp: str, env: dict, enrol: i
         cpu = p["usage"].ru_utime + p["usage"].ru_stime
         rows.append({"cpu_s": cpu, "wall_s": p["wall"], "cpu_ms_per_frame": cpu / len(ms) * 1e3,
                      "track_ms_per_frame": float(np.median(ms[enrol:])),
-                     "max_rss_mib": p["usage"].ru_maxrss / 1024.0, "frames": len(ms)})
+                     "peak_rss_mib": p["peak_rss_mib"], "frames": len(ms)})
     total_wall = time.perf_counter() - t0
     entry = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
     entry.update(processes=n, timed_out=False, all_wall_s=total_wall,
@@ -260,7 +274,7 @@ def markdown(result: dict) -> str:
               f"{c['size']}x{c['size']} {c['fps']:g} fps clip of {c['frames']} frames, {s['cores']} cores:", "",
               "| BLAS threads | sessions | CPU s/process | wall s/process | CPU ms/frame (incl. start-up + "
               "enrolment) | track ms/frame after enrolment | steady fps per session (total) | frames/s overall | "
-              "max RSS MiB |", "|---|---|---|---|---|---|---|---|---|"]
+              "peak RSS MiB (last seen) |", "|---|---|---|---|---|---|---|---|---|"]
     for label, batches in s["environments"].items():
         for n, e in batches.items():
             if e.get("timed_out"):
@@ -272,7 +286,7 @@ def markdown(result: dict) -> str:
                 lines.append(f"| {label} | {n} | {e['cpu_s']:.1f} | {e['wall_s']:.1f} | {e['cpu_ms_per_frame']:.0f} | "
                              f"{e['track_ms_per_frame']:.2f} | {e['steady_fps_per_session']:.0f} "
                              f"({e['steady_fps_total']:.0f}) | {e['frames_per_s_overall']:.1f} | "
-                             f"{e['max_rss_mib']:.0f} |")
+                             f"{e['peak_rss_mib']:.0f} |")
     lines += ["", "Medians over runs/processes; timings on a shared, contended machine."]
     return "\n".join(lines)
 
