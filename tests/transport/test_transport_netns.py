@@ -31,17 +31,21 @@ def _sh(*cmd, check=True):
 
 
 def _why_not() -> str | None:
+    """Why these tests cannot run here (cheap checks only: nothing is created at collection time)."""
     if os.name != "posix" or os.geteuid() != 0:
         return "needs root (network namespaces)"
     for tool in ("ip", "tc"):
         if shutil.which(tool) is None:
             return f"needs `{tool}`"
+    return None
+
+
+def _skip_without_netns() -> None:
     probe = f"mbvp{os.getpid()}p"
     r = _sh("ip", "netns", "add", probe, check=False)
     if r.returncode != 0:
-        return f"cannot create a network namespace: {r.stderr.strip()}"
+        pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
     _sh("ip", "netns", "del", probe, check=False)
-    return None
 
 
 def _netem_missing() -> str | None:
@@ -181,6 +185,7 @@ def make_track(path, n, fps=25.0, w=160, h=120):
 
 @pytest.mark.parametrize("topology", ["direct", "router"])
 def test_frames_cross_a_real_link_with_the_latency_its_delay_implies(tmp_path, topology):
+    _skip_without_netns()
     netem_missing = _netem_missing()
     n = 100
     make_track(tmp_path / "truth.npz", n)
