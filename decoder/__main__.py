@@ -36,6 +36,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--out", metavar="VIDEO", help="write the rendered frames to a video "
                    "(.mp4/.mov/.m4v: mp4v, .avi: MJPG, .mkv: H.264 via PyAV)")
     p.add_argument("--frames-dir", metavar="DIR", help="also write every rendered frame as a PNG into DIR")
+    p.add_argument("--frames-raw", metavar="FILE", help="also append every rendered frame's RGB bytes (H x W x 3, "
+                   "uint8, rendering order = --record's rows) to FILE: lossless, cheaper than PNG")
     p.add_argument("--report", metavar="FILE", help="write a JSON report when the decoder stops")
     p.add_argument("--record", metavar="FILE", help="write the decoded parameters (.npz) when the decoder stops")
     p.add_argument("--exit-on-end", action="store_true",
@@ -175,7 +177,7 @@ def main(argv=None) -> int:
     config = config_from_args(args)
     report = DecoderReport()
     receiver = Receiver(report, reorder_capacity=args.reorder_frames, reorder_wait=args.reorder_ms / 1e3)
-    display = Display(FrameSink(args.out, args.frames_dir), report, bool(args.record))
+    display = Display(FrameSink(args.out, args.frames_dir, raw=args.frames_raw), report, bool(args.record))
     display.warm_up()
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

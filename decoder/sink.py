@@ -70,11 +70,13 @@ class _PyAvVideo:
 
 
 class FrameSink:
-    """Writes RGB frames to a video (`video` path, or None) and numbered PNGs (`frames_dir`, or None) on a
+    """Writes RGB frames to a video (`video` path, or None), numbered PNGs (`frames_dir`, or None) and/or one
+    raw file (`raw`: the frames' RGB bytes one after the other, lossless and cheap; or None) on a
     writer thread; `write(frame)` only queues. The video is opened on the first frame (its size decides).
     `close()` drains the queue and finalises the files. `fps` is the session's frame rate."""
 
-    def __init__(self, video: str | None = None, frames_dir: str | None = None, fps: float = 25.0):
+    def __init__(self, video: str | None = None, frames_dir: str | None = None, fps: float = 25.0,
+                 raw: str | None = None):
         if video:
             check_video_path(video)
         if frames_dir:
@@ -83,6 +85,12 @@ class FrameSink:
             except OSError as e:
                 raise InputError(f"cannot create frames folder {frames_dir}: {e.strerror}") from None
         self.video, self.frames_dir, self.fps = video, frames_dir, float(fps)
+        self.raw = None
+        if raw:
+            try:
+                self.raw = open(raw, "wb")
+            except OSError as e:
+                raise InputError(f"cannot write raw frames to {raw}: {e.strerror}") from None
         self.written = 0
         self.error: str | None = None
         self._writer = None
@@ -92,7 +100,7 @@ class FrameSink:
 
     @property
     def active(self) -> bool:
-        return bool(self.video or self.frames_dir)
+        return bool(self.video or self.frames_dir or self.raw)
 
     def write(self, frame: np.ndarray) -> None:
         if self.active and self.error is None:
@@ -115,6 +123,8 @@ class FrameSink:
                     if self._writer is None:
                         self._writer = self._open(frame)
                     self._writer.write(frame)
+                if self.raw is not None:
+                    self.raw.write(np.ascontiguousarray(frame, np.uint8).data)
                 if self.frames_dir:
                     path = os.path.join(self.frames_dir, f"frame_{self.written:06d}.png")
                     if not cv2.imwrite(path, cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
@@ -131,3 +141,6 @@ class FrameSink:
         if self._writer is not None:
             self._writer.close()
             self._writer = None
+        if self.raw is not None:
+            self.raw.close()
+            self.raw = None

@@ -24,6 +24,7 @@ DEFAULT_OUT = "loopback-out"
 DEFAULT_SECONDS = 10.0
 DEFAULT_SIZE = 512
 DEFAULT_FPS = 25.0
+DEFAULT_HYSTERESIS = 2.0    # quantiser noise gate: tracking jitter under 2 steps (0.23 deg, 0.02 AU) is not sent
 FACE_PROBE_SECONDS = 2.0     # a face must show within this much of the input (checked before the run)
 
 
@@ -44,6 +45,8 @@ def build_parser() -> ArgumentParser:
                         "frame 0 of the truth, like the paper's manual first-frame adaptation)")
     p.add_argument("--texture-refresh", action="store_true",
                    help="let the encoder refresh the texture when its analysis-by-synthesis asks (lighting)")
+    p.add_argument("--hysteresis", type=float, default=DEFAULT_HYSTERESIS, metavar="STEPS",
+                   help=f"the encoder's quantiser noise gate in steps (default {DEFAULT_HYSTERESIS:g}; 0: plain rounding)")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video")
     p.add_argument("--keep-frames", action="store_true", help="keep the decoder's lossless frames (DIR/work/)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
@@ -145,7 +148,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              seconds: float | None = None, frames: int | None = None, truth: str | None = None,
              auto_init: bool = False, texture_refresh: bool = False, video: bool = True, plots: bool = True,
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
-             stop: threading.Event | None = None) -> LoopbackResult:
+             stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry."""
     from demo.loopback_run import PairOptions, run_pair
     out_dir = prepare_out(out)
@@ -179,7 +182,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         shutil.rmtree(work)
     work.mkdir()
     opts = PairOptions(input, init_from=init_from, frames=send_frames, enrol_seconds=enrol_seconds,
-                       texture_refresh=texture_refresh, timeout=timeout)
+                       texture_refresh=texture_refresh, timeout=timeout,
+                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else ())
     expected = send_frames
     if expected is None and count is not None:
         expected = max(1, count - int(round((enrol_seconds or 1.0) * fps)))
@@ -250,6 +254,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
     report["input"] = "embedded default (synthetic astronaut)" if Path(input).parent == out_dir and \
         Path(input).name == "video.avi" and (out_dir / "synthetic.json").exists() else str(input)
     report["texture_refresh_enabled"] = bool(opts.texture_refresh)
+    report["encoder_options"] = list(opts.extra_encoder_args)
     if plots:
         paths.update({f"plot_{k}": v for k, v in write_plots(series, report, str(out_dir), TARGETS).items()})
     paths["report"] = str(report_path or out_dir / "report.json")
@@ -257,7 +262,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
     from decoder.report import write_report
     write_report(paths["report"], report)
     if not keep_frames:
-        shutil.rmtree(files.frames, ignore_errors=True)
+        files.frames.unlink(missing_ok=True)
     return LoopbackResult(report, paths)
 
 
@@ -270,7 +275,7 @@ def main(argv=None) -> int:
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
-                          not args.quiet, stop)
+                          not args.quiet, stop, args.hysteresis)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

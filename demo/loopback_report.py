@@ -11,7 +11,6 @@ import json
 import math
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from decoder.report import percentiles
@@ -57,11 +56,15 @@ def _p50_p99(values) -> dict:
     return {"p50": p["p50"], "p99": p["p99"]}
 
 
-def decoded_frame_paths(folder) -> list:
+def decoded_frames(path, n: int, width: int, height: int) -> np.ndarray:
+    """The decoder's `--frames-raw` file as an (n, H, W, 3) uint8 array (memory-mapped)."""
     import os
-    if not os.path.isdir(folder):
-        return []
-    return sorted(os.path.join(folder, f) for f in os.listdir(folder) if f.startswith("frame_") and f.endswith(".png"))
+    size = os.path.getsize(path) if os.path.exists(path) else 0
+    if size != n * width * height * 3:
+        raise ValueError(f"{path}: {size} bytes of decoded frames for {n} rendered {width}x{height} frames")
+    if n == 0:
+        return np.zeros((0, height, width, 3), np.uint8)
+    return np.memmap(path, np.uint8, "r", shape=(n, height, width, 3))
 
 
 def measure(files, source, truth=None, on_frame=None, live: bool = False, initialisation: str = "automatic"):
@@ -87,9 +90,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     # ---- decoder frames against the source, matched by sequence number
     dseq = dec["seq"].astype(np.int64)
     dparams = np.asarray(dec["params"], float)
-    paths = decoded_frame_paths(files.frames)
-    if len(paths) != len(dseq):
-        raise ValueError(f"{len(paths)} decoded frames on disk for {len(dseq)} rendered frames recorded")
+    rendered = decoded_frames(files.frames, len(dseq), w, h)
     shape = FaceShape(au_names=names[6:], su_names=[str(x) for x in sent["shape_names"]],
                       sigma=np.asarray(sent["shape"], float))
     decoder_psnr = np.full(n_sent, np.nan)
@@ -112,7 +113,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                     break
             if image is None:
                 break
-            decoded = cv2.cvtColor(cv2.imread(paths[k], cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+            decoded = np.asarray(rendered[k])
             vertices, depth = shape.project_with_depth(dparams[k], w, h)
             _, mask = renderer.render(vertices, depth)        # where the decoder drew the face
             r = face_residual(image, decoded, mask)

@@ -40,6 +40,8 @@ class Child:
         self._fh = open(self.log, "w")
         kwargs = {"preexec_fn": _die_with_parent} if os.name == "posix" else {}
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):   # small products: threads only cost
+            env.setdefault(var, "1")
         self.p = subprocess.Popen([PY, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
                                   stdin=subprocess.DEVNULL, env=env, **kwargs)
 
@@ -117,14 +119,14 @@ class PairFiles:
     sent: Path = field(init=False)          # encoder --record (parameters, residuals, timings, bytes)
     decoded: Path = field(init=False)       # decoder --record (parameters, latency per rendered frame)
     decoder_report: Path = field(init=False)
-    frames: Path = field(init=False)        # decoder --frames-dir: every rendered frame, lossless PNG
+    frames: Path = field(init=False)        # decoder --frames-raw: every rendered frame's RGB bytes, lossless
     encoder_log: Path = field(init=False)
     decoder_log: Path = field(init=False)
 
     def __post_init__(self):
         w = Path(self.work)
         self.sent, self.decoded, self.decoder_report = w / "sent.npz", w / "decoded.npz", w / "decoder.json"
-        self.frames, self.encoder_log, self.decoder_log = w / "decoded_frames", w / "encoder.log", w / "decoder.log"
+        self.frames, self.encoder_log, self.decoder_log = w / "decoded_frames.rgb", w / "encoder.log", w / "decoder.log"
 
 
 @dataclass
@@ -153,7 +155,7 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
     try:
         decoder = Child("decoder", ["-m", "decoder", "--session", session, "--listen", dec_ep, "--exit-on-end",
                                     "--report", str(files.decoder_report), "--record", str(files.decoded),
-                                    "--frames-dir", str(files.frames)], files.decoder_log)
+                                    "--frames-raw", str(files.frames)], files.decoder_log)
         children.append(decoder)
         _wait_for(decoder, "waiting for session", 60.0)
         enc_args = ["-m", "encoder", "send", opts.input, "--session", session, "--connect", dec_ep,

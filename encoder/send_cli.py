@@ -8,12 +8,17 @@ window), then one frame message per frame; each frame's analysis-by-synthesis re
 """
 from __future__ import annotations
 
+import os
 import re
 import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
+
+# As in encoder track: the tracker's small matrix products only lose time to BLAS threads (set before numpy
+# loads; `python -m encoder` imports no numpy before dispatching here).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
@@ -213,9 +218,9 @@ class TrackerFeed(Feed):
         return dict(self.tracker.threshold_info)
 
     def reinitialise(self) -> bool:
-        """Re-initialise the tracker on the next frame: it takes its recovery path (detector, landmark fit
-        with sigma kept, AAM search) as after a lost frame."""
-        self.tracker._lost = True      # AamTracker._step runs _recover when _lost (no public hook yet)
+        """Re-initialise the tracker on the next frame: a search from a fresh landmark fit (sigma kept)
+        competes with the tracked one and the better acceptable fit is kept (AamTracker.reinitialise)."""
+        self.tracker.reinitialise()
         return True
 
     def texture(self):
