@@ -118,9 +118,12 @@ def _import(name: str, package: str = PACKAGE):
 
 def _loopback_report(result) -> dict:
     """{clip name: loopback report} from the loopback section's result: the report itself (the embedded
-    synthetic default) or a dict of reports whose key names the input (a key containing 'franck')."""
+    synthetic default) or a dict of reports under keys naming the input ('franck...' for franck.mp4; the
+    first other one is the synthetic default). A report has psnr_db {mean, ...} and a numeric bitrate_bps
+    (ARCHITECTURE.md's report keys)."""
     def is_report(d):
-        return isinstance(d, dict) and isinstance(d.get("psnr_db"), dict) and "bitrate_bps" in d
+        return (isinstance(d, dict) and isinstance(d.get("psnr_db"), dict) and "mean" in d["psnr_db"]
+                and isinstance(d.get("bitrate_bps"), (int, float)) and not isinstance(d.get("bitrate_bps"), bool))
 
     if not isinstance(result, dict):
         return {}
@@ -129,7 +132,8 @@ def _loopback_report(result) -> dict:
     out = {}
     for key, value in result.items():
         if is_report(value):
-            out["franck" if "franck" in str(key).lower() else "synthetic"] = value
+            clip = "franck" if "franck" in str(key).lower() else "synthetic"
+            out.setdefault(clip, value)
     return out
 
 
@@ -147,9 +151,10 @@ def _codec_inputs(results: dict) -> dict:
         if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
             entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
                      "texture_bytes": int(report.get("texture_bytes", 0)),
-                     "source": "demo loopback (face PSNR, bitrate; SSIM measured by this bench)"}
-            if "ssim" in report and isinstance(report["ssim"], (int, float)):
+                     "source": "demo loopback (face PSNR, bitrate; SSIM from the codec bench's own estimate)"}
+            if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
+                entry["source"] = "demo loopback (face PSNR and SSIM, coded parameters + texture)"
             ours[clip] = entry
     return {"ours": ours} if ours else {}
 

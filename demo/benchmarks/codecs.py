@@ -31,7 +31,7 @@ AMORTISE_S = 60.0              # our texture, and each codec's first (key) frame
 DEFAULT_TARGET = {"psnr_db": 30.0, "ssim": 0.90}   # issue 6's face-region PSNR target; SSIM of a fair picture
 BITRATES_KBPS = (5, 10, 20, 40, 80, 160, 320)
 QUICK_BITRATES_KBPS = (5, 20, 80, 320)
-CLIP_SECONDS = {False: 10.0, True: 3.0}
+CLIP_SECONDS = {False: 10.0, True: 2.0}
 CROP_MARGIN = 8                # px around the face mask kept for the quality measures (SSIM window radius 5)
 
 # name -> (encoder, decoder, private options). Rate control through `bit_rate` (the generic
@@ -314,11 +314,15 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
         clips.append(franck)
     for clip in clips:
         our = dict(clip.ours)
-        if ours and clip.name in ours:
-            our = {**our, **ours[clip.name]}
+        estimate = None
+        if ours and clip.name in ours:          # e.g. the loopback's figures; ours measured here kept beside
+            estimate = our
+            our = {"ssim": estimate["ssim"], **ours[clip.name]}
         entry = {"description": clip.description, "frames": len(clip.frames), "ours": our, "codecs": {},
                  "targets": {"default": dict(DEFAULT_TARGET),
                              "ours": {"psnr_db": our["psnr_db"], "ssim": our["ssim"]}}}
+        if estimate is not None:
+            entry["ours_estimate"] = estimate
         if targets and clip.name in targets:
             entry["targets"]["given"] = dict(targets[clip.name])
         for name in CODECS:
@@ -352,8 +356,12 @@ def markdown(result: dict) -> str:
                   f"bit/s + texture {our.get('texture_bytes', 0)} B over {result['amortise_s']:.0f} s), "
                   f"face PSNR {our['psnr_db']:.2f} dB, SSIM {our['ssim']:.3f}"
                   + (f", model covers {100 * our['mask_covered']:.0f} % of the mask" if "mask_covered" in our else "")
-                  + f" - {our['source']}.", "",
-                  "| codec | requested kbit/s | coded kbit/s (key frame over 60 s) | key frame B | face PSNR dB | "
+                  + f" - {our['source']}.", ""]
+        if "ours_estimate" in clip:
+            e = clip["ours_estimate"]
+            lines += [f"(This bench's own estimate: {e['bitrate_bps']:.0f} bit/s, face PSNR {e['psnr_db']:.2f} dB, "
+                      f"SSIM {e['ssim']:.3f} - {e['source']}.)", ""]
+        lines += ["| codec | requested kbit/s | coded kbit/s (key frame over 60 s) | key frame B | face PSNR dB | "
                   "SSIM | enc+dec fps |", "|---|---|---|---|---|---|---|"]
         for name, codec in clip["codecs"].items():
             if not codec["available"]:

@@ -218,7 +218,9 @@ def sessions(quick: bool) -> dict:
     enrol = int(round(fps))
     out = {"clip": {"frames": frames, "fps": fps, "size": 512, "enrolment_frames": enrol},
            "cores": os.cpu_count(), "deadline_s": deadline, "environments": {}}
-    envs = {"inherited": dict(os.environ), "one BLAS thread": {**os.environ, **SINGLE_THREAD_ENV}}
+    envs = {"inherited": dict(os.environ)}
+    if not quick:                 # the quick run keeps to the environment users get
+        envs["one BLAS thread"] = {**os.environ, **SINGLE_THREAD_ENV}
     with tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp:
         video, truth = _write_clip(tmp, frames, fps)
         for label, env in envs.items():

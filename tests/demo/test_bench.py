@@ -144,6 +144,10 @@ def test_bench_codecs_read_the_loopback_report():
     assert ours["psnr_db"] == 31.5
     assert ours["bitrate_bps"] == pytest.approx(600.0 + 8 * 15000 / 60.0)
     assert bench_cli._codec_inputs({"loopback": {"franck.mp4": report}})["ours"].keys() == {"franck"}
+    # a loopback result holding reports beside a table of targets that merely looks like one
+    decoy = {"psnr_db": {"value": 30.6, "target": 30.0}, "bitrate_bps": {"value": 1184.0, "target": 1000.0}}
+    both = bench_cli._codec_inputs({"loopback": {"synthetic": {**report, "ssim": 0.95}, "targets": decoy}})
+    assert both["ours"]["synthetic"]["psnr_db"] == 31.5 and both["ours"]["synthetic"]["ssim"] == 0.95
     assert bench_cli._codec_inputs({}) == {}
 
 
