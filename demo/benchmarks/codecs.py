@@ -394,10 +394,13 @@ def markdown(result: dict) -> str:
         lines += [f"franck: {result['franck']}.", ""]
     lines += [f"Targets: 'default' is {result['default_target']['psnr_db']:.0f} dB / SSIM "
               f"{result['default_target']['ssim']:.2f} (issue 6's face PSNR target; documented default), 'ours' is "
-              "our own decoded quality above, 'given' the loopback's when the aggregator had it. '<=' : the codec's "
+              "our own decoded quality above (the loopback's when the aggregator ran it, else this bench's "
+              "estimate), 'given' a target passed to run(). '<=' : the codec's "
               "lowest measured rate already reaches the target; '>' : its highest does not. Quality is the mean "
               "over frames over the face mask (rendered truth mask; franck: hull of dlib's 68 points); codecs "
-              "in average-bitrate mode, low delay, one key frame, via PyAV."]
+              "in average-bitrate mode (SVT-AV1: CBR, the only mode of its low-delay structure), low delay, one key "
+              "frame, via PyAV; 'coded' counts every packet byte over the clip, '(key frame over 60 s)' spreads the "
+              "first frame over a 60 s call like our texture - the ratios use that one."]
     return "\n".join(lines)
 
 
