@@ -272,10 +272,14 @@ def main(argv=None) -> int:
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    from demo.loopback_run import Interrupted
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
                           not args.quiet, stop, args.hysteresis)
+    except Interrupted as e:
+        print(f"{PROG}: {e}", file=sys.stderr)
+        return 130
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -32,6 +32,10 @@ def _die_with_parent() -> None:   # pragma: no cover - runs in the child between
     os.setpgrp()                  # Ctrl-C in a terminal reaches the loopback, which stops the encoder first
 
 
+class Interrupted(Exception):
+    """The run was stopped (Ctrl-C, SIGTERM) before the encoder's session started: nothing to measure."""
+
+
 class Child:
     """One child process, its output (stdout and stderr together) in a log file."""
 
@@ -205,6 +209,8 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
                 pass
         if decoder.returncode not in (0, None):
             raise InputError(_child_error(decoder))
+        if interrupted and not files.sent.exists():
+            raise Interrupted("stopped before the encoder's session started: nothing was sent")
         for path in (files.sent, files.decoded, files.decoder_report):
             if not path.exists():
                 raise InputError(f"the loopback left no {path.name}: see {files.encoder_log} and {files.decoder_log}")

@@ -176,10 +176,11 @@ def test_no_child_outlives_an_interrupted_or_killed_loopback(default_run, tmp_pa
     try:
         log = out / "work" / "encoder.log"
         end = time.monotonic() + 300
-        while time.monotonic() < end and "session" not in (log.read_text() if log.exists() else ""):
+        started = "' epoch "                  # the encoder's "session 'NAME' epoch ..." line
+        while time.monotonic() < end and started not in (log.read_text() if log.exists() else ""):
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.2)
-        assert "session" in log.read_text(), "the encoder never started its session"
+        assert started in log.read_text(), "the encoder never started its session"
         time.sleep(0.5)
         assert children_of(str(out)), "no encoder/decoder found while running"
         if how == "interrupt":
