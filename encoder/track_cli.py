@@ -49,8 +49,9 @@ def load_initial_fit(path: str, size=None) -> InitialFit:
 
 def track_frames(frames, tracker: AamTracker, every: int = 1, progress=None,
                  no_face_frames: int | None = None) -> ParamTrack:
-    """Track every `every`-th frame of the iterable `frames`; returns the contract ParamTrack with the
-    tracker's iterations, error, lost and ms. Enrolment-window rows get their final fits. Raises
+    """Track every `every`-th frame of the iterable `frames` (the tracker is told the kept frame rate, so
+    its enrolment window is the first second); returns the contract ParamTrack with the tracker's
+    iterations, error, lost and ms. Enrolment-window rows get their final fits. Raises
     InputError when no face is found for enrolment (within `no_face_frames` kept frames, or at all)."""
     every = max(1, int(every))
     rows, kept = [], 0
@@ -88,7 +89,7 @@ def track_frames(frames, tracker: AamTracker, every: int = 1, progress=None,
             params[k] = first_good.params.vector()
             vertices[k] = first_good.vertices
     return ParamTrack(names, params, list(tracker.su_names), np.asarray(tracker.sigma, float), vertices,
-                      tuple(tracker.frame_size), tracker.fps / every,
+                      tuple(tracker.frame_size), tracker.fps,
                       {"iterations": np.array([r.iterations for r in rows], np.int64),
                        "error": np.array([r.error for r in rows], float),
                        "lost": np.array([r.lost for r in rows], bool),
@@ -137,7 +138,7 @@ def main(argv=None) -> int:
         config = TrackerConfig(au_names=aus, size=size, colour=not args.grey, n_modes=args.modes,
                                motion_estimation=not args.no_motion_estimation,
                                max_iterations=args.max_iterations)
-        tracker = AamTracker(config, source.size, source.fps, init)
+        tracker = AamTracker(config, source.size, source.fps / args.every, init)   # kept frames per second
         frames = source
         total = source.frame_count
         if args.frames is not None:

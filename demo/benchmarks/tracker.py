@@ -55,7 +55,7 @@ def _initial(truth) -> InitialFit:
 
 def track_sequence(frames, frame_size, fps, init=None, every=1, detector=None, **config):
     """Track `frames` (every `every`-th); returns (params (N, P), FrameResults, tracker)."""
-    tracker = AamTracker(TrackerConfig(**config), frame_size, fps, init, detector=detector)
+    tracker = AamTracker(TrackerConfig(**config), frame_size, fps / every, init, detector=detector)
     results = []
     for i, frame in enumerate(frames):
         if i % every == 0:
