@@ -132,7 +132,8 @@ def test_decoder_started_first_gets_every_frame_and_exact_parameters(tmp_path):
         rep = json.loads((tmp_path / "rep.json").read_text())
         assert rep["frames_received"] == n and rep["frames_lost"] == 0 and rep["frames_rendered"] == n
         assert rep["rejected"] == {} and rep["epochs"] == 1 and rep["encoder_left"] == 1
-        assert rep["stats_received"] == n and rep["encoder_residual_psnr_db"]["mean"] > 0
+        # stats are DROP / low priority by design: a loaded machine may drop some, never frames
+        assert 0 < rep["stats_received"] <= n and rep["encoder_residual_psnr_db"]["mean"] > 0
         for key in ("fps", "bitrate_bps", "latency_ms", "decoder_ms_per_frame"):
             assert key in rep
         lat = rep["latency_ms"]
