@@ -17,6 +17,8 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from common.cli import ArgumentParser, InputError, run
 
 PROG = "python -m demo loopback"
@@ -148,8 +150,11 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              seconds: float | None = None, frames: int | None = None, truth: str | None = None,
              auto_init: bool = False, texture_refresh: bool = False, video: bool = True, plots: bool = True,
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
-             stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS) -> LoopbackResult:
-    """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry."""
+             stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
+             record_source: bool | None = None) -> LoopbackResult:
+    """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
+    `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
+    with the decoder's instead of reading the input again."""
     from demo.loopback_run import PairOptions, run_pair
     out_dir = prepare_out(out)
     if frames is not None and frames < 1:
@@ -183,6 +188,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
     work.mkdir()
     opts = PairOptions(input, init_from=init_from, frames=send_frames, enrol_seconds=enrol_seconds,
                        texture_refresh=texture_refresh, timeout=timeout,
+                       save_source=camera if record_source is None else bool(record_source),
                        extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else ())
     expected = send_frames
     if expected is None and count is not None:
@@ -231,18 +237,20 @@ def _progress_bar(total, enabled: bool):
 def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, video, plots, keep_frames,
                 initialisation: str, opts) -> LoopbackResult:
     from demo.loopback_media import SideBySide, write_plots
-    from demo.loopback_report import TARGETS, measure
+    from demo.loopback_report import TARGETS, RecordedSource, measure
     from encoder.sources import open_source
     paths = {"work": str(files.work)}
     side = None
-    if video and not camera:
+    if video:
         paths["video"] = str(out_dir / "side_by_side.mp4")
         side = SideBySide(paths["video"], fps)
     try:
-        if camera:
-            raise InputError("a camera cannot be read again for the decoded-vs-source comparison: "
-                             "record it to a file and run the loopback on that")
-        source = open_source(input)
+        if opts.save_source:             # what the encoder saw (a camera cannot be read twice)
+            sent = np.load(files.sent)
+            w, h = (int(x) for x in sent["image_size"])
+            source = RecordedSource(files.source, sent["source_index"], w, h)
+        else:
+            source = open_source(input)
         try:
             report, series = measure(files, source, track, side.write if side else None, live=camera,
                                      initialisation=initialisation)
@@ -263,6 +271,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
     write_report(paths["report"], report)
     if not keep_frames:
         files.frames.unlink(missing_ok=True)
+        files.source.unlink(missing_ok=True)
     return LoopbackResult(report, paths)
 
 

@@ -1,7 +1,8 @@
 """What the loopback shows: a side-by-side video (source | decoded | residual) and PNG plots - parameter
 tracks against the truth like the paper's Fig. 12, the latency histogram, bits per frame, PSNR per frame.
 
-The residual panel is |source - decoded| over the face mask, amplified RESIDUAL_GAIN times (black: equal).
+The residual panel is |source - decoded| over the face mask, amplified RESIDUAL_GAIN times (black: equal),
+the mask's outline in grey.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 
 from common.cli import InputError
 
-RESIDUAL_GAIN = 4
+RESIDUAL_GAIN = 8
 GLOBALS = ("rx", "ry", "rz", "scale", "tx", "ty")
 
 
@@ -21,6 +22,8 @@ def residual_image(source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) ->
     d = cv2.absdiff(source, decoded).astype(np.uint16) * RESIDUAL_GAIN
     out = np.minimum(d, 255).astype(np.uint8)
     out[~mask] = 0
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cv2.drawContours(out, contours, -1, (96, 96, 96), 1)
     return out
 
 

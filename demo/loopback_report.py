@@ -67,6 +67,24 @@ def decoded_frames(path, n: int, width: int, height: int) -> np.ndarray:
     return np.memmap(path, np.uint8, "r", shape=(n, height, width, 3))
 
 
+class RecordedSource:
+    """The source frames the encoder saved (`--save-source`, one per sent frame) replayed as a source: frame j
+    is the saved frame of the sent row with source index j (black where nothing was sent)."""
+
+    def __init__(self, path, source_index, width: int, height: int):
+        self.frames = decoded_frames(path, len(source_index), width, height)
+        self.at = {int(j): k for k, j in enumerate(source_index)}
+        self.blank = np.zeros((height, width, 3), np.uint8)
+
+    def __iter__(self):
+        for j in range(max(self.at) + 1 if self.at else 0):
+            k = self.at.get(j)
+            yield self.blank if k is None else np.asarray(self.frames[k])
+
+    def close(self):
+        pass
+
+
 def measure(files, source, truth=None, on_frame=None, live: bool = False, initialisation: str = "automatic"):
     """The report and Series of one loopback run. `source`: an open FrameSource of the input (read once,
     from its first frame); `truth`: a ParamTrack of the input or None; `on_frame(source_rgb, decoded_rgb,

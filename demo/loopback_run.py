@@ -3,7 +3,7 @@ monitor for the progress bar (the whole of Fig. 1 on one machine: encoder, chann
 
 The decoder listens on a free port and the encoder connects to it; the monitor (this process) listens on a
 second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
-their own process group and get SIGTERM if this process dies; `PairRun.close()` ends whatever still runs.
+their own session and get SIGTERM if this process dies; `run_pair` ends whatever still runs when it returns.
 """
 from __future__ import annotations
 
@@ -22,14 +22,20 @@ PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _die_with_parent() -> None:   # pragma: no cover - runs in the child between fork and exec
-    """Linux: the child gets SIGTERM when the loopback process dies, however it dies."""
-    try:
-        import ctypes
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
-    except Exception:
-        pass
-    os.setpgrp()                  # Ctrl-C in a terminal reaches the loopback, which stops the encoder first
+# The children are started through this trampoline: on Linux it asks for SIGTERM when its parent (this
+# process) dies, however it dies, then execs the real command (the request survives exec). No preexec_fn:
+# this process may already run threads (Zenoh, the GL driver) and fork + Python code do not mix with them.
+TRAMPOLINE = """
+import os, signal, sys
+try:
+    import ctypes
+    ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)   # PR_SET_PDEATHSIG
+except Exception:
+    pass
+if os.getppid() != int(os.environ.pop("MBVP_LOOPBACK_PARENT", os.getppid())):
+    sys.exit(1)                                  # the parent died before the request: do not run at all
+os.execv(sys.executable, [sys.executable] + sys.argv[1:])
+"""
 
 
 class Interrupted(Exception):
@@ -42,12 +48,12 @@ class Child:
     def __init__(self, name: str, args: list[str], log: Path):
         self.name, self.log = name, Path(log)
         self._fh = open(self.log, "w")
-        kwargs = {"preexec_fn": _die_with_parent} if os.name == "posix" else {}
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", MBVP_LOOPBACK_PARENT=str(os.getpid()))
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):   # small products: threads only cost
             env.setdefault(var, "1")
-        self.p = subprocess.Popen([PY, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
-                                  stdin=subprocess.DEVNULL, env=env, **kwargs)
+        # own session: a Ctrl-C in the terminal reaches the loopback, which stops the encoder first
+        self.p = subprocess.Popen([PY, "-c", TRAMPOLINE, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT,
+                                  stdin=subprocess.DEVNULL, env=env, start_new_session=True)
 
     def text(self) -> str:
         try:
@@ -124,6 +130,7 @@ class PairFiles:
     decoded: Path = field(init=False)       # decoder --record (parameters, latency per rendered frame)
     decoder_report: Path = field(init=False)
     frames: Path = field(init=False)        # decoder --frames-raw: every rendered frame's RGB bytes, lossless
+    source: Path = field(init=False)        # encoder --save-source (a camera): every sent frame's source image
     encoder_log: Path = field(init=False)
     decoder_log: Path = field(init=False)
 
@@ -131,6 +138,7 @@ class PairFiles:
         w = Path(self.work)
         self.sent, self.decoded, self.decoder_report = w / "sent.npz", w / "decoded.npz", w / "decoder.json"
         self.frames, self.encoder_log, self.decoder_log = w / "decoded_frames.rgb", w / "encoder.log", w / "decoder.log"
+        self.source = w / "source_frames.rgb"
 
 
 @dataclass
@@ -140,6 +148,7 @@ class PairOptions:
     frames: int | None = None               # frames to send (after the enrolment)
     enrol_seconds: float | None = None
     texture_refresh: bool = False
+    save_source: bool = False               # the encoder keeps the source frames it sent (a camera)
     fps: float | None = None
     timeout: float | None = None            # seconds for the whole run (None: no limit, e.g. a camera)
     extra_encoder_args: tuple = ()
@@ -172,13 +181,14 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
             enc_args += ["--enrol-seconds", f"{opts.enrol_seconds:g}"]
         if opts.texture_refresh:
             enc_args.append("--texture-refresh")
+        if opts.save_source:
+            enc_args += ["--save-source", str(files.source)]
         if opts.fps:
             enc_args += ["--fps", f"{opts.fps:g}"]
         enc_args += list(opts.extra_encoder_args)
         encoder = Child("encoder", enc_args, files.encoder_log)
         children.append(encoder)
-        # Zenoh's threads start here, after both children were forked (preexec_fn and threads do not mix);
-        # the encoder's connection to the monitor is retried until it listens.
+        # the encoder's connection to the monitor is retried until it listens
         monitor = StatsMonitor(session, mon_ep)
         deadline = None if opts.timeout is None else time.monotonic() + opts.timeout
         interrupted = False

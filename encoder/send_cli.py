@@ -58,6 +58,9 @@ def build_parser() -> ArgumentParser:
                    help="after the last frame, wait this long before leaving so late packets flush")
     p.add_argument("--record", metavar="FILE", help="write the dequantised parameters sent (.npz) at the end, "
                    "with each frame's source index, analysis-by-synthesis residual, timings and bytes")
+    p.add_argument("--save-source", metavar="FILE",
+                   help="append each sent frame's source image (RGB bytes, H x W x 3 uint8, --record's row order) "
+                        "to FILE, e.g. to compare a camera's frames with what a decoder drew")
     p.add_argument("--texture-refresh", action="store_true",
                    help="send a new texture when the analysis-by-synthesis residual stays past its learnt "
                         "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
@@ -283,7 +286,8 @@ class Sender:
     residual of what the decoder will draw against the source (Fig. 1), measured after the frame is out;
     with `loop` (a QualityLoop) that residual decides re-initialisations and texture refreshes."""
 
-    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0, analysis=None, loop=None):
+    def __init__(self, publisher: EncoderPublisher, info, hysteresis: float = 0.0, analysis=None, loop=None,
+                 save_source=None):
         from protocol.parameter_coder import ParameterEncoder
         self.publisher = publisher
         self.info = info
@@ -308,6 +312,7 @@ class Sender:
             "analysis_ms", "total_ms", "iterations", "error", "flags", "intra", "verdict")}
         self._q = None
         self._pending_flags = 0                   # stats flags of the next frame (a texture refresh)
+        self.save_source = save_source            # an open binary file, or None
 
     def send(self, f: FeedFrame, capture_ns: int, t_capture: float, index: int = -1) -> str:
         """Code, publish and analyse one frame; returns the QualityLoop's verdict ('ok' without a loop)."""
@@ -355,6 +360,10 @@ class Sender:
                      ("iterations", f.iterations), ("error", f.error), ("flags", flags), ("intra", msg.intra),
                      ("verdict", verdict)):
             self.rows[k].append(v)
+        if self.save_source is not None:
+            w, h = self.info.image_size
+            image = f.image if f.image is not None else np.zeros((h, w, 3), np.uint8)
+            self.save_source.write(np.ascontiguousarray(image, np.uint8).data)
         t = capture_ns * 1e-9
         self.first_capture = t if self.first_capture is None else self.first_capture
         self.last_capture = t
@@ -454,7 +463,13 @@ def start_session(args, feed: Feed, pub: EncoderPublisher, fps: float) -> Sender
               f"{info.image_size[1]} at {fps:g} fps, {info.n_params} parameters, intra every "
               f"{info.intra_period} frames, texture {'%d bytes' % len(tex_msg.data) if texture is not None else 'none'}",
               file=sys.stderr, flush=True)
-    sender = Sender(pub, info, args.hysteresis, analysis, loop)
+    save = None
+    if args.save_source:
+        try:
+            save = open(args.save_source, "wb")
+        except OSError as e:
+            raise InputError(f"cannot write {args.save_source}: {e.strerror}") from None
+    sender = Sender(pub, info, args.hysteresis, analysis, loop, save)
     sender.setup.update(info_bytes=len(info_data), texture_bytes=len(tex_data))
     pub.on_setup_query = sender.coder.request_intra    # a late joiner gets an intra frame at once
     return sender
@@ -564,6 +579,8 @@ def main(argv=None) -> int:
         raise InputError("no face found: nothing was sent")
     if sender.analysis is not None:
         sender.analysis.close()
+    if sender.save_source is not None:
+        sender.save_source.close()
     print(f"{PROG}: {sender.summary()}", file=sys.stderr, flush=True)
     if args.record:
         sender.record(args.record)

@@ -123,10 +123,14 @@ def test_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows(tm
     finally:
         seq.close()
     out = tmp_path / "out"
-    p = loopback(tmp_path / "video.avi", "--texture-refresh", "--no-video", "--out", out)
-    assert p.returncode == 0, p.stderr
+    from demo.loopback_cli import loopback as run_loopback
+    # in-process this time, and compared with the source frames the encoder saved (the camera path)
+    result = run_loopback(str(tmp_path / "video.avi"), str(out), texture_refresh=True, video=False,
+                          progress=False, record_source=True)
     r = json.loads((out / "report.json").read_text())
+    assert r == json.loads(json.dumps(result.report))
     check_report(r)
+    assert not (out / "work" / "source_frames.rgb").exists()
     assert r["texture_refreshes"] >= 1 and r["texture_refresh_bytes"] > 0
     assert r["total_bitrate_bps"] > r["bitrate_bps"]
     loop = r["quality_loop"]
