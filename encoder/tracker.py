@@ -7,6 +7,7 @@ each search (Sec. IV.C), and a residual threshold learnt at enrolment declares t
 """
 from __future__ import annotations
 
+import collections
 import time
 from dataclasses import dataclass, field
 
@@ -39,13 +40,14 @@ class TrackerConfig:
     h: float = DEFAULT_STEP                  # App. A step size
     K: int = DEFAULT_STEPS                   # App. A number of steps
     max_iterations: int = DEFAULT_MAX_ITERATIONS
-    tolerance: float = 0.02                  # relative e gain below which a step ends the search (0: paper)
+    tolerance: float = 0.05                  # relative e gain below which a step ends the search (0: paper)
     motion_estimation: bool = True           # Sec. VII
     enrol_seconds: float = 1.0               # enrolment window: the first second of video
     max_enrol_frames: int = 30
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
     work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
     lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
+    suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too
     min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
 
     def __post_init__(self):
@@ -129,6 +131,7 @@ class AamTracker:
         self._last_good: np.ndarray | None = None
         self._lost = False
         self._reinitialise = False
+        self._recent_errors: collections.deque = collections.deque(maxlen=10)
         self._matcher: BlockMatcher | None = None
         self._prev_points = None
 
@@ -216,12 +219,22 @@ class AamTracker:
                 p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
         res = self.search.run(self._work(frame, p), p)
-        if self._reinitialise or not self._acceptable(res.params, res.error):
+        if self._reinitialise or self._suspect(res.error) or not self._acceptable(res.params, res.error):
             self._reinitialise = False
             return self._recover(frame, res, motion)
         return self._accept(frame, res, motion)
 
+    def _suspect(self, e: float) -> bool:
+        """A jump of e far above its recent level (a fit that slid off while staying under the lost
+        threshold): worth a look by the detector, whose fit then competes with the tracked one."""
+        recent = self._recent_errors
+        if self.config.suspect_ratio <= 0 or len(recent) < 5:
+            return False
+        level = float(np.median(recent))
+        return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
+
     def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False) -> FrameResult:
+        self._recent_errors.append(float(res.error))
         self._p = res.params.copy()
         self._last_good = self._p.copy()
         self._lost = False

@@ -127,6 +127,7 @@ def accuracy_and_iterations(quick: bool) -> dict:
             est, results, _ = track_sequence(frames, (512, 512), truth.fps, _initial(truth), every=3,
                                              motion_estimation=me)
             entry[label] = {"lost": int(sum(r.lost for r in results)), "frames": len(results),
+                            "recovered": int(sum(r.recovered for r in results)),
                             "off_track": off_track(est, truth.params[::3], 512),
                             "errors": pose_errors(est, truth.params[::3], 512, True),
                             "iterations": float(np.mean([r.iterations for r in results[1:]]))}
@@ -276,19 +277,23 @@ def markdown(result: dict) -> str:
                  f"{t1['with_me'][0]} / {t1['with_me'][1]} | 0.83 / 0.52 |")
     lines += ["", "Sec. VII robustness: fast synthetic motion, every third frame kept:", "",
               "| face | frames | lost with / without ME | off track (truth) with / without ME | "
-              "mean rot. err (max) with ME | without ME | tx px with / without ME |",
-              "|---|---|---|---|---|---|---|"]
+              "re-detections with / without ME | mean rot. err (max) with ME | without ME | "
+              "tx px with / without ME |",
+              "|---|---|---|---|---|---|---|---|"]
     for face, entry in syn["fast"].items():
         e, n = entry["me"]["errors"], entry["no_me"]["errors"]
         lines.append(f"| {face} | {entry['me']['frames']} | {entry['me']['lost']} / {entry['no_me']['lost']} | "
                      f"{entry['me']['off_track']} / {entry['no_me']['off_track']} | "
+                     f"{entry['me']['recovered']} / {entry['no_me']['recovered']} | "
                      f"{(e['rx'] + e['ry'] + e['rz']) / 3:.4f} ({e['max_rotation']:.3f}) | "
                      f"{(n['rx'] + n['ry'] + n['rz']) / 3:.4f} ({n['max_rotation']:.3f}) | "
                      f"{e['tx_px']:.2f} / {n['tx_px']:.2f} |")
-    lines.append("| paper | | 0 with ME; \"a few times\" without | | | | |")
+    lines.append("| paper | | 0 with ME; \"a few times\" without | | | | | |")
     lines.append("")
     lines.append("Off track: a rotation error > 0.1 rad or a translation error > 5 px against the truth "
-                 "(lost: the tracker's own flag).")
+                 "(lost: the tracker's own flag). Re-detections: frames where the detector's fit replaced "
+                 "the tracked one (e above the lost threshold, or a jump to suspect_ratio x its recent "
+                 "median).")
     lines += ["", "Speed (Sec. VI; median over post-enrolment frames; decoding excluded; 10 modes):", "",
               "| normalised image | ms/iteration | ms/evaluation | ms/frame median (mean) | iterations | target |",
               "|---|---|---|---|---|---|"]

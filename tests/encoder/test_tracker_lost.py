@@ -93,3 +93,18 @@ def test_requested_reinitialisation_keeps_the_better_fit():
     err = np.abs(r.params.vector()[:6] - truth.params[8, :6])
     assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.0)
     assert not tracker.track(frames[9]).recovered                          # one request, one try
+
+
+def test_a_jump_the_search_cannot_follow_is_caught_by_the_detector():
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth, motion_estimation=False)
+    for f in frames[:8]:
+        tracker.track(f)
+    shift = 70                                                            # pixels right, in one frame
+    jumped = np.roll(frames[8], shift, axis=1)
+    r = tracker.track(jumped)
+    assert r.recovered and not r.lost
+    expected = truth.params[8].copy()
+    expected[4] += shift / (SIZE / 4)
+    err = np.abs(r.params.vector()[:6] - expected[:6])
+    assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.0)
