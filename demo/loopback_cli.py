@@ -156,11 +156,13 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
     from demo.loopback_run import PairOptions, run_pair
-    out_dir = prepare_out(out)
     if frames is not None and frames < 1:
         raise InputError("--frames must be at least 1")
     if seconds is not None and not (0 < seconds <= 24 * 3600):
         raise InputError("--seconds must be positive")
+    if hysteresis < 0 or (timeout is not None and timeout <= 0):
+        raise InputError("--hysteresis must be >= 0 and --timeout > 0")
+    out_dir = prepare_out(out)
     if input is None:
         input, truth = embedded_default(out_dir, seconds or DEFAULT_SECONDS)
         seconds = None                                    # the whole generated sequence
@@ -259,8 +261,9 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
     finally:
         if side is not None:
             side.close()
-    report["input"] = "embedded default (synthetic astronaut)" if Path(input).parent == out_dir and \
-        Path(input).name == "video.avi" and (out_dir / "synthetic.json").exists() else str(input)
+    made = Path(input).parent / "synthetic.json"
+    report["input"] = (f"embedded default (synthetic astronaut, {json.loads(made.read_text())['frames']} frames)"
+                       if Path(input).name == "video.avi" and made.exists() else str(input))
     report["texture_refresh_enabled"] = bool(opts.texture_refresh)
     report["encoder_options"] = list(opts.extra_encoder_args)
     if plots:

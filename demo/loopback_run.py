@@ -233,9 +233,14 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
 
 
 def _child_error(child: Child) -> str:
+    """The child's own one-line error ('python -m encoder send: error: no face ...' -> 'encoder: no face ...'),
+    or its last line and where its log is when it crashed."""
+    import re
     line = child.last_line()
-    prefix = "python -m "
-    return line if line.startswith(prefix) else f"{child.name}: {line}"
+    m = re.match(r"python -m [\w ]+: error: (.*)$", line)
+    if m:
+        return f"{child.name}: {m.group(1)}"
+    return f"the {child.name} failed (exit {child.returncode}): {line} (log: {child.log})"
 
 
 def _wait_for(child: Child, needle: str, timeout: float) -> None:

@@ -4,7 +4,8 @@ quantise and code -> publish over Zenoh, paced at the source frame rate (the enc
 INPUT is a video file, an image folder or `camera:N` (tracked live with the AAM tracker, Sec. IV-VII), or a
 parameter file `.npz` (replayed; `--video` gives its frames). `--params FILE` replays FILE against INPUT's
 frames. The session's info and texture go out once the model is ready (after the tracker's enrolment
-window), then one frame message per frame; each frame's analysis-by-synthesis residual goes on `stats`.
+window), then one frame message per frame; each frame's analysis-by-synthesis residual goes on `stats` and
+drives the QualityLoop (encoder.analysis_by_synthesis): tracker re-initialisation, `--texture-refresh`.
 """
 from __future__ import annotations
 
