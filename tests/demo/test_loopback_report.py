@@ -1,0 +1,134 @@
+"""The loopback's measurement on hand-made run files (no processes): decoded frames matched to their source
+frames by sequence number, PSNR over the re-rendered face mask, bit rates over the video's own duration,
+the summary table and the benchmark's medians."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from common.params import GLOBAL_NAMES, PAPER_AUS
+from common.projection import FaceShape
+from common.renderer import Renderer
+from demo.benchmarks.loopback import markdown, median_report
+from demo.loopback_report import REPORT_KEYS, RecordedSource, measure, summary_table, target_checks
+from demo.loopback_run import PairFiles
+
+W = H = 96
+FPS = 25.0
+NAMES = list(GLOBAL_NAMES + PAPER_AUS)
+
+
+class ListSource:
+    def __init__(self, frames):
+        self.frames = frames
+
+    def __iter__(self):
+        return iter(self.frames)
+
+    def close(self):
+        pass
+
+
+def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=10):
+    """Five frames sent from source frames 3..7; the decoder rendered `decoded_seqs`; the source is the
+    render plus `offset` grey levels everywhere, so the face PSNR is 10 log10(255^2 / offset^2)."""
+    files = PairFiles(tmp_path)
+    shape = FaceShape(au_names=PAPER_AUS)
+    n = 5
+    params = np.zeros((n, len(NAMES)))
+    params[:, 1] = np.linspace(-0.2, 0.2, n)
+    params[:, 6] = 0.3
+    texture = np.full((32, 32, 3), 120, np.uint8)
+    texture[::4] = 60
+    with Renderer(W, H, shape.model) as r:
+        r.set_texture(texture)
+        rendered = [r.render(*shape.project_with_depth(p, W, H))[0] for p in params]
+    source = [np.zeros((H, W, 3), np.uint8) for _ in range(n_source)]
+    for k in range(n):
+        source[first + k] = (rendered[k].astype(int) + offset).clip(0, 255).astype(np.uint8)
+    t0 = 1_700_000_000_000_000_000
+    sent = dict(names=np.array(NAMES), params=params, shape_names=np.array([], str), shape=np.zeros(0),
+                vertices=np.zeros((n, 113, 2)), image_size=np.array([W, H]), fps=np.float64(FPS),
+                seq=np.arange(n), lost=np.zeros(n, bool), source_index=np.arange(first, first + n),
+                capture_ns=t0 + (np.arange(n) * 1e9 / FPS).astype(np.int64), coded_bytes=np.array([12, 5, 5, 6, 5]),
+                wire_bytes=np.array([40, 33, 33, 34, 33]), psnr_db=np.full(n, 20 * math.log10(255 / offset)),
+                ssim=np.full(n, 0.9), energy=np.full(n, offset ** 2.0), analysis_ms=np.full(n, 2.0),
+                total_ms=np.array([4.0, 5, 6, 7, 8]), encode_ms=np.full(n, 2.0), iterations=np.array([3, 4, 5, 6, 7]),
+                error=np.full(n, 0.01), flags=np.zeros(n, np.int64), intra=np.array([1, 0, 0, 0, 0], bool),
+                verdict=np.array(["ok"] * n), refresh_seq=np.zeros(0, np.int64), info_bytes=np.int64(600),
+                texture_bytes=np.int64(3000), refresh_bytes=np.int64(0), epoch=np.int64(7),
+                quality_loop=np.array(json.dumps({"threshold": {"psnr_db": 25.0}})))
+    np.savez(files.sent, **sent)
+    rows = list(decoded_seqs)
+    np.savez(files.decoded, names=np.array(NAMES), params=params[rows], seq=np.array(rows),
+             frozen=np.zeros(len(rows), bool), latency_ms=np.array([3.0, 4.0, 5.0, 9.0])[:len(rows)],
+             decoder_ms=np.full(len(rows), 1.0))
+    with open(files.frames, "wb") as fh:
+        for s in rows:
+            fh.write(rendered[s].tobytes())
+    files.decoder_report.write_text(json.dumps({
+        "frames_received": len(rows), "frames_lost": n - len(rows), "fps": FPS, "frames_rendered": len(rows),
+        "latency_ms": {"p50": 4.5, "p95": 8.4, "p99": 8.9, "max": 9.0}, "decoder_ms_per_frame": {"p50": 1.0, "p99": 1.0},
+        "transport_ms": {"p50": 0.5, "p95": 0.6, "p99": 0.7, "max": 0.8}}))
+    return files, source
+
+
+def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_face(tmp_path):
+    files, source = write_run(tmp_path)
+    seen = []
+    report, series = measure(files, ListSource(source), on_frame=lambda s, d, m: seen.append(int(m.sum())))
+    for key in REPORT_KEYS:
+        assert key in report
+    expected = 20 * math.log10(255 / 10)
+    assert report["psnr_db"]["mean"] == pytest.approx(expected) and report["psnr_db"]["min"] == pytest.approx(expected)
+    assert report["frames_compared"] == 4 and len(seen) == 4 and min(seen) > 100
+    assert np.isnan(series.decoder_psnr[2]) and np.isnan(series.decoded_params[2]).all()    # seq 2 never drawn
+    assert report["psnr_fidelity_db"]["max_abs_diff"] == pytest.approx(0.0, abs=1e-9)
+    assert report["duration_s"] == pytest.approx(5 / FPS)
+    assert report["bitrate_bps"] == pytest.approx(8 * 33 / (5 / FPS))
+    assert report["wire_bitrate_bps"] == pytest.approx(8 * 173 / (5 / FPS))
+    assert report["setup_bytes"] == 3600 and report["texture_bytes"] == 3000
+    assert report["encoder_ms_per_frame"]["p50"] == pytest.approx(6.0)
+    assert report["iterations_per_frame"] == pytest.approx(5.0)
+    assert series.threshold_db == 25.0
+
+
+def test_a_recorded_source_replays_the_sent_frames_at_their_indices(tmp_path):
+    files, source = write_run(tmp_path)
+    with open(files.source, "wb") as fh:
+        for j in range(3, 8):
+            fh.write(source[j].tobytes())
+    replay = list(RecordedSource(files.source, np.arange(3, 8), W, H))
+    assert len(replay) == 8 and not replay[0].any()
+    assert all(np.array_equal(replay[j], source[j]) for j in range(3, 8))
+    report, _ = measure(files, RecordedSource(files.source, np.arange(3, 8), W, H))
+    assert report["psnr_db"]["mean"] == pytest.approx(20 * math.log10(255 / 10))
+
+
+def test_a_short_raw_frame_file_is_refused(tmp_path):
+    files, source = write_run(tmp_path)
+    files.frames.write_bytes(files.frames.read_bytes()[:-1])
+    with pytest.raises(ValueError, match="bytes of decoded frames"):
+        measure(files, ListSource(source))
+
+
+def test_summary_table_and_benchmark_markdown(tmp_path):
+    files, source = write_run(tmp_path)
+    report, _ = measure(files, ListSource(source), initialisation="automatic (dlib landmarks)")
+    text = summary_table(report, "title")
+    assert text.startswith("title") and "5 / 4 / 1" in text
+    assert len(text.splitlines()) < 30                                       # one screen
+    checks = target_checks(report)
+    assert checks["latency p50 (ms)"][2] and checks["latency p99 (ms)"][2]
+    assert not checks["bit rate (bit/s)"][2] and not checks["face PSNR (dB)"][2]     # 1320 bit/s, 28.1 dB
+    other = json.loads(json.dumps(report))
+    other["latency_ms"]["p50"] = 10.5
+    third = json.loads(json.dumps(report))
+    third["latency_ms"]["p50"] = 6.5
+    med = median_report([report, other, third])
+    assert med["latency_ms"]["p50"] == pytest.approx(6.5) and med["runs"] == 3
+    from demo.benchmarks.loopback import checks as bench_checks
+    result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": bench_checks(med)}
+    md = markdown(result)
+    assert "| latency capture->rendered p50 (ms) | 6.500 | <= 8 | met |" in md
