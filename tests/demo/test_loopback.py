@@ -38,7 +38,7 @@ def children_of(marker: str) -> list[str]:
             state = Path(f"/proc/{pid}/stat").read_text().split(") ")[-1][:1]
         except OSError:
             continue
-        if marker in cmd and state != "Z" and "pytest" not in cmd:
+        if marker in cmd and state != "Z" and "-m pytest" not in cmd:
             found.append(cmd)
     return found
 
