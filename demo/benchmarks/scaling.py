@@ -72,9 +72,10 @@ def tracker_scaling(quick: bool, configs=None) -> dict:
     if configs is None:
         configs = ([(s, 10) for s in SIZES] + [(SIZES[0], m) for m in MODES if m != 10] if quick
                    else [(s, m) for s in SIZES for m in MODES])
-    runs = 1 if quick else 3
     out = {}
     for size, modes in configs:
+        # one run at 160x168 in the full grid too: its U training alone takes about 40 s
+        runs = 1 if quick or size == SIZES[-1] else 3
         trials = [tracker_cost(frames, truth, size, modes, quick) for _ in range(runs)]
         entry = {k: statistics.median(t[k] for t in trials) for k in trials[0]}
         entry["runs"] = runs
@@ -245,7 +246,8 @@ def run(quick: bool = False) -> dict:
 
 def markdown(result: dict) -> str:
     lines = ["### Scaling", "",
-             "Tracker (from frame 0 of the truth, gentle 512x512 synthetic, RGB; medians after enrolment"
+             "Tracker (from frame 0 of the truth, gentle 512x512 synthetic, RGB; median over frames after enrolment, "
+             "median of 3 runs (1 at 160x168 and in the quick run)"
              + (f"; quick: {QUICK_ENROL_FRAMES} enrolment frames, no refinement" if result["quick"] else "")
              + "; default BLAS threads, then one BLAS thread in a child process):", "",
              "| normalised image, modes | ms/frame | ms/iteration | iterations/frame | U + model training s | "
