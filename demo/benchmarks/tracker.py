@@ -136,6 +136,27 @@ def accuracy_and_iterations(quick: bool) -> dict:
 
 
 def speed(quick: bool) -> dict:
+    """`measure_speed` in a child process with single-threaded BLAS, as `encoder track` runs the tracker
+    (its matrices are small; on a shared machine spinning BLAS threads distort the figures)."""
+    import json
+    import subprocess
+    import sys
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
+    code = ("import json, sys; from demo.benchmarks.tracker import measure_speed; "
+            f"print(json.dumps(measure_speed({bool(quick)})))")
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=1800)
+        out = json.loads(proc.stdout.strip().splitlines()[-1])
+        out["blas_threads"] = 1
+        return out
+    except (subprocess.SubprocessError, ValueError, IndexError, OSError):
+        out = measure_speed(quick)
+        out["blas_threads"] = 0           # the parent's default
+        return out
+
+
+def measure_speed(quick: bool) -> dict:
     """ms per iteration and per frame (search + motion estimation + resampling; no decoding) on a gentle
     synthetic sequence, 10 RGB modes at 40x42 and 80x84 (and grey 40x42)."""
     from demo.synthetic import make_sequence
@@ -294,10 +315,13 @@ def markdown(result: dict) -> str:
                  "(lost: the tracker's own flag). Re-detections: frames where the detector's fit replaced "
                  "the tracked one (e above the lost threshold, or a jump to suspect_ratio x its recent "
                  "median).")
-    lines += ["", "Speed (Sec. VI; median over post-enrolment frames; decoding excluded; 10 modes):", "",
+    lines += ["", "Speed (Sec. VI; median over post-enrolment frames; decoding excluded; 10 modes; single-threaded "
+              "BLAS as in `encoder track`):", "",
               "| normalised image | ms/iteration | ms/evaluation | ms/frame median (mean) | iterations | target |",
               "|---|---|---|---|---|---|"]
     for label, s in result["speed"].items():
+        if not isinstance(s, dict):
+            continue
         target = (f"<= {TARGETS['ms_per_iteration']} ms/it, <= {TARGETS['ms_per_frame']} ms/frame"
                   if label == "40x42 rgb" else "")
         lines.append(f"| {label} | {s['ms_per_iteration']:.3f} | {s['ms_per_evaluation']:.3f} | "
