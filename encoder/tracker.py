@@ -47,7 +47,8 @@ class TrackerConfig:
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
     work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
     lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
-    suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too
+    suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
+    suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
     min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
 
     def __post_init__(self):
@@ -229,6 +230,8 @@ class AamTracker:
         threshold): worth a look by the detector, whose fit then competes with the tracked one."""
         recent = self._recent_errors
         if self.config.suspect_ratio <= 0 or len(recent) < 5:
+            return False
+        if e <= self.config.suspect_floor * self.threshold:
             return False
         level = float(np.median(recent))
         return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
