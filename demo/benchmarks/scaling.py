@@ -249,7 +249,9 @@ def markdown(result: dict) -> str:
              "Tracker (from frame 0 of the truth, gentle 512x512 synthetic, RGB; median over frames after enrolment, "
              "median of 3 runs (1 at 160x168 and in the quick run)"
              + (f"; quick: {QUICK_ENROL_FRAMES} enrolment frames, no refinement" if result["quick"] else "")
-             + "; default BLAS threads, then one BLAS thread in a child process):", "",
+             + "; first with numpy's default BLAS threads (the AamTracker API in a process that set nothing), then "
+             "with one BLAS thread in a child process (as `encoder track` runs: it sets OPENBLAS_NUM_THREADS=1 "
+             "unless given)):", "",
              "| normalised image, modes | ms/frame | ms/iteration | iterations/frame | U + model training s | "
              "rotation error rad |", "|---|---|---|---|---|---|"]
     rows = []
@@ -275,7 +277,9 @@ def markdown(result: dict) -> str:
         return "\n".join(lines)
     c = s["clip"]
     lines += ["", f"Encoder sessions: N `python -m encoder track --init-from` processes at once on a "
-              f"{c['size']}x{c['size']} {c['fps']:g} fps clip of {c['frames']} frames, {s['cores']} cores:", "",
+              f"{c['size']}x{c['size']} {c['fps']:g} fps clip of {c['frames']} frames, {s['cores']} cores; "
+              "'inherited': this process's environment (encoder track itself defaults to one BLAS thread), "
+              "'one BLAS thread': OPENBLAS/OMP/MKL_NUM_THREADS=1 forced (full run only):", "",
               "| BLAS threads | sessions | CPU s/process | wall s/process | CPU ms/frame (incl. start-up + "
               "enrolment) | track ms/frame after enrolment | steady fps per session (total) | frames/s overall | "
               "peak RSS MiB (last seen) |", "|---|---|---|---|---|---|---|---|---|"]
