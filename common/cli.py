@@ -29,3 +29,18 @@ def run(main, argv=None, prog: str = "") -> int:
     except KeyboardInterrupt:
         sys.stderr.write(f"{prog}: interrupted\n")
         return 130
+
+
+def dispatch(prog: str, description: str, commands: dict, argv=None) -> int:
+    """`python -m PACKAGE COMMAND ...`: pick COMMAND's module from `commands` {name: (module, help)} and run its
+    `main(rest_of_argv)`; modules are imported only when chosen."""
+    import importlib
+    argv = sys.argv[1:] if argv is None else argv
+    parser = ArgumentParser(prog=prog, description=description)
+    parser.add_argument("command", choices=list(commands),
+                        help="; ".join(f"{name}: {text}" for name, (_, text) in commands.items()))
+    if not argv or argv[0] in ("-h", "--help"):
+        parser.print_help()
+        return 0 if argv else 2
+    command = parser.parse_args(argv[:1]).command
+    return importlib.import_module(commands[command][0]).main(argv[1:])

@@ -1,23 +1,20 @@
 """`python -m encoder track|send ...`: the encoder's command lines (ARCHITECTURE.md)."""
+import os
 import sys
 
-from common.cli import ArgumentParser, run
+# The tracker's matrices are small (tens by thousands): BLAS threads only add hand-over latency, and on a
+# loaded machine spinning threads make a 0.05 ms product take milliseconds. Set before numpy loads
+# (common.cli imports no numpy).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from common.cli import dispatch, run  # noqa: E402
+
+COMMANDS = {"track": ("encoder.track_cli", "track a video and write a parameter file"),
+            "send": ("encoder.send_cli", "track and publish the coded session over Zenoh")}
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    parser = ArgumentParser(prog="python -m encoder", description="Model-based videophone encoder.")
-    parser.add_argument("command", choices=["track", "send"], help="track: write a parameter file; "
-                        "send: publish over Zenoh")
-    if not argv or argv[0] in ("-h", "--help"):
-        parser.print_help()
-        return 0 if argv else 2
-    command, rest = parser.parse_args(argv[:1]).command, argv[1:]
-    if command == "track":
-        from encoder.track_cli import main as sub
-    else:
-        from encoder.send_cli import main as sub
-    return sub(rest)
+    return dispatch("python -m encoder", "Model-based videophone encoder.", COMMANDS, argv)
 
 
 if __name__ == "__main__":

@@ -9,17 +9,12 @@ drives the QualityLoop (encoder.analysis_by_synthesis): tracker re-initialisatio
 """
 from __future__ import annotations
 
-import os
 import re
 import signal
 import sys
 import threading
 import time
 from dataclasses import dataclass
-
-# As in encoder track: the tracker's small matrix products only lose time to BLAS threads (set before numpy
-# loads; `python -m encoder` imports no numpy before dispatching here).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 

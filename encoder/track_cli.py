@@ -8,10 +8,6 @@ from __future__ import annotations
 import os
 import sys
 
-# The tracker's matrices are small (tens by thousands): BLAS threads only add hand-over latency, and on a
-# loaded machine spinning threads make a 0.05 ms product take milliseconds. Set before numpy loads.
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 import numpy as np
 
 from common.cli import ArgumentParser, InputError

@@ -5,31 +5,18 @@ warp took 2 s), the one-time texture extraction and the off-screen renderer's fr
 """
 from __future__ import annotations
 
-import statistics
 import time
 
 import numpy as np
 
 from common.projection import FaceShape
 from common.warp import extract_texture, normaliser
+from demo.benchmarks.timing import median_ms
 
 WARP_TARGET_MS = 0.1          # issue 2: <= 0.1 ms per 40 x 42 RGB normalisation
 PAPER_BRUTE_FORCE_MS = 2000.0  # Sec. VII: "the image warping needs approximately 2 seconds"
 RENDER_TARGET_FPS = 200.0      # issue 2: >= 200 frames/s at 512 x 512 including read-back
 POSE = np.array([0.1, -0.2, 0.05, 0.0, 0.02, -0.03, 0.3, 0.1, 0.0, 0.2, 0.0, 0.1])
-
-
-def _median_ms(call, calls: int, runs: int) -> float:
-    """Median over `runs` of the mean time of `calls` back-to-back calls, in ms, after one warm-up run."""
-    for _ in range(max(1, calls // 4)):
-        call()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            call()
-        times.append((time.perf_counter() - t0) / calls * 1e3)
-    return statistics.median(times)
 
 
 def _frame(width=360, height=288):
@@ -46,13 +33,13 @@ def run(quick: bool = False) -> dict:
     for size, calls in (((40, 42), 2000), ((80, 84), 500), ((160, 168), 100)):
         for colour in (True, False):
             warp = normaliser(size, colour)
-            ms = _median_ms(lambda: warp.vector(image, vertices), calls // (4 if quick else 1), runs)
+            ms = median_ms(lambda: warp.vector(image, vertices), calls // (4 if quick else 1), runs)
             result["warp"][f"{size[0]}x{size[1]} {'rgb' if colour else 'grey'}"] = {
                 "ms": ms, "pixels": warp.n_pixels, "vector_length": warp.vector_length}
     t0 = time.perf_counter()
     normaliser((256, 256))
     result["texture_normaliser_build_ms"] = (time.perf_counter() - t0) * 1e3
-    result["extract_texture_256_ms"] = _median_ms(lambda: extract_texture(image, vertices, (256, 256)),
+    result["extract_texture_256_ms"] = median_ms(lambda: extract_texture(image, vertices, (256, 256)),
                                                   5 if quick else 20, runs)
     try:
         from common.renderer import Renderer, RendererError
@@ -65,11 +52,11 @@ def run(quick: bool = False) -> dict:
                 renderer.set_texture(texture)
                 uv, depth = shape.project_with_depth(POSE, side, side)
                 frames = {256: 400, 512: 200, 1024: 50}[side] // (5 if quick else 1)
-                ms = _median_ms(lambda: renderer.render(uv, depth), max(frames, 10), runs)
+                ms = median_ms(lambda: renderer.render(uv, depth), max(frames, 10), runs)
                 entry = {"ms": ms, "fps": 1e3 / ms}
                 if side == 512:
                     background = np.random.default_rng(1).integers(0, 256, (side, side, 3), dtype=np.uint8)
-                    ms_bg = _median_ms(lambda: renderer.render(uv, depth, background), max(frames // 2, 10), runs)
+                    ms_bg = median_ms(lambda: renderer.render(uv, depth, background), max(frames // 2, 10), runs)
                     entry["fps_with_background"] = 1e3 / ms_bg
                 result["render"][f"{side}x{side}"] = entry
     except RendererError as exc:          # no EGL: the warp figures still stand

@@ -6,27 +6,15 @@
 from __future__ import annotations
 
 import os
-import statistics
-import time
 
 import numpy as np
 
 from common.landmark_fit import fit_landmarks, fit_sequence
 from encoder.landmarks import LandmarkDetector
+from demo.benchmarks.timing import median_ms
 
 FRANCK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "shared", "data", "franck.mp4")
 FIT_TARGET_MS = 5.0   # "a few ms" per frame, so tracking by detection can fit every frame
-
-
-def _median_ms(call, calls: int, runs: int) -> float:
-    call()
-    times = []
-    for _ in range(runs):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            call()
-        times.append((time.perf_counter() - t0) / calls * 1e3)
-    return statistics.median(times)
 
 
 def _franck_frames(step: int, limit: int):
@@ -57,10 +45,10 @@ def run(quick: bool = False) -> dict:
     h, w = astronaut.shape[:2]
     fit = fit_landmarks(face.points, w, h)
     result["astronaut"] = {"residual_px": fit.residual_px, "iterations": fit.iterations,
-                           "detect_ms": _median_ms(lambda: detector.detect(astronaut), 3, runs),
-                           "landmarks_ms": _median_ms(lambda: detector.landmarks(astronaut, face.box), 10, runs),
-                           "fit_ms": _median_ms(lambda: fit_landmarks(face.points, w, h), 10, runs),
-                           "fit_fixed_sigma_ms": _median_ms(
+                           "detect_ms": median_ms(lambda: detector.detect(astronaut), 3, runs),
+                           "landmarks_ms": median_ms(lambda: detector.landmarks(astronaut, face.box), 10, runs),
+                           "fit_ms": median_ms(lambda: fit_landmarks(face.points, w, h), 10, runs),
+                           "fit_fixed_sigma_ms": median_ms(
                                lambda: fit_landmarks(face.points, w, h, sigma=fit.sigma, init=fit.params), 10, runs)}
     frames = _franck_frames(100 if quick else 40, 12 if quick else 120)
     if frames:
@@ -72,8 +60,8 @@ def run(quick: bool = False) -> dict:
                             "residual_px_median": float(np.median(residuals)),
                             "residual_px_max": float(np.max(residuals)),
                             "shared_sigma_residual_px_median": float(np.median([f.residual_px for f in joint])),
-                            "detect_ms": _median_ms(lambda: detector.detect(frames[0]), 3, runs),
-                            "fit_sequence_10_ms": _median_ms(lambda: fit_sequence(points[:10], fw, fh), 1, runs)}
+                            "detect_ms": median_ms(lambda: detector.detect(frames[0]), 3, runs),
+                            "fit_sequence_10_ms": median_ms(lambda: fit_sequence(points[:10], fw, fh), 1, runs)}
     return result
 
 

@@ -1,7 +1,6 @@
 """The decoder's receiving state machine on real protocol messages: in-order decoding, reordering, gaps
 frozen until the next intra frame, epochs, early frames, rejections - no network needed."""
 import numpy as np
-import pytest
 
 from decoder.receiver import DecodedFrame, Event, Receiver
 from decoder.report import DecoderReport

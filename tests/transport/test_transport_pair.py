@@ -2,7 +2,6 @@
 frames and parameters arrive exactly, late joiners start at the next intra frame, a killed encoder is noticed
 and its restart followed, garbage on the session's keys is rejected without stopping the decoder."""
 import json
-import os
 import signal
 import subprocess
 import sys

@@ -6,7 +6,6 @@ import queue
 import time
 
 import pytest
-import zenoh
 
 from common.cli import InputError
 from protocol.session import (DecoderSubscription, EncoderPublisher, SessionKeys, add_zenoh_arguments,
