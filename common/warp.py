@@ -139,7 +139,7 @@ class Normaliser:
         x1, y1 = min(max(math.floor(hx - 0.5) + 2, 0), w), min(max(math.floor(hy - 0.5) + 2, 0), h)
         if x1 <= x0 or y1 <= y0:
             return np.zeros((self.n_pixels, self.channels), np.float32)   # the face is off the image
-        crop = image[y0:y1, x0:x1].astype(np.float32)
+        crop = image[y0:y1, x0:x1].astype(np.float32, copy=False)   # a view when the image is float32
         # Eq. (7): source position of every destination pixel; -0.5 turns pixel coordinates into indices
         pos = self._weights @ (v - (x0 + 0.5, y0 + 0.5)).astype(np.float32)
         if self._map_pad:

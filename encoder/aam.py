@@ -63,7 +63,8 @@ class WorkingImage:
             crop = cv2.resize(crop, (crop.shape[1] // f, crop.shape[0] // f), interpolation=cv2.INTER_AREA)
         if grey and crop.ndim == 3:
             crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
-        return cls(np.ascontiguousarray(crop), (x0, y0), f, (w, h))
+        # float32 once per frame, so the normaliser samples it without a conversion per evaluation
+        return cls(np.ascontiguousarray(crop, dtype=np.float32), (x0, y0), f, (w, h))
 
     def to_work(self, uv: np.ndarray) -> np.ndarray:
         out = np.empty_like(uv)
