@@ -124,9 +124,9 @@ def _decode_residual(dec: RangeDecoder, m: _Model, i: int) -> int:
     return r
 
 
-class ParameterEncoder:
-    """Quantised parameter vectors in, FrameMessages out. An intra frame is sent on the first frame, every
-    `info.intra_period` frames, after a face-lost frame, and when asked (`force_intra`, `request_intra`)."""
+class _SessionCoding:
+    """What encoder and decoder both take from `info`: the quantiser, its limits, each parameter's
+    predictor weight and intra order."""
 
     def __init__(self, info: InfoMessage):
         self.info = info
@@ -135,6 +135,14 @@ class ParameterEncoder:
         self.limits = [int(x) for x in info.quantiser.limits]
         self.weights = [e.predictor for e in info.quantiser.entries]
         self.orders = [e.intra_order for e in info.quantiser.entries]
+
+
+class ParameterEncoder(_SessionCoding):
+    """Quantised parameter vectors in, FrameMessages out. An intra frame is sent on the first frame, every
+    `info.intra_period` frames, after a face-lost frame, and when asked (`force_intra`, `request_intra`)."""
+
+    def __init__(self, info: InfoMessage):
+        super().__init__(info)
         self.seq = 0
         self._pos = 0
         self._force = True
@@ -210,18 +218,13 @@ class ParameterEncoder:
         return out
 
 
-class ParameterDecoder:
+class ParameterDecoder(_SessionCoding):
     """FrameMessages in (in sequence order), quantised vectors out. After a gap in the sequence numbers,
     a face-lost frame or a corrupt frame it returns None until the next intra frame: the face freezes,
     the state is never corrupted. Duplicates and frames older than the last one are ignored (None)."""
 
     def __init__(self, info: InfoMessage):
-        self.info = info
-        self.n = info.n_params
-        self.quantiser = info.quantiser
-        self.limits = [int(x) for x in info.quantiser.limits]
-        self.weights = [e.predictor for e in info.quantiser.entries]
-        self.orders = [e.intra_order for e in info.quantiser.entries]
+        super().__init__(info)
         self.waiting_for_intra = True
         self.last_seq = None
         self.frames_decoded = 0
