@@ -104,7 +104,7 @@ def pair_run(track: str, n: int, seconds: float, workdir: str) -> dict:
 
 
 def run(quick: bool) -> dict:
-    seconds = 10.0 if quick else 60.0
+    seconds = 5.0 if quick else 60.0      # quick: CI checks completeness, the full run measures
     runs = 1 if quick else 3
     with tempfile.TemporaryDirectory(prefix="mbvp-transport-") as tmp:
         track = os.path.join(tmp, "track.npz")
