@@ -1,22 +1,16 @@
 """AamTracker end to end on a synthetic sequence: tracking, a blank frame flagged lost, recovery."""
-import functools
-
 import numpy as np
 import pytest
 
 from common.params import FaceParams
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
+from synthetic_material import synthetic_sequence
 
 SIZE = 320
 
 
-@functools.lru_cache(maxsize=1)
 def sequence():
-    from demo.synthetic import make_sequence
-    seq = make_sequence(frames=16, size=SIZE, seed=5)
-    frames = list(seq.frames)
-    seq.close()
-    return frames, seq.truth
+    return synthetic_sequence(16, SIZE, 5)
 
 
 def tracker_from_truth(truth, enrol_seconds=0.2, **kw):

@@ -8,17 +8,13 @@ from common.warp import normaliser
 from encoder.aam import AamSearch, AnalysisSynthesis, ModelProjection, WorkingImage
 from encoder.texture_model import TextureModel, mirror_permutation, photometric_normalise
 from encoder.update_matrix import UpdateMatrix
+from synthetic_material import synthetic_sequence
 
 SIZE = 256
 
 
-@functools.lru_cache(maxsize=1)
 def sequence():
-    from demo.synthetic import make_sequence
-    seq = make_sequence(frames=12, size=SIZE, seed=3)
-    frames = list(seq.frames)
-    seq.close()
-    return frames, seq.truth
+    return synthetic_sequence(12, SIZE, 3)
 
 
 @functools.lru_cache(maxsize=1)

@@ -9,19 +9,17 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from child_process import ChildProcess
 from common.param_file import ParamTrack
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
 
-REPO = Path(__file__).resolve().parents[2]
-PY = sys.executable
 DELAY_MS = 20
 LOSS_PCT = 1
 
@@ -138,39 +136,9 @@ asyncio.run(main())
 '''
 
 
-class NsProc:
-    def __init__(self, ns, args, log: Path):
-        self.log = log
-        self._fh = open(log, "w")
-        self.p = subprocess.Popen(["ip", "netns", "exec", ns, PY, *args], cwd=REPO, stdout=self._fh,
-                                  stderr=subprocess.STDOUT)
-
-    def text(self):
-        return self.log.read_text()
-
-    def wait_for(self, needle, timeout):
-        end = time.monotonic() + timeout
-        while time.monotonic() < end and self.p.poll() is None:
-            if needle in self.text():
-                return
-            time.sleep(0.05)
-        assert needle in self.text(), self.text()
-
-    def wait(self, timeout):
-        try:
-            return self.p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"still running after {timeout} s:\n{self.text()}") from None
-
-    def close(self):
-        if self.p.poll() is None:
-            self.p.terminate()
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._fh.close()
+def in_namespace(ns, args, log: Path) -> ChildProcess:
+    """`python ARGS` inside network namespace `ns`."""
+    return ChildProcess(args, log, prefix=("ip", "netns", "exec", ns))
 
 
 def make_track(path, n, fps=25.0, w=160, h=120):
@@ -198,7 +166,7 @@ def test_frames_cross_a_real_link_with_the_latency_its_delay_implies(tmp_path, t
             """The user-space delay (no netem): the frames' path goes through it; returns its endpoint."""
             if netem_missing is None:
                 return f"tcp/{to_host}:{port}"
-            r = NsProc(net.dec, ["-c", RELAY, net.dec_ip, str(relay_port), to_host, str(port), str(DELAY_MS)],
+            r = in_namespace(net.dec, ["-c", RELAY, net.dec_ip, str(relay_port), to_host, str(port), str(DELAY_MS)],
                        tmp_path / "relay.log")
             procs.append(r)
             r.wait_for("relay up", 30)
@@ -208,19 +176,19 @@ def test_frames_cross_a_real_link_with_the_latency_its_delay_implies(tmp_path, t
             enc_z = ["--listen", f"tcp/{net.enc_ip}:{port}"]
             dec_z = ["--connect", relay(net.enc_ip)]
         else:
-            router = NsProc(net.dec, ["-m", "protocol.router", "--listen", f"tcp/{net.dec_ip}:{port}"],
+            router = in_namespace(net.dec, ["-m", "protocol.router", "--listen", f"tcp/{net.dec_ip}:{port}"],
                             tmp_path / "router.log")
             procs.append(router)
             router.wait_for("listening on", 30)
             enc_z = ["--mode", "client", "--connect", relay(net.dec_ip)]          # encoder -> (delay) -> router
             dec_z = ["--mode", "client", "--connect", f"tcp/{net.dec_ip}:{port}"]
-        dec = NsProc(net.dec, ["-m", "decoder", "--session", "net", *dec_z, "--exit-on-end", "--quiet",
+        dec = in_namespace(net.dec, ["-m", "decoder", "--session", "net", *dec_z, "--exit-on-end", "--quiet",
                                "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz")],
                      tmp_path / "dec.log")
         procs.append(dec)
         if topology == "direct":
             time.sleep(0.5)
-        enc = NsProc(net.enc, ["-m", "encoder", "send", str(tmp_path / "truth.npz"), "--session", "net", *enc_z,
+        enc = in_namespace(net.enc, ["-m", "encoder", "send", str(tmp_path / "truth.npz"), "--session", "net", *enc_z,
                                "--wait-for-decoder", "20", "--linger", "1.0", "--record", str(tmp_path / "sent.npz")],
                      tmp_path / "enc.log")
         procs.append(enc)

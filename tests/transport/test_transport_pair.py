@@ -4,9 +4,7 @@ and its restart followed, garbage on the session's keys is rejected without stop
 import json
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,10 +13,9 @@ import pytest
 from common.param_file import ParamTrack
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
+from child_process import PY, REPO, ChildProcess
 from protocol.session import free_tcp_endpoint
 
-REPO = Path(__file__).resolve().parents[2]
-PY = sys.executable
 W, H = 160, 120
 
 
@@ -47,50 +44,12 @@ def make_video(path, n, fps=50.0):
     w.release()
 
 
-class Proc:
-    """A child process with its output in a log file; always ended in `close` (terminate, then kill)."""
-
-    def __init__(self, args, log: Path):
-        self.log = log
-        self._fh = open(log, "w")
-        self.p = subprocess.Popen([PY, *args], cwd=REPO, stdout=self._fh, stderr=subprocess.STDOUT)
-
-    def text(self) -> str:
-        return self.log.read_text()
-
-    def wait_for(self, needle: str, timeout: float, count: int = 1) -> None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            if self.text().count(needle) >= count:
-                return
-            if self.p.poll() is not None:
-                break
-            time.sleep(0.05)
-        raise AssertionError(f"{needle!r} x{count} not seen in {timeout} s; log:\n{self.text()}")
-
-    def wait(self, timeout: float) -> int:
-        try:
-            return self.p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            raise AssertionError(f"still running after {timeout} s; log:\n{self.text()}") from None
-
-    def close(self):
-        if self.p.poll() is None:
-            self.p.terminate()
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._fh.close()
-
-
 def encoder(ep_args, session, inp, log, *extra):
-    return Proc(["-m", "encoder", "send", str(inp), "--session", session, *ep_args, "--linger", "0.3", *extra], log)
+    return ChildProcess(["-m", "encoder", "send", str(inp), "--session", session, *ep_args, "--linger", "0.3", *extra], log)
 
 
 def decoder(ep_args, session, log, *extra):
-    return Proc(["-m", "decoder", "--session", session, *ep_args, *extra], log)
+    return ChildProcess(["-m", "decoder", "--session", session, *ep_args, *extra], log)
 
 
 def records_equal(sent_path, dec_path):
@@ -266,7 +225,7 @@ def test_garbage_on_the_session_keys_does_not_stop_the_decoder(tmp_path):
         dec = decoder(["--listen", ep], "noisy", tmp_path / "dec.log", "--exit-on-end", "--quiet",
                       "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"))
         procs.append(dec)
-        junk = Proc(["-c", GARBAGE, ep, "noisy", "4"], tmp_path / "junk.log")
+        junk = ChildProcess(["-c", GARBAGE, ep, "noisy", "4"], tmp_path / "junk.log")
         procs.append(junk)
         junk.wait_for("garbage on", 30)
         time.sleep(0.5)                                      # garbage before the session exists, then during it
