@@ -57,7 +57,11 @@ def residual_energy(a, b, mask=None) -> float:
 
 def psnr(a, b, mask=None) -> float:
     """Peak signal-to-noise ratio in dB over the masked pixels, all channels, peak 255; inf when equal."""
-    mse = residual_energy(a, b, mask)
+    return psnr_from_mse(residual_energy(a, b, mask))
+
+
+def psnr_from_mse(mse: float) -> float:
+    """PSNR in dB (peak 255) of a mean squared error; inf for 0."""
     return math.inf if mse == 0.0 else 10.0 * math.log10(PEAK * PEAK / mse)
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import PEAK, residual_energy, ssim
+from common.quality import psnr_from_mse, residual_energy, ssim
 from common.renderer import Renderer
 
 SSIM_MARGIN = 6          # pixels around the mask's bounding box kept for SSIM's 11 x 11 window (radius 5)
@@ -80,8 +80,7 @@ def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray
     box = mask_box(mask)
     a, b, m = source_rgb[box], rendered[box], mask[box]
     mse = residual_energy(a, b, m)
-    db = math.inf if mse == 0.0 else 10.0 * math.log10(PEAK * PEAK / mse)     # = common.quality.psnr
-    return SynthesisResidual(db, ssim(a, b, m, np.float32), mse, n)
+    return SynthesisResidual(psnr_from_mse(mse), ssim(a, b, m, np.float32), mse, n)
 
 
 class AnalysisBySynthesis:
