@@ -117,6 +117,7 @@ class Renderer:
         self._thread = threading.get_ident()
         n = len(self.model.vertices)
         self._n_vertices = n
+        self._drawn = np.unique(np.asarray(self.model.triangles).ravel())     # vertices some triangle uses
         self._positions = np.zeros((n, 3), np.float32)          # u, v, depth per vertex
         self._vbo = ctx.buffer(reserve=self._positions.nbytes, dynamic=True)
         self._uvbo = ctx.buffer(texture_coords(self.model).astype(np.float32).tobytes())
@@ -135,6 +136,7 @@ class Renderer:
         self._texture_size = None
         self._background_tex = None
         self._background_vao = None
+        self._gl = moderngl                  # the module, for its constants in the per-frame calls
         self._linear = moderngl.LINEAR
         self._released = False
         self.set_texture(np.full((1, 1, 3), 128, np.uint8))     # mid grey until a face texture is set
@@ -180,12 +182,7 @@ class Renderer:
         self._background_tex.write(bg, alignment=1)
 
     # ---- drawing -----------------------------------------------------------------------------------
-    def render(self, vertices, depth, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Draw the face at projected `vertices` (113, 2) pixels with `depth` (113,) model-unit z towards the
-        camera (larger = nearer; `FaceShape.project_with_depth`). `background`: None = black, or an RGB
-        uint8 (H, W, 3) image behind the face. Returns (frame RGB uint8 (H, W, 3), face mask (H, W) bool)."""
-        import moderngl
-        self._check()
+    def _upload(self, vertices, depth) -> None:
         vertices = np.asarray(vertices, np.float64)
         depth = np.asarray(depth, np.float64)
         if vertices.shape != (self._n_vertices, 2) or depth.shape != (self._n_vertices,):
@@ -194,25 +191,73 @@ class Renderer:
         self._positions[:, :2] = vertices
         self._positions[:, 2] = depth
         self._vbo.write(self._positions)
-        ctx = self.ctx
-        self.fbo.use()
-        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        if background is not None:
-            self._set_background(background)
-            ctx.disable(moderngl.DEPTH_TEST)
-            self._background_tex.use(location=1)
-            self._background_vao.render(moderngl.TRIANGLE_STRIP)
-        ctx.enable(moderngl.DEPTH_TEST)
+
+    def _draw_face(self) -> None:
+        self.ctx.enable(self._gl.DEPTH_TEST)
         program = self._face_program          # shared by every Renderer: set this one's uniforms each frame
         program["size"].value = (float(self.width), float(self.height))
         program["depth_scale"].value = DEPTH_SCALE
         program["face_texture"].value = 0
         self._texture.use(location=0)
-        self._vao.render(moderngl.TRIANGLES)
+        self._vao.render(self._gl.TRIANGLES)
+
+    def render(self, vertices, depth, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Draw the face at projected `vertices` (113, 2) pixels with `depth` (113,) model-unit z towards the
+        camera (larger = nearer; `FaceShape.project_with_depth`). `background`: None = black, or an RGB
+        uint8 (H, W, 3) image behind the face. Returns (frame RGB uint8 (H, W, 3), face mask (H, W) bool)."""
+        self._check()
+        self._upload(vertices, depth)
+        self.fbo.use()
+        self.fbo.scissor = None
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        if background is not None:
+            self._set_background(background)
+            self.ctx.disable(self._gl.DEPTH_TEST)
+            self._background_tex.use(location=1)
+            self._background_vao.render(self._gl.TRIANGLE_STRIP)
+        self._draw_face()
         frame = np.empty((self.height, self.width, 3), np.uint8)
         self.fbo.read_into(frame, components=3, attachment=0, alignment=1)
         self.fbo.read_into(self._cover, components=1, attachment=1, alignment=1)
         return frame, self._cover > 0
+
+    def face_box(self, vertices, margin: int = 0) -> tuple[slice, slice] | None:
+        """The image rows and columns (slices) the face at `vertices` can cover - the bounding box of the
+        triangles' vertices grown by `margin` pixels, clipped to the frame; None when it misses the frame."""
+        v = np.asarray(vertices, np.float64)[self._drawn]
+        lo, hi = v.min(0), v.max(0)
+        c0, r0 = max(0, int(np.floor(lo[0])) - margin), max(0, int(np.floor(lo[1])) - margin)
+        c1 = min(self.width, int(np.ceil(hi[0])) + 1 + margin)
+        r1 = min(self.height, int(np.ceil(hi[1])) + 1 + margin)
+        if c1 <= c0 or r1 <= r0 or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
+            return None
+        return slice(r0, r1), slice(c0, c1)
+
+    def render_region(self, vertices, depth, margin: int = 0):
+        """`render` on black, restricted to `face_box(vertices, margin)`: only that box is cleared, drawn
+        and read back, and its pixels are those of the full render (the scissor clips fragments, it does
+        not move them). Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
+        the box misses the frame. The analysis-by-synthesis path: a 512x512 read-back costs more than the
+        drawing, and the face covers a fraction of the frame."""
+        self._check()
+        box = self.face_box(vertices, margin)
+        if box is None:
+            return None
+        self._upload(vertices, depth)
+        rows, cols = box
+        # window y runs up from the bottom row, and image row r is window row r (see the vertex shader)
+        viewport = (cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start)
+        self.fbo.use()
+        self.fbo.scissor = viewport
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=viewport)
+        self._draw_face()
+        self.fbo.scissor = None
+        h, w = viewport[3], viewport[2]
+        frame = np.empty((h, w, 3), np.uint8)
+        cover = np.empty((h, w), np.uint8)
+        self.fbo.read_into(frame, viewport=viewport, components=3, attachment=0, alignment=1)
+        self.fbo.read_into(cover, viewport=viewport, components=1, attachment=1, alignment=1)
+        return frame, cover > 0, box
 
     def render_params(self, shape: FaceShape, p) -> tuple[np.ndarray, np.ndarray]:
         """Convenience: render the person's model `shape` at parameters p (vector or FaceParams) on black."""

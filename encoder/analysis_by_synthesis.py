@@ -74,13 +74,18 @@ def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray
                   min_face_pixels: int = 1) -> SynthesisResidual:
     """PSNR, SSIM and residual energy of `rendered` against `source_rgb` over `mask` (common.quality on the
     mask's bounding box, which gives the full-frame figures at a fraction of the cost)."""
-    n = int(mask.sum())
+    box = mask_box(mask)
+    if box is None:
+        return NO_FACE
+    return _residual(source_rgb[box], rendered[box], mask[box], min_face_pixels)
+
+
+def _residual(source_crop, rendered_crop, mask_crop, min_face_pixels: int) -> SynthesisResidual:
+    n = int(np.count_nonzero(mask_crop))
     if n < max(1, min_face_pixels):
         return NO_FACE
-    box = mask_box(mask)
-    a, b, m = source_rgb[box], rendered[box], mask[box]
-    mse = residual_energy(a, b, m)
-    return SynthesisResidual(psnr_from_mse(mse), ssim(a, b, m, np.float32), mse, n)
+    mse = residual_energy(source_crop, rendered_crop, mask_crop)
+    return SynthesisResidual(psnr_from_mse(mse), ssim(source_crop, rendered_crop, mask_crop, np.float32), mse, n)
 
 
 class AnalysisBySynthesis:
@@ -96,24 +101,26 @@ class AnalysisBySynthesis:
         self.min_face_pixels = int(min_face_pixels)
         self.renderer = Renderer(self.width, self.height, shape.model)
         self.renderer.set_texture(decoded_texture)
-        self.last_render: np.ndarray | None = None
-        self.last_mask: np.ndarray | None = None
 
     def set_texture(self, decoded_texture: np.ndarray) -> None:
         """A texture refresh: the decoder will use this texture from now on."""
         self.renderer.set_texture(decoded_texture)
 
     def synthesise(self, params) -> tuple[np.ndarray, np.ndarray]:
-        """The decoder's frame for dequantised `params` (vector or FaceParams): (RGB frame, face mask)."""
+        """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, face mask)."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
-        frame, mask = self.renderer.render(vertices, depth)
-        self.last_render, self.last_mask = frame, mask
-        return frame, mask
+        return self.renderer.render(vertices, depth)
 
     def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
-        """Render `params` and measure the residual against `source_rgb` over the rendered face mask."""
-        rendered, mask = self.synthesise(params)
-        return face_residual(source_rgb, rendered, mask, self.min_face_pixels)
+        """Render `params` and measure the residual against `source_rgb` over the rendered face mask.
+        Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are the
+        decoder's (Renderer.render_region), and the residual over the mask is that of the whole frame."""
+        vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
+        region = self.renderer.render_region(vertices, depth, SSIM_MARGIN)
+        if region is None:
+            return NO_FACE
+        rendered, mask, box = region
+        return _residual(source_rgb[box], rendered, mask, self.min_face_pixels)
 
     def close(self) -> None:
         self.renderer.release()

@@ -173,6 +173,31 @@ def test_background_compositing(renderer):
         renderer.render(vertices, depth, background=background[:10])
 
 
+@pytest.mark.parametrize("p", [
+    [0, 0.1, 0, 0, 0, 0, 0.3, 0, 0, 0, 0, 0],          # inside the frame
+    [0.2, -0.4, 0.1, 0.3, 0.35, -0.2, 0, 0.5, 0, 0, 0, 0],   # cut by the right and bottom edges
+    [0, 0, 0, 0, -0.45, 0.4, 0, 0, 0, 0, 0, 0],          # cut by the left and top edges
+])
+def test_render_region_is_the_full_render_cropped(renderer, p):
+    """The analysis-by-synthesis path draws and reads back only the face's box: its pixels and mask are
+    byte-identical to the same box of the full render, and the box holds the whole face."""
+    shape = FaceShape()
+    renderer.set_texture(astronaut_face())
+    vertices, depth = shape.project_with_depth(np.array(p, float), SIZE, SIZE)
+    full, mask = renderer.render(vertices, depth)
+    renderer.render(vertices + 40.0, depth)             # leave something else drawn around the box
+    crop, crop_mask, (rows, cols) = renderer.render_region(vertices, depth, margin=6)
+    assert crop.shape == (rows.stop - rows.start, cols.stop - cols.start, 3) == crop_mask.shape + (3,)
+    assert np.array_equal(crop, full[rows, cols]) and np.array_equal(crop_mask, mask[rows, cols])
+    assert crop_mask.sum() == mask.sum() > 0
+    assert crop.shape[0] < SIZE or crop.shape[1] < SIZE
+
+
+def test_render_region_off_the_frame_is_none(renderer):
+    vertices, depth = FaceShape().project_with_depth(np.r_[0, 0, 0, 0, 5.0, 0, np.zeros(6)], SIZE, SIZE)
+    assert renderer.face_box(vertices) is None and renderer.render_region(vertices, depth) is None
+
+
 def test_mask_area_is_the_projected_area(renderer):
     """At the frontal pose no triangles overlap: the mask area is the sum of the projected triangle areas."""
     renderer.set_texture(smooth_pattern())
