@@ -175,8 +175,8 @@ def test_background_compositing(renderer):
 
 @pytest.mark.parametrize("p", [
     [0, 0.1, 0, 0, 0, 0, 0.3, 0, 0, 0, 0, 0],          # inside the frame
-    [0.2, -0.4, 0.1, 0.3, 0.35, -0.2, 0, 0.5, 0, 0, 0, 0],   # cut by the right and bottom edges
-    [0, 0, 0, 0, -0.45, 0.4, 0, 0, 0, 0, 0, 0],          # cut by the left and top edges
+    [0.2, -0.4, 0.1, 0.3, 1.6, -1.5, 0, 0.5, 0, 0, 0, 0],   # cut by the right and bottom edges
+    [0, 0, 0, 0, -1.7, 1.6, 0, 0, 0, 0, 0, 0],          # cut by the left and top edges
 ])
 def test_render_region_is_the_full_render_cropped(renderer, p):
     """The analysis-by-synthesis path draws and reads back only the face's box: its pixels and mask are
