@@ -66,7 +66,11 @@ def psnr_from_mse(mse: float) -> float:
 
 
 def _luma(x: np.ndarray) -> np.ndarray:
-    return x @ LUMA.astype(x.dtype) if x.ndim == 3 and x.shape[2] == 3 else (x[:, :, 0] if x.ndim == 3 else x)
+    if x.ndim == 3 and x.shape[2] == 3:
+        if x.dtype == np.float32:
+            return cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)      # the same BT.601 weights, in one pass
+        return x @ LUMA.astype(x.dtype)
+    return x[:, :, 0] if x.ndim == 3 else x
 
 
 def ssim_map(a, b, dtype=np.float64) -> np.ndarray:
@@ -77,10 +81,25 @@ def ssim_map(a, b, dtype=np.float64) -> np.ndarray:
     y = np.ascontiguousarray(_luma(np.asarray(b, dtype)), dtype)
     blur = lambda z: cv2.GaussianBlur(z, SSIM_WINDOW, SSIM_SIGMA, borderType=cv2.BORDER_REFLECT)
     mx, my = blur(x), blur(y)
-    sxx = blur(x * x) - mx * mx
-    syy = blur(y * y) - my * my
-    sxy = blur(x * y) - mx * my
-    return ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    # ((2 mx my + C1)(2 sxy + C2)) / ((mx^2 + my^2 + C1)(sxx + syy + C2)), built in place (few temporaries)
+    mxy = mx * my
+    m2 = mx * mx
+    m2 += my * my                                   # mx^2 + my^2
+    var = blur(x * x)
+    var += blur(y * y)
+    var -= m2
+    var += SSIM_C2                                  # sxx + syy + C2
+    cov = blur(x * y)
+    cov -= mxy
+    cov *= 2
+    cov += SSIM_C2                                  # 2 sxy + C2
+    mxy *= 2
+    mxy += SSIM_C1
+    mxy *= cov                                      # numerator
+    m2 += SSIM_C1
+    m2 *= var                                       # denominator
+    mxy /= m2
+    return mxy
 
 
 def ssim(a, b, mask=None, dtype=np.float64) -> float:
@@ -88,4 +107,4 @@ def ssim(a, b, mask=None, dtype=np.float64) -> float:
     equal. Windows centred on the mask's edge pixels also see the pixels just outside it. `dtype`: the
     arithmetic (float64 by default; float32 for speed, see `ssim_map`)."""
     a, b, mask = _pair(a, b, mask, dtype)
-    return float(ssim_map(a, b, dtype)[mask].mean(dtype=np.float64))
+    return float(cv2.mean(ssim_map(a, b, dtype), mask.view(np.uint8))[0])     # accumulated in float64
