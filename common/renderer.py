@@ -7,8 +7,10 @@ render at the same projected vertices (Eq. 7) gives T back. Pixel convention as 
 """
 from __future__ import annotations
 
+import os
 import threading
 
+import cv2
 import numpy as np
 
 from common.candide import Candide, default_model
@@ -52,11 +54,9 @@ _FACE_FS = """
 #version 330
 uniform sampler2D face_texture;
 in vec2 v_uv;
-layout(location = 0) out vec4 colour;
-layout(location = 1) out float cover;
+out vec4 colour;
 void main() {
-    colour = vec4(texture(face_texture, v_uv).rgb, 1.0);
-    cover = 1.0;
+    colour = vec4(texture(face_texture, v_uv).rgb, 1.0);    // alpha 1 = face: the mask is the alpha channel
 }
 """
 _BACKGROUND_VS = """
@@ -67,11 +67,9 @@ void main() { gl_Position = vec4(in_corner, 0.0, 1.0); }
 _BACKGROUND_FS = """
 #version 330
 uniform sampler2D background;
-layout(location = 0) out vec4 colour;
-layout(location = 1) out float cover;
+out vec4 colour;
 void main() {
-    colour = vec4(texelFetch(background, ivec2(gl_FragCoord.xy), 0).rgb, 1.0);
-    cover = 0.0;
+    colour = vec4(texelFetch(background, ivec2(gl_FragCoord.xy), 0).rgb, 0.0);   // alpha 0: not face
 }
 """
 
@@ -81,6 +79,10 @@ def context():
     reused by every Renderer of that thread: in the usual single rendering thread, one per process."""
     ctx = getattr(_LOCAL, "context", None)
     if ctx is None:
+        # Mesa llvmpipe (the CPU driver of a machine without a GPU) rasterises in the calling thread: a face
+        # is a few hundred triangles, and waking its worker threads every frame costs more than they save
+        # (about 0.3 ms a frame here); set LP_NUM_THREADS yourself to override. GPU drivers ignore it.
+        os.environ.setdefault("LP_NUM_THREADS", "0")
         try:
             import moderngl
             ctx = moderngl.create_standalone_context(backend="egl", require=330)
@@ -97,6 +99,11 @@ def _program(name: str):
         vs, fs = {"face": (_FACE_VS, _FACE_FS), "background": (_BACKGROUND_VS, _BACKGROUND_FS)}[name]
         ctx.extra[name] = ctx.program(vertex_shader=vs, fragment_shader=fs)
     return ctx.extra[name]
+
+
+def _split(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A read-back RGBA image -> (RGB uint8 frame, face mask = alpha > 0), both new arrays."""
+    return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), rgba[:, :, 3] > 0
 
 
 class Renderer:
@@ -126,12 +133,10 @@ class Renderer:
         self._vao = ctx.vertex_array(self._face_program,
                                      [(self._vbo, "2f 1f", "in_pos", "in_depth"), (self._uvbo, "2f", "in_uv")],
                                      index_buffer=self._ibo, index_element_size=4)
-        self._colour_rb = ctx.renderbuffer((self.width, self.height), 4)
-        self._cover_rb = ctx.renderbuffer((self.width, self.height), 1)
+        self._colour_rb = ctx.renderbuffer((self.width, self.height), 4)    # RGB + alpha = face coverage
         self._depth_rb = ctx.depth_renderbuffer((self.width, self.height))
-        self.fbo = ctx.framebuffer(color_attachments=[self._colour_rb, self._cover_rb],
-                                   depth_attachment=self._depth_rb)
-        self._cover = np.empty((self.height, self.width), np.uint8)
+        self.fbo = ctx.framebuffer(color_attachments=[self._colour_rb], depth_attachment=self._depth_rb)
+        self._rgba = np.empty((self.height, self.width, 4), np.uint8)
         self._texture = None
         self._texture_size = None
         self._background_tex = None
@@ -216,10 +221,8 @@ class Renderer:
             self._background_tex.use(location=1)
             self._background_vao.render(self._gl.TRIANGLE_STRIP)
         self._draw_face()
-        frame = np.empty((self.height, self.width, 3), np.uint8)
-        self.fbo.read_into(frame, components=3, attachment=0, alignment=1)
-        self.fbo.read_into(self._cover, components=1, attachment=1, alignment=1)
-        return frame, self._cover > 0
+        self.fbo.read_into(self._rgba, components=4, alignment=1)
+        return _split(self._rgba)
 
     def face_box(self, vertices, margin: int = 0) -> tuple[slice, slice] | None:
         """The image rows and columns (slices) the face at `vertices` can cover - the bounding box of the
@@ -253,11 +256,9 @@ class Renderer:
         self._draw_face()
         self.fbo.scissor = None
         h, w = viewport[3], viewport[2]
-        frame = np.empty((h, w, 3), np.uint8)
-        cover = np.empty((h, w), np.uint8)
-        self.fbo.read_into(frame, viewport=viewport, components=3, attachment=0, alignment=1)
-        self.fbo.read_into(cover, viewport=viewport, components=1, attachment=1, alignment=1)
-        return frame, cover > 0, box
+        rgba = self._rgba.reshape(-1)[:h * w * 4].reshape(h, w, 4)   # the front of the read-back buffer
+        self.fbo.read_into(rgba, viewport=viewport, components=4, alignment=1)
+        return (*_split(rgba), box)
 
     def render_params(self, shape: FaceShape, p) -> tuple[np.ndarray, np.ndarray]:
         """Convenience: render the person's model `shape` at parameters p (vector or FaceParams) on black."""
@@ -270,8 +271,7 @@ class Renderer:
         if self._released:
             return
         self._released = True
-        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._cover_rb,
-                    self._depth_rb, self._texture, self._background_tex, self._background_vao,
+        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._depth_rb, self._texture, self._background_tex, self._background_vao,
                     getattr(self, "_background_vbo", None)):
             if obj is not None:
                 obj.release()

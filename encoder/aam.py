@@ -53,8 +53,8 @@ class WorkingImage:
         if box is None:
             x0, y0, x1, y1 = 0, 0, w, h
         else:
-            x0, y0 = int(np.clip(np.floor(box[0]), 0, w - 1)), int(np.clip(np.floor(box[1]), 0, h - 1))
-            x1, y1 = int(np.clip(np.ceil(box[2]), x0 + 1, w)), int(np.clip(np.ceil(box[3]), y0 + 1, h))
+            x0, y0 = min(max(math.floor(box[0]), 0), w - 1), min(max(math.floor(box[1]), 0), h - 1)
+            x1, y1 = min(max(math.ceil(box[2]), x0 + 1), w), min(max(math.ceil(box[3]), y0 + 1), h)
         if min(x1 - x0, y1 - y0) < f:
             f = 1
         x1, y1 = x0 + (x1 - x0) // f * f, y0 + (y1 - y0) // f * f     # whole blocks of f x f pixels
@@ -82,6 +82,7 @@ class ModelProjection:
         self.f = focal_length(self.frame_size[1])
         self._standard = np.asarray(shape.standard, float)                     # s-bar' (Eq. 5)
         self._modes = np.asarray(shape.modes, float).reshape(len(shape.au_names), -1)  # A
+        self.frame = WorkingImage(np.zeros((1, 1), np.float32), (0, 0), 1, self.frame_size)  # frame pixels
 
     @property
     def n_params(self) -> int:
@@ -90,8 +91,8 @@ class ModelProjection:
     def frame_vertices(self, p) -> np.ndarray:
         """(113, 2) or (B, 113, 2) vertices in frame pixels for p' (Eq. 3 + ARCHITECTURE.md pixels)."""
         p = np.asarray(p, float)
-        single = p.ndim == 1
-        p = np.atleast_2d(p)
+        if p.ndim == 1:
+            return self.vertices(p, self.frame)
         pts = self._standard[None] + (p[:, 6:] @ self._modes).reshape(len(p), -1, 3)
         rows = rotation_rows(p[:, 0], p[:, 1], p[:, 2])                          # (B, 2, 3)
         xy = (1.0 + p[:, 3, None, None]) * np.matmul(pts, rows.transpose(0, 2, 1))
@@ -99,11 +100,11 @@ class ModelProjection:
         uv = np.empty_like(xy)
         uv[..., 0] = w / 2 + self.f * (xy[..., 0] + p[:, 4, None])
         uv[..., 1] = h / 2 - self.f * (xy[..., 1] + p[:, 5, None])
-        return uv[0] if single else uv
+        return uv
 
     def vertices(self, p, work: WorkingImage) -> np.ndarray:
         """Working-image vertices (113, 2) for one p' (what the normaliser samples, Eq. 7); for a batch
-        (B, P) of vectors, (B, 113, 2). The single case is the search's hot path: Eq. (3), the pixel
+        (B, P) of vectors, (B, 113, 2). The single case is the tracker's hot path: Eq. (3), the pixel
         mapping and the working-image crop/downsampling folded into one (113, 3) x (3, 2) product."""
         p = np.asarray(p, float)
         if p.ndim != 1:

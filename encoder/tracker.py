@@ -8,6 +8,7 @@ each search (Sec. IV.C), and a residual threshold learnt at enrolment declares t
 from __future__ import annotations
 
 import collections
+import math
 import time
 from dataclasses import dataclass
 
@@ -220,10 +221,12 @@ class AamTracker:
                 p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
         res = self.search.run(self._work(frame, p), p)
-        if self._reinitialise or self._suspect(res.error) or not self._acceptable(res.params, res.error):
+        verts = self.projection.frame_vertices(res.params)
+        if (self._reinitialise or self._suspect(res.error)
+                or not self._acceptable(res.params, res.error, verts)):
             self._reinitialise = False
             return self._recover(frame, res, motion)
-        return self._accept(frame, res, motion)
+        return self._accept(frame, res, motion, verts=verts)
 
     def _suspect(self, e: float) -> bool:
         """A jump of e far above its recent level (a fit that slid off while staying under the lost
@@ -236,12 +239,12 @@ class AamTracker:
         level = float(np.median(recent))
         return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
 
-    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False) -> FrameResult:
+    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None) -> FrameResult:
         self._recent_errors.append(float(res.error))
         self._p = res.params.copy()
         self._last_good = self._p.copy()
         self._lost = False
-        verts = self.projection.frame_vertices(self._p)
+        verts = self.projection.frame_vertices(self._p) if verts is None else verts
         if self.config.motion_estimation:
             self._matcher.set_reference(frame, self._eyes @ verts)   # Sec. VII step 1 for the next frame
         return FrameResult(FaceParams(self._p, self.au_names), verts, res.error, res.iterations, False, 0.0,
@@ -256,14 +259,15 @@ class AamTracker:
                            float(res.error) if res is not None else float("nan"),
                            res.iterations if res is not None else 0, True, 0.0, motion=motion, search=res)
 
-    def _acceptable(self, p: np.ndarray, e: float) -> bool:
-        """The track holds when e is below the threshold learnt at enrolment and the model is in the frame."""
-        if not (np.isfinite(e) and np.all(np.isfinite(p))) or e > self.threshold:
+    def _acceptable(self, p: np.ndarray, e: float, verts=None) -> bool:
+        """The track holds when e is below the threshold learnt at enrolment and the model is in the frame
+        (`verts`: p's frame vertices, when already projected)."""
+        if not (math.isfinite(e) and np.all(np.isfinite(p))) or e > self.threshold:
             return False
-        return self._inside(p)
+        return self._inside(p, verts)
 
-    def _inside(self, p: np.ndarray) -> bool:
-        v = self.projection.vertices(p, self._identity)[self._used]
+    def _inside(self, p: np.ndarray, verts=None) -> bool:
+        v = (self.projection.frame_vertices(p) if verts is None else verts)[self._used]
         w, h = self.frame_size
         inside = (v[:, 0] >= 0) & (v[:, 0] < w) & (v[:, 1] >= 0) & (v[:, 1] < h)
         height = np.ptp(v[:, 1])
@@ -361,7 +365,6 @@ class AamTracker:
     def _set_shape(self, shape: FaceShape):
         self.shape = shape
         self.projection = ModelProjection(shape, self.frame_size)
-        self._identity = WorkingImage(np.zeros((1, 1), np.uint8), (0, 0), 1, self.frame_size)
         self._used = shape.model.used_vertices()
 
     def _face_height(self, p) -> float:
@@ -370,9 +373,9 @@ class AamTracker:
     def _work(self, frame, p) -> WorkingImage:
         """The working image for a search from p: a crop around the model, downsampled by `factor`."""
         v = self.projection.frame_vertices(p)[self._used]
-        lo, hi = v.min(0), v.max(0)
-        m = 0.25 * float(max(hi - lo))
-        return WorkingImage.from_frame(frame, self.factor, (lo[0] - m, lo[1] - m, hi[0] + m, hi[1] + m),
+        (x0, y0), (x1, y1) = v.min(0).tolist(), v.max(0).tolist()
+        m = 0.25 * max(x1 - x0, y1 - y0)
+        return WorkingImage.from_frame(frame, self.factor, (x0 - m, y0 - m, x1 + m, y1 + m),
                                        grey=not self.config.colour)
 
     def _enrol(self, frames, params, refine: int = 0) -> list[np.ndarray]:
