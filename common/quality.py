@@ -16,6 +16,8 @@ SSIM_WINDOW = (11, 11)
 SSIM_C1 = (0.01 * PEAK) ** 2
 SSIM_C2 = (0.03 * PEAK) ** 2
 LUMA = np.array([0.299, 0.587, 0.114])   # ITU-R BT.601 Y from RGB
+SSIM_RADIUS = SSIM_WINDOW[0] // 2
+SSIM_REFERENCE_SIZE = 256        # Wang et al.'s ssim.m: downsample until the smaller side is about 256 pixels
 
 
 def _pair(a, b, mask, dtype=np.float64):
@@ -102,9 +104,33 @@ def ssim_map(a, b, dtype=np.float64) -> np.ndarray:
     return mxy
 
 
-def ssim(a, b, mask=None, dtype=np.float64) -> float:
+def ssim_scale(width: int, height: int) -> int:
+    """The automatic downsampling factor of Wang et al.'s reference SSIM code (ssim.m, the authors'
+    recommended use): f = max(1, round(min(H, W) / 256)), the frame then being compared at 1/f of its size
+    (f x f block means), as it is seen from a typical viewing distance. 512 x 512 -> 2, 360 x 288 -> 1."""
+    return max(1, math.floor(min(int(width), int(height)) / SSIM_REFERENCE_SIZE + 0.5))
+
+
+def _shrink(x: np.ndarray, f: int) -> np.ndarray:
+    """f x f block means (ssim.m's box filter and subsampling), the rows and columns past the last whole
+    block dropped; grey (H, W) float in, (H // f, W // f) out."""
+    h, w = x.shape[0] // f, x.shape[1] // f
+    if h < 1 or w < 1:
+        raise ValueError(f"a {x.shape[1]}x{x.shape[0]} image has no whole {f}x{f} block")
+    return cv2.resize(x[:h * f, :w * f], (w, h), interpolation=cv2.INTER_AREA)
+
+
+def ssim(a, b, mask=None, dtype=np.float64, scale: int = 1) -> float:
     """Structural similarity (Wang et al. 2004) on the luma, averaged over the masked pixels; 1.0 when
     equal. Windows centred on the mask's edge pixels also see the pixels just outside it. `dtype`: the
-    arithmetic (float64 by default; float32 for speed, see `ssim_map`)."""
+    arithmetic (float64 by default; float32 for speed, see `ssim_map`). `scale` f > 1: compared at 1/f
+    size (f x f block means of the luma from the top-left corner; `ssim_scale` gives the reference
+    code's f for a frame), over the blocks at least half covered by the mask."""
     a, b, mask = _pair(a, b, mask, dtype)
+    f = int(scale)
+    if f > 1:
+        a, b = (_shrink(np.ascontiguousarray(_luma(x), dtype), f) for x in (a, b))
+        mask = _shrink(mask.astype(dtype), f) >= 0.5
+        if not mask.any():
+            raise ValueError(f"the mask covers no {f}x{f} block by half")
     return float(cv2.mean(ssim_map(a, b, dtype), mask.view(np.uint8))[0])     # accumulated in float64

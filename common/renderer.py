@@ -224,26 +224,30 @@ class Renderer:
         self.fbo.read_into(self._rgba, components=4, alignment=1)
         return _split(self._rgba)
 
-    def face_box(self, vertices, margin: int = 0) -> tuple[slice, slice] | None:
+    def face_box(self, vertices, margin: int = 0, align: int = 1) -> tuple[slice, slice] | None:
         """The image rows and columns (slices) the face at `vertices` can cover - the bounding box of the
-        triangles' vertices grown by `margin` pixels, clipped to the frame; None when it misses the frame."""
+        triangles' vertices grown by `margin` pixels, clipped to the frame, its top-left corner moved back
+        onto a multiple of `align`; None when it misses the frame."""
         v = np.asarray(vertices, np.float64)[self._drawn]
         lo, hi = v.min(0), v.max(0)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            return None
         c0, r0 = max(0, int(np.floor(lo[0])) - margin), max(0, int(np.floor(lo[1])) - margin)
+        c0, r0 = c0 - c0 % align, r0 - r0 % align
         c1 = min(self.width, int(np.ceil(hi[0])) + 1 + margin)
         r1 = min(self.height, int(np.ceil(hi[1])) + 1 + margin)
-        if c1 <= c0 or r1 <= r0 or not np.all(np.isfinite(lo)) or not np.all(np.isfinite(hi)):
+        if c1 <= c0 or r1 <= r0:
             return None
         return slice(r0, r1), slice(c0, c1)
 
-    def render_region(self, vertices, depth, margin: int = 0):
-        """`render` on black, restricted to `face_box(vertices, margin)`: only that box is cleared, drawn
+    def render_region(self, vertices, depth, margin: int = 0, align: int = 1):
+        """`render` on black, restricted to `face_box(vertices, margin, align)`: only that box is cleared, drawn
         and read back, and its pixels are those of the full render (the scissor clips fragments, it does
         not move them). Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
         the box misses the frame. The analysis-by-synthesis path: a 512x512 read-back costs more than the
         drawing, and the face covers a fraction of the frame."""
         self._check()
-        box = self.face_box(vertices, margin)
+        box = self.face_box(vertices, margin, align)
         if box is None:
             return None
         self._upload(vertices, depth)

@@ -135,23 +135,26 @@ class AnalysisSynthesis:
         update = np.asarray(update, np.float64)
         self.n_modes = len(modes)
         self.length = len(mean)
-        self.M = np.ascontiguousarray(np.vstack([mean[None], modes, update]))
-        self.M_ones = self.M.sum(1)
+        # float32 for the per-evaluation product (half the memory traffic of the largest matrix touched
+        # per frame); its row sums and everything after the product stay float64
+        self.M = np.ascontiguousarray(np.vstack([mean[None], modes, update]), np.float32)
+        self.M_ones = self.M.sum(1, dtype=np.float64)
         self.M_mean = self.M @ mean
         self.mean_sq = float(mean @ mean)
         self.UXt = update @ modes.T
 
     def __call__(self, j: np.ndarray) -> tuple[float, np.ndarray]:
         """(e, Delta p) for the raw normalised image vector j."""
-        j = np.asarray(j, np.float64)
+        j = np.asarray(j, np.float32)
+        j64 = j.astype(np.float64)
         n = self.length
-        s1 = j.sum()
-        var = float(j @ j) - s1 * s1 / n
+        s1 = float(j64.sum())
+        var = float(j64 @ j64) - s1 * s1 / n
         if var <= 1e-12:                          # flat image: j' = 0, so d = -x-bar
             md = -self.M_mean
             dd = self.mean_sq
         else:
-            mj = (self.M @ j - (s1 / n) * self.M_ones) / np.sqrt(var)
+            mj = ((self.M @ j).astype(np.float64) - (s1 / n) * self.M_ones) / math.sqrt(var)
             md = mj - self.M_mean
             dd = 1.0 - 2.0 * mj[0] + self.mean_sq
         xi = md[1:1 + self.n_modes]

@@ -29,10 +29,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import psnr_from_mse, residual_energy, ssim
+from common.quality import SSIM_RADIUS, psnr_from_mse, residual_energy, ssim, ssim_scale
 from common.renderer import Renderer
 
-SSIM_MARGIN = 6          # pixels around the mask's bounding box kept for SSIM's 11 x 11 window (radius 5)
+
+def ssim_margin(scale: int = 1) -> int:
+    """Pixels kept around the face's box for SSIM's 11 x 11 window (radius 5) at 1/`scale` size."""
+    return (SSIM_RADIUS + 1) * int(scale)
+
+
+SSIM_MARGIN = ssim_margin(1)
 
 DEFAULT_K = 3.0
 DEFAULT_MIN_MARGIN_DB = 3.0
@@ -57,35 +63,44 @@ class SynthesisResidual:
 NO_FACE = SynthesisResidual(0.0, 0.0, math.inf, 0)
 
 
-def mask_box(mask: np.ndarray, margin: int = SSIM_MARGIN) -> tuple[slice, slice] | None:
-    """The bounding box of `mask` grown by `margin` pixels and clipped to the image, as (rows, cols) slices;
-    None when the mask is empty. PSNR over the mask is the same on this crop, and so is SSIM (every window
-    centred on a mask pixel lies inside the crop, or meets the image border where the reflection is the same)."""
+def mask_box(mask: np.ndarray, margin: int = SSIM_MARGIN, align: int = 1) -> tuple[slice, slice] | None:
+    """The bounding box of `mask` grown by `margin` pixels and clipped to the image, its top-left corner
+    moved back onto a multiple of `align`, as (rows, cols) slices; None when the mask is empty. PSNR over
+    the mask is the same on this crop, and so is SSIM at scale `align` (every window centred on a mask
+    pixel lies inside the crop, or meets the image border where the reflection is the same)."""
     rows = np.flatnonzero(mask.any(axis=1))
     if rows.size == 0:
         return None
     cols = np.flatnonzero(mask.any(axis=0))
     h, w = mask.shape
-    return (slice(max(0, rows[0] - margin), min(h, rows[-1] + 1 + margin)),
-            slice(max(0, cols[0] - margin), min(w, cols[-1] + 1 + margin)))
+    r0, c0 = max(0, rows[0] - margin), max(0, cols[0] - margin)
+    return (slice(r0 - r0 % align, min(h, rows[-1] + 1 + margin)),
+            slice(c0 - c0 % align, min(w, cols[-1] + 1 + margin)))
 
 
 def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray,
-                  min_face_pixels: int = 1) -> SynthesisResidual:
+                  min_face_pixels: int = 1, scale: int | None = None) -> SynthesisResidual:
     """PSNR, SSIM and residual energy of `rendered` against `source_rgb` over `mask` (common.quality on the
-    mask's bounding box, which gives the full-frame figures at a fraction of the cost)."""
-    box = mask_box(mask)
+    mask's bounding box, which gives the full-frame figures at a fraction of the cost). SSIM at `scale`
+    (default: `ssim_scale` of the frame, as the encoder's analysis-by-synthesis measures it)."""
+    h, w = mask.shape
+    f = ssim_scale(w, h) if scale is None else int(scale)
+    box = mask_box(mask, ssim_margin(f), f)
     if box is None:
         return NO_FACE
-    return _residual(source_rgb[box], rendered[box], mask[box], min_face_pixels)
+    return _residual(source_rgb[box], rendered[box], mask[box], min_face_pixels, f)
 
 
-def _residual(source_crop, rendered_crop, mask_crop, min_face_pixels: int) -> SynthesisResidual:
+def _residual(source_crop, rendered_crop, mask_crop, min_face_pixels: int, scale: int) -> SynthesisResidual:
     n = int(np.count_nonzero(mask_crop))
     if n < max(1, min_face_pixels):
         return NO_FACE
     mse = residual_energy(source_crop, rendered_crop, mask_crop)
-    return SynthesisResidual(psnr_from_mse(mse), ssim(source_crop, rendered_crop, mask_crop, np.float32), mse, n)
+    try:
+        s = ssim(source_crop, rendered_crop, mask_crop, np.float32, scale)
+    except ValueError:          # a sliver of a face: no block of the SSIM scale is half covered
+        s = ssim(source_crop, rendered_crop, mask_crop, np.float32)
+    return SynthesisResidual(psnr_from_mse(mse), s, mse, n)
 
 
 class AnalysisBySynthesis:
@@ -99,6 +114,7 @@ class AnalysisBySynthesis:
         self.width, self.height = int(width), int(height)
         self.shape = shape
         self.min_face_pixels = int(min_face_pixels)
+        self.ssim_scale = ssim_scale(self.width, self.height)
         self.renderer = Renderer(self.width, self.height, shape.model)
         self.renderer.set_texture(decoded_texture)
 
@@ -116,11 +132,12 @@ class AnalysisBySynthesis:
         Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are the
         decoder's (Renderer.render_region), and the residual over the mask is that of the whole frame."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
-        region = self.renderer.render_region(vertices, depth, SSIM_MARGIN)
+        f = self.ssim_scale
+        region = self.renderer.render_region(vertices, depth, ssim_margin(f), align=f)
         if region is None:
             return NO_FACE
         rendered, mask, box = region
-        return _residual(source_rgb[box], rendered, mask, self.min_face_pixels)
+        return _residual(source_rgb[box], rendered, mask, self.min_face_pixels, f)
 
     def close(self) -> None:
         self.renderer.release()

@@ -32,7 +32,6 @@ DEFAULT_TARGET = {"psnr_db": 30.0, "ssim": 0.90}   # issue 6's face-region PSNR 
 BITRATES_KBPS = (5, 10, 20, 40, 80, 160, 320)
 QUICK_BITRATES_KBPS = (5, 20, 80, 320)
 CLIP_SECONDS = {False: 10.0, True: 2.0}
-CROP_MARGIN = 8                # px around the face mask kept for the quality measures (SSIM window radius 5)
 
 # name -> (encoder, decoder, private options). Rate control through `bit_rate` (the generic
 # AVCodecContext "b"): average bitrate for x264/x265/VP9; SVT-AV1 allows only CBR (rc=2) with its
@@ -60,22 +59,16 @@ class Clip:
 
 
 # ---- measuring ----------------------------------------------------------------------------------
-def _crop(mask: np.ndarray):
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    h, w = mask.shape
-    return (slice(max(0, rows[0] - CROP_MARGIN), min(h, rows[-1] + 1 + CROP_MARGIN)),
-            slice(max(0, cols[0] - CROP_MARGIN), min(w, cols[-1] + 1 + CROP_MARGIN)))
-
-
 def face_quality(frames, decoded, masks) -> dict:
-    """Mean over frames of the face-region PSNR (dB) and SSIM (common.quality), on a crop around each
-    mask (SSIM's 11x11 window sees the same pixels as on the whole frame)."""
-    from common.quality import psnr, ssim
+    """Mean over frames of the face-region PSNR (dB) and SSIM, measured as the loopback measures the
+    decoder (encoder.analysis_by_synthesis.face_residual: common.quality on the mask's box, SSIM at the
+    reference code's scale for the frame size)."""
+    from encoder.analysis_by_synthesis import face_residual
     p, s = [], []
     for a, b, m in zip(frames, decoded, masks):
-        box = _crop(m)
-        p.append(min(psnr(a[box], b[box], m[box]), 99.0))
-        s.append(ssim(a[box], b[box], m[box]))
+        r = face_residual(a, b, m)
+        p.append(min(r.psnr_db, 99.0))
+        s.append(r.ssim)
     return {"psnr_db": float(np.mean(p)), "ssim": float(np.mean(s)), "psnr_db_min": float(np.min(p))}
 
 

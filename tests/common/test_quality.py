@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from skimage.metrics import structural_similarity
 
-from common.quality import SSIM_C1, psnr, residual_energy, ssim
+from common.quality import SSIM_C1, psnr, residual_energy, ssim, ssim_scale
 
 
 def test_identical_images():
@@ -67,3 +67,32 @@ def test_ssim_matches_the_reference_implementation():
     assert ssim(rgb_a, rgb_b, interior) == pytest.approx(ssim(a, b, interior), abs=1e-9)
     # more noise, lower SSIM
     assert ssim(a, np.clip(a + rng.normal(0, 30, a.shape), 0, 255)) < ssim(a, b)
+
+
+def test_ssim_scale_is_the_reference_codes_rule():
+    """ssim.m: f = max(1, round(min(H, W) / 256)), halves rounded up as MATLAB does."""
+    assert [ssim_scale(w, h) for w, h in ((512, 512), (360, 288), (640, 480), (384, 400), (200, 100),
+                                          (1280, 720))] == [2, 1, 2, 2, 1, 3]
+    assert ssim_scale(640, 640) == 3                      # 2.5 rounds up
+
+
+def test_ssim_at_a_scale_is_ssim_of_the_block_means():
+    """scale f: the luma's f x f block means (from the top-left corner, the ragged edge dropped) and the
+    blocks the mask covers at least by half, then the ordinary SSIM."""
+    rng = np.random.default_rng(4)
+    base = np.cumsum(np.cumsum(rng.normal(0, 1, (64, 70, 3)), 0), 1)
+    a = np.clip(128 + 90 * base / np.abs(base).max(), 0, 255)
+    b = np.clip(a + rng.normal(0, 10, a.shape), 0, 255)
+    mask = np.zeros((64, 70), bool)
+    mask[10:50, 7:61] = True
+    luma = lambda x: x @ np.array([0.299, 0.587, 0.114])
+    blocks = lambda x: x[:64, :70].reshape(32, 2, 35, 2).mean((1, 3))
+    small_mask = blocks(mask.astype(float)) >= 0.5
+    expect = ssim(blocks(luma(a)), blocks(luma(b)), small_mask)
+    assert ssim(a, b, mask, scale=2) == pytest.approx(expect, abs=1e-9)
+    assert ssim(a, b, mask, np.float32, scale=2) == pytest.approx(expect, abs=1e-5)
+    assert ssim(a, b, mask, scale=2) != pytest.approx(ssim(a, b, mask), abs=1e-4)   # it is a different measure
+    lone = np.zeros((64, 70), bool)
+    lone[1, 1] = True
+    with pytest.raises(ValueError):
+        ssim(a, b, lone, scale=2)                         # one pixel covers no 2 x 2 block by half

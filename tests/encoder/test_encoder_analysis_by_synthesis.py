@@ -68,6 +68,26 @@ def test_compare_renders_what_the_decoder_draws(analysis):
     assert not off.valid
 
 
+def test_compare_at_512_measures_ssim_at_half_size_like_the_decoder_side():
+    """A 512 x 512 frame: SSIM at the reference code's scale 2. The encoder's box (from the vertices,
+    aligned to the 2 x 2 grid) and the decoder side's (from the mask) give the same figures as the
+    whole frame."""
+    a = AnalysisBySynthesis(512, 512, FaceShape(au_names=PAPER_AUS), face_texture())
+    try:
+        assert a.ssim_scale == 2
+        rng = np.random.default_rng(5)
+        full, mask = a.synthesise(pose(0.15, 0.2))
+        source = np.clip(full.astype(int) + rng.integers(-25, 26, full.shape), 0, 255).astype(np.uint8)
+        predicted = a.compare(source, pose(0.15, 0.2))
+        measured = face_residual(source, full, mask)
+        assert predicted.face_pixels == measured.face_pixels == int(mask.sum())
+        assert predicted.psnr_db == measured.psnr_db and predicted.energy == measured.energy
+        assert predicted.ssim == pytest.approx(measured.ssim, abs=1e-6)
+        assert measured.ssim == pytest.approx(ssim(source, full, mask, scale=2), abs=1e-5)
+    finally:
+        a.close()
+
+
 def test_threshold_is_mean_minus_k_std_with_a_floor():
     t = ResidualThreshold.learn([30, 32, 34, 0, float("nan")])     # 0 = not measured, NaN ignored
     assert t.frames == 3 and t.mean_db == pytest.approx(32)
