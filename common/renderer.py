@@ -7,6 +7,7 @@ render at the same projected vertices (Eq. 7) gives T back. Pixel convention as 
 """
 from __future__ import annotations
 
+import math
 import os
 import threading
 
@@ -103,7 +104,7 @@ def _program(name: str):
 
 def _split(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A read-back RGBA image -> (RGB uint8 frame, face mask = alpha > 0), both new arrays."""
-    return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), rgba[:, :, 3] > 0
+    return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), cv2.extractChannel(rgba, 3) > 0
 
 
 class Renderer:
@@ -229,13 +230,13 @@ class Renderer:
         triangles' vertices grown by `margin` pixels, clipped to the frame, its top-left corner moved back
         onto a multiple of `align`; None when it misses the frame."""
         v = np.asarray(vertices, np.float64)[self._drawn]
-        lo, hi = v.min(0), v.max(0)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        (u0, v0), (u1, v1) = v.min(0).tolist(), v.max(0).tolist()
+        if not all(map(math.isfinite, (u0, v0, u1, v1))):
             return None
-        c0, r0 = max(0, int(np.floor(lo[0])) - margin), max(0, int(np.floor(lo[1])) - margin)
+        c0, r0 = max(0, math.floor(u0) - margin), max(0, math.floor(v0) - margin)
         c0, r0 = c0 - c0 % align, r0 - r0 % align
-        c1 = min(self.width, int(np.ceil(hi[0])) + 1 + margin)
-        r1 = min(self.height, int(np.ceil(hi[1])) + 1 + margin)
+        c1 = min(self.width, math.ceil(u1) + 1 + margin)
+        r1 = min(self.height, math.ceil(v1) + 1 + margin)
         if c1 <= c0 or r1 <= r0:
             return None
         return slice(r0, r1), slice(c0, c1)
