@@ -53,6 +53,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--keep-frames", action="store_true", help="keep the decoder's lossless frames (DIR/work/)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up after S seconds (default: 4x the input's length + 3 minutes; none for cameras)")
+    p.add_argument("--no-pin", action="store_true",
+                   help="leave the processes' CPUs to the scheduler (default: the encoder gets a CPU of its own "
+                        "and the decoder shares the others, as on two machines)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -151,7 +154,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              auto_init: bool = False, texture_refresh: bool = False, video: bool = True, plots: bool = True,
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
              stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
-             record_source: bool | None = None) -> LoopbackResult:
+             record_source: bool | None = None, pin: bool = True) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
@@ -191,7 +194,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
     opts = PairOptions(input, init_from=init_from, frames=send_frames, enrol_seconds=enrol_seconds,
                        texture_refresh=texture_refresh, timeout=timeout,
                        save_source=camera if record_source is None else bool(record_source),
-                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else ())
+                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else (), pin=pin)
     expected = send_frames
     if expected is None and count is not None:
         expected = max(1, count - int(round((enrol_seconds or 1.0) * fps)))
@@ -266,6 +269,8 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
                        if Path(input).name == "video.avi" and made.exists() else str(input))
     report["texture_refresh_enabled"] = bool(opts.texture_refresh)
     report["encoder_options"] = list(opts.extra_encoder_args)
+    from demo.loopback_run import cpu_plan
+    report["cpus"] = cpu_plan(opts.pin)          # None: placed by the scheduler
     if plots:
         paths.update({f"plot_{k}": v for k, v in write_plots(series, report, str(out_dir), TARGETS).items()})
     paths["report"] = str(report_path or out_dir / "report.json")
@@ -288,7 +293,7 @@ def main(argv=None) -> int:
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
-                          not args.quiet, stop, args.hysteresis)
+                          not args.quiet, stop, args.hysteresis, pin=not args.no_pin)
     except Interrupted as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 130

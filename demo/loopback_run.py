@@ -4,6 +4,11 @@ monitor for the progress bar (the whole of Fig. 1 on one machine: encoder, chann
 The decoder listens on a free port and the encoder connects to it; the monitor (this process) listens on a
 second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
 their own session and get SIGTERM if this process dies; `run_pair` ends whatever still runs when it returns.
+
+CPUs (`cpu_plan`): with two or more CPUs the encoder gets one to itself and the decoder and the monitor share
+the others, as the two ends would run on two machines. Left to the scheduler, the encoder wakes for each
+frame on whichever CPU the decoder or the video writer has just used and finds its caches cold (here that
+costs it about 1 ms a frame); `--no-pin` leaves the placement to the scheduler.
 """
 from __future__ import annotations
 
@@ -34,6 +39,9 @@ except Exception:
     pass
 if os.getppid() != int(os.environ.pop("MBVP_LOOPBACK_PARENT", os.getppid())):
     sys.exit(1)                                  # the parent died before the request: do not run at all
+cpus = os.environ.pop("MBVP_LOOPBACK_CPUS", "")
+if cpus:
+    os.sched_setaffinity(0, {int(c) for c in cpus.split(",")})   # before any thread; it survives exec
 os.execv(sys.executable, [sys.executable] + sys.argv[1:])
 """
 
@@ -45,10 +53,12 @@ class Interrupted(Exception):
 class Child:
     """One child process, its output (stdout and stderr together) in a log file."""
 
-    def __init__(self, name: str, args: list[str], log: Path):
+    def __init__(self, name: str, args: list[str], log: Path, cpus=None):
         self.name, self.log = name, Path(log)
         self._fh = open(self.log, "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1", MBVP_LOOPBACK_PARENT=str(os.getpid()))
+        if cpus:
+            env["MBVP_LOOPBACK_CPUS"] = ",".join(str(c) for c in sorted(cpus))
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):   # small products: threads only cost
             env.setdefault(var, "1")
         # own session: a Ctrl-C in the terminal reaches the loopback, which stops the encoder first
@@ -152,6 +162,17 @@ class PairOptions:
     fps: float | None = None
     timeout: float | None = None            # seconds for the whole run (None: no limit, e.g. a camera)
     extra_encoder_args: tuple = ()
+    pin: bool = True                        # the encoder on a CPU of its own (cpu_plan)
+
+
+def cpu_plan(pin: bool = True) -> dict[str, list[int]] | None:
+    """Where the pair runs: {"encoder": [cpu], "decoder": [...], "monitor": [...]} - the encoder alone on
+    the first CPU this process may use, the decoder and the stats monitor (this process) on the rest; None
+    (the scheduler decides) when `pin` is off or there is a single CPU."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not pin or len(cpus) < 2:
+        return None
+    return {"encoder": cpus[:1], "decoder": cpus[1:], "monitor": cpus[1:]}
 
 
 def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event | None = None) -> PairFiles:
@@ -165,10 +186,14 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
     stop = stop or threading.Event()
     children: list[Child] = []
     monitor = None
+    plan = cpu_plan(opts.pin) or {}
+    own_cpus = os.sched_getaffinity(0) if plan else None
     try:
+        if plan:
+            os.sched_setaffinity(0, plan["monitor"])      # this thread, and the monitor's threads made from it
         decoder = Child("decoder", ["-m", "decoder", "--session", session, "--listen", dec_ep, "--exit-on-end",
                                     "--report", str(files.decoder_report), "--record", str(files.decoded),
-                                    "--frames-raw", str(files.frames)], files.decoder_log)
+                                    "--frames-raw", str(files.frames)], files.decoder_log, plan.get("decoder"))
         children.append(decoder)
         _wait_for(decoder, "waiting for session", 60.0)
         enc_args = ["-m", "encoder", "send", opts.input, "--session", session, "--connect", dec_ep,
@@ -186,7 +211,7 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
         if opts.fps:
             enc_args += ["--fps", f"{opts.fps:g}"]
         enc_args += list(opts.extra_encoder_args)
-        encoder = Child("encoder", enc_args, files.encoder_log)
+        encoder = Child("encoder", enc_args, files.encoder_log, plan.get("encoder"))
         children.append(encoder)
         # the encoder's connection to the monitor is retried until it listens
         monitor = StatsMonitor(session, mon_ep)
@@ -230,6 +255,8 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
             child.close()
         if monitor is not None:
             monitor.close()
+        if own_cpus is not None:
+            os.sched_setaffinity(0, own_cpus)
 
 
 def _child_error(child: Child) -> str:

@@ -96,6 +96,26 @@ def test_default_loopback_reports_every_frame_and_the_predicted_quality(default_
     assert wait_gone(str(out)) == []
 
 
+def test_the_encoder_runs_on_a_cpu_of_its_own(default_run, tmp_path):
+    """With two or more CPUs the plan gives the encoder one CPU and the decoder and the monitor the others;
+    the children really start with that affinity (set by the trampoline before exec); --no-pin: none."""
+    from demo.loopback_run import Child, cpu_plan
+    out, _ = default_run
+    r = json.loads((out / "report.json").read_text())
+    cpus = sorted(os.sched_getaffinity(0))
+    assert cpu_plan(pin=False) is None
+    if len(cpus) < 2:
+        assert cpu_plan() is None and r["cpus"] is None
+        return
+    plan = cpu_plan()
+    assert r["cpus"] == plan and plan["encoder"] == cpus[:1] and plan["decoder"] == plan["monitor"] == cpus[1:]
+    child = Child("probe", ["-c", "import os; print(sorted(os.sched_getaffinity(0)))"], tmp_path / "probe.log",
+                  plan["decoder"])
+    child.p.wait(30)
+    child.close()
+    assert child.text().strip() == str(plan["decoder"])
+
+
 def test_side_by_side_video_has_every_decoded_frame_three_panels_wide(default_run):
     import cv2
     out, _ = default_run
