@@ -2,9 +2,11 @@
 targets - latency capture -> rendered p50 <= 8 ms and p99 <= 20 ms, <= 1000 bit/s, face PSNR >= 30 dB,
 encoder <= 5 ms per frame including the analysis-by-synthesis - plus franck.mp4 and an automatic start.
 
-Full: three 10 s runs of the default (medians quoted; the tracker starts from frame 0 of the truth, the
-paper's manual first-frame adaptation), one with the automatic (dlib) start, 10 s of franck.mp4 when
-../shared/data has it. Quick: one 4 s run of the default.
+Full: five 10 s runs of the default (medians quoted: the machine's own noise moves a single run's encoder
+time by about +-0.5 ms; the tracker starts from frame 0 of the truth, the paper's manual first-frame
+adaptation; the encoder on a CPU of its own, demo.loopback_run.cpu_plan), one run with the CPUs left to the
+scheduler (--no-pin), one with the automatic (dlib) start, 10 s of franck.mp4 when ../shared/data has it.
+Quick: one 4 s run of the default.
 """
 from __future__ import annotations
 
@@ -79,7 +81,7 @@ def checks(r: dict) -> dict:
 def run(quick: bool) -> dict:
     from demo.loopback_cli import embedded_default, loopback
     seconds = 4.0 if quick else 10.0
-    runs = 1 if quick else 3
+    runs = 1 if quick else 5
     common = dict(video=False, plots=False, progress=False)
     with tempfile.TemporaryDirectory(prefix="mbvp-loopback-") as tmp:
         video, _ = embedded_default(Path(tmp), seconds)
@@ -87,6 +89,8 @@ def run(quick: bool) -> dict:
         result = {"fps": 25.0, "seconds": seconds, "runs": runs, "synthetic": median_report(reports),
                   "synthetic_runs": [_compact(r) for r in reports]}
         if not quick:
+            unpinned = loopback(video, os.path.join(tmp, "unpinned"), pin=False, **common).report
+            result["synthetic_unpinned"] = _compact(unpinned)
             auto = loopback(video, os.path.join(tmp, "auto"), auto_init=True, **common).report
             result["synthetic_automatic_start"] = _compact(auto)
             if FRANCK.exists():
@@ -123,6 +127,12 @@ def markdown(result: dict) -> str:
             f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f} | {r['encoder_residual_psnr_db']['mean']:.2f} | "
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
             f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) | {r['decoder_ms_per_frame']['p50']:.2f} |")
+    lines += ["", "Encoder ms/frame p50 of each run: " + ", ".join(f"{r['encoder_ms_p50']:.2f}"
+                                                            for r in result.get("synthetic_runs", []))
+              + (f"; CPUs left to the scheduler (--no-pin): {result['synthetic_unpinned']['encoder_ms_p50']:.2f}, "
+                 f"latency p50/p99 {result['synthetic_unpinned']['latency_p50_ms']:.2f} / "
+                 f"{result['synthetic_unpinned']['latency_p99_ms']:.2f} ms" if "synthetic_unpinned" in result else "")
+              + "."]
     if "synthetic_automatic_start" in result:
         a = result["synthetic_automatic_start"]
         lines += ["", f"Automatic (dlib) start on the same default: PSNR {a['psnr_db_mean']:.2f} dB mean, "
