@@ -292,8 +292,8 @@ def summary_table(report: dict, title: str = "") -> str:
     if "cpus" in r:
         c = r["cpus"]
         rows.append(("CPUs", "left to the scheduler (--no-pin)" if not c else
-                     f"encoder {','.join(map(str, c['encoder']))} | decoder and monitor "
-                     f"{','.join(map(str, c['decoder']))}"))
+                     f"encoder frame loop {','.join(map(str, c['encoder_frame_loop']))} | its Zenoh threads, "
+                     f"decoder, monitor {','.join(map(str, c['decoder']))}"))
     if r.get("pose_error_vs_truth"):
         e = r["pose_error_vs_truth"]
         rows.append(("pose RMS vs truth", "  ".join(f"{k} {v:.3g}{'deg' if k[0] == 'r' else ''}"

@@ -5,10 +5,11 @@ The decoder listens on a free port and the encoder connects to it; the monitor (
 second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
 their own session and get SIGTERM if this process dies; `run_pair` ends whatever still runs when it returns.
 
-CPUs (`cpu_plan`): with two or more CPUs the encoder gets one to itself and the decoder and the monitor share
-the others, as the two ends would run on two machines. Left to the scheduler, the encoder wakes for each
-frame on whichever CPU the decoder or the video writer has just used and finds its caches cold (here that
-costs it about 1 ms a frame); `--no-pin` leaves the placement to the scheduler.
+CPUs (`cpu_plan`): with two or more CPUs the encoder's frame loop (its main thread: capture, tracking,
+coding, analysis-by-synthesis) gets one CPU to itself; the encoder's Zenoh threads, the decoder and the
+monitor share the others, as the two ends would run on two machines. Left to the scheduler, the frame loop
+wakes for each frame on whichever CPU the decoder or an I/O thread has just used and finds its caches
+colder; `--no-pin` leaves the placement to the scheduler.
 """
 from __future__ import annotations
 
@@ -166,13 +167,14 @@ class PairOptions:
 
 
 def cpu_plan(pin: bool = True) -> dict[str, list[int]] | None:
-    """Where the pair runs: {"encoder": [cpu], "decoder": [...], "monitor": [...]} - the encoder alone on
-    the first CPU this process may use, the decoder and the stats monitor (this process) on the rest; None
-    (the scheduler decides) when `pin` is off or there is a single CPU."""
+    """Where the pair runs: {"encoder_frame_loop": [cpu], "encoder": [...], "decoder": [...], "monitor":
+    [...]} - the encoder's frame loop alone on the first CPU this process may use (`encoder send
+    --frame-cpu`), the rest of the encoder (Zenoh's threads), the decoder and the stats monitor (this
+    process) on the others; None (the scheduler decides) when `pin` is off or there is a single CPU."""
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     if not pin or len(cpus) < 2:
         return None
-    return {"encoder": cpus[:1], "decoder": cpus[1:], "monitor": cpus[1:]}
+    return {"encoder_frame_loop": cpus[:1], "encoder": cpus[1:], "decoder": cpus[1:], "monitor": cpus[1:]}
 
 
 def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event | None = None) -> PairFiles:
@@ -211,6 +213,8 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
         if opts.fps:
             enc_args += ["--fps", f"{opts.fps:g}"]
         enc_args += list(opts.extra_encoder_args)
+        if plan:
+            enc_args += ["--frame-cpu", str(plan["encoder_frame_loop"][0])]
         encoder = Child("encoder", enc_args, files.encoder_log, plan.get("encoder"))
         children.append(encoder)
         # the encoder's connection to the monitor is retried until it listens

@@ -9,6 +9,7 @@ drives the QualityLoop (encoder.analysis_by_synthesis): tracker re-initialisatio
 """
 from __future__ import annotations
 
+import os
 import re
 import signal
 import sys
@@ -62,6 +63,9 @@ def build_parser() -> ArgumentParser:
                         "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
     p.add_argument("--enrol-seconds", type=float, default=None, metavar="S",
                    help="tracking: length of the enrolment window (default 1 s; shorter for short inputs)")
+    p.add_argument("--frame-cpu", type=int, default=None, metavar="N",
+                   help="run the frame loop (capture, tracking, coding, analysis-by-synthesis) on CPU N alone; "
+                        "Zenoh's threads, started first, keep the CPUs the process was given")
     p.add_argument("--quiet", action="store_true", help="only the final summary line")
     return p
 
@@ -418,6 +422,7 @@ class Sender:
         extra["texture_bytes"] = np.int64(self.setup["texture_bytes"])
         extra["refresh_bytes"] = np.int64(self.refresh_bytes)
         extra["epoch"] = np.int64(info.epoch)
+        extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # this (the loop's) thread
         if self.loop is not None:
             import json
             extra["quality_loop"] = np.array(json.dumps(self.loop.as_dict()))
@@ -556,6 +561,8 @@ def main(argv=None) -> int:
         raise InputError("--fps must be in (0, 1000]")
     if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
         raise InputError("--enrol-seconds must be in (0, 60]")
+    if args.frame_cpu is not None and not 0 <= args.frame_cpu < (os.cpu_count() or 1):
+        raise InputError(f"--frame-cpu {args.frame_cpu}: this machine has CPUs 0..{(os.cpu_count() or 1) - 1}")
     config = config_from_args(args)
     feed = open_feed(args)
     stop = threading.Event()
@@ -564,6 +571,11 @@ def main(argv=None) -> int:
     try:
         fps = float(args.fps or feed.fps)
         with open_session(config) as zs, EncoderPublisher(zs, args.session) as pub:
+            if args.frame_cpu is not None:
+                try:
+                    os.sched_setaffinity(0, {args.frame_cpu})     # this thread only: Zenoh's run elsewhere
+                except OSError as e:
+                    raise InputError(f"--frame-cpu {args.frame_cpu}: {e.strerror}") from None
             sender = stream(args, feed, pub, fps, stop)
             pub.close(linger=args.linger)
     finally:

@@ -97,8 +97,8 @@ def test_default_loopback_reports_every_frame_and_the_predicted_quality(default_
 
 
 def test_the_encoder_runs_on_a_cpu_of_its_own(default_run, tmp_path):
-    """With two or more CPUs the plan gives the encoder one CPU and the decoder and the monitor the others;
-    the children really start with that affinity (set by the trampoline before exec); --no-pin: none."""
+    """With two or more CPUs the plan gives the encoder's frame loop one CPU and everything else the others;
+    the children really start with their affinity (set by the trampoline before exec); --no-pin: none."""
     from demo.loopback_run import Child, cpu_plan
     out, _ = default_run
     r = json.loads((out / "report.json").read_text())
@@ -108,7 +108,10 @@ def test_the_encoder_runs_on_a_cpu_of_its_own(default_run, tmp_path):
         assert cpu_plan() is None and r["cpus"] is None
         return
     plan = cpu_plan()
-    assert r["cpus"] == plan and plan["encoder"] == cpus[:1] and plan["decoder"] == plan["monitor"] == cpus[1:]
+    assert r["cpus"] == plan and plan["encoder_frame_loop"] == cpus[:1]
+    assert plan["encoder"] == plan["decoder"] == plan["monitor"] == cpus[1:]
+    sent = np.load(out / "work" / "sent.npz")
+    assert sent["frame_loop_cpus"].tolist() == plan["encoder_frame_loop"]      # where the frame loop ran
     child = Child("probe", ["-c", "import os; print(sorted(os.sched_getaffinity(0)))"], tmp_path / "probe.log",
                   plan["decoder"])
     child.p.wait(30)
