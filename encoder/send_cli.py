@@ -9,6 +9,7 @@ drives the QualityLoop (encoder.analysis_by_synthesis): tracker re-initialisatio
 """
 from __future__ import annotations
 
+import math
 import os
 import re
 import signal
@@ -82,6 +83,14 @@ class FeedFrame:
     reinitialised: bool = False
     iterations: int = 0
     error: float = 0.0
+
+
+def _number(x) -> float:
+    """np.nan_to_num for one float (NaN -> 0, +-inf -> +-max), without numpy's per-call overhead."""
+    x = float(x)
+    if math.isfinite(x):
+        return x
+    return 0.0 if math.isnan(x) else math.copysign(sys.float_info.max, x)
 
 
 class Feed:
@@ -202,11 +211,11 @@ class TrackerFeed(Feed):
         while len(self._enrol_images) > 4 * self.tracker.n_enrol + 8:
             self._enrol_images.pop(next(iter(self._enrol_images)))
         if r.lost or r.enrolling:
-            return FeedFrame(None, image, True, bool(r.recovered), int(r.iterations), float(np.nan_to_num(r.error)))
+            return FeedFrame(None, image, True, bool(r.recovered), int(r.iterations), _number(r.error))
         p = r.params if tuple(r.params.au_names) == tuple(self.tracker.au_names) \
             else r.params.with_aus(self.tracker.au_names)
         return FeedFrame(np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
-                         float(np.nan_to_num(r.error)))
+                         _number(r.error))
 
     def enrolment(self):
         """[(source frame, final fit p')] of the enrolment window (the analysis learns its threshold there)."""
@@ -335,7 +344,7 @@ class Sender:
         self.publisher.send_frame(data)
         ms = (time.perf_counter() - t_capture) * 1e3     # capture -> published, tracking included
         psnr = ssim = 0.0
-        energy = max(0.0, f.error) if np.isfinite(f.error) else 0.0
+        energy = max(0.0, f.error) if math.isfinite(f.error) else 0.0
         t_analysis = time.perf_counter()
         if self.analysis is not None and sent is not None and f.image is not None:
             r = self.analysis.compare(f.image, sent)    # what the decoder draws, against the source

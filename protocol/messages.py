@@ -13,6 +13,8 @@ import struct
 import zlib
 from dataclasses import dataclass
 
+import numpy as np
+
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 
 MAGIC = b"MBVP"
@@ -79,8 +81,12 @@ def _need(cond: bool, reason: str) -> None:
         raise ProtocolError(reason)
 
 
+_INTS = (int, np.integer)                 # the concrete types first: an ABC check costs a Python-level call
+_REALS = (int, float, np.integer, np.floating)
+
+
 def _u(value, bits: int, what: str) -> int:
-    _need(isinstance(value, numbers.Integral) and not isinstance(value, bool),
+    _need((isinstance(value, _INTS) or isinstance(value, numbers.Integral)) and not isinstance(value, bool),
           f"{what} must be an integer, got {value!r}")
     value = int(value)
     _need(0 <= value < (1 << bits), f"{what} {value} outside 0..{(1 << bits) - 1}")
@@ -92,7 +98,8 @@ def _set_u(obj, name: str, bits: int, what: str) -> None:
 
 
 def _finite(value, what: str, lo: float, hi: float) -> float:
-    _need(isinstance(value, numbers.Real) and not isinstance(value, bool), f"{what} must be a number")
+    _need((isinstance(value, _REALS) or isinstance(value, numbers.Real)) and not isinstance(value, bool),
+          f"{what} must be a number")
     value = float(value)
     _need(math.isfinite(value), f"{what} is not finite ({value})")
     _need(lo <= value <= hi, f"{what} {value} outside [{lo}, {hi}]")
