@@ -43,7 +43,6 @@ class TrackerConfig:
     max_iterations: int = DEFAULT_MAX_ITERATIONS
     tolerance: float = 0.05                  # relative e gain below which a step ends the search (0: paper)
     motion_estimation: bool = True           # Sec. VII
-    prediction: float = 0.8                  # start each search at p + this x (p - previous p): constant velocity
     enrol_seconds: float = 1.0               # enrolment window: the first second of video
     max_enrol_frames: int = 30
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
@@ -131,7 +130,6 @@ class AamTracker:
         self._window: list[tuple[int, np.ndarray, np.ndarray | None, np.ndarray | None]] = []
         self._frame_index = -1
         self._p: np.ndarray | None = None
-        self._p_prev: np.ndarray | None = None   # the fit before _p, when both come from consecutive tracked frames
         self._last_good: np.ndarray | None = None
         self._lost = False
         self._reinitialise = False
@@ -214,20 +212,13 @@ class AamTracker:
         if self._lost:
             return self._recover(frame, None)
         p = self._p.copy()
-        if self._p_prev is not None and self.config.prediction:
-            p += self.config.prediction * (self._p - self._p_prev)     # constant-velocity start
         motion = (0, 0)
         if self.config.motion_estimation and self._matcher is not None and self._matcher.has_reference:
             m = self._matcher.estimate(frame)                    # Sec. VII: translate the model by m
             if m.ok:
                 f = self.projection.f
-                # m is measured in whole pixels of the matcher's base level: it replaces the predicted
-                # translation unless the two agree within that resolution
-                predicted = ((p[4] - self._p[4]) * f, -(p[5] - self._p[5]) * f)
-                tol = self._matcher.base
-                if abs(m.dx - predicted[0]) > tol or abs(m.dy - predicted[1]) > tol:
-                    p[4] = self._p[4] + m.dx / f
-                    p[5] = self._p[5] - m.dy / f
+                p[4] += m.dx / f
+                p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
         res = self.search.run(self._work(frame, p), p)
         verts = self.projection.frame_vertices(res.params)
@@ -250,7 +241,6 @@ class AamTracker:
 
     def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None) -> FrameResult:
         self._recent_errors.append(float(res.error))
-        self._p_prev = None if (recovered or self._lost or self._p is None) else self._p
         self._p = res.params.copy()
         self._last_good = self._p.copy()
         self._lost = False
@@ -262,7 +252,6 @@ class AamTracker:
 
     def _lost_result(self, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
         self._lost = True
-        self._p_prev = None
         if self._matcher is not None:
             self._matcher.reset()
         p = self._last_good if self._last_good is not None else np.zeros(len(self.names))
@@ -461,7 +450,6 @@ class AamTracker:
         self.texture_frame = (frames[best], self.projection.frame_vertices(params[best]))
         self._matcher = BlockMatcher.for_face(self._face_height(params[-1]), base=self.factor)
         self._p = params[-1].copy()
-        self._p_prev = params[-2].copy() if len(params) > 1 else None
         self._last_good = self._p.copy()
         self._lost = False
         if self.config.motion_estimation:
