@@ -17,11 +17,13 @@ import math
 
 import cv2
 import numpy as np
+import scipy.sparse
 
 from common.candide import Candide, default_model
 
 MARGIN = 0.02          # empty border of the standard texture space on each side, in texture units
 DEFAULT_SIZE = (40, 42)  # the paper's 40 x 42 normalised image (Sec. VIII.A); also 80x84, 160x168
+_DENSE_LIMIT = 2500    # below this many pixels a dense (n, 113) weight matrix is faster than a sparse one
 _MAX_MAP_COLS = 4096
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)   # ITU-R BT.601 Y, as cv2.COLOR_RGB2GRAY   # cv2.remap needs map sides below SHRT_MAX; long pixel lists are folded into rows
 
@@ -48,7 +50,7 @@ class Normaliser:
     In __init__ each destination pixel centre is assigned once to the front-most triangle of the frontal
     s-bar that contains it (largest interpolated z, as a depth-tested render of s-bar shows: the eyeball
     triangles lie behind the eye triangles) with its barycentric coordinates b. Per call only the 113
-    projected vertices V change: source position = sum_k b_k V[tri_k], three gathers and a weighted sum,
+    projected vertices V change: source position = sum_k b_k V[tri_k], one (n, 113) weight matrix product,
     then one bilinear cv2.remap of a float32 crop of the image around the face.
     """
 
@@ -70,11 +72,10 @@ class Normaliser:
         self.barycentric = bary[self.rows, self.cols]          # (n, 3) its barycentric coordinates
         corners = self.model.triangles[self.triangle]          # (n, 3) vertex indices
         n = self.n_pixels
-        # per pixel its triangle's three vertex indices and barycentric weights, one contiguous array per
-        # corner: the per-call positions are three gathers and a weighted sum (~30 KB of tables for 40x42,
-        # where a dense (n, 113) weight matrix would stream half a megabyte through the cache per call)
-        self._corners = [np.ascontiguousarray(corners[:, k], np.intp) for k in range(3)]
-        self._weights = [np.ascontiguousarray(self.barycentric[:, k:k + 1], np.float32) for k in range(3)]
+        weights = scipy.sparse.csr_matrix(
+            (self.barycentric.ravel(), (np.repeat(np.arange(n), 3), corners.ravel())),
+            shape=(n, len(self.model.vertices)), dtype=np.float32)   # duplicates are summed
+        self._weights = weights.toarray() if n <= _DENSE_LIMIT else weights
         cols = min(max(n, 1), _MAX_MAP_COLS)
         self._map_shape = (-(-max(n, 1) // cols), cols)
         self._map_pad = self._map_shape[0] * self._map_shape[1] - n
@@ -127,7 +128,7 @@ class Normaliser:
         if v.shape != (len(self.model.vertices), 2):
             raise ValueError(f"vertices must be ({len(self.model.vertices)}, 2), got {v.shape}")
         if coords_only:
-            return self._positions(v.astype(np.float32))
+            return self._weights @ v.astype(np.float32)
         image = np.asarray(image)
         h, w = image.shape[:2]
         # the crop around the face: the samples are convex combinations of the vertices (+1 px for bilinear)
@@ -140,7 +141,7 @@ class Normaliser:
             return np.zeros((self.n_pixels, self.channels), np.float32)   # the face is off the image
         crop = image[y0:y1, x0:x1].astype(np.float32, copy=False)   # a view when the image is float32
         # Eq. (7): source position of every destination pixel; -0.5 turns pixel coordinates into indices
-        pos = self._positions((v - (x0 + 0.5, y0 + 0.5)).astype(np.float32))
+        pos = self._weights @ (v - (x0 + 0.5, y0 + 0.5)).astype(np.float32)
         if self._map_pad:
             pos = np.concatenate([pos, np.full((self._map_pad, 2), -4.0, np.float32)])
         out = cv2.remap(crop, pos.reshape(*self._map_shape, 2), None, cv2.INTER_LINEAR,
@@ -150,14 +151,6 @@ class Normaliser:
             out = np.repeat(out, 3, axis=1)
         elif not self.colour and out.shape[1] == 3:
             out = out @ _LUMA          # bilinear sampling is linear: the luma of the samples = samples of luma
-        return out
-
-    def _positions(self, v32: np.ndarray) -> np.ndarray:
-        """sum_k b_k V[corner_k] for every masked pixel: (n, 2) float32 from (113, 2) float32 vertices."""
-        (c0, c1, c2), (b0, b1, b2) = self._corners, self._weights
-        out = v32[c0] * b0
-        out += v32[c1] * b1
-        out += v32[c2] * b2
         return out
 
     def vector(self, image: np.ndarray, vertices) -> np.ndarray:
