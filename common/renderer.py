@@ -102,6 +102,20 @@ def _program(name: str):
     return ctx.extra[name]
 
 
+def grown_box(r0: int, c0: int, r1: int, c1: int, shape, margin: int = 0,
+              align: int = 1) -> tuple[slice, slice] | None:
+    """Rows r0..r1 and columns c0..c1 (inclusive) grown by `margin` pixels and clipped to an image of
+    `shape` (H, W), the top-left corner moved back onto a multiple of `align`, as (rows, cols) slices;
+    None when nothing of it is inside the image."""
+    h, w = shape[:2]
+    r0, c0 = max(0, r0 - margin), max(0, c0 - margin)
+    r0, c0 = r0 - r0 % align, c0 - c0 % align
+    r1, c1 = min(h, r1 + 1 + margin), min(w, c1 + 1 + margin)
+    if r1 <= r0 or c1 <= c0:
+        return None
+    return slice(r0, r1), slice(c0, c1)
+
+
 def _split(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A read-back RGBA image -> (RGB uint8 frame, face mask = alpha > 0), both new arrays."""
     return cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB), cv2.extractChannel(rgba, 3) > 0
@@ -125,7 +139,7 @@ class Renderer:
         self._thread = threading.get_ident()
         n = len(self.model.vertices)
         self._n_vertices = n
-        self._drawn = np.unique(np.asarray(self.model.triangles).ravel())     # vertices some triangle uses
+        self._drawn = self.model.used_vertices()                 # the vertices some triangle uses
         self._positions = np.zeros((n, 3), np.float32)          # u, v, depth per vertex
         self._vbo = ctx.buffer(reserve=self._positions.nbytes, dynamic=True)
         self._uvbo = ctx.buffer(texture_coords(self.model).astype(np.float32).tobytes())
@@ -233,13 +247,8 @@ class Renderer:
         (u0, v0), (u1, v1) = v.min(0).tolist(), v.max(0).tolist()
         if not all(map(math.isfinite, (u0, v0, u1, v1))):
             return None
-        c0, r0 = max(0, math.floor(u0) - margin), max(0, math.floor(v0) - margin)
-        c0, r0 = c0 - c0 % align, r0 - r0 % align
-        c1 = min(self.width, math.ceil(u1) + 1 + margin)
-        r1 = min(self.height, math.ceil(v1) + 1 + margin)
-        if c1 <= c0 or r1 <= r0:
-            return None
-        return slice(r0, r1), slice(c0, c1)
+        return grown_box(math.floor(v0), math.floor(u0), math.ceil(v1), math.ceil(u1), (self.height, self.width),
+                         margin, align)
 
     def render_region(self, vertices, depth, margin: int = 0, align: int = 1):
         """`render` on black, restricted to `face_box(vertices, margin, align)`: only that box is cleared, drawn
@@ -276,7 +285,8 @@ class Renderer:
         if self._released:
             return
         self._released = True
-        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._depth_rb, self._texture, self._background_tex, self._background_vao,
+        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._depth_rb,
+                    self._texture, self._background_tex, self._background_vao,
                     getattr(self, "_background_vbo", None)):
             if obj is not None:
                 obj.release()

@@ -54,8 +54,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up after S seconds (default: 4x the input's length + 3 minutes; none for cameras)")
     p.add_argument("--no-pin", action="store_true",
-                   help="leave the processes' CPUs to the scheduler (default: the encoder gets a CPU of its own "
-                        "and the decoder shares the others, as on two machines)")
+                   help="leave the processes' CPUs to the scheduler (default: the encoder's frame loop gets a CPU "
+                        "of its own; its Zenoh threads, the decoder and the monitor share the others, as on two "
+                        "machines)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -269,8 +270,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
                        if Path(input).name == "video.avi" and made.exists() else str(input))
     report["texture_refresh_enabled"] = bool(opts.texture_refresh)
     report["encoder_options"] = list(opts.extra_encoder_args)
-    from demo.loopback_run import cpu_plan
-    report["cpus"] = cpu_plan(opts.pin)          # None: placed by the scheduler
+    report["cpus"] = files.cpus                  # None: placed by the scheduler
     if plots:
         paths.update({f"plot_{k}": v for k, v in write_plots(series, report, str(out_dir), TARGETS).items()})
     paths["report"] = str(report_path or out_dir / "report.json")

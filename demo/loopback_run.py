@@ -144,6 +144,7 @@ class PairFiles:
     source: Path = field(init=False)        # encoder --save-source (a camera): every sent frame's source image
     encoder_log: Path = field(init=False)
     decoder_log: Path = field(init=False)
+    cpus: dict | None = field(init=False, default=None)   # the cpu_plan the pair ran with (None: the scheduler's)
 
     def __post_init__(self):
         w = Path(self.work)
@@ -163,7 +164,7 @@ class PairOptions:
     fps: float | None = None
     timeout: float | None = None            # seconds for the whole run (None: no limit, e.g. a camera)
     extra_encoder_args: tuple = ()
-    pin: bool = True                        # the encoder on a CPU of its own (cpu_plan)
+    pin: bool = True                        # the encoder's frame loop on a CPU of its own (cpu_plan)
 
 
 def cpu_plan(pin: bool = True) -> dict[str, list[int]] | None:
@@ -188,7 +189,8 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
     stop = stop or threading.Event()
     children: list[Child] = []
     monitor = None
-    plan = cpu_plan(opts.pin) or {}
+    files.cpus = cpu_plan(opts.pin)
+    plan = files.cpus or {}
     own_cpus = os.sched_getaffinity(0) if plan else None
     try:
         if plan:

@@ -30,7 +30,7 @@ import numpy as np
 
 from common.projection import FaceShape
 from common.quality import SSIM_RADIUS, psnr_from_mse, residual_energy, ssim, ssim_scale
-from common.renderer import Renderer
+from common.renderer import Renderer, grown_box
 
 
 def ssim_margin(scale: int = 1) -> int:
@@ -72,10 +72,7 @@ def mask_box(mask: np.ndarray, margin: int = SSIM_MARGIN, align: int = 1) -> tup
     if rows.size == 0:
         return None
     cols = np.flatnonzero(mask.any(axis=0))
-    h, w = mask.shape
-    r0, c0 = max(0, rows[0] - margin), max(0, cols[0] - margin)
-    return (slice(r0 - r0 % align, min(h, rows[-1] + 1 + margin)),
-            slice(c0 - c0 % align, min(w, cols[-1] + 1 + margin)))
+    return grown_box(int(rows[0]), int(cols[0]), int(rows[-1]), int(cols[-1]), mask.shape, margin, align)
 
 
 def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray,

@@ -3,8 +3,8 @@ targets - latency capture -> rendered p50 <= 8 ms and p99 <= 20 ms, <= 1000 bit/
 encoder <= 5 ms per frame including the analysis-by-synthesis - plus franck.mp4 and an automatic start.
 
 Full: five 10 s runs of the default (medians quoted: the machine's own noise moves a single run's encoder
-time by about +-0.5 ms; the tracker starts from frame 0 of the truth, the paper's manual first-frame
-adaptation; the encoder on a CPU of its own, demo.loopback_run.cpu_plan), one run with the CPUs left to the
+time by a millisecond or more; the tracker starts from frame 0 of the truth, the paper's manual first-frame
+adaptation; the encoder's frame loop on a CPU of its own, demo.loopback_run.cpu_plan), one run with the CPUs left to the
 scheduler (--no-pin), one with the automatic (dlib) start, 10 s of franck.mp4 when ../shared/data has it.
 Quick: one 4 s run of the default.
 """
