@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 
 
 class InputError(Exception):
@@ -44,3 +46,21 @@ def dispatch(prog: str, description: str, commands: dict, argv=None) -> int:
         return 0 if argv else 2
     command = parser.parse_args(argv[:1]).command
     return importlib.import_module(commands[command][0]).main(argv[1:])
+
+
+def stop_on_signals(stop: threading.Event, signals=(signal.SIGINT, signal.SIGTERM)) -> dict:
+    """Set `stop` on SIGINT/SIGTERM; returns the previous handlers {signal: handler} for restoring.
+
+    The handler runs in the main thread between two bytecodes, possibly while that thread is inside
+    `stop.wait()` or inside this very handler's `stop.set()`, which hold the Event's non-reentrant lock: a
+    second signal arriving then would block on that lock forever (a loopback killed with SIGKILL sends its
+    children SIGTERM, and more can follow). So a signal after the first touches nothing but a plain flag."""
+    fired = []
+
+    def handler(*_):
+        if fired:
+            return
+        fired.append(True)
+        stop.set()
+
+    return {sig: signal.signal(sig, handler) for sig in signals}

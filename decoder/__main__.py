@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
 
 import numpy as np
 
-from common.cli import ArgumentParser, InputError, run
+from common.cli import ArgumentParser, InputError, run, stop_on_signals
 from decoder.receiver import DecodedFrame, Receiver
 from decoder.report import DecoderReport, write_report
 from decoder.sink import FrameSink, check_video_path
@@ -180,8 +179,7 @@ def main(argv=None) -> int:
     display = Display(FrameSink(args.out, args.frames_dir, raw=args.frames_raw), report, bool(args.record))
     display.warm_up()
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     deliveries: queue.Queue = queue.Queue()
     started = time.monotonic()
     try:

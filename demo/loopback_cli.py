@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.cli import ArgumentParser, InputError, run
+from common.cli import ArgumentParser, InputError, run, stop_on_signals
 
 PROG = "python -m demo loopback"
 DEFAULT_OUT = "loopback-out"
@@ -286,9 +286,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
 def main(argv=None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     stop = threading.Event()
-    previous = {}
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        previous[sig] = signal.signal(sig, lambda *_: stop.set())
+    previous = stop_on_signals(stop)
     from demo.loopback_run import Interrupted
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,

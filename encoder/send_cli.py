@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import signal
 import sys
 import threading
 import time
@@ -20,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.cli import ArgumentParser, InputError, run
+from common.cli import ArgumentParser, InputError, run, stop_on_signals
 from common.param_file import ParamFileError, ParamTrack, load_track
 from common.projection import FaceShape
 from protocol.session import EncoderPublisher, add_zenoh_arguments, config_from_args, open_session
@@ -575,8 +574,7 @@ def main(argv=None) -> int:
     config = config_from_args(args)
     feed = open_feed(args)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     try:
         fps = float(args.fps or feed.fps)
         with open_session(config) as zs, EncoderPublisher(zs, args.session) as pub:

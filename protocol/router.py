@@ -3,11 +3,10 @@ encoders and decoders join as clients when they cannot reach each other directly
 """
 from __future__ import annotations
 
-import signal
 import sys
 import threading
 
-from common.cli import ArgumentParser, run
+from common.cli import ArgumentParser, run, stop_on_signals
 from protocol.session import build_config, open_session
 
 
@@ -21,8 +20,7 @@ def main(argv=None) -> int:
     parser.add_argument("--scout", action="store_true", help="turn multicast scouting on (off by default)")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop_on_signals(stop)
     config = build_config(connect=args.connect, listen=args.listen, mode="router", scout=args.scout)
     with open_session(config) as zs:
         print(f"router {zs.zid()} listening on {', '.join(args.listen)}", flush=True)
