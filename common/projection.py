@@ -5,6 +5,8 @@ shape), then u = W/2 + f X, v = H/2 - f Y with f = H/4; R = Rz(rz) Ry(ry) Rx(rx)
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.candide import Candide, default_model
@@ -13,7 +15,8 @@ from common.params import PAPER_AUS, FaceParams
 
 def rotation_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
     """R = Rz(rz) . Ry(ry) . Rx(rx) (ARCHITECTURE.md)."""
-    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    rx, ry, rz = float(rx), float(ry), float(rz)
+    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
     return np.array([[cy * cz, sx * sy * cz - cx * sz, cx * sy * cz + sx * sz],
                      [cy * sz, sx * sy * sz + cx * cz, cx * sy * sz - sx * cz],
                      [-sy, sx * cy, cx * cy]])
@@ -72,7 +75,7 @@ class FaceShape:
         """Eq. (3) in model units: (1 + scale) R (s-bar' + A alpha) + (tx, ty, 0), (113, 3)."""
         p = p.vector() if isinstance(p, FaceParams) else np.asarray(p, float)
         pts = self.model_points(p[6:])
-        out = (1.0 + p[3]) * (pts @ rotation_matrix(p[0], p[1], p[2]).T)
+        out = pts @ ((1.0 + float(p[3])) * rotation_matrix(p[0], p[1], p[2]).T)
         out[:, 0] += p[4]
         out[:, 1] += p[5]
         return out

@@ -29,7 +29,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import SSIM_RADIUS, psnr_from_mse, residual_energy, ssim, ssim_scale
+from common.fused_quality import box_figures, prepare as prepare_figures
+from common.quality import SSIM_RADIUS, psnr_from_mse, ssim_scale
 from common.renderer import Renderer, grown_box
 
 
@@ -77,26 +78,24 @@ def mask_box(mask: np.ndarray, margin: int = SSIM_MARGIN, align: int = 1) -> tup
 
 def face_residual(source_rgb: np.ndarray, rendered: np.ndarray, mask: np.ndarray,
                   min_face_pixels: int = 1, scale: int | None = None) -> SynthesisResidual:
-    """PSNR, SSIM and residual energy of `rendered` against `source_rgb` over `mask` (common.quality on the
-    mask's bounding box, which gives the full-frame figures at a fraction of the cost). SSIM at `scale`
-    (default: `ssim_scale` of the frame, as the encoder's analysis-by-synthesis measures it)."""
+    """PSNR, SSIM and residual energy of `rendered` against `source_rgb` (RGB uint8) over `mask`, measured on
+    the mask's bounding box, which gives the full-frame figures (`common.quality`) at a fraction of the cost.
+    SSIM at `scale` (default: `ssim_scale` of the frame, as the encoder's analysis-by-synthesis measures it)."""
     h, w = mask.shape
     f = ssim_scale(w, h) if scale is None else int(scale)
     box = mask_box(mask, ssim_margin(f), f)
     if box is None:
         return NO_FACE
-    return _residual(source_rgb[box], rendered[box], mask[box], min_face_pixels, f)
+    return _residual(source_rgb, box, rendered[box], mask[box], min_face_pixels, f)
 
 
-def _residual(source_crop, rendered_crop, mask_crop, min_face_pixels: int, scale: int) -> SynthesisResidual:
-    n = int(np.count_nonzero(mask_crop))
+def _residual(source_rgb, box, rendered_crop, mask_crop, min_face_pixels: int, scale: int) -> SynthesisResidual:
+    """The figures of the box `box` of the source frame against the rendered crop over its mask, in one
+    compiled pass (common.fused_quality: the same values as common.quality's residual_energy and ssim)."""
+    sse, n, s = box_figures(source_rgb, box, rendered_crop, mask_crop, scale)
     if n < max(1, min_face_pixels):
         return NO_FACE
-    mse = residual_energy(source_crop, rendered_crop, mask_crop)
-    try:
-        s = ssim(source_crop, rendered_crop, mask_crop, np.float32, scale)
-    except ValueError:          # a sliver of a face: no block of the SSIM scale is half covered
-        s = ssim(source_crop, rendered_crop, mask_crop, np.float32)
+    mse = sse / (3 * n)
     return SynthesisResidual(psnr_from_mse(mse), s, mse, n)
 
 
@@ -112,6 +111,7 @@ class AnalysisBySynthesis:
         self.shape = shape
         self.min_face_pixels = int(min_face_pixels)
         self.ssim_scale = ssim_scale(self.width, self.height)
+        prepare_figures()                  # compiled before the first frame, not during it
         self.renderer = Renderer(self.width, self.height, shape.model)
         self.renderer.set_texture(decoded_texture)
 
@@ -127,14 +127,14 @@ class AnalysisBySynthesis:
     def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
         """Render `params` and measure the residual against `source_rgb` over the rendered face mask.
         Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are the
-        decoder's (Renderer.render_region), and the residual over the mask is that of the whole frame."""
+        decoder's (Renderer.render_region_rgba), and the residual over the mask is that of the whole frame."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         f = self.ssim_scale
-        region = self.renderer.render_region(vertices, depth, ssim_margin(f), align=f)
+        region = self.renderer.render_region_rgba(vertices, depth, ssim_margin(f), align=f)
         if region is None:
             return NO_FACE
-        rendered, mask, box = region
-        return _residual(source_rgb[box], rendered, mask, self.min_face_pixels, f)
+        rgba, box = region
+        return _residual(source_rgb, box, rgba, rgba[:, :, 3], self.min_face_pixels, f)
 
     def close(self) -> None:
         self.renderer.release()
