@@ -18,14 +18,64 @@ import math
 import cv2
 import numpy as np
 import scipy.sparse
+from numba import njit
 
 from common.candide import Candide, default_model
 
 MARGIN = 0.02          # empty border of the standard texture space on each side, in texture units
 DEFAULT_SIZE = (40, 42)  # the paper's 40 x 42 normalised image (Sec. VIII.A); also 80x84, 160x168
 _DENSE_LIMIT = 2500    # below this many pixels a dense (n, 113) weight matrix is faster than a sparse one
-_MAX_MAP_COLS = 4096
-_LUMA = np.array([0.299, 0.587, 0.114], np.float32)   # ITU-R BT.601 Y, as cv2.COLOR_RGB2GRAY   # cv2.remap needs map sides below SHRT_MAX; long pixel lists are folded into rows
+_LUMA = np.array([0.299, 0.587, 0.114], np.float32)   # ITU-R BT.601 Y, as cv2.COLOR_RGB2GRAY
+
+
+@njit(cache=True, nogil=True)
+def _bilinear_samples(image, corners, bary, v, out) -> bool:
+    """Eq. (7) per destination pixel i: source position sum_k bary[i, k] v[corners[i, k]] (pixels, centre of
+    pixel (c, r) at (c + 0.5, r + 0.5)), then the bilinear sample of `image` (h, w, C) there into out[i],
+    pixels outside the image counting as 0. False (out untouched) when a vertex is not finite."""
+    for k in range(v.shape[0]):
+        if not (abs(v[k, 0]) < 1e9 and abs(v[k, 1]) < 1e9):
+            return False
+    h, w, nc = image.shape
+    flat = image.reshape(-1)
+    row = w * nc
+    for i in range(corners.shape[0]):
+        a, b, c = corners[i, 0], corners[i, 1], corners[i, 2]
+        x = bary[i, 0] * v[a, 0] + bary[i, 1] * v[b, 0] + bary[i, 2] * v[c, 0] - 0.5
+        y = bary[i, 0] * v[a, 1] + bary[i, 1] * v[b, 1] + bary[i, 2] * v[c, 1] - 0.5
+        fx, fy = math.floor(x), math.floor(y)
+        c0, r0 = int(fx), int(fy)
+        ax, ay = x - fx, y - fy
+        w00, w01 = (1.0 - ay) * (1.0 - ax), (1.0 - ay) * ax
+        w10, w11 = ay * (1.0 - ax), ay * ax
+        if 0 <= c0 and c0 + 1 < w and 0 <= r0 and r0 + 1 < h:     # all four taps inside: the usual case
+            p00 = r0 * row + c0 * nc
+            p10 = p00 + row
+            if nc == 3:                                            # RGB, unrolled
+                out[i, 0] = w00 * flat[p00] + w01 * flat[p00 + 3] + w10 * flat[p10] + w11 * flat[p10 + 3]
+                out[i, 1] = (w00 * flat[p00 + 1] + w01 * flat[p00 + 4] + w10 * flat[p10 + 1]
+                             + w11 * flat[p10 + 4])
+                out[i, 2] = (w00 * flat[p00 + 2] + w01 * flat[p00 + 5] + w10 * flat[p10 + 2]
+                             + w11 * flat[p10 + 5])
+                continue
+            for ch in range(nc):
+                out[i, ch] = (w00 * flat[p00 + ch] + w01 * flat[p00 + nc + ch]
+                              + w10 * flat[p10 + ch] + w11 * flat[p10 + nc + ch])
+            continue
+        for ch in range(nc):
+            out[i, ch] = 0.0
+        for dr in range(2):
+            r = r0 + dr
+            if r < 0 or r >= h:
+                continue
+            for dc in range(2):
+                cc = c0 + dc
+                if cc < 0 or cc >= w:
+                    continue
+                wgt = (w10 if dr else w00) if dc == 0 else (w11 if dr else w01)
+                for ch in range(nc):
+                    out[i, ch] += wgt * flat[r * row + cc * nc + ch]
+    return True
 
 
 def texture_coords(model: Candide | None = None) -> np.ndarray:
@@ -50,8 +100,8 @@ class Normaliser:
     In __init__ each destination pixel centre is assigned once to the front-most triangle of the frontal
     s-bar that contains it (largest interpolated z, as a depth-tested render of s-bar shows: the eyeball
     triangles lie behind the eye triangles) with its barycentric coordinates b. Per call only the 113
-    projected vertices V change: source position = sum_k b_k V[tri_k], one (n, 113) weight matrix product,
-    then one bilinear cv2.remap of a float32 crop of the image around the face.
+    projected vertices V change: source position = sum_k b_k V[tri_k] and its bilinear sample, in one
+    compiled loop over the pixels (numba; exact sub-pixel weights).
     """
 
     def __init__(self, size=DEFAULT_SIZE, colour: bool = True, model: Candide | None = None):
@@ -76,9 +126,8 @@ class Normaliser:
             (self.barycentric.ravel(), (np.repeat(np.arange(n), 3), corners.ravel())),
             shape=(n, len(self.model.vertices)), dtype=np.float32)   # duplicates are summed
         self._weights = weights.toarray() if n <= _DENSE_LIMIT else weights
-        cols = min(max(n, 1), _MAX_MAP_COLS)
-        self._map_shape = (-(-max(n, 1) // cols), cols)
-        self._map_pad = self._map_shape[0] * self._map_shape[1] - n
+        self._corners = np.ascontiguousarray(corners, np.int32)            # the compiled sampler's inputs
+        self._bary = np.ascontiguousarray(self.barycentric, np.float64)
         self.mask.setflags(write=False)
         for a in (self.rows, self.cols, self.triangle, self.barycentric, self.uv):
             a.setflags(write=False)
@@ -130,23 +179,12 @@ class Normaliser:
         if coords_only:
             return self._weights @ v.astype(np.float32)
         image = np.asarray(image)
-        h, w = image.shape[:2]
-        # the crop around the face: the samples are convex combinations of the vertices (+1 px for bilinear)
-        (lx, ly), (hx, hy) = v.min(0).tolist(), v.max(0).tolist()
-        if not (-1e9 < lx <= hx < 1e9 and -1e9 < ly <= hy < 1e9):
+        if image.dtype not in (np.float32, np.uint8):
+            image = image.astype(np.float32)
+        planes = np.ascontiguousarray(image if image.ndim == 3 else image[:, :, None])
+        out = np.empty((self.n_pixels, planes.shape[2]), np.float32)
+        if not _bilinear_samples(planes, self._corners, self._bary, np.ascontiguousarray(v), out):
             raise ValueError("vertices must be finite")
-        x0, y0 = min(max(math.floor(lx - 0.5), 0), w), min(max(math.floor(ly - 0.5), 0), h)
-        x1, y1 = min(max(math.floor(hx - 0.5) + 2, 0), w), min(max(math.floor(hy - 0.5) + 2, 0), h)
-        if x1 <= x0 or y1 <= y0:
-            return np.zeros((self.n_pixels, self.channels), np.float32)   # the face is off the image
-        crop = image[y0:y1, x0:x1].astype(np.float32, copy=False)   # a view when the image is float32
-        # Eq. (7): source position of every destination pixel; -0.5 turns pixel coordinates into indices
-        pos = self._weights @ (v - (x0 + 0.5, y0 + 0.5)).astype(np.float32)
-        if self._map_pad:
-            pos = np.concatenate([pos, np.full((self._map_pad, 2), -4.0, np.float32)])
-        out = cv2.remap(crop, pos.reshape(*self._map_shape, 2), None, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        out = out.reshape(-1, 1 if out.ndim == 2 else out.shape[2])[: self.n_pixels]
         if self.colour and out.shape[1] == 1:
             out = np.repeat(out, 3, axis=1)
         elif not self.colour and out.shape[1] == 3:

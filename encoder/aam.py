@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from numba import njit
 
 from common.projection import FaceShape, focal_length
 
@@ -141,26 +142,54 @@ class AnalysisSynthesis:
         self.M_ones = self.M.sum(1, dtype=np.float64)
         self.M_mean = self.M @ mean
         self.mean_sq = float(mean @ mean)
-        self.UXt = update @ modes.T
+        self.UXt = np.ascontiguousarray(update @ modes.T)
+        self.n_params = len(update)
 
     def __call__(self, j: np.ndarray) -> tuple[float, np.ndarray]:
         """(e, Delta p) for the raw normalised image vector j."""
-        j = np.asarray(j, np.float32)
-        j64 = j.astype(np.float64)
-        n = self.length
-        s1 = float(j64.sum())
-        var = float(j64 @ j64) - s1 * s1 / n
-        if var <= 1e-12:                          # flat image: j' = 0, so d = -x-bar
-            md = -self.M_mean
-            dd = self.mean_sq
-        else:
-            mj = ((self.M @ j).astype(np.float64) - (s1 / n) * self.M_ones) / math.sqrt(var)
-            md = mj - self.M_mean
-            dd = 1.0 - 2.0 * mj[0] + self.mean_sq
-        xi = md[1:1 + self.n_modes]
-        e = max(0.0, dd - float(xi @ xi))
-        dp = md[1 + self.n_modes:] - self.UXt @ xi
+        dp = np.empty(self.n_params)
+        e = _analyse(self.M, self.M_ones, self.M_mean, self.mean_sq, self.UXt, self.n_modes,
+                     np.ascontiguousarray(j, np.float32), dp)
         return e, dp
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})   # the sums vectorise
+def _analyse(M, M_ones, M_mean, mean_sq, UXt, n_modes, j, dp) -> float:
+    """AnalysisSynthesis.__call__ in one compiled pass: the sums of j, the product M j (in float64),
+    e (Eq. 9-11) and Delta p (Eq. 12) into dp; returns e."""
+    n = j.size
+    s1 = 0.0
+    s2 = 0.0
+    for c in range(n):
+        x = np.float64(j[c])
+        s1 += x
+        s2 += x * x
+    var = s2 - s1 * s1 / n
+    rows = M.shape[0]
+    md = np.empty(rows)
+    if var <= 1e-12:                          # flat image: j' = 0, so d = -x-bar
+        for r in range(rows):
+            md[r] = -M_mean[r]
+        dd = mean_sq
+    else:
+        scale = 1.0 / math.sqrt(var)
+        shift = s1 / n
+        for r in range(rows):
+            acc = 0.0
+            row = M[r]
+            for c in range(n):
+                acc += np.float64(row[c]) * np.float64(j[c])
+            md[r] = (acc - shift * M_ones[r]) * scale - M_mean[r]
+        dd = 1.0 - 2.0 * (md[0] + M_mean[0]) + mean_sq
+    e = dd
+    for m in range(n_modes):
+        e -= md[1 + m] * md[1 + m]
+    for k in range(dp.size):
+        acc = md[1 + n_modes + k]
+        for m in range(n_modes):
+            acc -= UXt[k, m] * md[1 + m]
+        dp[k] = acc
+    return max(0.0, e)
 
 
 @dataclass
