@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from common.candide import Candide, default_model
 from common.params import PAPER_AUS, FaceParams
@@ -45,6 +46,55 @@ def to_model_plane(uv: np.ndarray, width: int, height: int) -> np.ndarray:
     return out
 
 
+@njit(cache=True, nogil=True)
+def _pixels(standard, modes, p, f, cu, cv, factor, uv, depth) -> None:
+    """Eq. (3) and the pixel mapping in one compiled pass, for one p' (6 + n AUs): uv[i] = ((cu + f X_i) /
+    factor, (cv - f Y_i) / factor), depth[i] = Z_i (model units), where (X, Y, Z) = (1 + scale) R
+    (s-bar' + A alpha) + (tx, ty, 0). (cu, cv) is the image centre less the origin of the pixel grid, so
+    the same pass serves the frame (origin 0, factor 1) and the tracker's working image."""
+    cx, sx = math.cos(p[0]), math.sin(p[0])
+    cy, sy = math.cos(p[1]), math.sin(p[1])
+    cz, sz = math.cos(p[2]), math.sin(p[2])
+    k = 1.0 + p[3]
+    r00, r01, r02 = k * cy * cz, k * (sx * sy * cz - cx * sz), k * (cx * sy * cz + sx * sz)
+    r10, r11, r12 = k * cy * sz, k * (sx * sy * sz + cx * cz), k * (cx * sy * sz - sx * cz)
+    r20, r21, r22 = -k * sy, k * sx * cy, k * cx * cy
+    n_au = p.size - 6
+    su, sv = f / factor, -f / factor
+    ou, ov = (cu + f * p[4]) / factor, (cv - f * p[5]) / factor
+    for i in range(standard.shape[0]):
+        x, y, z = standard[i, 0], standard[i, 1], standard[i, 2]
+        for a in range(n_au):
+            x += p[6 + a] * modes[a, 3 * i]
+            y += p[6 + a] * modes[a, 3 * i + 1]
+            z += p[6 + a] * modes[a, 3 * i + 2]
+        uv[i, 0] = ou + su * (r00 * x + r01 * y + r02 * z)
+        uv[i, 1] = ov + sv * (r10 * x + r11 * y + r12 * z)
+        depth[i] = r20 * x + r21 * y + r22 * z
+
+
+@njit(cache=True, nogil=True)
+def _bounds(v, which, width, height):
+    u0 = v0 = math.inf
+    u1 = v1 = -math.inf
+    inside = 0
+    for k in which:
+        x, y = v[k, 0], v[k, 1]
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return math.nan, math.nan, math.nan, math.nan, 0
+        u0, u1, v0, v1 = min(u0, x), max(u1, x), min(v0, y), max(v1, y)
+        inside += 0.0 <= x < width and 0.0 <= y < height
+    return u0, v0, u1, v1, inside
+
+
+def vertex_bounds(vertices: np.ndarray, which: np.ndarray, size=(0, 0)) -> tuple[float, float, float, float, int]:
+    """(u0, v0, u1, v1, inside): the bounding box of the vertices `which` (indices) of (N, 2) pixel
+    `vertices`, and how many of them lie in a frame of `size` (W, H); NaN bounds when one is not finite."""
+    u0, v0, u1, v1, inside = _bounds(np.ascontiguousarray(vertices, np.float64), which, float(size[0]),
+                                     float(size[1]))
+    return u0, v0, u1, v1, int(inside)
+
+
 class FaceShape:
     """A person's model: s-bar' = s-bar + S sigma (Eq. 5) and the animation modes A of the tracked AUs.
 
@@ -59,6 +109,8 @@ class FaceShape:
         self.sigma = np.asarray(sigma, float).reshape(len(self.su_names))
         self.standard = self.model.shape(su_names=self.su_names, sigma=self.sigma)   # Eq. (5)
         self.modes = self.model.au_modes(self.au_names).reshape(len(self.au_names), -1)  # A, (n, 339)
+        self._standard_c = np.ascontiguousarray(self.standard, np.float64)      # the compiled pass's inputs
+        self._modes_c = np.ascontiguousarray(self.modes, np.float64)
 
     @property
     def n_params(self) -> int:
@@ -81,10 +133,21 @@ class FaceShape:
         return out
 
     def project(self, p, width: int, height: int) -> np.ndarray:
-        """The 113 projected vertices in pixels, (113, 2)."""
-        return to_pixels(self.transform(p), width, height)
+        """The 113 projected vertices in pixels, (113, 2): `to_pixels(transform(p))`, in one compiled pass."""
+        return self.project_with_depth(p, width, height)[0]
 
     def project_with_depth(self, p, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (113, 2) and depth along +z towards the camera in model units (113,)."""
-        s = self.transform(p)
-        return to_pixels(s, width, height), s[:, 2]
+        return self.project_into(p, width, height)
+
+    def project_into(self, p, width: int, height: int, origin=(0, 0), factor: int = 1):
+        """(uv (113, 2), depth (113,)): `project_with_depth` on the pixel grid whose (0, 0) is the frame's
+        `origin` and whose pixels are `factor` frame pixels wide (the tracker's working image)."""
+        p = p.vector() if isinstance(p, FaceParams) else np.ascontiguousarray(p, np.float64)
+        if p.shape != (self.n_params,):
+            raise ValueError(f"p must have {self.n_params} values, got shape {p.shape}")
+        n = len(self.standard)
+        uv, depth = np.empty((n, 2)), np.empty(n)
+        _pixels(self._standard_c, self._modes_c, p, focal_length(height), width / 2 - origin[0],
+                height / 2 - origin[1], float(factor), uv, depth)
+        return uv, depth

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from common.candide import Candide, default_model
-from common.projection import FaceShape
+from common.projection import FaceShape, vertex_bounds
 from common.warp import texture_coords
 
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
@@ -243,8 +243,7 @@ class Renderer:
         """The image rows and columns (slices) the face at `vertices` can cover - the bounding box of the
         triangles' vertices grown by `margin` pixels, clipped to the frame, its top-left corner moved back
         onto a multiple of `align`; None when it misses the frame."""
-        v = np.asarray(vertices, np.float64)[self._drawn]
-        (u0, v0), (u1, v1) = v.min(0).tolist(), v.max(0).tolist()
+        u0, v0, u1, v1, _ = vertex_bounds(vertices, self._drawn)
         if not all(map(math.isfinite, (u0, v0, u1, v1))):
             return None
         return grown_box(math.floor(v0), math.floor(u0), math.ceil(v1), math.ceil(u1), (self.height, self.width),

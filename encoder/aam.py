@@ -106,23 +106,12 @@ class ModelProjection:
     def vertices(self, p, work: WorkingImage) -> np.ndarray:
         """Working-image vertices (113, 2) for one p' (what the normaliser samples, Eq. 7); for a batch
         (B, P) of vectors, (B, 113, 2). The single case is the tracker's hot path: Eq. (3), the pixel
-        mapping and the working-image crop/downsampling folded into one (113, 3) x (3, 2) product."""
+        mapping and the working-image crop/downsampling in one compiled pass (FaceShape.project_into)."""
         p = np.asarray(p, float)
         if p.ndim != 1:
             return work.to_work(self.frame_vertices(p))
-        pts = self._standard + (p[6:] @ self._modes).reshape(-1, 3) if len(p) > 6 else self._standard
-        cx, sx = math.cos(p[0]), math.sin(p[0])
-        cy, sy = math.cos(p[1]), math.sin(p[1])
-        cz, sz = math.cos(p[2]), math.sin(p[2])
-        k = (1.0 + p[3]) * self.f / work.factor
-        m = np.array([[cy * cz * k, -cy * sz * k],
-                      [(sx * sy * cz - cx * sz) * k, -(sx * sy * sz + cx * cz) * k],
-                      [(cx * sy * cz + sx * sz) * k, -(cx * sy * sz - sx * cz) * k]])
         w, h = self.frame_size
-        out = pts @ m
-        out[:, 0] += (w / 2 + self.f * p[4] - work.origin[0]) / work.factor
-        out[:, 1] += (h / 2 - self.f * p[5] - work.origin[1]) / work.factor
-        return out
+        return self.shape.project_into(p, w, h, work.origin, work.factor)[0]
 
 
 class AnalysisSynthesis:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 
 def grey_pyramid(image: np.ndarray, levels: int = 3) -> list[np.ndarray]:
@@ -36,9 +37,10 @@ class BlockMatcher:
     `estimate(pyramid)` finds it in the new frame. Block `block` pixels square (a multiple of 4 so
     every level stays aligned), searched within +-`search_range` pixels of b.
 
-    The difference measure is the sum of squared differences (cv2.matchTemplate TM_SQDIFF) rather than
-    the paper's SAD: OpenCV computes it in one vectorised call, and both are minimised by the true
-    displacement of a rigidly moved block."""
+    The difference measure is the sum of squared differences rather than the paper's SAD (both are
+    minimised by the true displacement of a rigidly moved block), computed by a compiled exhaustive search
+    (`_ssd_search`): the coarsest level has a few hundred positions and the finer ones nine, too few for
+    cv2.matchTemplate's set-up to pay."""
 
     def __init__(self, block: int = 64, search_range: int = 32, levels: int = 3, base: int = 1):
         step = 2 ** (levels - 1)
@@ -160,14 +162,33 @@ _PAD = 4   # coarse pixels of context around crops
 
 def _search(image: np.ndarray, block: np.ndarray, x0: int, y0: int, x1: int, y1: int):
     """Best top-left (x, y, ssd) of `block` in `image` over x0..x1, y0..y1 (inclusive, clipped to where
-    the block fits); None when no position fits."""
+    the block fits; the first in row order among equals); None when no position fits."""
     h, w = image.shape[:2]
     bh, bw = block.shape[:2]
     x0, y0 = max(x0, 0), max(y0, 0)
     x1, y1 = min(x1, w - bw), min(y1, h - bh)
     if x1 < x0 or y1 < y0:
         return None
-    region = image[y0:y1 + bh, x0:x1 + bw]
-    scores = cv2.matchTemplate(region, block, cv2.TM_SQDIFF)
-    _, _, loc, _ = cv2.minMaxLoc(scores)
-    return x0 + loc[0], y0 + loc[1], scores[loc[1], loc[0]]
+    return _ssd_search(image, block, x0, y0, x1, y1)
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract"})   # the row sums vectorise
+def _ssd_search(image, block, x0, y0, x1, y1):
+    """The exhaustive search of `_search` (positions already clipped): sums of squared differences, exact
+    for 8-bit images (integers, whatever the order of the sums)."""
+    bh, bw = block.shape
+    best, bx, by = np.inf, x0, y0
+    for y in range(y0, y1 + 1):
+        for x in range(x0, x1 + 1):
+            ssd = 0.0
+            for r in range(bh):
+                irow = image[y + r]
+                brow = block[r]
+                acc = 0.0
+                for c in range(bw):
+                    d = np.float64(irow[x + c]) - np.float64(brow[c])
+                    acc += d * d
+                ssd += acc
+            if ssd < best:
+                best, bx, by = ssd, x, y
+    return bx, by, best

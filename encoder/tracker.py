@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.params import PAPER_AUS, FaceParams
-from common.projection import FaceShape
+from common.projection import FaceShape, vertex_bounds
 from encoder.aam import DEFAULT_MAX_ITERATIONS, AamSearch, ModelProjection, SearchResult, WorkingImage
 from encoder.block_matcher import BlockMatcher
 from encoder.texture_model import DEFAULT_MODES, TextureModel, mirror_permutation
@@ -267,11 +267,10 @@ class AamTracker:
         return self._inside(p, verts)
 
     def _inside(self, p: np.ndarray, verts=None) -> bool:
-        v = (self.projection.frame_vertices(p) if verts is None else verts)[self._used]
-        w, h = self.frame_size
-        inside = (v[:, 0] >= 0) & (v[:, 0] < w) & (v[:, 1] >= 0) & (v[:, 1] < h)
-        height = np.ptp(v[:, 1])
-        return bool(inside.mean() >= self.config.min_inside and 8 <= height <= 4 * h)
+        v = self.projection.frame_vertices(p) if verts is None else verts
+        _, top, _, bottom, inside = vertex_bounds(v, self._used, self.frame_size)
+        return bool(inside >= self.config.min_inside * len(self._used)
+                    and 8 <= bottom - top <= 4 * self.frame_size[1])
 
     def _recover(self, frame, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
         """Re-initialise from the detector (pose and AUs, sigma fixed) and search from there; the better
@@ -368,12 +367,12 @@ class AamTracker:
         self._used = shape.model.used_vertices()
 
     def _face_height(self, p) -> float:
-        return float(np.ptp(self.projection.frame_vertices(p)[self._used][:, 1]))
+        _, top, _, bottom, _ = vertex_bounds(self.projection.frame_vertices(p), self._used)
+        return bottom - top
 
     def _work(self, frame, p) -> WorkingImage:
         """The working image for a search from p: a crop around the model, downsampled by `factor`."""
-        v = self.projection.frame_vertices(p)[self._used]
-        (x0, y0), (x1, y1) = v.min(0).tolist(), v.max(0).tolist()
+        x0, y0, x1, y1, _ = vertex_bounds(self.projection.frame_vertices(p), self._used)
         m = 0.25 * max(x1 - x0, y1 - y0)
         return WorkingImage.from_frame(frame, self.factor, (x0 - m, y0 - m, x1 + m, y1 + m),
                                        grey=not self.config.colour)
