@@ -34,10 +34,11 @@ def _reflect(p: int, n: int) -> int:
 
 
 @njit(cache=True, nogil=True)
-def _figures(source, r0, c0, rendered, mask, f, g):
+def _figures(source, r0, c0, rendered, mask, alpha, f, g):
     """(squared error summed over the masked pixels and channels, masked pixels, SSIM summed over the
-    compared blocks, compared blocks) of source[r0:r0+h, c0:c0+w] against rendered (h, w, >=3)."""
-    h, w = mask.shape
+    compared blocks, compared blocks) of source[r0:r0+h, c0:c0+w] against rendered (h, w, >=3); the face
+    mask is `mask` (h, w), or with `alpha` rendered's fourth channel (`mask` is then not read)."""
+    h, w = rendered.shape[0], rendered.shape[1]
     rad = len(g) // 2
     H, W = h // f, w // f
     Hp, Wp = H + 2 * rad, W + 2 * rad
@@ -49,9 +50,8 @@ def _figures(source, r0, c0, rendered, mask, f, g):
     for i in range(h):
         srow = source[r0 + i, c0:c0 + w]
         rrow = rendered[i]
-        mrow = mask[i]
         for j in range(w):
-            m = np.int32(mrow[j] != 0)
+            m = np.int32((rrow[j, 3] if alpha else mask[i, j]) != 0)
             d0 = np.int32(srow[j, 0]) - np.int32(rrow[j, 0])
             d1 = np.int32(srow[j, 1]) - np.int32(rrow[j, 1])
             d2 = np.int32(srow[j, 2]) - np.int32(rrow[j, 2])
@@ -68,7 +68,7 @@ def _figures(source, r0, c0, rendered, mask, f, g):
                 sums[3, C] += rrow[j, 0]
                 sums[4, C] += rrow[j, 1]
                 sums[5, C] += rrow[j, 2]
-                sums[6, C] += mrow[j] != 0
+                sums[6, C] += (rrow[j, 3] if alpha else mask[i, j]) != 0
         if i % f == f - 1:                        # the block row is complete: luma of the block means
             for C in range(W):
                 q[0, R + rad, C + rad] = (np.float32(0.299) * sums[0, C] + np.float32(0.587) * sums[1, C]
@@ -136,34 +136,42 @@ def _figures(source, r0, c0, rendered, mask, f, g):
     return sse, n, total, count
 
 
-def box_figures(source: np.ndarray, box: tuple[slice, slice], rendered: np.ndarray, mask: np.ndarray,
+_NO_MASK = np.zeros((1, 1), np.uint8)      # the mask argument when the rendering's alpha is the mask
+
+
+def box_figures(source: np.ndarray, box: tuple[slice, slice], rendered: np.ndarray, mask: np.ndarray | None = None,
                 scale: int = 1) -> tuple[int, int, float]:
     """(squared error summed over the masked pixels and the 3 channels, masked pixels, SSIM over the mask)
     of the box `box` = (rows, cols) of `source` (RGB uint8 (H, W, 3)) against `rendered` (uint8, the box's
-    size, RGB or RGBA: the first 3 channels count) with `mask` (the box's size, nonzero = face). SSIM at
-    `scale` f (`common.quality.ssim`), at f = 1 where no f x f block is half covered; NaN when the mask
-    is empty."""
+    size, RGB or RGBA: the first 3 channels count) with `mask` (the box's size, nonzero = face; None: the
+    alpha channel of an RGBA `rendered`, the renderer's read-back). SSIM at `scale` f
+    (`common.quality.ssim`), at f = 1 where no f x f block is half covered; NaN when the mask is empty."""
     rows, cols = box
-    h, w = mask.shape
-    if rendered.shape[:2] != (h, w) or rendered.ndim != 3 or rendered.shape[2] < 3:
-        raise ValueError(f"rendered must be ({h}, {w}, 3 or 4), got {rendered.shape}")
+    if rendered.ndim != 3 or rendered.shape[2] < (3 if mask is not None else 4):
+        raise ValueError(f"rendered must be (h, w, {'3 or 4' if mask is not None else 4}), got {rendered.shape}")
+    h, w = rendered.shape[:2]
+    if mask is not None and mask.shape != (h, w):
+        raise ValueError(f"mask must be ({h}, {w}), got {mask.shape}")
     if (rows.stop - rows.start, cols.stop - cols.start) != (h, w) or source.ndim != 3 or source.shape[2] != 3:
-        raise ValueError(f"box {box} of a {source.shape} source does not match the {h}x{w} mask")
+        raise ValueError(f"box {box} of a {source.shape} source does not match the {h}x{w} rendering")
     if source.dtype != np.uint8 or rendered.dtype != np.uint8:
         raise ValueError(f"source and rendered must be uint8, got {source.dtype} and {rendered.dtype}")
     source = np.ascontiguousarray(source)
     rendered = np.ascontiguousarray(rendered)
-    mask = np.ascontiguousarray(mask.view(np.uint8) if mask.dtype == np.bool_ else mask, np.uint8)   # one layout
+    if mask is None:
+        mask, alpha = _NO_MASK, True
+    else:
+        mask, alpha = np.ascontiguousarray(mask.view(np.uint8) if mask.dtype == np.bool_ else mask, np.uint8), False
     f = max(1, int(scale))
-    sse, n, total, count = _figures(source, rows.start, cols.start, rendered, mask, f, _GAUSS)
+    sse, n, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, f, _GAUSS)
     if count == 0 and f > 1 and n > 0:       # a sliver of a face: no block of the scale is half covered
-        _, _, total, count = _figures(source, rows.start, cols.start, rendered, mask, 1, _GAUSS)
+        _, _, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, 1, _GAUSS)
     return int(sse), int(n), (float(total) / count if count else float("nan"))
 
 
 def prepare() -> None:
     """Compile the pass (or load it from the disk cache) before the first frame needs it: seconds on a
-    fresh install, about 0.2 s from the cache. Every call has the same argument types, so this is the only
-    compilation."""
+    fresh install, about 0.2 s from the cache. Every call has the same argument types (the mask or the alpha
+    channel is chosen at run time), so this is the only compilation."""
     source = np.zeros((16, 16, 3), np.uint8)
     box_figures(source, (slice(0, 16), slice(0, 16)), source, np.ones((16, 16), bool), 2)

@@ -134,7 +134,7 @@ class AnalysisBySynthesis:
         if region is None:
             return NO_FACE
         rgba, box = region
-        return _residual(source_rgb, box, rgba, rgba[:, :, 3], self.min_face_pixels, f)
+        return _residual(source_rgb, box, rgba, None, self.min_face_pixels, f)    # the alpha is the mask
 
     def close(self) -> None:
         self.renderer.release()

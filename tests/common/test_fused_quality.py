@@ -77,3 +77,15 @@ def test_bad_input_is_refused():
         box_figures(source, box, np.zeros((10, 10, 3)), np.ones((10, 10), bool))            # float rendering
     with pytest.raises(ValueError):
         box_figures(source, (slice(0, 12), slice(0, 10)), np.zeros((10, 10, 3), np.uint8), np.ones((10, 10), bool))
+
+
+def test_the_alpha_channel_as_the_mask():
+    """mask=None: the face mask is the RGBA rendering's alpha (the renderer's read-back, as the encoder
+    measures it), with the same figures as that alpha passed as the mask."""
+    rng = np.random.default_rng(6)
+    source, other = smooth_pair(rng, 70, 80)
+    box = (slice(4, 66), slice(10, 78))
+    rgba = np.dstack([other[box], np.where(rng.random((62, 68)) > 0.4, 255, 0).astype(np.uint8)])
+    assert box_figures(source, box, rgba, None, 2) == box_figures(source, box, rgba, rgba[:, :, 3] > 0, 2)
+    with pytest.raises(ValueError):
+        box_figures(source, box, rgba[:, :, :3], None, 2)                 # no alpha channel
