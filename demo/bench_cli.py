@@ -72,6 +72,24 @@ def machine() -> dict:
             "av": _version("av"), "gl_renderer": _gl_renderer()}
 
 
+def speed_reference_ms(runs: int = 9) -> float:
+    """This machine's speed at the moment, for comparing figures measured at different times on a shared
+    host (a virtual machine's speed drifts by tens of percent over a day): the median time of a fixed
+    single-threaded workload (sorting 200 000 floats, then 300 000 interpreted additions), in ms; lower is
+    faster."""
+    import numpy as np
+    data = np.random.default_rng(0).random(200_000)
+    times = []
+    for _ in range(runs):
+        t = time.perf_counter()
+        np.sort(data)
+        total = 0
+        for i in range(300_000):
+            total += i
+        times.append((time.perf_counter() - t) * 1e3)
+    return float(sorted(times)[len(times) // 2])
+
+
 # ---- JSON hygiene -------------------------------------------------------------------------------
 def clean(value, path: str = "", nonfinite: list | None = None):
     """A JSON-safe copy: numpy scalars and arrays to Python, tuples to lists, non-finite floats to None
@@ -207,6 +225,7 @@ def write_outputs(out: str, doc: dict) -> None:
              f"Date: {doc['date']}{' (quick run)' if doc['quick'] else ''}. Machine: {m['cpu']}, {m['cores']} cores, "
              f"{m['memory_gib']} GiB; Python {m['python']}, numpy {m['numpy']}, OpenCV {m['opencv']}, "
              f"moderngl {m['moderngl']}, PyAV {m['av']}; GL: {m['gl_renderer']}.", "",
+             _speed_line(doc.get("speed_reference_ms") or {}), "",
              "| section | status | wall s |", "|---|---|---|"]
     for name, entry in doc["sections"].items():
         status = entry["status"] if entry["status"] != "error" else f"error: {entry['error'][:80]}"
@@ -216,6 +235,15 @@ def write_outputs(out: str, doc: dict) -> None:
         lines += [section_markdown(name, entry), ""]
     with open(os.path.join(out, "bench.md"), "w") as fh:
         fh.write("\n".join(lines))
+
+
+def _speed_line(ref: dict) -> str:
+    start, end = ref.get("start"), ref.get("end")
+    text = f"Machine speed reference (`speed_reference_ms`, lower is faster): {start:.1f} ms at the start" \
+        if isinstance(start, (int, float)) else "Machine speed reference: not measured"
+    if isinstance(end, (int, float)):
+        text += f", {end:.1f} ms at the end"
+    return text + " (a fixed single-threaded workload, to compare runs made at different hours)."
 
 
 def _check_writable(out: str) -> None:
@@ -253,7 +281,8 @@ def main(argv=None) -> int:
         sections = tuple(s for s in SECTIONS if s in wanted)
     _check_writable(args.out)
     doc = {"date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"), "quick": bool(args.quick),
-           "machine": machine(), "sections": {}, "wall_s": 0.0}
+           "machine": machine(), "sections": {}, "wall_s": 0.0,
+           "speed_reference_ms": {"start": speed_reference_ms(), "end": None}}
     results: dict = {}
     t0 = time.perf_counter()
     for k, name in enumerate(sections, 1):
@@ -266,6 +295,7 @@ def main(argv=None) -> int:
             entry["nonfinite"] = nonfinite
         doc["sections"][name] = entry
         doc["wall_s"] = time.perf_counter() - t0
+        doc["speed_reference_ms"]["end"] = speed_reference_ms() if k == len(sections) else None
         detail = {"ok": "done", "not built": "not built"}.get(entry["status"], f"error: {entry.get('error')}")
         sys.stderr.write(f"bench [{k}/{len(sections)}] {name}: {detail} ({entry['wall_s']:.1f} s)\n")
         write_outputs(args.out, doc)          # after every section: an interrupted run keeps what it had
