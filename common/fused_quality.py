@@ -42,7 +42,7 @@ def _figures(source, r0, c0, rendered, mask, alpha, f, g):
     rad = len(g) // 2
     H, W = h // f, w // f
     Hp, Wp = H + 2 * rad, W + 2 * rad
-    q = np.zeros((5, Hp, Wp), np.float32)     # x, y (the two lumas at 1/f), x^2, y^2, xy, borders reflected
+    q = np.zeros((2, Hp, Wp), np.float32)     # x, y: the two lumas at 1/f, their borders reflected
     covered = np.zeros((H, W), np.int32)      # mask pixels per f x f block
     sums = np.zeros((7, W), np.int32)          # per block of the current block row: R, G, B of each image, mask
     sse = 0
@@ -95,36 +95,44 @@ def _figures(source, r0, c0, rendered, mask, alpha, f, g):
         q[1, t] = q[1, rad + _reflect(t - rad, H)]
         q[0, rad + H + t] = q[0, rad + _reflect(H + t, H)]
         q[1, rad + H + t] = q[1, rad + _reflect(H + t, H)]
-    for R in range(Hp):
-        for C in range(Wp):
-            x, y = q[0, R, C], q[1, R, C]
-            q[2, R, C] = x * x
-            q[3, R, C] = y * y
-            q[4, R, C] = x * y
-    across = np.zeros((5, Hp, W), np.float32)     # the separable window, along the rows ...
-    for k in range(5):
-        for R in range(Hp):
-            out = across[k, R]
-            src = q[k, R]
-            for t in range(2 * rad + 1):
-                gt = g[t]
-                for C in range(W):
-                    out[C] += gt * src[C + t]
-    win = np.empty((5, W), np.float32)            # ... then down the columns, one output row at a time
+    # The separable window: along each padded row into a ring of the last K rows, then, once K rows are
+    # in, down the columns for the output row they centre on (a small working set: the two luma planes
+    # and K rows, instead of five full planes twice over).
+    K = 2 * rad + 1
+    prod = np.empty((3, Wp), np.float32)          # x^2, y^2, xy of the current padded row
+    ring = np.empty((5, K, W), np.float32)        # the row-filtered x, y, x^2, y^2, xy of the last K rows
+    win = np.empty((5, W), np.float32)
     total = 0.0
     count = 0
     need = f * f
-    for R in range(H):
+    for R in range(Hp):
+        xs, ys = q[0, R], q[1, R]
+        for C in range(Wp):
+            prod[0, C] = xs[C] * xs[C]
+            prod[1, C] = ys[C] * ys[C]
+            prod[2, C] = xs[C] * ys[C]
+        slot = R % K
+        for k in range(5):
+            src = xs if k == 0 else (ys if k == 1 else prod[k - 2])
+            out = ring[k, slot]
+            out[:] = 0.0
+            for t in range(K):
+                gt = g[t]
+                for C in range(W):
+                    out[C] += gt * src[C + t]
+        Ro = R - 2 * rad                          # the output row whose window has just been completed
+        if Ro < 0:
+            continue
         win[:] = 0.0
         for k in range(5):
             out = win[k]
-            for t in range(2 * rad + 1):
+            for t in range(K):
                 gt = g[t]
-                src = across[k, R + t]
+                src = ring[k, (Ro + t) % K]
                 for C in range(W):
                     out[C] += gt * src[C]
         for C in range(W):
-            if 2 * covered[R, C] >= need:
+            if 2 * covered[Ro, C] >= need:
                 dx, dy = np.float64(win[0, C]), np.float64(win[1, C])     # local means less mid
                 mx, my = dx + 128.0, dy + 128.0
                 mxy = mx * my

@@ -64,8 +64,10 @@ class WorkingImage:
             crop = cv2.resize(crop, (crop.shape[1] // f, crop.shape[0] // f), interpolation=cv2.INTER_AREA)
         if grey and crop.ndim == 3:
             crop = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
-        # float32 once per frame, so the normaliser samples it without a conversion per evaluation
-        return cls(np.ascontiguousarray(crop, dtype=np.float32), (x0, y0), f, (w, h))
+        # 8-bit frames stay 8-bit (the normaliser's compiled sampler reads them as they are: a quarter of the
+        # memory float32 would touch every frame); other dtypes become float32 once per frame
+        image = np.ascontiguousarray(crop if crop.dtype == np.uint8 else crop.astype(np.float32, copy=False))
+        return cls(image, (x0, y0), f, (w, h))
 
     def to_work(self, uv: np.ndarray) -> np.ndarray:
         out = np.empty_like(uv)
@@ -83,7 +85,7 @@ class ModelProjection:
         self.f = focal_length(self.frame_size[1])
         self._standard = np.asarray(shape.standard, float)                     # s-bar' (Eq. 5)
         self._modes = np.asarray(shape.modes, float).reshape(len(shape.au_names), -1)  # A
-        self.frame = WorkingImage(np.zeros((1, 1), np.float32), (0, 0), 1, self.frame_size)  # frame pixels
+        self.frame = WorkingImage(np.zeros((1, 1), np.uint8), (0, 0), 1, self.frame_size)  # frame pixels
 
     @property
     def n_params(self) -> int:

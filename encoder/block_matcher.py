@@ -14,7 +14,7 @@ from numba import njit
 
 def grey_pyramid(image: np.ndarray, levels: int = 3) -> list[np.ndarray]:
     """[full, /2, /4 ...] grey images (Sec. VII step 2: subsampled by two, twice): uint8 for uint8 frames
-    (matchTemplate takes them as they are, with a quarter of float32's memory traffic), else float32."""
+    (the search reads them as they are, a quarter of float32's memory traffic), else float32."""
     g = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
     pyr = [np.ascontiguousarray(g) if g.dtype == np.uint8 else np.asarray(g, np.float32)]
     for _ in range(levels - 1):
