@@ -64,9 +64,9 @@ class _Model:
         out = []
         for i in range(self.n):
             w = self.weights[i]
-            if w == PREDICTOR_ADAPTIVE:
-                e = self.errors[i]
-                w = ADAPTIVE_WEIGHTS[min(range(3), key=lambda j: (e[j], j))]
+            if w == PREDICTOR_ADAPTIVE:        # the weight with the least running error, the first on ties
+                e0, e1, e2 = self.errors[i]
+                w = ADAPTIVE_WEIGHTS[0 if e0 <= e1 and e0 <= e2 else (1 if e1 <= e2 else 2)]
             out.append(q1[i] + ((w * (q1[i] - q0[i])) >> 2))
         return out
 
