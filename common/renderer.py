@@ -250,8 +250,9 @@ class Renderer:
                          margin, align)
 
     def render_region(self, vertices, depth, margin: int = 0, align: int = 1):
-        """`render` on black, read back over `face_box(vertices, margin, align)` only: its pixels are those of
-        the full render. Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
+        """`render` on black, restricted to `face_box(vertices, margin, align)`: only that box is cleared, drawn
+        and read back, and its pixels are those of the full render (the scissor clips fragments, it does
+        not move them). Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
         the box misses the frame. A 512x512 read-back costs more than the drawing, and the face covers a
         fraction of the frame."""
         region = self.render_region_rgba(vertices, depth, margin, align)
@@ -267,15 +268,16 @@ class Renderer:
             return None
         self._upload(vertices, depth)
         rows, cols = box
-        # The box holds every drawn vertex, so every fragment falls inside it: the whole frame is cleared
-        # (llvmpipe clears whole tiles on its fast path; a scissored clear is drawn as a quad and costs more)
-        # and drawn as in `render`, and only the box is read back.
-        self.fbo.use()
-        self.fbo.scissor = None
-        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
-        self._draw_face()
         # window y runs up from the bottom row, and image row r is window row r (see the vertex shader)
         viewport = (cols.start, rows.start, cols.stop - cols.start, rows.stop - rows.start)
+        # Only the box is cleared, drawn and read: the rest of the frame's tiles are not touched at all, which
+        # matters more than llvmpipe's fast whole-frame clear once the caches are cold (a 512 x 512 frame's
+        # tiles cost about 0.6 ms to refill)
+        self.fbo.use()
+        self.fbo.scissor = viewport
+        self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=viewport)
+        self._draw_face()
+        self.fbo.scissor = None
         h, w = viewport[3], viewport[2]
         rgba = self._rgba.reshape(-1)[:h * w * 4].reshape(h, w, 4)   # the front of the read-back buffer
         self.fbo.read_into(rgba, viewport=viewport, components=4, alignment=1)
