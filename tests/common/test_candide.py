@@ -94,3 +94,28 @@ def test_bad_model_file(tmp_path):
     bad.write_text("# VERTEX LIST:\n3\n0 0\n")
     with pytest.raises(ModelError):
         load_candide(bad)
+
+
+def test_compiled_projection_equals_eq_3_in_model_units():
+    """FaceShape.project_into (one compiled pass) = to_pixels(transform(p)), on the frame and on a cropped,
+    downsampled pixel grid; a parameter vector of the wrong length is refused."""
+    from common.params import PAPER_AUS
+    from common.projection import FaceShape, to_pixels, vertex_bounds
+    shape = FaceShape(au_names=PAPER_AUS)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        p = np.r_[rng.uniform(-0.4, 0.4, 3), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.3, 2),
+                  rng.uniform(-1, 1, len(PAPER_AUS))]
+        s = shape.transform(p)
+        uv, depth = shape.project_with_depth(p, 640, 480)
+        assert np.allclose(uv, to_pixels(s, 640, 480), atol=1e-9) and np.allclose(depth, s[:, 2], atol=1e-12)
+        work, _ = shape.project_into(p, 640, 480, origin=(37, 21), factor=3)
+        assert np.allclose(work, (uv - (37, 21)) / 3, atol=1e-9)
+    with pytest.raises(ValueError):
+        shape.project(np.zeros(5), 640, 480)
+    used = shape.model.used_vertices()
+    u0, v0, u1, v1, inside = vertex_bounds(uv, used, (640, 480))
+    assert (u0, v0, u1, v1) == (uv[used, 0].min(), uv[used, 1].min(), uv[used, 0].max(), uv[used, 1].max())
+    assert inside == int(((uv[used] >= 0) & (uv[used] < (640, 480))).all(1).sum())
+    uv[used[3], 1] = np.nan
+    assert np.isnan(vertex_bounds(uv, used, (640, 480))[0])

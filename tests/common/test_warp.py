@@ -200,3 +200,24 @@ def test_normaliser_cache():
     assert normaliser() is normaliser((40, 42), True)
     assert normaliser((80, 84), False) is not normaliser((80, 84), True)
     assert normaliser((80, 84), False).colour is False
+
+
+def test_sampling_equals_an_independent_bilinear_interpolation():
+    """The compiled sampler against scipy's order-1 spline (bilinear, zero outside the image) at the
+    positions `source_coords` gives, on a random RGB image and a grey one."""
+    from scipy.ndimage import map_coordinates
+    warp = normaliser((40, 42), colour=True)
+    rng = np.random.default_rng(11)
+    image = rng.uniform(0, 255, (90, 80, 3)).astype(np.float32)
+    v = warp.destination_coords() * (1.3, 1.1) + (44.3, 17.8)        # the face partly off the right edge
+    v[:, 0] += v[:, 1] * 0.2
+    pos = warp.source_coords(v) - 0.5                                 # pixel centres -> array indices
+    got = warp.vector(image, v).reshape(-1, 3)
+    for c in range(3):
+        ref = map_coordinates(image[:, :, c], [pos[:, 1], pos[:, 0]], order=1, mode="grid-constant", cval=0.0)
+        assert np.allclose(got[:, c], ref, atol=2e-2)
+    assert (pos[:, 0] > 79).any()                                     # some samples do leave the image
+    grey = normaliser((40, 42), colour=False)
+    g = image[:, :, 1].copy()
+    ref = map_coordinates(g, [pos[:, 1], pos[:, 0]], order=1, mode="grid-constant", cval=0.0)
+    assert np.allclose(grey.vector(g, v), ref, atol=2e-2)

@@ -49,3 +49,20 @@ def test_on_a_downsampled_base_level_shifts_come_in_its_units(dx, dy):
     assert abs(bm.centre[0] - 210) <= 4 and abs(bm.centre[1] - 130) <= 4
     m = bm.estimate(shifted(image, dx, dy))
     assert m.ok and (m.dx, m.dy) == (dx, dy)                             # even shifts: exact at base 2
+
+
+def test_exhaustive_search_equals_a_brute_force_ssd():
+    """The compiled search: the least sum of squared differences over the clipped range, the first in row
+    order among equals, for 8-bit and float images."""
+    from encoder.block_matcher import _search
+    rng = np.random.default_rng(7)
+    image = rng.integers(0, 4, (40, 50), dtype=np.uint8)              # few levels: ties happen
+    block = image[12:20, 15:25].copy()
+    for img in (image, image.astype(np.float32)):
+        x, y, ssd = _search(img, block.astype(img.dtype), -3, 5, 60, 60)     # clipped to where it fits
+        scores = {(xx, yy): float(((img[yy:yy + 8, xx:xx + 10].astype(float) - block) ** 2).sum())
+                  for yy in range(5, 40 - 8 + 1) for xx in range(0, 50 - 10 + 1)}
+        best = min(scores.values())
+        first = min((yy, xx) for (xx, yy), v in scores.items() if v == best)
+        assert (x, y) == (first[1], first[0]) and ssd == best
+    assert _search(image, block, 45, 0, 60, 10) is None                 # no position fits
