@@ -20,7 +20,7 @@ from numba import njit
 from common.quality import SSIM_C1, SSIM_C2, SSIM_SIGMA, SSIM_WINDOW
 
 _GAUSS = cv2.getGaussianKernel(SSIM_WINDOW[0], SSIM_SIGMA, cv2.CV_32F).ravel()   # what GaussianBlur uses
-_RADIUS = SSIM_WINDOW[0] // 2
+_MID = 128.0     # the lumas are filtered less mid-grey, so the float32 (co)variances keep their precision
 
 
 @njit(cache=True, nogil=True)
@@ -80,7 +80,7 @@ def _figures(source, r0, c0, rendered, mask, alpha, f, g):
     if H == 0 or W == 0:
         return sse, n, 0.0, 0
     inv = np.float32(1.0 / (f * f))
-    mid = np.float32(128.0)     # the lumas less mid-grey: the float32 (co)variances keep their precision
+    mid = np.float32(_MID)
     for R in range(rad, rad + H):                 # block means, then the reflected columns
         for C in range(rad, rad + W):
             q[0, R, C] = q[0, R, C] * inv - mid
@@ -134,7 +134,7 @@ def _figures(source, r0, c0, rendered, mask, alpha, f, g):
         for C in range(W):
             if 2 * covered[Ro, C] >= need:
                 dx, dy = np.float64(win[0, C]), np.float64(win[1, C])     # local means less mid
-                mx, my = dx + 128.0, dy + 128.0
+                mx, my = dx + _MID, dy + _MID
                 mxy = mx * my
                 m2 = mx * mx + my * my
                 num = (2 * mxy + SSIM_C1) * (2 * (win[4, C] - dx * dy) + SSIM_C2)

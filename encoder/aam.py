@@ -126,7 +126,6 @@ class AnalysisSynthesis:
         modes = np.asarray(texture.modes, np.float64)
         update = np.asarray(update, np.float64)
         self.n_modes = len(modes)
-        self.length = len(mean)
         # float32 for the per-evaluation product (half the memory traffic of the largest matrix touched
         # per frame); its row sums and everything after the product stay float64
         self.M = np.ascontiguousarray(np.vstack([mean[None], modes, update]), np.float32)
