@@ -6,9 +6,7 @@ import signal
 import sys
 import threading
 
-
-class InputError(Exception):
-    """Bad input from the user (missing file, no face, unreadable video): reported in one line, exit 2."""
+from common.errors import InputError  # noqa: F401  (the programs' own checks raise it too)
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -20,7 +18,7 @@ class ArgumentParser(argparse.ArgumentParser):
 
 
 def run(main, argv=None, prog: str = "") -> int:
-    """Run `main(argv)`; an InputError (or ValueError subclass raised for input) becomes one line and exit 2.
+    """Run `main(argv)`; an InputError (common.errors: any package's bad-input error) becomes one line and exit 2.
     Ctrl-C exits 130 without a traceback."""
     try:
         rc = main(argv)
