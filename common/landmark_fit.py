@@ -11,7 +11,7 @@ import numpy as np
 
 from common.candide import Candide, default_model
 from common.params import PAPER_AUS, FaceParams
-from common.projection import FaceShape, to_model_plane
+from common.projection import FaceShape, to_model_plane, weak_perspective_jacobian
 
 # ---------------------------------------------------------------------------------------------------
 # The correspondence. dlib's 68 points (iBUG 300-W order) are given in IMAGE terms: "left" is image left,
@@ -240,19 +240,6 @@ class LandmarkFit:
         return self.face_shape(model).project(self.params.vector(), width, height)
 
 
-def _rotation_derivatives(rx, ry, rz):
-    """R = Rz Ry Rx and its partial derivatives dR/drx, dR/dry, dR/drz."""
-    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
-    rx_ = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry_ = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz_ = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    drx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
-    dry = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
-    drz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
-    ryx = ry_ @ rx_
-    return rz_ @ ryx, np.stack([rz_ @ ry_ @ drx, rz_ @ dry @ rx_, drz @ ryx])
-
-
 class _LandmarkModel:
     """Eq. (3) restricted to the fitted landmarks, with its Jacobian: x = (1+s) [R (b + S sigma + A alpha)]_xy + t."""
 
@@ -275,22 +262,12 @@ class _LandmarkModel:
 
     def evaluate(self, pose, alpha, sigma, obs, k):
         """Weighted residuals (2L,) in face units and the Jacobian blocks wrt pose (2L, 6), alpha, sigma."""
-        pts = self.points(sigma, alpha)
-        r, dr = _rotation_derivatives(*pose[:3])
-        g = 1.0 + pose[3]
-        y = pts @ r.T
-        proj = g * y[:, :2] + pose[4:6]
+        xy, jac, m = weak_perspective_jacobian(self.points(sigma, alpha), pose)
         w = self.w[:, None] / k
-        res = (proj - obs).reshape(-1) * self.w / k
-        jp = np.empty((len(res), 6))
-        for a in range(3):
-            jp[:, a] = g * (pts @ dr[a].T)[:, :2].reshape(-1)
-        jp[:, 3] = y[:, :2].reshape(-1)
-        jp[:, 4] = np.tile([1.0, 0.0], len(pts))
-        jp[:, 5] = np.tile([0.0, 1.0], len(pts))
-        ja = (g * (self.au @ r.T)[:, :, :2]).reshape(self.n_au, -1).T
-        js = (g * (self.su @ r.T)[:, :, :2]).reshape(self.n_su, -1).T
-        return res, jp * w, ja * w, js * w
+        res = (xy - obs).reshape(-1) * self.w / k
+        ja = (self.au @ m.T).reshape(self.n_au, -1).T
+        js = (self.su @ m.T).reshape(self.n_su, -1).T
+        return res, jac.reshape(-1, 6) * w, ja * w, js * w
 
 
 def _similarity(src, dst, w):

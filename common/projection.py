@@ -14,13 +14,41 @@ from common.candide import Candide, default_model
 from common.params import PAPER_AUS, FaceParams
 
 
+@njit(cache=True, nogil=True)
+def _linear_part(rx, ry, rz, k, out) -> None:
+    """Eq. (3)'s linear part, the one place R is written: out[0] = k R with R = Rz(rz) Ry(ry) Rx(rx)
+    (ARCHITECTURE.md) and k = 1 + scale; when `out` has 4 planes, out[1:4] = k dR/drx, k dR/dry, k dR/drz."""
+    cx, sx = math.cos(rx), math.sin(rx)
+    cy, sy = math.cos(ry), math.sin(ry)
+    cz, sz = math.cos(rz), math.sin(rz)
+    out[0, 0, 0], out[0, 0, 1], out[0, 0, 2] = k * cy * cz, k * (sx * sy * cz - cx * sz), k * (cx * sy * cz + sx * sz)
+    out[0, 1, 0], out[0, 1, 1], out[0, 1, 2] = k * cy * sz, k * (sx * sy * sz + cx * cz), k * (cx * sy * sz - sx * cz)
+    out[0, 2, 0], out[0, 2, 1], out[0, 2, 2] = -k * sy, k * sx * cy, k * cx * cy
+    if out.shape[0] < 4:
+        return
+    out[1, 0, 0], out[1, 0, 1], out[1, 0, 2] = 0.0, k * (cx * sy * cz + sx * sz), k * (cx * sz - sx * sy * cz)
+    out[1, 1, 0], out[1, 1, 1], out[1, 1, 2] = 0.0, k * (cx * sy * sz - sx * cz), -k * (sx * sy * sz + cx * cz)
+    out[1, 2, 0], out[1, 2, 1], out[1, 2, 2] = 0.0, k * cx * cy, -k * sx * cy
+    out[2, 0, 0], out[2, 0, 1], out[2, 0, 2] = -k * sy * cz, k * sx * cy * cz, k * cx * cy * cz
+    out[2, 1, 0], out[2, 1, 1], out[2, 1, 2] = -k * sy * sz, k * sx * cy * sz, k * cx * cy * sz
+    out[2, 2, 0], out[2, 2, 1], out[2, 2, 2] = -k * cy, -k * sx * sy, -k * cx * sy
+    out[3, 0, 0], out[3, 0, 1], out[3, 0, 2] = -k * cy * sz, -k * (sx * sy * sz + cx * cz), k * (sx * cz - cx * sy * sz)
+    out[3, 1, 0], out[3, 1, 1], out[3, 1, 2] = k * cy * cz, k * (sx * sy * cz - cx * sz), k * (cx * sy * cz + sx * sz)
+    out[3, 2, 0], out[3, 2, 1], out[3, 2, 2] = 0.0, 0.0, 0.0
+
+
 def rotation_matrix(rx: float, ry: float, rz: float) -> np.ndarray:
-    """R = Rz(rz) . Ry(ry) . Rx(rx) (ARCHITECTURE.md)."""
-    rx, ry, rz = float(rx), float(ry), float(rz)
-    cx, sx, cy, sy, cz, sz = math.cos(rx), math.sin(rx), math.cos(ry), math.sin(ry), math.cos(rz), math.sin(rz)
-    return np.array([[cy * cz, sx * sy * cz - cx * sz, cx * sy * cz + sx * sz],
-                     [cy * sz, sx * sy * sz + cx * cz, cx * sy * sz - sx * cz],
-                     [-sy, sx * cy, cx * cy]])
+    """R = Rz(rz) . Ry(ry) . Rx(rx) (ARCHITECTURE.md), (3, 3)."""
+    out = np.empty((1, 3, 3))
+    _linear_part(float(rx), float(ry), float(rz), 1.0, out)
+    return out[0]
+
+
+def rotation_derivatives(rx: float, ry: float, rz: float) -> tuple[np.ndarray, np.ndarray]:
+    """R (3, 3) and its partial derivatives (3, 3, 3): dR/drx, dR/dry, dR/drz (the Jacobian of Eq. 3)."""
+    out = np.empty((4, 3, 3))
+    _linear_part(float(rx), float(ry), float(rz), 1.0, out)
+    return out[0], out[1:]
 
 
 def focal_length(height: int) -> float:
@@ -47,23 +75,22 @@ def to_model_plane(uv: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _pixels(standard, modes, p, f, cu, cv, factor, uv, depth) -> None:
-    """Eq. (3) and the pixel mapping in one compiled pass, for one p' (6 + n AUs): uv[i] = ((cu + f X_i) /
-    factor, (cv - f Y_i) / factor), depth[i] = Z_i (model units), where (X, Y, Z) = (1 + scale) R
-    (s-bar' + A alpha) + (tx, ty, 0). (cu, cv) is the image centre less the origin of the pixel grid, so
-    the same pass serves the frame (origin 0, factor 1) and the tracker's working image."""
-    cx, sx = math.cos(p[0]), math.sin(p[0])
-    cy, sy = math.cos(p[1]), math.sin(p[1])
-    cz, sz = math.cos(p[2]), math.sin(p[2])
-    k = 1.0 + p[3]
-    r00, r01, r02 = k * cy * cz, k * (sx * sy * cz - cx * sz), k * (cx * sy * cz + sx * sz)
-    r10, r11, r12 = k * cy * sz, k * (sx * sy * sz + cx * cz), k * (cx * sy * sz - sx * cz)
-    r20, r21, r22 = -k * sy, k * sx * cy, k * cx * cy
+def _project(points, modes, p, f, cu, cv, factor, uv, depth) -> None:
+    """Eq. (3) and the pixel mapping in one compiled pass, for one p' (6 + n AUs) and N points (N, 3) with
+    n animation modes (n, 3N): uv[i] = ((cu + f X_i) / factor, (cv - f Y_i) / factor), depth[i] = Z_i
+    (model units), where (X, Y, Z) = (1 + scale) R (points + A alpha) + (tx, ty, 0). (cu, cv) is the
+    image centre less the origin of the pixel grid, so the same pass serves the frame (origin 0, factor
+    1), the tracker's working image and, with f = 1 and cu = cv = 0, model units (u = X, v = -Y)."""
+    m = np.empty((1, 3, 3))
+    _linear_part(p[0], p[1], p[2], 1.0 + p[3], m)
+    r00, r01, r02 = m[0, 0, 0], m[0, 0, 1], m[0, 0, 2]
+    r10, r11, r12 = m[0, 1, 0], m[0, 1, 1], m[0, 1, 2]
+    r20, r21, r22 = m[0, 2, 0], m[0, 2, 1], m[0, 2, 2]
     n_au = p.size - 6
     su, sv = f / factor, -f / factor
     ou, ov = (cu + f * p[4]) / factor, (cv - f * p[5]) / factor
-    for i in range(standard.shape[0]):
-        x, y, z = standard[i, 0], standard[i, 1], standard[i, 2]
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
         for a in range(n_au):
             x += p[6 + a] * modes[a, 3 * i]
             y += p[6 + a] * modes[a, 3 * i + 1]
@@ -71,6 +98,43 @@ def _pixels(standard, modes, p, f, cu, cv, factor, uv, depth) -> None:
         uv[i, 0] = ou + su * (r00 * x + r01 * y + r02 * z)
         uv[i, 1] = ov + sv * (r10 * x + r11 * y + r12 * z)
         depth[i] = r20 * x + r21 * y + r22 * z
+
+
+@njit(cache=True, nogil=True)
+def _project_batch(points, modes, P, f, cu, cv, factor, uv, depth) -> None:
+    """`_project` for each row of P (B, 6 + n) into uv (B, N, 2) and depth (B, N)."""
+    for b in range(P.shape[0]):
+        _project(points, modes, P[b], f, cu, cv, factor, uv[b], depth[b])
+
+
+def weak_perspective(points, p, modes=None) -> np.ndarray:
+    """Eq. (3) in model units for any points (N, 3): (1 + scale) R (points + A alpha) + (tx, ty, 0), where
+    p = (rx, ry, rz, scale, tx, ty, alpha...) and `modes` A (n, 3N) belongs to the n alphas; (N, 3)."""
+    points = np.ascontiguousarray(points, np.float64)
+    p = np.ascontiguousarray(p, np.float64)
+    modes = np.zeros((0, points.size)) if modes is None else np.ascontiguousarray(modes, np.float64)
+    if len(p) != 6 + len(modes):
+        raise ValueError(f"p has {len(p)} values for 6 + {len(modes)} modes")
+    uv, z = np.empty((len(points), 2)), np.empty(len(points))
+    _project(points, modes, p, 1.0, 0.0, 0.0, 1.0, uv, z)
+    return np.column_stack([uv[:, 0], -uv[:, 1], z])
+
+
+def weak_perspective_jacobian(points, pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eq. (3)'s model-plane (X, Y) of `points` (N, 3) at pose (rx, ry, rz, scale, tx, ty) with its
+    Jacobian: (xy (N, 2), d xy / d pose (N, 2, 6), M (2, 3)), where M = (1 + scale) [R]_xy maps a
+    displacement of the points (an animation or shape mode) to its displacement in the model plane."""
+    points = np.asarray(points, np.float64)
+    xy = weak_perspective(points, pose[:6])[:, :2]
+    r, dr = rotation_derivatives(*pose[:3])
+    g = 1.0 + float(pose[3])
+    jac = np.empty((len(points), 2, 6))
+    for a in range(3):
+        jac[:, :, a] = g * (points @ dr[a][:2].T)
+    jac[:, :, 3] = points @ r[:2].T
+    jac[:, 0, 4], jac[:, 1, 4] = 1.0, 0.0
+    jac[:, 0, 5], jac[:, 1, 5] = 0.0, 1.0
+    return xy, jac, g * r[:2]
 
 
 @njit(cache=True, nogil=True)
@@ -125,12 +189,7 @@ class FaceShape:
 
     def transform(self, p) -> np.ndarray:
         """Eq. (3) in model units: (1 + scale) R (s-bar' + A alpha) + (tx, ty, 0), (113, 3)."""
-        p = p.vector() if isinstance(p, FaceParams) else np.asarray(p, float)
-        pts = self.model_points(p[6:])
-        out = pts @ ((1.0 + float(p[3])) * rotation_matrix(p[0], p[1], p[2]).T)
-        out[:, 0] += p[4]
-        out[:, 1] += p[5]
-        return out
+        return weak_perspective(self._standard_c, self._vector(p), self._modes_c)
 
     def project(self, p, width: int, height: int) -> np.ndarray:
         """The 113 projected vertices in pixels, (113, 2): `to_pixels(transform(p))`, in one compiled pass."""
@@ -143,11 +202,26 @@ class FaceShape:
     def project_into(self, p, width: int, height: int, origin=(0, 0), factor: int = 1):
         """(uv (113, 2), depth (113,)): `project_with_depth` on the pixel grid whose (0, 0) is the frame's
         `origin` and whose pixels are `factor` frame pixels wide (the tracker's working image)."""
+        p = self._vector(p)
+        n = len(self.standard)
+        uv, depth = np.empty((n, 2)), np.empty(n)
+        _project(self._standard_c, self._modes_c, p, focal_length(height), width / 2 - origin[0],
+                 height / 2 - origin[1], float(factor), uv, depth)
+        return uv, depth
+
+    def project_batch(self, P, width: int, height: int, origin=(0, 0), factor: int = 1):
+        """`project_into` for each row of P (B, n_params): (uv (B, 113, 2), depth (B, 113))."""
+        P = np.ascontiguousarray(P, np.float64)
+        if P.ndim != 2 or P.shape[1] != self.n_params:
+            raise ValueError(f"P must be (B, {self.n_params}), got shape {P.shape}")
+        n = len(self.standard)
+        uv, depth = np.empty((len(P), n, 2)), np.empty((len(P), n))
+        _project_batch(self._standard_c, self._modes_c, P, focal_length(height), width / 2 - origin[0],
+                       height / 2 - origin[1], float(factor), uv, depth)
+        return uv, depth
+
+    def _vector(self, p) -> np.ndarray:
         p = p.vector() if isinstance(p, FaceParams) else np.ascontiguousarray(p, np.float64)
         if p.shape != (self.n_params,):
             raise ValueError(f"p must have {self.n_params} values, got shape {p.shape}")
-        n = len(self.standard)
-        uv, depth = np.empty((n, 2)), np.empty(n)
-        _pixels(self._standard_c, self._modes_c, p, focal_length(height), width / 2 - origin[0],
-                height / 2 - origin[1], float(factor), uv, depth)
-        return uv, depth
+        return p

@@ -19,20 +19,6 @@ DEFAULT_MAX_ITERATIONS = 20
 STEP_FRACTIONS = (1.0, 0.5, 0.25)       # Eq. (13): 1 / 2^(k-1), k = 1, 2, 3
 
 
-def rotation_rows(rx, ry, rz) -> np.ndarray:
-    """First two rows of R = Rz Ry Rx for arrays of angles: (..., 2, 3) (the only rows Eq. 3's weak
-    perspective projection needs)."""
-    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
-    r = np.empty(np.shape(rx) + (2, 3))
-    r[..., 0, 0] = cy * cz
-    r[..., 0, 1] = sx * sy * cz - cx * sz
-    r[..., 0, 2] = cx * sy * cz + sx * sz
-    r[..., 1, 0] = cy * sz
-    r[..., 1, 1] = sx * sy * sz + cx * cz
-    r[..., 1, 2] = cx * sy * sz - sx * cz
-    return r
-
-
 @dataclass
 class WorkingImage:
     """The part of a frame the search samples: a crop around the face, area-downsampled by an integer
@@ -69,22 +55,15 @@ class WorkingImage:
         image = np.ascontiguousarray(crop if crop.dtype == np.uint8 else crop.astype(np.float32, copy=False))
         return cls(image, (x0, y0), f, (w, h))
 
-    def to_work(self, uv: np.ndarray) -> np.ndarray:
-        out = np.empty_like(uv)
-        out[..., 0] = (uv[..., 0] - self.origin[0]) / self.factor
-        out[..., 1] = (uv[..., 1] - self.origin[1]) / self.factor
-        return out
-
 
 class ModelProjection:
-    """Eq. (3) for a person's FaceShape, vectorised over a batch of parameter vectors p'."""
+    """Eq. (3) for a person's FaceShape on the frame and on working images, for one parameter vector p' or
+    a batch (common.projection: the one implementation)."""
 
     def __init__(self, shape: FaceShape, frame_size: tuple[int, int]):
         self.shape = shape
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.f = focal_length(self.frame_size[1])
-        self._standard = np.asarray(shape.standard, float)                     # s-bar' (Eq. 5)
-        self._modes = np.asarray(shape.modes, float).reshape(len(shape.au_names), -1)  # A
         self.frame = WorkingImage(np.zeros((1, 1), np.uint8), (0, 0), 1, self.frame_size)  # frame pixels
 
     @property
@@ -93,26 +72,16 @@ class ModelProjection:
 
     def frame_vertices(self, p) -> np.ndarray:
         """(113, 2) or (B, 113, 2) vertices in frame pixels for p' (Eq. 3 + ARCHITECTURE.md pixels)."""
-        p = np.asarray(p, float)
-        if p.ndim == 1:
-            return self.vertices(p, self.frame)
-        pts = self._standard[None] + (p[:, 6:] @ self._modes).reshape(len(p), -1, 3)
-        rows = rotation_rows(p[:, 0], p[:, 1], p[:, 2])                          # (B, 2, 3)
-        xy = (1.0 + p[:, 3, None, None]) * np.matmul(pts, rows.transpose(0, 2, 1))
-        w, h = self.frame_size
-        uv = np.empty_like(xy)
-        uv[..., 0] = w / 2 + self.f * (xy[..., 0] + p[:, 4, None])
-        uv[..., 1] = h / 2 - self.f * (xy[..., 1] + p[:, 5, None])
-        return uv
+        return self.vertices(p, self.frame)
 
     def vertices(self, p, work: WorkingImage) -> np.ndarray:
         """Working-image vertices (113, 2) for one p' (what the normaliser samples, Eq. 7); for a batch
-        (B, P) of vectors, (B, 113, 2). The single case is the tracker's hot path: Eq. (3), the pixel
-        mapping and the working-image crop/downsampling in one compiled pass (FaceShape.project_into)."""
+        (B, P) of vectors, (B, 113, 2). Eq. (3), the pixel mapping and the working image's crop and
+        downsampling in one compiled pass (FaceShape.project_into, the tracker's hot path)."""
         p = np.asarray(p, float)
-        if p.ndim != 1:
-            return work.to_work(self.frame_vertices(p))
         w, h = self.frame_size
+        if p.ndim != 1:
+            return self.shape.project_batch(p, w, h, work.origin, work.factor)[0]
         return self.shape.project_into(p, w, h, work.origin, work.factor)[0]
 
 

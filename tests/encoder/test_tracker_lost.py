@@ -70,8 +70,8 @@ def test_other_design_choices_track_too(config):
     tracker = tracker_from_truth(truth, enrol_seconds=0.12, **config)
     results = [tracker.track(f) for f in frames[:8]]
     assert not any(r.lost for r in results)
-    assert tracker.texture_model.n_modes <= config.get("n_modes", 10)
-    assert tracker.update_matrix.U.shape == (6 + len(tracker.au_names), tracker.normaliser.vector_length)
+    assert tracker.model.texture_model.n_modes <= config.get("n_modes", 10)
+    assert tracker.model.update_matrix.U.shape == (6 + len(tracker.au_names), tracker.normaliser.vector_length)
     err = np.abs(results[-1].params.vector()[:6] - truth.params[7, :6])
     assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.5)
 
