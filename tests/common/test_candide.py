@@ -96,26 +96,68 @@ def test_bad_model_file(tmp_path):
         load_candide(bad)
 
 
+def _eq3_reference(shape, p):
+    """Eq. (3) written out independently: elementary rotations multiplied in numpy, model units (113, 3)."""
+    rx, ry, rz = p[:3]
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    r = (np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]]) @ np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+         @ np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]]))
+    pts = shape.model.shape(au_names=shape.au_names, alpha=p[6:], su_names=shape.su_names, sigma=shape.sigma)
+    return (1 + p[3]) * pts @ r.T + [p[4], p[5], 0.0]
+
+
 def test_compiled_projection_equals_eq_3_in_model_units():
-    """FaceShape.project_into (one compiled pass) = to_pixels(transform(p)), on the frame and on a cropped,
-    downsampled pixel grid; a parameter vector of the wrong length is refused."""
+    """FaceShape's one compiled pass (single vector, batch, model units, cropped and downsampled pixel grid)
+    against Eq. (3) written out independently; a parameter vector of the wrong length is refused."""
     from common.params import PAPER_AUS
     from common.projection import FaceShape, to_pixels, vertex_bounds
-    shape = FaceShape(au_names=PAPER_AUS)
+    shape = FaceShape(au_names=PAPER_AUS, su_names=("mouth_width", "eyes_height"), sigma=(0.3, -0.2))
     rng = np.random.default_rng(3)
+    P = []
     for _ in range(5):
         p = np.r_[rng.uniform(-0.4, 0.4, 3), rng.uniform(-0.2, 0.2), rng.uniform(-0.3, 0.3, 2),
                   rng.uniform(-1, 1, len(PAPER_AUS))]
-        s = shape.transform(p)
+        P.append(p)
+        s = _eq3_reference(shape, p)
+        assert np.allclose(shape.transform(p), s, atol=1e-12)
         uv, depth = shape.project_with_depth(p, 640, 480)
         assert np.allclose(uv, to_pixels(s, 640, 480), atol=1e-9) and np.allclose(depth, s[:, 2], atol=1e-12)
         work, _ = shape.project_into(p, 640, 480, origin=(37, 21), factor=3)
         assert np.allclose(work, (uv - (37, 21)) / 3, atol=1e-9)
+    batch, batch_depth = shape.project_batch(np.array(P), 640, 480, origin=(37, 21), factor=3)
+    for p, b, d in zip(P, batch, batch_depth):
+        single, single_depth = shape.project_into(p, 640, 480, origin=(37, 21), factor=3)
+        assert np.array_equal(b, single) and np.array_equal(d, single_depth)
     with pytest.raises(ValueError):
         shape.project(np.zeros(5), 640, 480)
+    with pytest.raises(ValueError):
+        shape.project_batch(np.zeros((2, 5)), 640, 480)
     used = shape.model.used_vertices()
     u0, v0, u1, v1, inside = vertex_bounds(uv, used, (640, 480))
     assert (u0, v0, u1, v1) == (uv[used, 0].min(), uv[used, 1].min(), uv[used, 0].max(), uv[used, 1].max())
     assert inside == int(((uv[used] >= 0) & (uv[used] < (640, 480))).all(1).sum())
     uv[used[3], 1] = np.nan
     assert np.isnan(vertex_bounds(uv, used, (640, 480))[0])
+
+
+def test_eq_3_jacobian_matches_finite_differences():
+    """weak_perspective_jacobian (the landmark fit's Jacobian of Eq. 3) against central differences of
+    weak_perspective, for the pose and for a displacement of the points (the mode map M)."""
+    from common.projection import rotation_derivatives, weak_perspective, weak_perspective_jacobian
+    rng = np.random.default_rng(7)
+    points = rng.normal(size=(9, 3))
+    pose = np.array([0.3, -0.4, 0.7, 0.15, 0.2, -0.1])
+    xy, jac, m = weak_perspective_jacobian(points, pose)
+    assert np.allclose(xy, weak_perspective(points, pose)[:, :2])
+    h = 1e-6
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        numeric = (weak_perspective(points, pose + d) - weak_perspective(points, pose - d))[:, :2] / (2 * h)
+        assert np.allclose(jac[:, :, k], numeric, atol=1e-7), k
+    move = rng.normal(size=(9, 3))
+    numeric = (weak_perspective(points + h * move, pose) - weak_perspective(points - h * move, pose))[:, :2] / (2 * h)
+    assert np.allclose(move @ m.T, numeric, atol=1e-7)
+    r, dr = rotation_derivatives(*pose[:3])
+    assert np.allclose(r @ r.T, np.eye(3)) and np.isclose(np.linalg.det(r), 1.0)
+    assert dr.shape == (3, 3, 3)
