@@ -230,8 +230,10 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
             if deadline is not None and time.monotonic() > deadline:
                 raise InputError(f"the loopback did not finish within {opts.timeout:.0f} s "
                                  f"(encoder log: {files.encoder_log})")
-            if decoder.returncode is not None:
+            if decoder.returncode not in (None, 0):
                 raise InputError(f"the decoder stopped early: {decoder.last_line()}")
+            # a decoder that exited 0 saw the encoder's token go after its last frame: the encoder is only
+            # slow to exit (a loaded machine), so it is waited for like any other encoder
             if progress is not None:
                 progress(*monitor.snapshot())
             time.sleep(0.1)
