@@ -2,11 +2,15 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 
 from common.errors import InputError  # noqa: F401  (the programs' own checks raise it too)
+
+ZENOH_MODES = ("peer", "client", "router")
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -34,7 +38,6 @@ def run(main, argv=None, prog: str = "") -> int:
 def dispatch(prog: str, description: str, commands: dict, argv=None) -> int:
     """`python -m PACKAGE COMMAND ...`: pick COMMAND's module from `commands` {name: (module, help)} and run its
     `main(rest_of_argv)`; modules are imported only when chosen."""
-    import importlib
     argv = sys.argv[1:] if argv is None else argv
     parser = ArgumentParser(prog=prog, description=description)
     parser.add_argument("command", choices=list(commands),
@@ -62,3 +65,45 @@ def stop_on_signals(stop: threading.Event, signals=(signal.SIGINT, signal.SIGTER
         stop.set()
 
     return {sig: signal.signal(sig, handler) for sig in signals}
+
+
+# ---- Zenoh options (the transport itself is protocol.session's) ------------------------------------
+@dataclass(frozen=True)
+class ZenohOptions:
+    """How a program reaches the other side: endpoints to connect to and listen on, the Zenoh mode and
+    multicast scouting, or a standard Zenoh config file used unchanged (protocol.session.config_for)."""
+
+    connect: tuple = ()
+    listen: tuple = ()
+    mode: str = "peer"
+    scout: bool = False
+    config_file: str | None = None
+
+
+def add_zenoh_arguments(parser) -> None:
+    """The Zenoh flags both programs share: --connect/--listen (repeatable), --mode, --scout, --zenoh-config."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--connect", action="append", default=[], metavar="EP",
+                   help="endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
+    g.add_argument("--listen", action="append", default=[], metavar="EP",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    g.add_argument("--mode", choices=ZENOH_MODES, default=None,
+                   help="Zenoh mode (default peer; client when talking to a router)")
+    g.add_argument("--scout", action="store_true",
+                   help="turn multicast scouting on (off by default: endpoints are explicit)")
+    g.add_argument("--zenoh-config", metavar="FILE", default=None,
+                   help="a standard Zenoh JSON5 config file (TLS, authentication, routers), used unchanged; "
+                        "--connect/--listen/--mode are then not allowed")
+
+
+def zenoh_options(args) -> ZenohOptions:
+    """The ZenohOptions of the parsed flags; InputError for contradictory or missing endpoints."""
+    if args.zenoh_config:
+        if args.connect or args.listen or args.mode or args.scout:
+            raise InputError("--zenoh-config is used unchanged: give endpoints, mode and scouting in the file, "
+                             "not with --connect/--listen/--mode/--scout")
+        return ZenohOptions(config_file=args.zenoh_config)
+    if not (args.connect or args.listen or args.scout):
+        raise InputError("no Zenoh endpoint: give --listen EP or --connect EP (e.g. tcp/127.0.0.1:7447), "
+                         "or --scout, or --zenoh-config FILE")
+    return ZenohOptions(tuple(args.connect), tuple(args.listen), args.mode or "peer", bool(args.scout))

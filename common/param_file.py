@@ -8,12 +8,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.errors import InputError
 from common.params import GLOBAL_NAMES
 
 TRACKER_KEYS = ("iterations", "error", "lost", "ms")
 
 
-class ParamFileError(ValueError):
+class ParamFileError(InputError):
     """A parameter file is missing, unreadable or not in the contract layout."""
 
 

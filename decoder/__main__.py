@@ -1,5 +1,6 @@
-"""`python -m decoder --session NAME ...`: subscribe to a videophone session over Zenoh, decode the animation
-parameters in order and render the textured face for every frame (the decoder half of Fig. 1, Sec. II).
+"""`python -m decoder --session NAME ...`: subscribe to a videophone session over Zenoh and hand every sample to
+decoder.Decoder, which decodes the animation parameters in order and renders the textured face of every frame
+(the decoder half of Fig. 1, Sec. II, as a program); the frames go to the outputs.
 
 A decoder started before its encoder waits for it; one joining late fetches info and texture by query and
 starts drawing at the next intra frame; an encoder that leaves or restarts (new epoch) is followed without a
@@ -13,19 +14,19 @@ import sys
 import threading
 import time
 
-import numpy as np
+import cv2
 
-from common.cli import ArgumentParser, InputError, run, stop_on_signals
-from decoder.receiver import DecodedFrame, Receiver
-from decoder.report import DecoderReport, write_report
+from common.cli import ArgumentParser, InputError, add_zenoh_arguments, run, stop_on_signals, zenoh_options
+from decoder.codec import Decoder, EncoderLeft, EpochStarted, RenderedFrame, SetupNeeded
+from decoder.record import DecodeRecord
+from decoder.report import write_report
 from decoder.sink import FrameSink, check_video_path
-from protocol.session import DecoderSubscription, add_zenoh_arguments, config_from_args, open_session
+from protocol.session import DecoderSubscription, config_for, open_session
 
 PROG = "python -m decoder"
 log = logging.getLogger("decoder")
 
 END_GRACE = 0.5          # seconds to wait for straggling frames after the encoder's token went away
-SETUP_RETRY = 0.5        # at most one info/texture query per this many seconds
 
 
 def build_parser() -> ArgumentParser:
@@ -49,120 +50,62 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-class SetupRequester:
-    """Runs the info/texture queries on a worker thread (a Zenoh get blocks), one at a time: a request made
-    while one runs is done right after it; repeated requests are spaced by SETUP_RETRY seconds."""
+class Outputs:
+    """Where the rendered frames go: the video/PNG/raw sink (at the first epoch's size) and the record."""
 
-    def __init__(self, sub: DecoderSubscription):
-        self.sub = sub
-        self._lock = threading.Lock()
-        self._running = False
-        self._again = False
-        self._last = -SETUP_RETRY
-
-    def request(self, urgent: bool = False) -> None:
-        with self._lock:
-            if self._running:
-                self._again = True
-                return
-            if not urgent and time.monotonic() - self._last < SETUP_RETRY:
-                return
-            self._running = True
-        threading.Thread(target=self._work, name="setup-query", daemon=True).start()
-
-    def _work(self) -> None:
-        while True:
-            self._last = time.monotonic()
-            try:
-                self.sub.request_setup(timeout=1.0)
-            except Exception as e:   # a closing session: nothing to do
-                log.debug("setup query failed: %s", e)
-            with self._lock:
-                if not self._again:
-                    self._running = False
-                    return
-                self._again = False
-
-
-class Display:
-    """Rendering and output for whichever epoch is current: one FaceAnimator per epoch, one FrameSink."""
-
-    def __init__(self, sink: FrameSink, report: DecoderReport, record: bool):
-        self.sink, self.report = sink, report
-        self.animator = None
+    def __init__(self, args):
+        self.sink = FrameSink(args.out, args.frames_dir, raw=args.frames_raw)
+        self.record = DecodeRecord() if args.record else None
         self.size = None
-        self.rows = []           # (seq, epoch, params, frozen, latency ms, decoder ms) per frame, for --record
-        self._record = record
-        self.info = None
-
-    @staticmethod
-    def warm_up() -> None:
-        """Create the GL context and compile the face program now, not when the first frame is due."""
-        from common.renderer import Renderer
-        from common.projection import FaceShape
-        with Renderer(64, 64) as r:
-            r.render_params(FaceShape(), np.zeros(12))
 
     def new_epoch(self, info) -> None:
-        from decoder.animator import FaceAnimator
-        if self.animator is not None:
-            self.animator.close()
-        self.info = info
-        self.animator = FaceAnimator(info)
-        self.animator.draw(np.zeros(info.n_params))    # warm up the GL pipeline before the first frame
         if self.size is None:
             self.size = tuple(info.image_size)
             self.sink.fps = info.fps
 
-    def set_texture(self, texture) -> None:
-        self.animator.set_texture(texture)
-
-    def show(self, f) -> None:
-        if self.info is None or f.epoch != self.info.epoch:
-            return               # not this epoch's (cannot happen in the Receiver's order; defensive)
-        if f.params is None:     # before the first decodable (intra) frame of this epoch
-            self.report.frames_waiting_intra += 1
-            return
-        frame, _ = self.animator.draw(f.params)
-        done = time.time()
-        latency, decode = (done - f.capture_time) * 1e3, (done - f.recv_time) * 1e3
-        self.report.rendered(latency, decode, f.frozen)
-        if self.report.first_rendered_intra_pos is None:
-            self.report.first_rendered_intra_pos = f.intra_pos
+    def show(self, shown: RenderedFrame) -> None:
         if self.sink.active:
+            frame = shown.rgb
             if frame.shape[:2] != (self.size[1], self.size[0]):
-                import cv2
                 frame = cv2.resize(frame, self.size, interpolation=cv2.INTER_AREA)
             self.sink.write(frame)
-        if self._record:
-            self.rows.append((f.seq, f.epoch, f.params.copy(), f.frozen, latency, decode))
-
-    def close(self) -> None:
-        if self.animator is not None:
-            self.animator.close()
-        self.sink.close()
+        if self.record is not None:
+            self.record.add(shown)
 
 
-def write_record(path, rows, info) -> None:
-    from common.param_file import ParamFileError, ParamTrack
-    from common.projection import FaceShape
-    if info is None:
-        sys.stderr.write(f"{PROG}: warning: no session was received, {path} not written\n")
-        return
-    shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
-    w, h = info.image_size
-    rows = [r for r in rows if r[1] == info.epoch]     # the last epoch (its parameter names)
-    params = np.array([r[2] for r in rows], float).reshape(-1, info.n_params)
-    verts = np.array([shape.project(p, w, h) for p in params]).reshape(-1, 113, 2)
-    track = ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float), verts,
-                       (w, h), info.fps, {"seq": np.array([r[0] for r in rows], np.int64),
-                                          "frozen": np.array([r[3] for r in rows], bool),
-                                          "latency_ms": np.array([r[4] for r in rows], float),
-                                          "decoder_ms": np.array([r[5] for r in rows], float)})
-    try:
-        track.save(path)
-    except ParamFileError as e:
-        raise InputError(str(e)) from None
+def receive(args, decoder: Decoder, outputs: Outputs, sub: DecoderSubscription, deliveries, stop, started) -> None:
+    """The loop: samples in, frames drawn and written, until stopped (signal, --max-seconds, --exit-on-end)."""
+    end_at = None
+    last_progress = time.monotonic()
+    report = decoder.report
+    while not stop.is_set():
+        now = time.monotonic()
+        if args.max_seconds is not None and now - started >= args.max_seconds:
+            break
+        try:   # wake often only while the reorder buffer waits for a missing frame or the end is near
+            d = deliveries.get(timeout=0.005 if len(decoder.receiver.buffer) or end_at is not None else 0.1)
+        except queue.Empty:
+            d = None
+        items = decoder.deliver(d) if d is not None else []
+        items += decoder.poll(time.time())
+        for item in items:                       # frames and events, in the order they happened
+            if isinstance(item, RenderedFrame):
+                outputs.show(item)
+            elif isinstance(item, SetupNeeded):
+                sub.request_setup_soon(urgent=item.urgent)
+            elif isinstance(item, EpochStarted):
+                outputs.new_epoch(item.info)
+                end_at = None
+            elif isinstance(item, EncoderLeft):
+                log.info("the encoder left")
+                if args.exit_on_end and report.frames_received > 0:
+                    end_at = time.monotonic() + END_GRACE
+        if end_at is not None and time.monotonic() >= end_at and deliveries.empty():
+            break
+        if not args.quiet and report.frames_received and time.monotonic() - last_progress >= 10.0:
+            last_progress = time.monotonic()
+            log.info("%d frames received, %d lost, %d rendered", report.frames_received, decoder.frames_lost,
+                     report.frames_rendered)
 
 
 def main(argv=None) -> int:
@@ -173,11 +116,9 @@ def main(argv=None) -> int:
         check_video_path(args.out)
     if args.reorder_frames < 1 or args.reorder_ms < 0:
         raise InputError("--reorder-frames must be >= 1 and --reorder-ms >= 0")
-    config = config_from_args(args)
-    report = DecoderReport()
-    receiver = Receiver(report, reorder_capacity=args.reorder_frames, reorder_wait=args.reorder_ms / 1e3)
-    display = Display(FrameSink(args.out, args.frames_dir, raw=args.frames_raw), report, bool(args.record))
-    display.warm_up()
+    config = config_for(zenoh_options(args))
+    decoder = Decoder(args.reorder_frames, args.reorder_ms)
+    outputs = Outputs(args)
     stop = threading.Event()
     stop_on_signals(stop)
     deliveries: queue.Queue = queue.Queue()
@@ -185,62 +126,29 @@ def main(argv=None) -> int:
     try:
         with open_session(config) as zs, DecoderSubscription(zs, args.session, deliveries.put) as sub:
             log.info("waiting for session %r", args.session)
-            setup = SetupRequester(sub)
-            setup.request()
-            receive(args, receiver, display, deliveries, setup, stop, started)
-            for item in receiver.flush():
-                display.show(item)
+            sub.request_setup_soon()
+            receive(args, decoder, outputs, sub, deliveries, stop, started)
+            for item in decoder.flush():
+                if isinstance(item, RenderedFrame):
+                    outputs.show(item)
     finally:
-        display.close()
-    result = report.as_dict(receiver.frames_lost, receiver.buffer.late)
-    if display.sink.error:
-        sys.stderr.write(f"{PROG}: warning: video output stopped: {display.sink.error}\n")
+        decoder.close()
+        outputs.sink.close()
+    result = decoder.report.as_dict(decoder.frames_lost, decoder.receiver.buffer.late)
+    if outputs.sink.error:
+        sys.stderr.write(f"{PROG}: warning: video output stopped: {outputs.sink.error}\n")
     if args.report:
         write_report(args.report, result)
-    if args.record:
-        write_record(args.record, display.rows, display.info)
+    if outputs.record is not None:
+        if decoder.info is None:
+            sys.stderr.write(f"{PROG}: warning: no session was received, {args.record} not written\n")
+        else:
+            outputs.record.save(args.record, decoder.info)
     lat = result["latency_ms"]
     sys.stderr.write(f"{PROG}: received {result['frames_received']} frames, lost {result['frames_lost']}, "
                      f"{result['fps']:.1f} fps, {result['bitrate_bps']:.0f} bit/s, latency p50 {lat['p50']:.1f} "
                      f"p99 {lat['p99']:.1f} ms, {sum(result['rejected'].values())} rejected\n")
     return 0
-
-
-def receive(args, receiver: Receiver, display: Display, deliveries, setup, stop, started) -> None:
-    """The loop: samples in, frames drawn, until stopped (signal, --max-seconds, or --exit-on-end)."""
-    end_at = None
-    last_progress = time.monotonic()
-    while not stop.is_set():
-        now = time.monotonic()
-        if args.max_seconds is not None and now - started >= args.max_seconds:
-            break
-        try:   # wake often only while the reorder buffer waits for a missing frame or the end is near
-            d = deliveries.get(timeout=0.005 if len(receiver.buffer) or end_at is not None else 0.1)
-        except queue.Empty:
-            d = None
-        items = receiver.handle(d) if d is not None else []
-        items += receiver.poll(time.time())
-        for item in items:                       # frames and events, in the order they happened
-            if isinstance(item, DecodedFrame):
-                display.show(item)
-            elif item.kind == "setup":
-                setup.request(urgent=receiver.epoch is None)
-            elif item.kind == "epoch":
-                display.new_epoch(item.value)
-                end_at = None
-            elif item.kind == "texture":
-                display.set_texture(item.value)
-            elif item.kind == "gone":
-                log.info("the encoder left")
-                if args.exit_on_end and receiver.report.frames_received > 0:
-                    end_at = time.monotonic() + END_GRACE
-        if end_at is not None and time.monotonic() >= end_at and deliveries.empty():
-            break
-        if not args.quiet and receiver.report.frames_received and time.monotonic() - last_progress >= 10.0:
-            last_progress = time.monotonic()
-            r = receiver.report
-            log.info("%d frames received, %d lost, %d rendered", r.frames_received, receiver.frames_lost,
-                     r.frames_rendered)
 
 
 if __name__ == "__main__":

@@ -6,12 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.projection import FaceShape
-
-
-def texture_image(msg, info) -> np.ndarray:
-    """The RGB texture a TextureMessage carries (decoded by the protocol's texture codec, with its size cap)."""
-    from protocol.texture import decode_texture
-    return decode_texture(msg)
+from common.renderer import Renderer
 
 
 class FaceAnimator:
@@ -19,7 +14,6 @@ class FaceAnimator:
     texture arrives. `draw(params)` -> (frame RGB uint8 (H, W, 3), mask (H, W) bool)."""
 
     def __init__(self, info, model=None):
-        from common.renderer import Renderer
         self.info = info
         self.width, self.height = info.image_size
         self.shape = FaceShape(model, au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)

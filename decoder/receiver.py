@@ -11,25 +11,47 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.candide import default_model
 from decoder.jitter_buffer import ReorderBuffer
-from protocol.session import Delivery
+from protocol.messages import (FrameMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
+                               decode_message)
+from protocol.parameter_coder import ParameterDecoder
+from protocol.session import Delivery, Presence
+from protocol.texture import decode_texture
 
 log = logging.getLogger("decoder")
 
 EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its info arrives
 
-KIND_OF_MESSAGE = {"InfoMessage": "info", "TextureMessage": "texture", "FrameMessage": "frames",
-                   "StatsMessage": "stats"}
+
+# ---- events: what the caller acts on, in order with the frames ------------------------------------------
+@dataclass(frozen=True)
+class SetupNeeded:
+    """Ask the encoder's queryables for info and texture (`urgent`: no session is followed yet)."""
+
+    urgent: bool
 
 
 @dataclass(frozen=True)
-class Event:
-    """Something the caller acts on, in order with the frames: 'setup' (ask the queryables for info and
-    texture), 'epoch' (a new encoder: value = its InfoMessage), 'texture' (value = the RGB texture of the
-    current epoch), 'gone' (the encoder's liveliness token went away)."""
+class EpochStarted:
+    """A new encoder epoch is followed from here on: its session description."""
 
-    kind: str
-    value: object = None
+    info: InfoMessage
+
+
+@dataclass(frozen=True)
+class TextureArrived:
+    """The current epoch's texture (RGB uint8), decoded."""
+
+    texture: np.ndarray
+
+
+@dataclass(frozen=True)
+class EncoderLeft:
+    """The encoder's liveliness token went away (it closed, was killed, or the link went down)."""
+
+
+Event = SetupNeeded | EpochStarted | TextureArrived | EncoderLeft
 
 
 @dataclass
@@ -52,8 +74,7 @@ class DecodedFrame:
 class Epoch:
     """One encoder run, as described by its info message."""
 
-    def __init__(self, info, model=None):
-        from protocol.parameter_coder import ParameterDecoder
+    def __init__(self, info: InfoMessage):
         self.info = info
         self.id = info.epoch
         self.coder = ParameterDecoder(info)
@@ -62,12 +83,11 @@ class Epoch:
 
 
 class Receiver:
-    """Feed it `Delivery`s (in arrival order) with `handle`; call `poll(now)` regularly. Both return, in the
-    order they happen, the DecodedFrames that are ready (in sequence order) and the Events to act on; a
-    frame always follows the 'epoch' event of its encoder, so draw and switch in the order given."""
+    """Feed it `Delivery`s and `Presence` changes (in arrival order) with `handle`; call `poll(now)` regularly.
+    Both return, in the order they happen, the DecodedFrames that are ready (in sequence order) and the events
+    to act on; a frame always follows the EpochStarted of its encoder, so draw and switch in the order given."""
 
     def __init__(self, report, model=None, reorder_capacity: int = 8, reorder_wait: float = 0.1):
-        from common.candide import default_model
         self.model = model or default_model()
         self.report = report
         self.buffer = ReorderBuffer(reorder_capacity, reorder_wait)
@@ -78,32 +98,34 @@ class Receiver:
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
         self._early: dict[int, list] = {}  # epoch id -> frames that came before its info
+        self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_texture, FrameMessage: self._on_frames,
+                          StatsMessage: self._on_stats}
 
     # ---------------------------------------------------------------------------------------- intake
-    def handle(self, d: Delivery) -> list:
+    def handle(self, d: Delivery | Presence) -> list:
         self._out = []
-        if d.kind == "alive":
-            self.encoder_present = True
-            if self.epoch is None:
-                self._out.append(Event("setup"))
-        elif d.kind == "gone":
-            self.encoder_present = False
-            self.report.encoder_left += 1
-            self._out.append(Event("gone"))
+        if isinstance(d, Presence):
+            self.encoder_present = d.alive
+            if d.alive and self.epoch is None:
+                self._out.append(SetupNeeded(urgent=True))
+            elif not d.alive:
+                self.report.encoder_left += 1
+                self._out.append(EncoderLeft())
         else:
             self._message(d)
         return self._out
 
     def _message(self, d: Delivery) -> None:
-        from protocol.messages import ProtocolError, decode_message
         try:
             msg = decode_message(d.data)
         except ProtocolError as e:
             return self._reject(d, str(e))
-        kind = KIND_OF_MESSAGE.get(type(msg).__name__)
-        if kind != d.kind:
-            return self._reject(d, f"{'an' if kind[0] in 'aeiou' else 'a'} {kind} message on the {d.kind} key")
-        getattr(self, f"_on_{kind}")(msg, d)
+        if d.kind is None and d.key:
+            return self._reject(d, f"a {msg.kind.value} message on {d.key}, which carries no messages")
+        if d.kind is not None and msg.kind is not d.kind:
+            article = "an" if msg.kind.value[0] in "aeiou" else "a"
+            return self._reject(d, f"{article} {msg.kind.value} message on the {d.kind.value} key")
+        self._handlers[type(msg)](msg, d)
 
     def poll(self, now: float) -> list:
         self._out = []
@@ -124,12 +146,11 @@ class Receiver:
         self.report.reject(reason)
         n = sum(self.report.rejected.values())
         if n <= 20 or n % 100 == 0:
-            log.warning("rejected a sample on %s: %s%s", d.key or d.kind, reason,
+            log.warning("rejected a sample on %s: %s%s", d.key or (d.kind.value if d.kind else "?"), reason,
                         f" ({n} rejected so far)" if n > 20 else "")
 
     # ------------------------------------------------------------------------------------- messages
     def _on_info(self, info, d: Delivery) -> None:
-        from protocol.messages import ProtocolError, check_info
         if self.epoch is not None and info.epoch == self.epoch.id:
             return                                      # the same session again (a query reply)
         try:
@@ -141,11 +162,11 @@ class Receiver:
         self.lost_before += self.buffer.lost
         self.buffer.lost = 0
         self.buffer.reset()
-        self.epoch = Epoch(info, self.model)
+        self.epoch = Epoch(info)
         self.stats = []
         self.report.epochs += 1
         self.report.setup_bytes += len(d.data)
-        self._out.append(Event("epoch", info))
+        self._out.append(EpochStarted(info))
         log.info("following encoder epoch %08x: %dx%d at %g fps, %d parameters, intra every %d frames",
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
         tex = self._pending_textures.pop(info.epoch, None)
@@ -153,7 +174,7 @@ class Receiver:
         if tex is not None:
             self._set_texture(*tex)
         elif info.texture_size != (0, 0):
-            self._out.append(Event("setup"))            # make sure the texture comes, by query if need be
+            self._out.append(SetupNeeded(urgent=False))   # make sure the texture comes, by query if need be
         early = self._early.pop(info.epoch, [])
         self._early.clear()
         for msg, fd in early:
@@ -168,14 +189,12 @@ class Receiver:
         self._set_texture(msg, d)
 
     def _set_texture(self, msg, d: Delivery) -> None:
-        from decoder.animator import texture_image
-        from protocol.messages import ProtocolError
         try:
-            self.epoch.texture = texture_image(msg, self.epoch.info)
+            self.epoch.texture = decode_texture(msg)
         except ProtocolError as e:
             return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
-        self._out.append(Event("texture", self.epoch.texture))
+        self._out.append(TextureArrived(self.epoch.texture))
 
     def _on_stats(self, msg, d: Delivery) -> None:
         if self.epoch is not None and msg.epoch == self.epoch.id:
@@ -190,7 +209,7 @@ class Receiver:
             # way. Keep a bounded number of its frames; they are decoded as soon as the info comes.
             if msg.epoch not in self._early:
                 log.info("frames of encoder epoch %08x before its info: asking for the session setup", msg.epoch)
-            self._out.append(Event("setup"))
+            self._out.append(SetupNeeded(urgent=self.epoch is None))
             early = self._early.setdefault(msg.epoch, [])
             if sum(len(v) for v in self._early.values()) >= EARLY_FRAMES:
                 return self._reject(d, "frame of an encoder epoch without info (early-frame buffer full)")
@@ -202,7 +221,6 @@ class Receiver:
 
     # ------------------------------------------------------------------------------------- decoding
     def _decode(self, released) -> None:
-        from protocol.messages import ProtocolError
         out = self._out
         ep = self.epoch
         for r in released:

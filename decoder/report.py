@@ -9,7 +9,11 @@ import os
 
 import numpy as np
 
-from common.cli import InputError
+from common.errors import InputError
+
+
+class ReportError(InputError):
+    """A report that cannot be written."""
 
 
 def percentiles(values, qs=(50, 95, 99)) -> dict:
@@ -110,4 +114,4 @@ def write_report(path: str, report: dict) -> None:
             fh.write("\n")
         os.replace(tmp, path)
     except OSError as e:
-        raise InputError(f"cannot write report {path}: {e.strerror}") from None
+        raise ReportError(f"cannot write report {path}: {e.strerror}") from None

@@ -23,6 +23,7 @@ How the loop decides (per frame, after the frame is published):
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
 
@@ -177,15 +178,21 @@ def good_fit_error(threshold_info: dict | None, fit_margin: float = DEFAULT_FIT_
     return float(good) + fit_margin * max(0.0, float(bad) - float(good))
 
 
-OK, BELOW, REINITIALISE, REFRESH = "ok", "below", "reinitialise", "refresh"
+class Verdict(enum.Enum):
+    """What the QualityLoop makes of one frame's residual (see the module docstring)."""
+
+    OK = "ok"                        # at or above the threshold, or not measured
+    BELOW = "below"                  # below it, no action
+    REINITIALISE = "reinitialise"    # below it with a poor fit: re-initialise the tracker on the next frame
+    REFRESH = "refresh"              # below it with a good fit for a while: send a new texture
 
 
 @dataclass
 class QualityLoop:
     """Per-frame decisions from the analysis-by-synthesis residual (see the module docstring).
 
-    `observe(psnr_db, error, lost)` -> OK (at or above T, or not measured), BELOW (below T, no action),
-    REINITIALISE or REFRESH. `learn_frames` > 0 with no threshold: T is learnt from that many first frames."""
+    `observe(psnr_db, error, lost)` -> a Verdict: OK (at or above T, or not measured), BELOW (below T, no
+    action), REINITIALISE or REFRESH. `learn_frames` > 0 with no threshold: T is learnt from that many first frames."""
 
     threshold: ResidualThreshold | None = None
     good_error: float = math.inf
@@ -222,23 +229,23 @@ class QualityLoop:
                    reinit_cooldown=second, refresh_cooldown=2 * second,
                    learn_frames=0 if threshold is not None else second, can_reinitialise=can_reinitialise)
 
-    def observe(self, psnr_db: float, error: float = math.nan, lost: bool = False) -> str:
+    def observe(self, psnr_db: float, error: float = math.nan, lost: bool = False) -> Verdict:
         self.frames += 1
         self._since_reinit += 1
         self._since_refresh += 1
         measured = psnr_db is not None and math.isfinite(psnr_db) and psnr_db > 0
         if lost or not measured:
             self._run = 0
-            return OK
+            return Verdict.OK
         if self.threshold is None:
             if self.learn_frames > 0:
                 self._learning.append(float(psnr_db))
                 if len(self._learning) >= self.learn_frames:
                     self.threshold = ResidualThreshold.learn(self._learning)
-            return OK
+            return Verdict.OK
         if psnr_db >= self.threshold.psnr_db:
             self._run = 0
-            return OK
+            return Verdict.OK
         self.below += 1
         fit_good = not (math.isfinite(error) and error > self.good_error)
         if not fit_good:
@@ -246,8 +253,8 @@ class QualityLoop:
             if self.can_reinitialise and self._since_reinit >= self.reinit_cooldown:
                 self._since_reinit = 0
                 self.reinitialisations += 1
-                return REINITIALISE
-            return BELOW
+                return Verdict.REINITIALISE
+            return Verdict.BELOW
         self.mismatch_frames += 1
         self._run += 1
         if (self.texture_refresh and self._run >= self.refresh_after
@@ -255,8 +262,8 @@ class QualityLoop:
             self._run = 0
             self._since_refresh = 0
             self.refreshes += 1
-            return REFRESH
-        return BELOW
+            return Verdict.REFRESH
+        return Verdict.BELOW
 
     def as_dict(self) -> dict:
         return {"threshold": self.threshold.as_dict() if self.threshold is not None else None,

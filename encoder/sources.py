@@ -11,7 +11,7 @@ from collections.abc import Iterator
 import cv2
 import numpy as np
 
-from common.cli import InputError
+from common.errors import InputError
 
 # FFmpeg's own log lines (e.g. "moov atom not found") would break the one-line error of a bad input; the
 # variable is read when OpenCV first opens a video, so setting it here (unless the user did) is enough.
@@ -19,6 +19,10 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".ppm", ".pgm", ".webp")
 _CAMERA = re.compile(r"^camera:(\d+)$")
+
+
+class SourceError(InputError):
+    """A source that cannot be opened or read (missing file, not a video, no images, a size mismatch)."""
 
 
 class FrameSource:
@@ -58,11 +62,11 @@ class VideoSource(FrameSource):
         self.name = name
         self._cap = cv2.VideoCapture(spec)
         if not self._cap.isOpened():
-            raise InputError(f"cannot open {'camera' if is_camera else 'video'} {name}")
+            raise SourceError(f"cannot open {'camera' if is_camera else 'video'} {name}")
         ok, first = self._cap.read()
         if not ok or first is None:
             self._cap.release()
-            raise InputError(f"cannot read a frame from {name}: not a readable video")
+            raise SourceError(f"cannot read a frame from {name}: not a readable video")
         self._first = first
         fps = self._cap.get(cv2.CAP_PROP_FPS)
         self.fps = float(fps) if fps and np.isfinite(fps) and 0 < fps < 1000 else default_fps
@@ -96,7 +100,7 @@ class ImageFolderSource(FrameSource):
             self._files = sorted(os.path.join(folder, f) for f in os.listdir(folder)
                                  if f.lower().endswith(IMAGE_EXTENSIONS))
         if not self._files:
-            raise InputError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in folder {folder}")
+            raise SourceError(f"no images ({', '.join(IMAGE_EXTENSIONS)}) in folder {folder}")
         first = self._read(self._files[0])
         self.size = (int(first.shape[1]), int(first.shape[0]))
         self.fps = float(fps)
@@ -106,20 +110,20 @@ class ImageFolderSource(FrameSource):
     def _read(path: str) -> np.ndarray:
         img = cv2.imread(path, cv2.IMREAD_COLOR)
         if img is None:
-            raise InputError(f"cannot read image {path}")
+            raise SourceError(f"cannot read image {path}")
         return img
 
     def __iter__(self):
         for path in self._files:
             img = self._read(path)
             if (img.shape[1], img.shape[0]) != self.size:
-                raise InputError(f"{path} is {img.shape[1]}x{img.shape[0]}, the folder's first image "
+                raise SourceError(f"{path} is {img.shape[1]}x{img.shape[0]}, the folder's first image "
                                  f"{self.size[0]}x{self.size[1]}")
             yield _rgb(img)
 
 
 def open_source(spec: str, fps: float | None = None) -> FrameSource:
-    """Open `spec`: `camera:N`, a folder of images, or a video file. Raises InputError when it cannot.
+    """Open `spec`: `camera:N`, a folder of images, or a video file. Raises SourceError when it cannot.
     `fps` overrides the rate of folders and cameras (files keep their own)."""
     spec = str(spec)
     m = _CAMERA.match(spec)
@@ -128,9 +132,9 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
     if os.path.isdir(spec):
         return ImageFolderSource(spec, fps or 25.0)
     if not os.path.exists(spec):
-        raise InputError(f"no such file or folder: {spec}")
+        raise SourceError(f"no such file or folder: {spec}")
     if not os.path.isfile(spec) or not os.access(spec, os.R_OK):
-        raise InputError(f"cannot read {spec}")
+        raise SourceError(f"cannot read {spec}")
     if spec.lower().endswith(IMAGE_EXTENSIONS):
         return ImageFolderSource(spec, fps or 25.0)   # a single image: a one-frame sequence
     return VideoSource(spec, spec, default_fps=fps or 25.0)

@@ -5,17 +5,20 @@ every-third-frame test, `--init-from` replaces the automatic initialisation with
 """
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 
 import numpy as np
+from tqdm import tqdm
 
+from common.candide import default_model
 from common.cli import ArgumentParser, InputError
-from common.param_file import ParamFileError, ParamTrack, load_track
-from common.params import PAPER_AUS, FaceParams
+from common.param_file import ParamTrack
+from common.params import PAPER_AUS
 from encoder.sources import open_source
 from encoder.texture_model import MODE_CHOICES
-from encoder.tracker import NORMALISED_SIZES, AamTracker, InitialFit, TrackerConfig
+from encoder.tracker import NORMALISED_SIZES, AamTracker, TrackerConfig, load_initial_fit
 
 NO_FACE_SECONDS = 10.0   # give up when no face has been found for enrolment in this much video
 
@@ -28,19 +31,6 @@ def parse_size(text: str) -> tuple[int, int]:
     if (w, h) not in NORMALISED_SIZES:
         raise InputError(f"--size must be one of {', '.join(f'{a}x{b}' for a, b in NORMALISED_SIZES)}")
     return w, h
-
-
-def load_initial_fit(path: str, size=None) -> InitialFit:
-    """Frame 0 of a parameter file (its pose, AUs and sigma) - and nothing later, so evaluations stay honest."""
-    try:
-        truth = load_track(path)
-    except ParamFileError as e:
-        raise InputError(str(e)) from None
-    if size is not None and tuple(truth.image_size) != tuple(size):
-        raise InputError(f"{path} is for {truth.image_size[0]}x{truth.image_size[1]} frames, the input is "
-                         f"{size[0]}x{size[1]}")
-    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
-                      np.asarray(truth.shape, float))
 
 
 def track_frames(frames, tracker: AamTracker, every: int = 1, progress=None,
@@ -119,7 +109,6 @@ def main(argv=None) -> int:
         raise InputError("--every must be at least 1")
     size = parse_size(args.size)
     aus = tuple(a.strip() for a in args.aus.split(",") if a.strip())
-    from common.candide import default_model
     unknown = [a for a in aus if a not in default_model().au_names]
     if unknown:
         raise InputError(f"unknown AU {unknown[0]!r} (see common.candide.default_model().au_names)")
@@ -138,12 +127,10 @@ def main(argv=None) -> int:
         frames = source
         total = source.frame_count
         if args.frames is not None:
-            import itertools
             frames = itertools.islice(source, max(0, args.frames))
             total = args.frames if total is None else min(total, args.frames)
         progress = None
         if not args.quiet and source.frame_count is not None:
-            from tqdm import tqdm
             progress = tqdm(total=-(-total // args.every) if total else None, unit="frame",
                             desc="track", file=sys.stderr, leave=False)
         try:
@@ -152,10 +139,7 @@ def main(argv=None) -> int:
         finally:
             if progress is not None:
                 progress.close()
-    try:
-        track.save(args.out)
-    except ParamFileError as e:
-        raise InputError(str(e)) from None
+    track.save(args.out)
     lost = int(track.tracker["lost"].sum())
     ms = track.tracker["ms"]
     sys.stderr.write(f"tracked {len(track)} frames: {lost} lost, median {np.median(ms):.2f} ms/frame, "

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.landmark_fit import CORRESPONDENCE, fit_landmarks
+from common.param_file import ParamFileError, load_track
 from common.params import PAPER_AUS, FaceParams
 from common.projection import FaceShape, vertex_bounds
 from common.warp import normaliser
@@ -66,6 +67,17 @@ class InitialFit:
     params: FaceParams
     su_names: tuple
     sigma: np.ndarray
+
+
+def load_initial_fit(path: str, size=None) -> InitialFit:
+    """Frame 0 of a parameter file (its pose, AUs and sigma) - and nothing later, so evaluations stay honest.
+    ParamFileError when the file is bad or made for another frame `size` (W, H)."""
+    truth = load_track(path)
+    if size is not None and tuple(truth.image_size) != tuple(size):
+        raise ParamFileError(f"{path} is for {truth.image_size[0]}x{truth.image_size[1]} frames, the input is "
+                             f"{size[0]}x{size[1]}")
+    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
+                      np.asarray(truth.shape, float))
 
 
 @dataclass

@@ -4,17 +4,26 @@ The addressing of the wire protocol (protocol/README.md "Key expressions"); no p
 """
 from __future__ import annotations
 
+import enum
 import re
 from dataclasses import dataclass
 
-from common.cli import InputError
+from common.errors import InputError
 
 PREFIX = "mbvp"
-KINDS = ("info", "texture", "frames", "stats")
 _SESSION = re.compile(r"[A-Za-z0-9_.\-]{1,64}\Z")
 
 
-class SessionNameError(InputError, ValueError):
+class MessageKind(enum.Enum):
+    """The session's message channels, one key each: `mbvp/<session>/<value>`."""
+
+    INFO = "info"
+    TEXTURE = "texture"
+    FRAMES = "frames"
+    STATS = "stats"
+
+
+class SessionNameError(InputError):
     """A session name that cannot be one chunk of a Zenoh key expression."""
 
 
@@ -42,10 +51,14 @@ class SessionKeys:
     def all(self) -> str:
         return f"{PREFIX}/{self.name}/**"
 
-    def kind_of(self, key: str) -> str | None:
-        """'info' | 'texture' | 'frames' | 'stats' for one of this session's message keys, else None."""
-        for kind in KINDS:
-            if str(key) == getattr(self, kind):
+    def key(self, kind: MessageKind) -> str:
+        """The key expression of one message channel."""
+        return getattr(self, kind.value)
+
+    def kind_of(self, key: str) -> MessageKind | None:
+        """The MessageKind of one of this session's message keys, else None."""
+        for kind in MessageKind:
+            if str(key) == getattr(self, kind.value):
                 return kind
         return None
 

@@ -12,9 +12,14 @@ import secrets
 import struct
 import zlib
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
+from common.candide import default_model
+from common.errors import InputError
+from common.params import GLOBAL_NAMES
+from protocol.keys import MessageKind
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 
 MAGIC = b"MBVP"
@@ -66,7 +71,7 @@ _NAME = re.compile(r"[a-z0-9_]{1,64}\Z")
 _MODEL_ID = re.compile(r"[ -~]{1,64}\Z")   # printable ASCII
 
 
-class ProtocolError(ValueError):
+class ProtocolError(InputError):
     """A message that is malformed, foreign or inconsistent; the text says precisely why."""
 
 
@@ -124,6 +129,7 @@ def _names(names, what: str, cap: int) -> tuple[str, ...]:
 class InfoMessage:
     """Session description (`mbvp/<session>/info`): everything a decoder needs besides the texture."""
 
+    kind: ClassVar[MessageKind] = MessageKind.INFO
     epoch: int
     model_id: str
     model_checksum: str               # sha256 hex of the model file (64 lower-case hex digits)
@@ -175,7 +181,6 @@ class InfoMessage:
 
     @property
     def names(self) -> tuple[str, ...]:
-        from common.params import GLOBAL_NAMES
         return GLOBAL_NAMES + self.au_names
 
     @property
@@ -188,7 +193,6 @@ class InfoMessage:
                step_scale=1.0) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
         `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
-        from common.candide import default_model
         model = model or default_model()
         au_names = tuple(au_names)
         if intra_period is None:
@@ -204,6 +208,7 @@ class TextureMessage:
     """The one-time face texture (`mbvp/<session>/texture`): a compressed RGB image of the face in standard
     texture space; `convention` 1 is common.warp.texture_coords (README "Texture coordinates")."""
 
+    kind: ClassVar[MessageKind] = MessageKind.TEXTURE
     epoch: int
     codec: int
     width: int
@@ -234,6 +239,7 @@ class TextureMessage:
 class FrameMessage:
     """One video frame (`mbvp/<session>/frames`): header fields and the entropy-coded parameters."""
 
+    kind: ClassVar[MessageKind] = MessageKind.FRAMES
     seq: int
     epoch: int
     capture_ns: int          # time.time_ns() of the source frame's capture
@@ -278,6 +284,7 @@ class StatsMessage:
     """Per-frame encoder report (`mbvp/<session>/stats`): the analysis-by-synthesis residual (Fig. 1).
     Floats travel as float32 and are rounded to it on construction."""
 
+    kind: ClassVar[MessageKind] = MessageKind.STATS
     seq: int
     epoch: int
     psnr_db: float
@@ -316,6 +323,14 @@ class StatsMessage:
 
 
 Message = InfoMessage | TextureMessage | FrameMessage | StatsMessage
+
+
+@dataclass(frozen=True)
+class Packet:
+    """One encoded message and the channel it travels on."""
+
+    kind: MessageKind
+    data: bytes
 
 
 # ---- payload codecs -----------------------------------------------------------------------------
@@ -457,6 +472,11 @@ def encode_message(msg) -> bytes:
     return head + TRAILER.pack(zlib.crc32(head))
 
 
+def encode_packet(msg) -> Packet:
+    """`encode_message(msg)` with the message's channel."""
+    return Packet(msg.kind, encode_message(msg))
+
+
 def message_type(data: bytes) -> int:
     """The type byte of an envelope after checking magic and version (cheap routing without parsing)."""
     _check_envelope_head(data)
@@ -503,7 +523,6 @@ def decode_message(data: bytes) -> Message:
 
 def check_info(info: InfoMessage, model=None) -> None:
     """Raise ProtocolError unless `info` was made for this decoder's model (checksum and unit names)."""
-    from common.candide import default_model
     model = model or default_model()
     if info.model_checksum != model.checksum:
         raise ProtocolError(f"model checksum {info.model_checksum[:12]}... ({info.model_id}) does not match "

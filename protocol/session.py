@@ -18,6 +18,7 @@ alone (`sent_time`); the capture timestamp inside the message measures the whole
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
 import threading
@@ -26,10 +27,10 @@ from dataclasses import dataclass
 
 import zenoh
 
-from common.cli import InputError
-from protocol.keys import SessionKeys
-
-MODES = ("peer", "client", "router")
+from common.cli import ZENOH_MODES, ZenohOptions
+from common.errors import InputError
+from protocol.keys import MessageKind, SessionKeys
+from protocol.messages import Packet
 
 FRAMES_QOS = dict(express=True, congestion_control=zenoh.CongestionControl.DROP,
                   priority=zenoh.Priority.INTERACTIVE_HIGH, reliability=zenoh.Reliability.RELIABLE)
@@ -47,51 +48,41 @@ FRAME_QUEUE = 16
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
+SETUP_RETRY = 0.5        # a decoder asks the queryables for info and texture at most once per this many seconds
+
 
 # ---------------------------------------------------------------------------------------------- configuration
 
-def add_zenoh_arguments(parser) -> None:
-    """The Zenoh flags both programs share: --connect/--listen (repeatable), --mode, --scout, --zenoh-config."""
-    g = parser.add_argument_group("zenoh")
-    g.add_argument("--connect", action="append", default=[], metavar="EP",
-                   help="endpoint to connect to, e.g. tcp/192.168.1.5:7447 (repeatable)")
-    g.add_argument("--listen", action="append", default=[], metavar="EP",
-                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    g.add_argument("--mode", choices=MODES, default=None,
-                   help="Zenoh mode (default peer; client when talking to a router)")
-    g.add_argument("--scout", action="store_true",
-                   help="turn multicast scouting on (off by default: endpoints are explicit)")
-    g.add_argument("--zenoh-config", metavar="FILE", default=None,
-                   help="a standard Zenoh JSON5 config file (TLS, authentication, routers), used unchanged; "
-                        "--connect/--listen/--mode are then not allowed")
+class SessionError(InputError):
+    """A Zenoh configuration or session that cannot be made (bad endpoint, unreadable config file, port in
+    use, router unreachable); the text is the one line to show."""
 
 
-def config_from_args(args) -> zenoh.Config:
-    """The zenoh.Config the parsed flags describe; raises InputError for contradictory or missing endpoints."""
-    if args.zenoh_config:
-        if args.connect or args.listen or args.mode or args.scout:
-            raise InputError("--zenoh-config is used unchanged: give endpoints, mode and scouting in the file, "
-                             "not with --connect/--listen/--mode/--scout")
-        return config_from_file(args.zenoh_config)
-    if not (args.connect or args.listen or args.scout):
-        raise InputError("no Zenoh endpoint: give --listen EP or --connect EP (e.g. tcp/127.0.0.1:7447), "
-                         "or --scout, or --zenoh-config FILE")
-    return build_config(connect=args.connect, listen=args.listen, mode=args.mode or "peer", scout=args.scout)
+def config_for(options: ZenohOptions) -> zenoh.Config:
+    """The zenoh.Config that the programs' Zenoh options (common.cli.zenoh_options) describe."""
+    if options.config_file:
+        return config_from_file(options.config_file)
+    return build_config(connect=options.connect, listen=options.listen, mode=options.mode, scout=options.scout)
 
 
 def config_from_file(path: str) -> zenoh.Config:
+    """A standard Zenoh JSON5 config file, used unchanged."""
     if not os.path.isfile(path):
-        raise InputError(f"no such Zenoh config file: {path}")
+        raise SessionError(f"no such Zenoh config file: {path}")
     try:
         return zenoh.Config.from_file(path)
     except Exception as e:  # zenoh raises ZError (or ValueError) with its parser's message
-        raise InputError(f"bad Zenoh config file {path}: {str(e).splitlines()[0] if str(e) else e}") from None
+        raise SessionError(f"bad Zenoh config file {path}: {_first_line(e)}") from None
+
+
+def _first_line(e: Exception) -> str:
+    return str(e).splitlines()[0] if str(e) else repr(e)
 
 
 def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False) -> zenoh.Config:
     """An explicit Zenoh config: these endpoints, this mode, multicast scouting on only when asked."""
-    if mode not in MODES:
-        raise InputError(f"unknown Zenoh mode {mode!r}: expected one of {', '.join(MODES)}")
+    if mode not in ZENOH_MODES:
+        raise SessionError(f"unknown Zenoh mode {mode!r}: expected one of {', '.join(ZENOH_MODES)}")
     c = zenoh.Config()
     try:
         c.insert_json5("mode", json.dumps(mode))
@@ -101,17 +92,16 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         c.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(FRAME_QUEUE))
     except Exception as e:
-        raise InputError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: "
-                         f"{str(e).splitlines()[0] if str(e) else e}") from None
+        raise SessionError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: {_first_line(e)}") from None
     return c
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
-    """zenoh.open with its failures (port in use, router unreachable) turned into one-line InputErrors."""
+    """zenoh.open with its failures (port in use, router unreachable) turned into one-line SessionErrors."""
     try:
         return zenoh.open(config)
     except Exception as e:
-        raise InputError(f"cannot open the Zenoh session: {str(e).splitlines()[0] if str(e) else e}") from None
+        raise SessionError(f"cannot open the Zenoh session: {_first_line(e)}") from None
 
 
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
@@ -139,14 +129,14 @@ class EncoderPublisher:
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self._lock = threading.Lock()
-        self._setup = {}          # kind -> bytes, the latest info / texture, served by the queryables
-        self.bytes_sent = {"info": 0, "texture": 0, "frames": 0, "stats": 0}
+        self._setup = {}          # MessageKind -> bytes, the latest info / texture, served by the queryables
+        self.bytes_sent = {kind: 0 for kind in MessageKind}
         self._frames = zsession.declare_publisher(self.keys.frames, **FRAMES_QOS)
         self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
         self._info = zsession.declare_publisher(self.keys.info, **SETUP_QOS)
         self._texture = zsession.declare_publisher(self.keys.texture, **SETUP_QOS)
-        self._queryables = [zsession.declare_queryable(key, self._serve(kind), complete=True)
-                            for kind, key in (("info", self.keys.info), ("texture", self.keys.texture))]
+        self._queryables = [zsession.declare_queryable(self.keys.key(kind), self._serve(kind), complete=True)
+                            for kind in (MessageKind.INFO, MessageKind.TEXTURE)]
         self._token = None
         self._closed = False
         self.on_setup_query = None    # called (on a Zenoh thread) after a late joiner fetched the info
@@ -156,15 +146,28 @@ class EncoderPublisher:
             with self._lock:
                 data = self._setup.get(kind)
             if data is not None:
-                query.reply(getattr(self.keys, kind), data)   # a reply travels with the query's QoS
+                query.reply(self.keys.key(kind), data)   # a reply travels with the query's QoS
             query.drop()
-            if kind == "info" and data is not None and self.on_setup_query is not None:
+            if kind is MessageKind.INFO and data is not None and self.on_setup_query is not None:
                 self.on_setup_query()    # a decoder is joining: e.g. send an intra frame next
         return reply
 
-    def announce(self, info: bytes, texture: bytes | None = None) -> None:
-        """Publish info (and texture), keep them for the queryables, then declare the liveliness token."""
-        self.publish_info(info)
+    def publish(self, packet: Packet) -> None:
+        """Put one encoded message on its channel; info and texture are also kept for the queryables."""
+        if packet.kind is MessageKind.FRAMES:
+            self.send_frame(packet.data)
+        elif packet.kind is MessageKind.STATS:
+            self.send_stats(packet.data)
+        elif packet.kind is MessageKind.INFO:
+            self.publish_info(packet.data)
+        else:
+            self.publish_texture(packet.data)
+
+    def announce(self, info: bytes | None = None, texture: bytes | None = None) -> None:
+        """Publish info (and texture) when given, keep them for the queryables, then declare the liveliness
+        token: the session exists."""
+        if info is not None:
+            self.publish_info(info)
         if texture is not None:
             self.publish_texture(texture)
         if self._token is None:
@@ -172,24 +175,24 @@ class EncoderPublisher:
 
     def publish_info(self, data: bytes) -> None:
         with self._lock:
-            self._setup["info"] = bytes(data)
+            self._setup[MessageKind.INFO] = bytes(data)
         self._info.put(data)
-        self.bytes_sent["info"] += len(data)
+        self.bytes_sent[MessageKind.INFO] += len(data)
 
     def publish_texture(self, data: bytes) -> None:
         """The one-time texture (or a refresh): published and served to whoever asks later."""
         with self._lock:
-            self._setup["texture"] = bytes(data)
+            self._setup[MessageKind.TEXTURE] = bytes(data)
         self._texture.put(data)
-        self.bytes_sent["texture"] += len(data)
+        self.bytes_sent[MessageKind.TEXTURE] += len(data)
 
     def send_frame(self, data: bytes) -> None:
         self._frames.put(data, timestamp=self.zsession.new_timestamp())
-        self.bytes_sent["frames"] += len(data)
+        self.bytes_sent[MessageKind.FRAMES] += len(data)
 
     def send_stats(self, data: bytes) -> None:
         self._stats.put(data)
-        self.bytes_sent["stats"] += len(data)
+        self.bytes_sent[MessageKind.STATS] += len(data)
 
     def subscribers_present(self) -> bool:
         """Whether some decoder currently subscribes to the frames."""
@@ -220,10 +223,11 @@ class EncoderPublisher:
 
 @dataclass
 class Delivery:
-    """One sample on a session key as the decoder sees it: which key, its bytes, when the encoder sent it
-    (Zenoh timestamp, Unix seconds, None if absent) and when it arrived here."""
+    """One sample on a session key as the decoder sees it: which channel (None: a key of the session that is
+    no message channel), its bytes, when the encoder sent it (Zenoh timestamp, Unix seconds, None if absent)
+    and when it arrived here."""
 
-    kind: str                 # info | texture | frames | stats | alive | gone
+    kind: MessageKind | None
     data: bytes
     sent_time: float | None
     recv_time: float
@@ -231,35 +235,47 @@ class Delivery:
     via_query: bool = False
 
 
+@dataclass
+class Presence:
+    """The encoder's liveliness token appeared (`alive`) or went away (session closed, process killed,
+    link lost)."""
+
+    alive: bool
+    recv_time: float
+    key: str = ""
+
+
 class DecoderSubscription:
     """The decoder's side of a session: subscribes to its keys and to the encoder's liveliness token and hands
-    every sample to `deliver(Delivery)` (called on Zenoh's threads: keep it short, e.g. queue.put)."""
+    every sample to `deliver(Delivery | Presence)` (called on Zenoh's threads: keep it short, e.g. queue.put)."""
 
     def __init__(self, zsession: zenoh.Session, name: str, deliver):
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self._deliver = deliver
+        self._setup_lock = threading.Lock()
+        self._setup_running = self._setup_again = False
+        self._setup_last = -SETUP_RETRY
         self._sub = zsession.declare_subscriber(self.keys.all, self._on_sample)
         self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
 
     def _on_sample(self, sample) -> None:
         now = time.time()
         key = str(sample.key_expr)
-        kind = self.keys.kind_of(key) or "foreign"
         if sample.kind == zenoh.SampleKind.DELETE:
             return
-        self._deliver(Delivery(kind, sample.payload.to_bytes(), ntp_seconds(sample.timestamp), now, key))
+        self._deliver(Delivery(self.keys.kind_of(key), sample.payload.to_bytes(), ntp_seconds(sample.timestamp),
+                               now, key))
 
     def _on_token(self, sample) -> None:
-        kind = "alive" if sample.kind == zenoh.SampleKind.PUT else "gone"
-        self._deliver(Delivery(kind, b"", None, time.time(), str(sample.key_expr)))
+        self._deliver(Presence(sample.kind == zenoh.SampleKind.PUT, time.time(), str(sample.key_expr)))
 
     def request_setup(self, timeout: float = 2.0) -> int:
         """Ask the encoder's queryables for info and texture (a late joiner); replies are delivered like
         samples with via_query=True. Returns how many replies came back."""
         n = 0
-        for kind in ("info", "texture"):
-            for reply in self.zsession.get(getattr(self.keys, kind), timeout=timeout,
+        for kind in (MessageKind.INFO, MessageKind.TEXTURE):
+            for reply in self.zsession.get(self.keys.key(kind), timeout=timeout,
                                            priority=SETUP_QOS["priority"],
                                            congestion_control=SETUP_QOS["congestion_control"]):
                 if reply.ok is not None:
@@ -268,6 +284,31 @@ class DecoderSubscription:
                                            via_query=True))
                     n += 1
         return n
+
+    def request_setup_soon(self, urgent: bool = False) -> None:
+        """`request_setup` on a worker thread (a Zenoh get blocks), one at a time: a request made while one
+        runs is done right after it; repeated requests are spaced by SETUP_RETRY seconds unless `urgent`."""
+        with self._setup_lock:
+            if self._setup_running:
+                self._setup_again = True
+                return
+            if not urgent and time.monotonic() - self._setup_last < SETUP_RETRY:
+                return
+            self._setup_running = True
+        threading.Thread(target=self._setup_worker, name="setup-query", daemon=True).start()
+
+    def _setup_worker(self) -> None:
+        while True:
+            self._setup_last = time.monotonic()
+            try:
+                self.request_setup(timeout=1.0)
+            except Exception as e:      # a closing session: nothing to do
+                logging.getLogger("protocol").debug("setup query failed: %s", e)
+            with self._setup_lock:
+                if not self._setup_again:
+                    self._setup_running = False
+                    return
+                self._setup_again = False
 
     def encoder_alive(self, timeout: float = 1.0) -> bool:
         """Whether an encoder's liveliness token exists now (a liveliness query)."""

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from common.quality import psnr
+from common.warp import normaliser
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
                                ProtocolError, TextureMessage)
 
@@ -34,7 +35,6 @@ class TextureChoice:
 
 def texture_mask(width: int, height: int) -> np.ndarray:
     """The pixels of standard texture space covered by the face (common.warp's Normaliser mask)."""
-    from common.warp import normaliser
     return normaliser((width, height), colour=True).mask
 
 

@@ -153,7 +153,8 @@ def _probe(ep: str, out: str) -> int:
     import queue
     import struct
 
-    from protocol.session import DecoderSubscription, build_config, open_session
+    from protocol.keys import MessageKind
+    from protocol.session import DecoderSubscription, Presence, build_config, open_session
     q: queue.Queue = queue.Queue()
     transport, seqs = [], []
     seen_frames = False
@@ -164,12 +165,13 @@ def _probe(ep: str, out: str) -> int:
                 d = q.get(timeout=0.5)
             except queue.Empty:
                 continue
-            if d.kind == "frames" and d.sent_time is not None:
+            if isinstance(d, Presence):
+                if not d.alive and seen_frames:
+                    break
+            elif d.kind is MessageKind.FRAMES and d.sent_time is not None:
                 transport.append((d.recv_time - d.sent_time) * 1e3)
                 seqs.append(struct.unpack_from("<I", d.data, 10)[0])   # header (10 bytes), then seq
                 seen_frames = True
-            elif d.kind == "gone" and seen_frames:
-                break
     with open(out, "w") as fh:
         json.dump({"transport_ms": transport, "seqs": seqs}, fh)
     return 0

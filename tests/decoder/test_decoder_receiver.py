@@ -2,11 +2,14 @@
 frozen until the next intra frame, epochs, early frames, rejections - no network needed."""
 import numpy as np
 
-from decoder.receiver import DecodedFrame, Event, Receiver
+from decoder.receiver import DecodedFrame, EncoderLeft, EpochStarted, Receiver, SetupNeeded, TextureArrived
 from decoder.report import DecoderReport
+from protocol.keys import MessageKind
 from protocol.messages import InfoMessage, encode_message
 from protocol.parameter_coder import ParameterEncoder
-from protocol.session import Delivery
+from protocol.session import Delivery, Presence
+
+EVENT_NAMES = {SetupNeeded: "setup", EpochStarted: "epoch", TextureArrived: "texture", EncoderLeft: "gone"}
 
 AUS = ("jaw_drop", "lip_stretcher")
 
@@ -26,7 +29,10 @@ def session(period=10, epoch=None, n=40, seed=0):
 
 
 def d(kind, data, t=0.0):
-    return Delivery(kind, data, t, t, key=f"mbvp/s/{kind}")
+    """A sample on the session key `kind`, or the encoder's liveliness token appearing ('alive') or going."""
+    if kind in ("alive", "gone"):
+        return Presence(kind == "alive", t, key="mbvp/s/alive")
+    return Delivery(MessageKind(kind), data, t, t, key=f"mbvp/s/{kind}")
 
 
 def feed_all(rx, deliveries):
@@ -43,7 +49,7 @@ def feed(rx, deliveries):
 
 
 def kinds(items):
-    return [x.kind if isinstance(x, Event) else "frame" for x in items]
+    return ["frame" if isinstance(x, DecodedFrame) else EVENT_NAMES[type(x)] for x in items]
 
 
 def test_in_order_frames_decode_to_the_encoders_dequantised_values():

@@ -10,8 +10,8 @@ import skimage.data
 from common.params import PAPER_AUS
 from common.projection import FaceShape
 from common.quality import psnr, residual_energy, ssim
-from encoder.analysis_by_synthesis import (BELOW, OK, REFRESH, REINITIALISE, AnalysisBySynthesis, QualityLoop,
-                                           ResidualThreshold, face_residual, good_fit_error, mask_box)
+from encoder.analysis_by_synthesis import (AnalysisBySynthesis, QualityLoop, ResidualThreshold, Verdict,
+                                           face_residual, good_fit_error, mask_box)
 
 W = H = 256
 
@@ -106,12 +106,12 @@ def test_good_fit_bound_from_the_tracker_figures():
 def test_bad_fit_below_threshold_reinitialises_once_per_cooldown():
     loop = QualityLoop.for_session(25, [30.0] * 25, {"e_good_max": 0.01, "e_bad_p10": 0.51})
     assert loop.threshold.psnr_db == pytest.approx(27.0)
-    assert loop.observe(29.0, 0.5) == OK                       # above T: fine whatever the fit
-    assert loop.observe(20.0, 0.5) == REINITIALISE             # below T, fit bad
-    assert [loop.observe(20.0, 0.5) for _ in range(24)] == [BELOW] * 24    # one second of cooldown
-    assert loop.observe(20.0, 0.5) == REINITIALISE
-    assert loop.observe(20.0, 0.5, lost=True) == OK            # the tracker's own lost path handles it
-    assert loop.observe(0.0, 0.5) == OK                        # not measured
+    assert loop.observe(29.0, 0.5) == Verdict.OK                       # above T: fine whatever the fit
+    assert loop.observe(20.0, 0.5) == Verdict.REINITIALISE             # below T, fit bad
+    assert [loop.observe(20.0, 0.5) for _ in range(24)] == [Verdict.BELOW] * 24    # one second of cooldown
+    assert loop.observe(20.0, 0.5) == Verdict.REINITIALISE
+    assert loop.observe(20.0, 0.5, lost=True) == Verdict.OK            # the tracker's own lost path handles it
+    assert loop.observe(0.0, 0.5) == Verdict.OK                        # not measured
     assert loop.reinitialisations == 2
 
 
@@ -120,24 +120,24 @@ def test_lasting_mismatch_with_a_good_fit_refreshes_the_texture_only_when_enable
         loop = QualityLoop.for_session(25, [30.0] * 25, {"e_good_max": 0.01, "e_bad_p10": 0.51},
                                        texture_refresh=enabled)
         verdicts = [loop.observe(20.0, 0.02) for _ in range(9)]
-        assert verdicts == [BELOW] * 9 and loop.reinitialisations == 0
-        assert loop.observe(20.0, 0.02) == (REFRESH if enabled else BELOW)      # the 10th in a row
+        assert verdicts == [Verdict.BELOW] * 9 and loop.reinitialisations == 0
+        assert loop.observe(20.0, 0.02) == (Verdict.REFRESH if enabled else Verdict.BELOW)      # the 10th in a row
         assert loop.mismatch_frames == 10
         later = [loop.observe(20.0, 0.02) for _ in range(60)]
-        assert later.count(REFRESH) == (1 if enabled else 0)                   # two seconds of cooldown
+        assert later.count(Verdict.REFRESH) == (1 if enabled else 0)                   # two seconds of cooldown
 
 
 def test_a_dip_shorter_than_the_run_does_not_refresh():
     loop = QualityLoop.for_session(25, [30.0] * 25, None, texture_refresh=True)
     for _ in range(5):
-        assert [loop.observe(20.0) for _ in range(9)] == [BELOW] * 9
-        assert loop.observe(29.0) == OK                        # the run is broken
+        assert [loop.observe(20.0) for _ in range(9)] == [Verdict.BELOW] * 9
+        assert loop.observe(29.0) == Verdict.OK                        # the run is broken
     assert loop.refreshes == 0
 
 
 def test_a_replay_learns_its_threshold_from_its_first_second():
     loop = QualityLoop.for_session(10, None, None, texture_refresh=True, can_reinitialise=False)
     assert loop.threshold is None
-    assert [loop.observe(30.0 + (i % 2)) for i in range(10)] == [OK] * 10
+    assert [loop.observe(30.0 + (i % 2)) for i in range(10)] == [Verdict.OK] * 10
     assert loop.threshold is not None and loop.threshold.frames == 10
-    assert loop.observe(10.0, 1e9) == BELOW                   # cannot re-initialise a replay
+    assert loop.observe(10.0, 1e9) == Verdict.BELOW                   # cannot re-initialise a replay

@@ -11,7 +11,7 @@ from common.cli import InputError
 from common.params import PAPER_AUS
 from protocol import (FLAG_FACE_LOST, FLAG_INTRA, FrameMessage, InfoMessage, ProtocolError, StatsMessage,
                       TextureMessage, check_info, decode_message, encode_message, message_type, session_keys)
-from protocol.keys import SessionNameError
+from protocol.keys import MessageKind, SessionNameError
 from protocol.messages import (HEADER, MAX_TEXTURE_PIXELS, OVERHEAD, TYPE_FRAME, TYPE_INFO, CODEC_JPEG,
                                CODEC_WEBP, new_epoch)
 from protocol.quantiser import Quantiser
@@ -177,7 +177,7 @@ def test_key_expressions():
     assert (k.info, k.texture, k.frames, k.stats, k.alive) == (
         "mbvp/room-1.a_b/info", "mbvp/room-1.a_b/texture", "mbvp/room-1.a_b/frames", "mbvp/room-1.a_b/stats",
         "mbvp/room-1.a_b/alive")
-    assert k.all == "mbvp/room-1.a_b/**" and k.kind_of("mbvp/room-1.a_b/frames") == "frames"
+    assert k.all == "mbvp/room-1.a_b/**" and k.kind_of("mbvp/room-1.a_b/frames") is MessageKind.FRAMES
     assert k.kind_of("mbvp/other/frames") is None
     for bad in ("", "a/b", "a*", "a b", "$x", "x?", "#", "..", "x" * 65):
         with pytest.raises(SessionNameError):

@@ -7,15 +7,28 @@ import time
 
 import pytest
 
-from common.cli import InputError
-from protocol.session import (DecoderSubscription, EncoderPublisher, SessionKeys, add_zenoh_arguments,
-                              build_config, config_from_args, free_tcp_endpoint, open_session)
+from common.cli import InputError, add_zenoh_arguments, zenoh_options
+from protocol.keys import MessageKind
+from protocol.session import (DecoderSubscription, EncoderPublisher, Presence, SessionKeys, build_config,
+                              config_for, free_tcp_endpoint, open_session)
 
 
 def parse(argv):
     p = argparse.ArgumentParser()
     add_zenoh_arguments(p)
     return p.parse_args(argv)
+
+
+def config_from_args(args):
+    return config_for(zenoh_options(args))
+
+
+def is_kind(kind):
+    return lambda d: not isinstance(d, Presence) and d.kind is kind
+
+
+def is_presence(alive):
+    return lambda d: isinstance(d, Presence) and d.alive is alive
 
 
 def wait_for(q, pred, timeout=5.0):
@@ -30,7 +43,7 @@ def wait_for(q, pred, timeout=5.0):
         seen.append(d)
         if pred(d):
             return d, seen
-    raise AssertionError(f"timed out; saw {[x.kind for x in seen]}")
+    raise AssertionError(f"timed out; saw {seen}")
 
 
 def test_config_is_explicit_and_scouting_off():
@@ -75,7 +88,7 @@ def test_bad_session_names_are_refused():
         with pytest.raises(InputError):
             SessionKeys.of(bad)
     k = SessionKeys.of("room-1")
-    assert k.frames == "mbvp/room-1/frames" and k.kind_of(k.texture) == "texture" and k.kind_of("x") is None
+    assert k.frames == "mbvp/room-1/frames" and k.kind_of(k.texture) is MessageKind.TEXTURE and k.kind_of("x") is None
 
 
 def test_no_subscriber_means_not_present():
@@ -102,29 +115,29 @@ def test_frames_setup_query_and_liveliness_over_loopback():
                     time.sleep(0.02)
                 assert pub.subscribers_present()
                 pub.announce(b"INFO", b"TEXTURE")
-                wait_for(q, lambda d: d.kind == "alive")
+                wait_for(q, is_presence(True))
                 for i in range(20):
                     pub.send_frame(bytes([i]))
                 pub.send_stats(b"S")
-                d, seen = wait_for(q, lambda d: d.kind == "stats")
-                frames = [x for x in seen if x.kind == "frames"]
+                d, seen = wait_for(q, is_kind(MessageKind.STATS))
+                frames = [x for x in seen if is_kind(MessageKind.FRAMES)(x)]
                 while len(frames) < 20:
-                    d, more = wait_for(q, lambda d: d.kind == "frames")
-                    frames += [x for x in more if x.kind == "frames"]
+                    d, more = wait_for(q, is_kind(MessageKind.FRAMES))
+                    frames += [x for x in more if is_kind(MessageKind.FRAMES)(x)]
                 assert [f.data for f in frames] == [bytes([i]) for i in range(20)]
                 assert all(f.sent_time is not None and abs(f.recv_time - f.sent_time) < 5 for f in frames)
                 # a late joiner asks the queryables
                 assert sub.request_setup(timeout=2.0) == 2
                 got = {}
                 while len(got) < 2:
-                    d, _ = wait_for(q, lambda d: d.via_query)
+                    d, _ = wait_for(q, lambda d: getattr(d, "via_query", False))
                     got[d.kind] = d.data
-                assert got == {"info": b"INFO", "texture": b"TEXTURE"}
+                assert got == {MessageKind.INFO: b"INFO", MessageKind.TEXTURE: b"TEXTURE"}
                 assert sub.encoder_alive()
                 pub.publish_texture(b"REFRESHED")          # a refresh replaces what is served
                 assert sub.request_setup(timeout=2.0) == 2
-                d, _ = wait_for(q, lambda d: d.via_query and d.kind == "texture")
+                d, _ = wait_for(q, lambda d: getattr(d, "via_query", False) and d.kind is MessageKind.TEXTURE)
                 assert d.data == b"REFRESHED"
-            wait_for(q, lambda d: d.kind == "gone")       # the encoder closed: its token went away
+            wait_for(q, is_presence(False))       # the encoder closed: its token went away
             assert not sub.encoder_alive(timeout=0.5)
             assert sub.request_setup(timeout=0.5) == 0

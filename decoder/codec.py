@@ -1,0 +1,143 @@
+"""The decoder half of Fig. 1 as a codec object: message bytes in, rendered frames and events out (paper Sec. II).
+
+`Decoder` wraps the Receiver (session setup, epochs, the reorder buffer, the parameter decoder) and draws
+every decoded frame with the person's textured Candide (decoder.animator, the common renderer). No Zenoh:
+
+    decoder = Decoder()
+    for data in messages:                        # bytes of info, texture, frames, stats messages
+        for item in decoder.decode(data):
+            if isinstance(item, RenderedFrame):  # item.rgb (H, W, 3) uint8, item.mask, item.frame.params
+                show(item.rgb)
+    for item in decoder.flush(): ...             # what the reorder buffer still holds at the end
+
+Over a network, hand it what protocol.session.DecoderSubscription delivers (`deliver`), and call `poll`
+regularly so a frame waiting for a lost predecessor is released in time.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.projection import FaceShape
+from common.renderer import Renderer
+from decoder.animator import FaceAnimator
+from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, Receiver, SetupNeeded,  # noqa: F401
+                              TextureArrived)
+from decoder.report import DecoderReport
+from protocol.keys import MessageKind
+from protocol.messages import InfoMessage
+from protocol.session import Delivery, Presence
+
+
+@dataclass
+class RenderedFrame:
+    """One decoded frame as drawn: the decoded frame (seq, parameters p', frozen, capture time ...), its
+    picture (None when the Decoder does not render) and face mask, and when it was drawn (Unix seconds)."""
+
+    frame: DecodedFrame
+    rgb: np.ndarray | None
+    mask: np.ndarray | None
+    rendered_time: float
+
+    @property
+    def latency_ms(self) -> float:
+        """Capture at the encoder -> drawn here."""
+        return (self.rendered_time - self.frame.capture_time) * 1e3
+
+    @property
+    def decoder_ms(self) -> float:
+        """The message's arrival in this process -> drawn."""
+        return (self.rendered_time - self.frame.recv_time) * 1e3
+
+
+class Decoder:
+    """Message bytes in (`decode`, or `deliver` for what a Zenoh subscription hands over), RenderedFrames and
+    events (SetupNeeded, EpochStarted, TextureArrived, EncoderLeft) out, in the order they happen.
+
+    `render=False` decodes the parameters without drawing (rgb and mask are None). Rendering belongs to the
+    thread that made the Decoder: call it from one thread."""
+
+    def __init__(self, reorder_frames: int = 8, reorder_ms: float = 100.0, render: bool = True, model=None,
+                 report: DecoderReport | None = None):
+        self.report = report or DecoderReport()
+        self.receiver = Receiver(self.report, model, reorder_capacity=reorder_frames, reorder_wait=reorder_ms / 1e3)
+        self.render = bool(render)
+        self.model = self.receiver.model
+        self.animator: FaceAnimator | None = None
+        if self.render:
+            with Renderer(64, 64, self.model) as r:      # the GL context and the face program, made now
+                r.render_params(FaceShape(self.model), np.zeros(12))
+
+    @property
+    def info(self) -> InfoMessage | None:
+        """The session description of the epoch followed now."""
+        return self.receiver.epoch.info if self.receiver.epoch is not None else None
+
+    @property
+    def frames_lost(self) -> int:
+        return self.receiver.frames_lost
+
+    def decode(self, data: bytes, kind: MessageKind | None = None, recv_time: float | None = None,
+               sent_time: float | None = None) -> list:
+        """One message (bytes). `kind`: the channel it came on, checked against the message (None: any)."""
+        now = time.time() if recv_time is None else recv_time
+        return self.deliver(Delivery(kind, bytes(data), sent_time, now))
+
+    def deliver(self, item: Delivery | Presence) -> list:
+        """A sample or a liveliness change from protocol.session.DecoderSubscription."""
+        return self._show(self.receiver.handle(item))
+
+    def poll(self, now: float | None = None) -> list:
+        """Frames whose wait for a missing predecessor has run out."""
+        return self._show(self.receiver.poll(time.time() if now is None else now))
+
+    def flush(self) -> list:
+        """Everything the reorder buffer still holds (end of session)."""
+        return self._show(self.receiver.flush())
+
+    def close(self) -> None:
+        if self.animator is not None:
+            self.animator.close()
+            self.animator = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _show(self, items) -> list:
+        out = []
+        for item in items:
+            if isinstance(item, DecodedFrame):
+                shown = self._draw(item)
+                if shown is not None:
+                    out.append(shown)
+                continue
+            if isinstance(item, EpochStarted) and self.render:
+                if self.animator is not None:
+                    self.animator.close()
+                self.animator = FaceAnimator(item.info, self.model)
+                self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
+            elif isinstance(item, TextureArrived) and self.animator is not None:
+                self.animator.set_texture(item.texture)
+            out.append(item)
+        return out
+
+    def _draw(self, f: DecodedFrame) -> RenderedFrame | None:
+        info = self.info
+        if info is None or f.epoch != info.epoch:
+            return None          # not this epoch's (cannot happen in the Receiver's order; defensive)
+        if f.params is None:     # before the first decodable (intra) frame of this epoch
+            self.report.frames_waiting_intra += 1
+            return None
+        rgb = mask = None
+        if self.render:
+            rgb, mask = self.animator.draw(f.params)
+        shown = RenderedFrame(f, rgb, mask, time.time())
+        self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen)
+        if self.report.first_rendered_intra_pos is None:
+            self.report.first_rendered_intra_pos = f.intra_pos
+        return shown

@@ -1,0 +1,311 @@
+"""The encoder half of Fig. 1 as a codec object: frames in, the protocol's messages out (paper Sec. II).
+
+`Encoder` owns the parameter feed (the AAM tracker of Sec. IV-VII, or a recorded track), the quantiser and
+the parameter coder, the one-time texture, the analysis-by-synthesis (Sec. II.A: it renders what the
+decoder will show) and the QualityLoop, and acts on the loop's verdicts itself. No Zenoh, no files.
+
+    encoder = Encoder(frame_size, fps)
+    for frame in frames:                      # RGB uint8 (H, W, 3)
+        out = encoder.encode(frame)           # track, quantise, code: session setup once, then the frame
+        publish(out.all_packets)              # each a protocol.messages.Packet (channel + bytes)
+        publish(encoder.analyse().packets)    # Fig. 1's loop on the frame just sent: its stats (and a refresh)
+
+`process(frame)` is both calls in one. The frame goes out before its analysis-by-synthesis runs, so the
+analysis adds nothing to the latency; a caller short of time may skip `analyse()` (the frame then counts as
+not measured).
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.errors import InputError
+from common.param_file import ParamTrack
+from common.projection import FaceShape
+from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, SynthesisResidual, Verdict
+from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
+from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
+from encoder.tracker import AamTracker, InitialFit, TrackerConfig
+from protocol.messages import (STATS_LOST, STATS_REINITIALISED, STATS_TEXTURE_REFRESHED, InfoMessage, Packet,
+                               ProtocolError, StatsMessage, encode_packet)
+from protocol.parameter_coder import ParameterEncoder
+
+
+class EncoderError(InputError):
+    """A session the encoder cannot set up (e.g. a parameter set the protocol cannot describe)."""
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """What the encoder does besides tracking (the tracker's own choices are `tracker`)."""
+
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    intra_period: int | None = None      # an intra frame at least every N frames (None: 2 s of frames)
+    hysteresis: float = 0.0              # quantiser noise gate in steps (0: plain rounding)
+    texture: bool = True                 # send the one-time texture (False: decoders draw a grey face)
+    analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
+    texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
+
+    def __post_init__(self):
+        if self.intra_period is not None and not 1 <= int(self.intra_period) <= 65535:
+            raise EncoderError(f"intra period {self.intra_period} outside 1..65535")
+        if not self.hysteresis >= 0:
+            raise EncoderError(f"hysteresis {self.hysteresis} must be >= 0")
+
+
+@dataclass
+class FrameReport:
+    """One coded frame: what was sent, what the tracker said, the analysis-by-synthesis residual, timings."""
+
+    seq: int
+    source_index: int
+    capture_ns: int
+    params: np.ndarray | None            # dequantised p' sent (what the decoder draws); None: face lost
+    intra: bool
+    coded_bytes: int                     # entropy-coded parameters
+    wire_bytes: int                      # the whole frame message
+    lost: bool
+    reinitialised: bool                  # the tracker re-initialised from the detector on this frame
+    iterations: int
+    error: float                         # the tracker's residual e (Eq. 11)
+    coded_ms: float                      # encode() called -> the frame message ready (tracking and coding)
+    published_ms: float = 0.0            # encode() called -> analyse() called (the caller published in between)
+    residual: SynthesisResidual | None = None   # the analysis-by-synthesis (None: not measured)
+    analysis_ms: float = 0.0
+    total_ms: float = 0.0                # encode() called -> analyse() done
+    verdict: Verdict = Verdict.OK
+    stats_flags: int = 0
+    texture_refresh_pending: bool = False
+    image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
+    _t0: float = field(default=0.0, repr=False)
+
+    @property
+    def psnr_db(self) -> float:
+        return self.residual.psnr_db if self.residual is not None else 0.0
+
+    @property
+    def ssim(self) -> float:
+        return self.residual.ssim if self.residual is not None else 0.0
+
+    @property
+    def energy(self) -> float:
+        """The residual energy of the analysis, or the tracker's e standing in for it when not measured."""
+        if self.residual is not None:
+            return self.residual.energy
+        return max(0.0, self.error) if math.isfinite(self.error) else 0.0
+
+
+@dataclass
+class EncoderOutput:
+    """What one call gives, to publish in this order: the session's setup (info, texture) when this call
+    started the session, then the other packets (frames, stats, texture refreshes); and the reports of the
+    frames coded."""
+
+    setup: list[Packet] = field(default_factory=list)
+    packets: list[Packet] = field(default_factory=list)
+    frames: list[FrameReport] = field(default_factory=list)
+
+    @property
+    def session_started(self) -> bool:
+        return bool(self.setup)
+
+    @property
+    def all_packets(self) -> list[Packet]:
+        return self.setup + self.packets
+
+
+class Encoder:
+    """Frames in, protocol messages out. `frame_size` (W, H) and `fps` describe the source. Tracking by
+    default (automatic start, or `init`: a given first-frame fit); `replay`: a recorded parameter track,
+    frame i of which goes with the i-th frame given (frames may then be None: no texture, no analysis).
+
+    The session starts when the person model is ready (after the tracker's enrolment window, or at once for
+    a replay): that call's packets begin with `info` and `texture`. Frames of the enrolment window are not
+    sent. Single-threaded: call from one thread (the renderer of the analysis belongs to it), except
+    `request_intra`, which any thread may call."""
+
+    def __init__(self, frame_size, fps: float, config: EncoderConfig | None = None, *,
+                 init: InitialFit | None = None, replay: ParamTrack | None = None, detector=None):
+        self.config = config or EncoderConfig()
+        self.frame_size = (int(frame_size[0]), int(frame_size[1]))
+        self.fps = float(fps)
+        if replay is not None:
+            if tuple(replay.image_size) != self.frame_size:
+                raise EncoderError(f"the parameters are for {replay.image_size[0]}x{replay.image_size[1]} images, "
+                                   f"the frames are {self.frame_size[0]}x{self.frame_size[1]}")
+            self.feed = ReplayFeed(replay)
+        else:
+            self.feed = TrackedFeed(AamTracker(self.config.tracker, self.frame_size, self.fps, init, detector))
+        self.info: InfoMessage | None = None
+        self.texture: CapturedTexture | None = None      # the texture the decoder has now
+        self.analysis: AnalysisBySynthesis | None = None
+        self.quality_loop: QualityLoop | None = None
+        self.setup_bytes = {"info": 0, "texture": 0}     # the session's one-time messages
+        self.refreshes: list[int] = []       # seq of the frames after which a texture refresh went out
+        self.refresh_bytes = 0
+        self.frames_in = 0
+        self._coder: ParameterEncoder | None = None
+        self._q = None                       # the last frame's quantised vector (the noise gate's reference)
+        self._pending_refresh = False        # a refresh went out after the previous frame
+        self._to_analyse: list[FrameReport] = []
+
+    # ---- the codec ---------------------------------------------------------------------------------
+    @property
+    def started(self) -> bool:
+        return self.info is not None
+
+    @property
+    def tracker(self) -> AamTracker | None:
+        return self.feed.tracker if isinstance(self.feed, TrackedFeed) else None
+
+    def encode(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:
+        """Track (or replay) one source frame and code it. Returns the session setup when this frame made
+        the model ready, and the frame message once the session runs; frames before that give nothing."""
+        t0 = time.perf_counter()
+        capture_ns = time.time_ns() if capture_ns is None else int(capture_ns)
+        self._to_analyse = []                # frames whose analyse() the caller skipped stay not measured
+        index = self.frames_in
+        self.frames_in += 1
+        was_ready = self.feed.ready
+        f = self.feed.analyse(index, frame)
+        out = EncoderOutput()
+        if self.info is None:
+            if not self.feed.ready:
+                return out
+            out.setup = self._start_session()
+            if not was_ready:
+                return out                   # this frame finished the enrolment (seconds ago): not a live frame
+        report, packet = self._code(f, index, capture_ns, t0)
+        out.packets.append(packet)
+        out.frames.append(report)
+        return out
+
+    def analyse(self) -> EncoderOutput:
+        """The analysis-by-synthesis of the frames coded since the last call (Fig. 1): each one's residual,
+        the QualityLoop's verdict acted on (the tracker re-initialised, or a texture refresh whose message
+        follows), and its stats message."""
+        out = EncoderOutput()
+        for report in self._to_analyse:
+            report.published_ms = (time.perf_counter() - report._t0) * 1e3
+            t = time.perf_counter()
+            image = report.image
+            if self.analysis is not None and report.params is not None and image is not None:
+                r = self.analysis.compare(image, report.params)    # what the decoder draws, against the source
+                report.residual = r if r.valid else None
+            report.analysis_ms = (time.perf_counter() - t) * 1e3
+            if self.quality_loop is not None and self.analysis is not None:
+                report.verdict = self.quality_loop.observe(report.psnr_db, report.error,
+                                                           report.lost or report.params is None)
+            out.packets.append(encode_packet(StatsMessage.measured(
+                report.seq, self.info.epoch, report.psnr_db, report.ssim,
+                report.energy,
+                report.published_ms, min(report.iterations, 65535), report.stats_flags)))
+            if report.verdict is Verdict.REINITIALISE:
+                self.feed.reinitialise()
+            elif report.verdict is Verdict.REFRESH:
+                out.packets += self._refresh_texture(image, report)
+            report.total_ms = (time.perf_counter() - report._t0) * 1e3
+            out.frames.append(report)
+        self._to_analyse = []
+        return out
+
+    def process(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:
+        """`encode` then `analyse`: every packet of this frame in order (for offline use)."""
+        out = self.encode(frame, capture_ns)
+        after = self.analyse()
+        return EncoderOutput(out.setup, out.packets + after.packets, after.frames or out.frames)
+
+    def request_intra(self) -> None:
+        """The next coded frame will be intra (e.g. a decoder joined late); safe from any thread."""
+        if self._coder is not None:
+            self._coder.request_intra()
+
+    def close(self) -> None:
+        if self.analysis is not None:
+            self.analysis.close()
+            self.analysis = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- inside ------------------------------------------------------------------------------------
+    def _start_session(self) -> list[Packet]:
+        """Describe the session (info), cut the texture, set up the analysis-by-synthesis and the loop."""
+        feed, cfg = self.feed, self.config
+        source = feed.texture_source() if cfg.texture else None
+        try:
+            info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
+                                      intra_period=cfg.intra_period,
+                                      texture_size=TEXTURE_SIZE if source is not None else (0, 0))
+        except ProtocolError as e:
+            raise EncoderError(f"cannot describe this session: {e}") from None
+        self.info = info
+        self._coder = ParameterEncoder(info)
+        packets = [encode_packet(info)]
+        self.setup_bytes["info"] = len(packets[0].data)
+        if source is not None:
+            texture = self.texture = capture_texture(*source, info.epoch)
+            packets.append(texture.packet)
+            self.setup_bytes["texture"] = len(texture.packet.data)
+            if cfg.analysis:
+                self._start_analysis(texture.decoded)
+        return packets
+
+    def _start_analysis(self, decoded_texture: np.ndarray) -> None:
+        """The encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual, its threshold
+        learnt from the enrolment frames (quantised fits, decoded texture: what the decoder would have drawn)."""
+        info = self.info
+        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        self.analysis = AnalysisBySynthesis(*info.image_size, shape, decoded_texture)
+        enrolment = self.feed.enrolment()
+        psnrs = None
+        if enrolment:
+            q = info.quantiser
+            psnrs = [self.analysis.compare(image, q.dequantise(q.quantise(p))).psnr_db for image, p in enrolment]
+        self.quality_loop = QualityLoop.for_session(self.fps, psnrs, self.feed.threshold_info,
+                                                    self.config.texture_refresh,
+                                                    can_reinitialise=self.feed.can_reinitialise)
+
+    def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> tuple[FrameReport, Packet]:
+        """Quantise (with the noise gate) and code one frame; the report waits for its analysis."""
+        refreshed, self._pending_refresh = self._pending_refresh, False
+        quantiser = self.info.quantiser
+        if f.params is None:
+            msg = self._coder.encode(None, capture_ns=capture_ns, face_lost=True, texture_refresh_pending=refreshed)
+            self._q = None
+            sent = None
+        else:
+            x = np.asarray(f.params, float)
+            h = self.config.hysteresis
+            q = quantiser.quantise_hysteresis(x, self._q, h) if h > 0 else quantiser.quantise(x)
+            msg = self._coder.encode(q, capture_ns=capture_ns, texture_refresh_pending=refreshed)
+            self._q = q
+            sent = quantiser.dequantise(q)
+        packet = encode_packet(msg)
+        flags = ((STATS_LOST if f.lost else 0) | (STATS_REINITIALISED if f.reinitialised else 0)
+                 | (STATS_TEXTURE_REFRESHED if refreshed else 0))
+        report = FrameReport(msg.seq, index, capture_ns, sent, msg.intra, len(msg.coded), len(packet.data), f.lost,
+                             f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
+                             stats_flags=flags, texture_refresh_pending=refreshed, image=f.image, _t0=t0)
+        self._to_analyse.append(report)
+        return report, packet
+
+    def _refresh_texture(self, image, report: FrameReport) -> list[Packet]:
+        """A new texture cut from `image` at the parameters just sent (what the decoder has now), drawn with
+        from the next frame on, here and at the decoder."""
+        if self.analysis is None or image is None or report.params is None:
+            return []
+        w, h = self.frame_size
+        texture = self.texture = capture_texture(image, self.analysis.shape.project(report.params, w, h),
+                                                 self.info.epoch)
+        self.analysis.set_texture(texture.decoded)
+        self.refresh_bytes += len(texture.packet.data)
+        self.refreshes.append(report.seq)
+        self._pending_refresh = True
+        return [texture.packet]

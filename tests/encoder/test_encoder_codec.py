@@ -1,0 +1,178 @@
+"""encoder.Encoder and decoder.Decoder in one process, no Zenoh (the embedding API, Fig. 1): a synthetic sequence
+through both draws exactly the encoder's prediction; replays, face-lost frames, intra requests, the texture
+refresh after a lighting change, bad bytes at the decoder."""
+import math
+
+import numpy as np
+import pytest
+
+from common.params import FaceParams
+from decoder import Decoder, RenderedFrame
+from decoder.codec import EncoderLeft, EpochStarted, SetupNeeded, TextureArrived
+from encoder import Encoder, EncoderConfig
+from encoder.analysis_by_synthesis import Verdict, face_residual
+from encoder.tracker import InitialFit, TrackerConfig
+from protocol.keys import MessageKind
+from protocol.messages import FrameMessage, StatsMessage, decode_message
+from protocol.session import Presence
+from synthetic_material import synthetic_sequence
+
+SIZE, FRAMES = 256, 40
+
+
+def truth_start(truth) -> InitialFit:
+    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
+                      np.asarray(truth.shape, float))
+
+
+def run_pair(frames, encoder: Encoder, decoder: Decoder):
+    """Every frame through encoder.process and its packets through decoder.decode, in order: (encoder reports
+    by seq, rendered frames, decoder events, packets)."""
+    reports, rendered, events, packets = {}, [], [], []
+    for frame in frames:
+        out = encoder.process(frame)
+        packets += out.all_packets
+        for report in out.frames:
+            reports[report.seq] = report
+        for packet in out.all_packets:
+            for item in decoder.decode(packet.data, packet.kind):
+                (rendered if isinstance(item, RenderedFrame) else events).append(item)
+    for item in decoder.flush():
+        (rendered if isinstance(item, RenderedFrame) else events).append(item)
+    return reports, rendered, events, packets
+
+
+@pytest.fixture(scope="module")
+def tracked():
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0)
+    with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
+        result = run_pair(frames, enc, dec)
+        yield frames, truth, enc, dec, result
+
+
+def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
+    frames, truth, enc, dec, (reports, rendered, events, packets) = tracked
+    n_enrol = enc.tracker.n_enrol
+    assert [p.kind for p in packets[:2]] == [MessageKind.INFO, MessageKind.TEXTURE]
+    session = [e for e in events if not isinstance(e, SetupNeeded)]   # (the decoder asks for what is missing)
+    assert isinstance(session[0], EpochStarted) and isinstance(session[1], TextureArrived)
+    assert session[0].info == enc.info and np.array_equal(session[1].texture, enc.texture.decoded)
+    # the enrolment window is not sent; every later frame is, in order, none frozen
+    assert [reports[r.frame.seq].source_index for r in rendered] == list(range(n_enrol, FRAMES))
+    assert [r.frame.seq for r in rendered] == list(range(FRAMES - n_enrol)) and not any(r.frame.frozen for r in rendered)
+    for shown in rendered:
+        sent = reports[shown.frame.seq]
+        assert np.array_equal(shown.frame.params, sent.params)          # bit-identical dequantised parameters
+        r = face_residual(frames[sent.source_index], shown.rgb, shown.mask)
+        assert sent.residual is not None and r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
+        assert r.ssim == pytest.approx(sent.ssim, abs=1e-9)
+        assert sent.verdict is Verdict.OK and sent.published_ms >= sent.coded_ms > 0
+    assert np.mean([r.psnr_db for r in reports.values()]) > 28.0        # a fair picture of the synthetic face
+    # the stats carry the same residual; the decoder's report counts every frame
+    stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
+    assert [s.seq for s in stats] == sorted(reports)
+    assert all(math.isclose(s.psnr_db, reports[s.seq].psnr_db, rel_tol=1e-6) for s in stats)
+    assert dec.report.frames_received == len(rendered) and dec.frames_lost == 0
+
+
+def test_the_codec_objects_count_what_they_sent_and_received(tracked):
+    _, _, enc, dec, (reports, rendered, _, packets) = tracked
+    frame_bytes = [p.data for p in packets if p.kind is MessageKind.FRAMES]
+    assert sum(r.wire_bytes for r in reports.values()) == sum(map(len, frame_bytes))
+    assert sum(r.coded_bytes for r in reports.values()) == sum(len(decode_message(b).coded) for b in frame_bytes)
+    assert dec.report.coded_bytes == sum(r.coded_bytes for r in reports.values())
+    assert enc.setup_bytes["info"] == len(packets[0].data) and enc.setup_bytes["texture"] == len(packets[1].data)
+    assert reports[0].intra and sum(r.intra for r in reports.values()) == 1 + (len(reports) - 1) // enc.info.intra_period
+
+
+def test_a_replayed_track_codes_its_quantised_rows_and_a_lost_face_freezes_the_picture():
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    track = truth.__class__(truth.names, truth.params.copy(), truth.shape_names, truth.shape, truth.vertices,
+                            truth.image_size, truth.fps, {"lost": np.zeros(FRAMES, bool)})
+    track.tracker["lost"][10] = True
+    with Encoder((SIZE, SIZE), truth.fps, replay=track) as enc, Decoder() as dec:
+        reports, rendered, _, _ = run_pair(frames, enc, dec)
+    q = enc.info.quantiser
+    assert len(rendered) == FRAMES                    # a replay is ready at once: every frame is sent
+    for shown in rendered:
+        i = reports[shown.frame.seq].source_index
+        if i == 10:
+            assert shown.frame.face_lost and shown.frame.frozen
+            assert np.array_equal(shown.frame.params, q.dequantise(q.quantise(truth.params[9])))
+        else:
+            assert not shown.frame.frozen
+            assert np.array_equal(shown.frame.params, q.dequantise(q.quantise(truth.params[i])))
+    assert reports[11].intra                          # the frame after a lost face starts afresh
+    assert reports[10].params is None and reports[10].residual is None
+
+
+def test_request_intra_makes_the_next_frame_intra_and_no_analysis_leaves_frames_unmeasured():
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(analysis=False), replay=truth) as enc:
+        first = enc.process(frames[0])
+        assert first.session_started and first.frames[0].intra
+        assert not enc.process(frames[1]).frames[0].intra
+        enc.request_intra()
+        out = enc.process(frames[2])
+        assert out.frames[0].intra and out.frames[0].residual is None and enc.analysis is None
+        stats = decode_message(out.packets[-1].data)
+        assert isinstance(stats, StatsMessage) and stats.psnr_db == 0.0        # not measured
+        frame = decode_message(out.packets[0].data)
+        assert isinstance(frame, FrameMessage) and frame.seq == 2
+
+
+def test_a_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows():
+    frames, truth = synthetic_sequence(90, SIZE, 3)
+    dimmed = [np.clip(f.astype(np.float32) * (0.65 if i >= 50 else 1.0), 0, 255).astype(np.uint8)
+              for i, f in enumerate(frames)]
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.4), texture_refresh=True)
+    with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
+        reports, rendered, events, _ = run_pair(dimmed, enc, dec)
+    assert len(enc.refreshes) >= 1 and enc.refresh_bytes > 0
+    refresh = enc.refreshes[0]
+    assert reports[refresh].verdict is Verdict.REFRESH and reports[refresh].source_index >= 50
+    assert sum(isinstance(e, TextureArrived) for e in events) == 1 + len(enc.refreshes)
+    assert reports[refresh + 1].texture_refresh_pending
+    threshold = enc.quality_loop.threshold.psnr_db
+    assert all(r.psnr_db > threshold for s, r in reports.items() if refresh < s <= refresh + 10)
+    for shown in rendered:                            # the decoder follows the refresh: still the prediction
+        sent = reports[shown.frame.seq]
+        r = face_residual(dimmed[sent.source_index], shown.rgb, shown.mask)
+        assert r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
+
+
+def test_the_decoder_rejects_bad_bytes_keeps_going_and_reports_the_encoder_leaving(tracked):
+    _, _, _, _, (_, _, _, packets) = tracked
+    with Decoder(render=False) as dec:
+        assert dec.decode(b"not a message at all") == []
+        assert dec.decode(packets[0].data, MessageKind.FRAMES) == []      # info on the frames channel
+        items = [x for p in packets for x in dec.decode(p.data, p.kind)]
+        shown = [x for x in items if isinstance(x, RenderedFrame)]
+        assert shown and all(x.rgb is None and x.frame.params is not None for x in shown)
+        assert sum(dec.report.rejected.values()) == 2
+        assert isinstance(dec.deliver(Presence(False, 0.0))[0], EncoderLeft)
+
+
+def test_the_readme_embedding_example_prints_one_json_line_per_sent_frame(tmp_path):
+    """The README's embedding example, run as it stands on a synthetic video: one JSON line per frame after
+    the enrolment second, with the pose and the six AUs."""
+    import json
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from demo.synth_cli import write_video
+    frames, _ = synthetic_sequence(FRAMES, SIZE, 4)
+    write_video(str(tmp_path / "video.avi"), frames, 25.0, SIZE)
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    code = re.search(r"## Embedding.*?```python\n(.*?)```", readme, re.S).group(1)
+    code = re.sub(r'video = "[^"]*"', f'video = {str(tmp_path / "video.avi")!r}', code)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       cwd=Path(__file__).resolve().parents[2])
+    assert p.returncode == 0, p.stderr
+    lines = [json.loads(line) for line in p.stdout.splitlines()]
+    assert [x["seq"] for x in lines] == list(range(FRAMES - 25))
+    assert set(lines[0]["pose"]) == {"rx", "ry", "rz", "scale", "tx", "ty"} and len(lines[0]["aus"]) == 6
+    assert "jaw_drop" in lines[0]["aus"] and all(abs(x["pose"]["rx"]) < 0.5 for x in lines)
