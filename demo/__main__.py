@@ -1,11 +1,13 @@
-"""`python -m demo synth|loopback|bench ...`: test material, the loopback run and the benchmarks."""
+"""`python -m demo synth|loopback|bench|relay ...`: test material, the loopback run, the benchmarks and the
+counting (optionally impairing) link between encoder and decoder."""
 import sys
 
 from common.cli import dispatch, run
 
 COMMANDS = {"synth": ("demo.synth_cli", "synthetic ground truth (Sec. VIII)"),
             "loopback": ("demo.loopback_cli", "run the encoder/decoder pair over Zenoh and report"),
-            "bench": ("demo.bench_cli", "measure everything on this machine")}
+            "bench": ("demo.bench_cli", "measure everything on this machine"),
+            "relay": ("demo.relay_cli", "count (and impair) the bytes between encoder and decoder")}
 
 
 def main(argv=None):
