@@ -13,6 +13,12 @@ real protocol coder (protocol.parameter_coder) plus the texture message (protoco
 dequantised parameters and the decoded texture). For the synthetic clip that uses the truth parameters
 (tracking error excluded: an upper bound); for franck, per-frame dlib landmark fits (common.landmark_fit).
 `run(quick, ours=..., targets=...)` accepts the loopback's figures instead.
+
+Each rate point is also measured at the socket (demo.benchmarks.codec_transport): the codec's packets, one
+Zenoh put per frame with our frames key's QoS, through the byte-counting relay; "bits at equal face quality"
+compares socket bytes with socket bytes (ours: the loopback's socket_bitrate_bps when given, else our coded
+parameters and texture through the same link), the bitstream-only figures beside them. SVT-AV1 at CRF 63,
+its lowest useful rate, is a named operating point besides the rate curve.
 """
 from __future__ import annotations
 
@@ -23,6 +29,8 @@ from dataclasses import dataclass, field
 from fractions import Fraction
 
 import numpy as np
+
+from demo.benchmarks import codec_transport
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRANCK = os.path.join(ROOT, "..", "shared", "data", "franck.mp4")
@@ -44,6 +52,14 @@ CODECS: dict[str, tuple[str, str, dict]] = {
     "VP9 (libvpx-vp9)": ("libvpx-vp9", "libvpx-vp9", {"deadline": "realtime", "cpu-used": "6",
                                                        "lag-in-frames": "0", "row-mt": "1"}),
 }
+# Named operating points beside each codec's rate curve (not interpolated with it): name -> (options, bit_rate).
+# SVT-AV1 at CRF 63, its lowest useful rate: in its low-delay structure (rc=0: CRF), and with the library's
+# defaults (default preset, random-access structure with its look-ahead: not low delay), the setting the
+# team's yardstick compares against.
+OPERATING_POINTS: dict[str, dict[str, tuple[dict, int]]] = {
+    "AV1 (libsvtav1)": {"crf63": ({"preset": "8", "crf": "63", "svtav1-params": "pred-struct=1:rc=0"}, 0),
+                        "crf63, library defaults": ({"crf": "63"}, 0)},
+}
 
 
 @dataclass
@@ -56,6 +72,7 @@ class Clip:
     masks: list
     fps: float
     ours: dict = field(default_factory=dict)
+    our_payloads: dict = field(default_factory=dict)   # "frames": coded parameters per frame, "texture": bytes
 
 
 # ---- measuring ----------------------------------------------------------------------------------
@@ -83,16 +100,19 @@ def available(encoder: str, decoder: str) -> str | None:
     return None
 
 
-def encode_decode(frames, fps: float, encoder: str, decoder: str, options: dict, bitrate_bps: int):
-    """Encode RGB frames with one codec at an average bitrate and decode them back. Returns (decoded
-    RGB frames, packet sizes in bytes per frame in coding order, encode+decode seconds)."""
+def encode_decode(frames, fps: float, encoder: str, decoder: str, options: dict, bitrate_bps: int,
+                  packets: list | None = None):
+    """Encode RGB frames with one codec at an average bitrate (0: the options' own rate control) and decode them
+    back. Returns (decoded RGB frames, packet sizes in bytes per frame in coding order, encode+decode seconds);
+    `packets`, when given, receives each packet's bytes."""
     import av
     h, w = frames[0].shape[:2]
     rate = Fraction(fps).limit_denominator(1001)
     enc = av.CodecContext.create(encoder, "w")
     enc.width, enc.height, enc.pix_fmt = w, h, "yuv420p"
     enc.time_base, enc.framerate = 1 / rate, rate
-    enc.bit_rate = int(bitrate_bps)
+    if bitrate_bps:
+        enc.bit_rate = int(bitrate_bps)
     enc.gop_size = 10 * len(frames)        # one key frame: a call, not a broadcast
     enc.max_b_frames = 0
     enc.thread_count = 2
@@ -102,9 +122,11 @@ def encode_decode(frames, fps: float, encoder: str, decoder: str, options: dict,
     sizes, out = [], []
     t0 = time.perf_counter()
 
-    def drain(packets):
-        for packet in packets:
+    def drain(coded):
+        for packet in coded:
             sizes.append(packet.size)
+            if packets is not None:
+                packets.append(bytes(packet))
             out.extend(f.to_ndarray(format="rgb24") for f in dec.decode(packet))
 
     for i, rgb in enumerate(frames):
@@ -119,33 +141,43 @@ def encode_decode(frames, fps: float, encoder: str, decoder: str, options: dict,
     return out, sizes, time.perf_counter() - t0
 
 
+def measure_point(clip: Clip, encoder: str, decoder: str, options: dict, bitrate_bps: int,
+                  link: codec_transport.PacketLink) -> dict:
+    """One operating point: bitstream and socket rates, the key frame, face quality, codec speed."""
+    duration = len(clip.frames) / clip.fps
+    packets: list = []
+    try:
+        decoded, sizes, seconds = encode_decode(clip.frames, clip.fps, encoder, decoder, options, bitrate_bps,
+                                                packets)
+    except Exception as exc:          # av.error.FFmpegError: a setting this build refuses
+        return {"error": " ".join(str(exc).split())[:300]}
+    if len(decoded) < len(clip.frames):
+        return {"error": f"decoded {len(decoded)} of {len(clip.frames)} frames"}
+    total = 8.0 * sum(sizes)
+    first = 8.0 * sizes[0]
+    q = face_quality(clip.frames, decoded[:len(clip.frames)], clip.masks)
+    return {"bitrate_bps": total / duration,
+            # the key frame spread over AMORTISE_S like our texture, the rest at its own rate
+            "bitrate_60s_bps": (total - first) / duration + first / AMORTISE_S,
+            "key_frame_bytes": int(sizes[0]),
+            **codec_transport.socket_figures(link.send(packets), duration, AMORTISE_S),
+            "psnr_db": q["psnr_db"], "psnr_db_min": q["psnr_db_min"], "ssim": q["ssim"],
+            "fps": len(clip.frames) / seconds}
+
+
 def measure_codec(clip: Clip, name: str, bitrates_kbps) -> dict:
     encoder, decoder, options = CODECS[name]
     missing = available(encoder, decoder)
     if missing:
         return {"available": False, "reason": missing}
-    duration = len(clip.frames) / clip.fps
-    points = []
-    for kbps in bitrates_kbps:
-        try:
-            decoded, sizes, seconds = encode_decode(clip.frames, clip.fps, encoder, decoder, options, kbps * 1000)
-        except Exception as exc:          # av.error.FFmpegError: a setting this build refuses
-            points.append({"requested_kbps": kbps, "error": " ".join(str(exc).split())[:300]})
-            continue
-        if len(decoded) < len(clip.frames):
-            points.append({"requested_kbps": kbps, "error": f"decoded {len(decoded)} of {len(clip.frames)} frames"})
-            continue
-        total = 8.0 * sum(sizes)
-        first = 8.0 * sizes[0]
-        q = face_quality(clip.frames, decoded[:len(clip.frames)], clip.masks)
-        points.append({"requested_kbps": kbps,
-                       "bitrate_bps": total / duration,
-                       # the key frame spread over AMORTISE_S like our texture, the rest at its own rate
-                       "bitrate_60s_bps": (total - first) / duration + first / AMORTISE_S,
-                       "key_frame_bytes": int(sizes[0]),
-                       "psnr_db": q["psnr_db"], "psnr_db_min": q["psnr_db_min"], "ssim": q["ssim"],
-                       "fps": len(clip.frames) / seconds})
-    return {"available": True, "encoder": encoder, "decoder": decoder, "options": options, "points": points}
+    with codec_transport.PacketLink() as link:
+        points = [{"requested_kbps": kbps, **measure_point(clip, encoder, decoder, options, kbps * 1000, link)}
+                  for kbps in bitrates_kbps]
+        named = {label: {"options": opts, **measure_point(clip, encoder, decoder, opts, rate, link)}
+                 for label, (opts, rate) in OPERATING_POINTS.get(name, {}).items()}
+        transport = codec_transport.link_figures(link)
+    return {"available": True, "encoder": encoder, "decoder": decoder, "options": options, "points": points,
+            "named": named, "transport": transport}
 
 
 def needed_bitrate(points, key: str, target: float, rate: str = "bitrate_60s_bps") -> dict:
@@ -173,25 +205,28 @@ def coded_parameter_bitrate(params: np.ndarray, au_names, image_size, fps, shape
     from protocol.parameter_coder import ParameterEncoder
     info = InfoMessage.create(au_names, image_size, fps, shape_names, shape)
     enc = ParameterEncoder(info)
-    bits, rows = 0, []
+    payloads, rows = [], []
     for row in params:
         q = enc.quantise(row)
-        bits += 8 * len(enc.encode(q).coded)
+        payloads.append(bytes(enc.encode(q).coded))
         rows.append(info.quantiser.dequantise(q))
-    return {"bitrate_bps": bits / (len(params) / fps), "dequantised": np.array(rows)}
+    bits = 8 * sum(map(len, payloads))
+    return {"bitrate_bps": bits / (len(params) / fps), "dequantised": np.array(rows), "payloads": payloads}
 
 
 def coded_texture(texture: np.ndarray):
-    """(bytes of the texture message payload, the texture the decoder gets back)."""
+    """(the texture message's payload bytes, the texture the decoder gets back)."""
     from protocol.texture import decode_texture, encode_texture
     msg = encode_texture(texture, 0)
-    return len(msg.data), decode_texture(msg)
+    return bytes(msg.data), decode_texture(msg)
 
 
-def _ours(clip_frames, masks, shape, params, texture, au_names, size, fps, shape_names, sigma, source) -> dict:
+def _ours(clip_frames, masks, shape, params, texture, au_names, size, fps, shape_names, sigma, source) -> tuple:
+    """(our figures, our payloads: {"frames": coded parameters per frame, "texture": bytes})."""
     from common.renderer import Renderer
     coded = coded_parameter_bitrate(params, au_names, size, fps, shape_names, sigma)
-    texture_bytes, decoded_texture = coded_texture(texture)
+    texture_data, decoded_texture = coded_texture(texture)
+    texture_bytes = len(texture_data)
     decoded, coverage = [], []
     with Renderer(*size) as renderer:
         renderer.set_texture(decoded_texture)
@@ -203,7 +238,7 @@ def _ours(clip_frames, masks, shape, params, texture, au_names, size, fps, shape
     return {"parameters_bps": coded["bitrate_bps"], "texture_bytes": texture_bytes,
             "bitrate_bps": coded["bitrate_bps"] + 8.0 * texture_bytes / AMORTISE_S,
             "psnr_db": q["psnr_db"], "ssim": q["ssim"], "mask_covered": float(np.mean(coverage)),
-            "source": source}
+            "source": source}, {"frames": coded["payloads"], "texture": texture_data}
 
 
 def synthetic_clip(seconds: float) -> Clip:
@@ -224,10 +259,11 @@ def synthetic_clip(seconds: float) -> Clip:
     seq.close()
     clip = Clip("synthetic", f"demo.synthetic astronaut, gentle, {size}x{size} {fps:g} fps, {len(frames)} frames",
                 frames, masks, fps)
-    clip.ours = _ours(frames, masks, shape, truth.params, seq.texture, truth.au_names, (size, size), fps,
-                      truth.shape_names, truth.shape,
-                      "measured here: truth parameters through the protocol coder + WebP texture "
-                      "(tracking error excluded: an upper bound on our quality)")
+    clip.ours, clip.our_payloads = _ours(
+        frames, masks, shape, truth.params, seq.texture, truth.au_names, (size, size), fps,
+        truth.shape_names, truth.shape,
+        "measured here: truth parameters through the protocol coder + WebP texture "
+        "(tracking error excluded: an upper bound on our quality)")
     return clip
 
 
@@ -278,17 +314,19 @@ def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
         init = fit.params
         params.append(fit.params.vector())
     clip = Clip("franck", f"franck.mp4 frames 0-{len(frames) - 1}, {w}x{h} {fps:g} fps", frames, masks, fps)
-    clip.ours = _ours(frames, masks, shape, np.array(params), source.texture, PAPER_AUS, (w, h), fps,
-                      source.fit.su_names, source.fit.sigma,
-                      "measured here: per-frame dlib landmark fits through the protocol coder + the WebP "
-                      "texture of frame 0 (a stand-in for the AAM track until the loopback runs on franck)")
+    clip.ours, clip.our_payloads = _ours(
+        frames, masks, shape, np.array(params), source.texture, PAPER_AUS, (w, h), fps,
+        source.fit.su_names, source.fit.sigma,
+        "measured here: per-frame dlib landmark fits through the protocol coder + the WebP "
+        "texture of frame 0 (a stand-in for the AAM track until the loopback runs on franck)")
     return clip
 
 
 # ---- the benchmark ------------------------------------------------------------------------------
 def run(quick: bool = False, ours: dict | None = None, targets: dict | None = None) -> dict:
-    """`ours` {clip name: {"bitrate_bps", "psnr_db", "ssim", "source"}} replaces our figures measured here
-    (e.g. the loopback's); `targets` {clip name: {"psnr_db", "ssim"}} adds targets besides the default."""
+    """`ours` {clip name: {"bitrate_bps", "psnr_db", "ssim", "source"[, "socket_bitrate_bps"]}} replaces our
+    figures measured here (e.g. the loopback's; its socket_bitrate_bps, when given, is ours at the socket);
+    `targets` {clip name: {"psnr_db", "ssim"}} adds targets besides the default."""
     os.environ.setdefault("SVT_LOG", "1")        # SVT-AV1: errors only on stderr
     try:
         import av.logging
@@ -318,17 +356,25 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
             entry["ours_estimate"] = estimate
         if targets and clip.name in targets:
             entry["targets"]["given"] = dict(targets[clip.name])
+        duration = len(clip.frames) / clip.fps
+        entry["ours_socket"] = ({"socket_bps": float(our["socket_bitrate_bps"]), "source": our["source"]}
+                                if "socket_bitrate_bps" in our else
+                                codec_transport.ours_on_socket(clip.our_payloads["frames"],
+                                                               clip.our_payloads["texture"], duration, AMORTISE_S))
         for name in CODECS:
             entry["codecs"][name] = codec = measure_codec(clip, name, bitrates)
             if not codec["available"]:
                 continue
-            codec["needed"] = {}
+            codec["needed"], codec["needed_socket"] = {}, {}
             for label, target in entry["targets"].items():
-                need = {key: needed_bitrate(codec["points"], key, value) for key, value in target.items()}
-                for n in need.values():
-                    if n["bitrate_bps"] is not None:
-                        n["ratio_to_ours"] = n["bitrate_bps"] / our["bitrate_bps"]
-                codec["needed"][label] = need
+                for needed, rate, base in ((codec["needed"], "bitrate_60s_bps", our["bitrate_bps"]),
+                                           (codec["needed_socket"], "socket_60s_bps",
+                                            entry["ours_socket"]["socket_bps"])):
+                    need = {key: needed_bitrate(codec["points"], key, value, rate) for key, value in target.items()}
+                    for n in need.values():
+                        if n["bitrate_bps"] is not None:
+                            n["ratio_to_ours"] = n["bitrate_bps"] / base
+                    needed[label] = need
         result["clips"][clip.name] = entry
     return result
 
@@ -340,48 +386,67 @@ def _need_text(n: dict) -> str:
     return f"{prefix}{n['bitrate_bps'] / 1e3:.1f} kbit/s ({prefix}{n['ratio_to_ours']:.0f}x)"
 
 
+def _point_row(name: str, requested, p: dict) -> str:
+    if "error" in p:
+        return f"| {name} | {requested} | failed: {p['error']} | | | | | | |"
+    return (f"| {name} | {requested} | {p['bitrate_bps'] / 1e3:.1f} ({p['bitrate_60s_bps'] / 1e3:.1f}) | "
+            f"{p['socket_bps'] / 1e3:.1f} ({p['socket_60s_bps'] / 1e3:.1f}) | {p['key_frame_bytes']} | "
+            f"{p['framing_bytes_per_packet']:.1f} | {p['psnr_db']:.2f} | {p['ssim']:.3f} | {p['fps']:.0f} |")
+
+
 def markdown(result: dict) -> str:
-    lines = ["### Codec comparison: face-region quality against bitrate", ""]
+    lines = ["### Codec comparison: face-region quality against bitrate, in the bitstream and at the socket", ""]
     for clip_name, clip in result["clips"].items():
         our = clip["ours"]
+        sock = clip["ours_socket"]
         lines += [f"**{clip_name}**: {clip['description']}.", "",
                   f"Ours: {our['bitrate_bps']:.0f} bit/s (parameters {our.get('parameters_bps', float('nan')):.0f} "
                   f"bit/s + texture {our.get('texture_bytes', 0)} B over {result['amortise_s']:.0f} s), "
                   f"face PSNR {our['psnr_db']:.2f} dB, SSIM {our['ssim']:.3f}"
                   + (f", model covers {100 * our['mask_covered']:.0f} % of the mask" if "mask_covered" in our else "")
-                  + f" - {our['source']}.", ""]
+                  + f" - {our['source']}.", "",
+                  f"Ours at the socket: {sock['socket_bps']:.0f} bit/s"
+                  + (f" ({sock['framing_bytes_per_packet']:.1f} B of Zenoh framing per put)"
+                     if "framing_bytes_per_packet" in sock else "") + f" - {sock['source']}.", ""]
         if "ours_estimate" in clip:
             e = clip["ours_estimate"]
             lines += [f"(This bench's own estimate: {e['bitrate_bps']:.0f} bit/s, face PSNR {e['psnr_db']:.2f} dB, "
                       f"SSIM {e['ssim']:.3f} - {e['source']}.)", ""]
-        lines += ["| codec | requested kbit/s | coded kbit/s (key frame over 60 s) | key frame B | face PSNR dB | "
-                  "SSIM | enc+dec fps |", "|---|---|---|---|---|---|---|"]
+        lines += ["| codec | requested kbit/s | bitstream kbit/s (key frame over 60 s) | socket kbit/s (key frame "
+                  "over 60 s) | key frame B | framing B/packet | face PSNR dB | SSIM | enc+dec fps |",
+                  "|---|---|---|---|---|---|---|---|---|"]
         for name, codec in clip["codecs"].items():
             if not codec["available"]:
-                lines.append(f"| {name} | unavailable: {codec['reason']} | | | | | |")
+                lines.append(f"| {name} | unavailable: {codec['reason']} | | | | | | | |")
                 continue
-            for p in codec["points"]:
-                if "error" in p:
-                    lines.append(f"| {name} | {p['requested_kbps']} | failed: {p['error']} | | | | |")
-                    continue
-                lines.append(f"| {name} | {p['requested_kbps']} | {p['bitrate_bps'] / 1e3:.1f} "
-                             f"({p['bitrate_60s_bps'] / 1e3:.1f}) | {p['key_frame_bytes']} | {p['psnr_db']:.2f} | "
-                             f"{p['ssim']:.3f} | {p['fps']:.0f} |")
-        lines += ["", "Bitrate each codec needs for a target (key frame over 60 s) and its ratio to ours:", ""]
+            lines += [_point_row(name, p["requested_kbps"], p) for p in codec["points"]]
+            lines += [_point_row(name, label, p) for label, p in codec.get("named", {}).items()]
+        lines += ["", "Bitrate each codec needs for a target (key frame over 60 s) and its ratio to ours: at the "
+                  "socket (against ours at the socket), then the bitstream alone (against our coded bits):", ""]
         labels = list(clip["targets"])
-        header = "| codec | " + " | ".join(
+        header = "| codec | basis | " + " | ".join(
             f"{label}: PSNR {clip['targets'][label]['psnr_db']:.1f} dB | {label}: SSIM {clip['targets'][label]['ssim']:.3f}"
             for label in labels) + " |"
-        lines += [header, "|---|" + "---|---|" * len(labels)]
+        lines += [header, "|---|---|" + "---|---|" * len(labels)]
         for name, codec in clip["codecs"].items():
             if not codec["available"]:
-                lines.append(f"| {name} | unavailable |" + " |" * (2 * len(labels) - 1))
+                lines.append(f"| {name} | unavailable | |" + " |" * (2 * len(labels) - 1))
                 continue
-            cells = []
-            for label in labels:
-                need = codec["needed"][label]
-                cells += [_need_text(need["psnr_db"]), _need_text(need["ssim"])]
-            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+            for basis, key in (("socket", "needed_socket"), ("bitstream", "needed")):
+                cells = []
+                for label in labels:
+                    need = codec[key][label]
+                    cells += [_need_text(need["psnr_db"]), _need_text(need["ssim"])]
+                lines.append(f"| {name} | {basis} | " + " | ".join(cells) + " |")
+        transport = next((c["transport"] for c in clip["codecs"].values() if c.get("available")), None)
+        if transport:
+            lines += ["", f"Socket: every byte both ways on the {transport['link']} between a publisher "
+                      f"({transport['qos']}) and a listening subscriber, one put per packet, published "
+                      f"{1e3 * transport['pace_s']:g} ms apart; the setup (Zenoh's handshake and declarations, "
+                      f"{transport['setup_up_bytes']} B up + {transport['setup_down_bytes']} B down per link) is not "
+                      f"in the rates; the receiver's keep-alives ran at "
+                      f"{transport['keepalive']['down_bps']:.0f} bit/s over {transport['keepalive']['seconds']:.1f} s "
+                      "(not in the rates either)."]
         lines.append("")
     if "franck" in result:
         lines += [f"franck: {result['franck']}.", ""]
@@ -391,9 +456,13 @@ def markdown(result: dict) -> str:
               "estimate), 'given' a target passed to run(). '<=' : the codec's "
               "lowest measured rate already reaches the target; '>' : its highest does not. Quality is the mean "
               "over frames over the face mask (rendered truth mask; franck: hull of dlib's 68 points); codecs "
-              "in average-bitrate mode (SVT-AV1: CBR, the only mode of its low-delay structure), low delay, one key "
-              "frame, via PyAV; 'coded' counts every packet byte over the clip, '(key frame over 60 s)' spreads the "
-              "first frame over a 60 s call like our texture - the ratios use that one."]
+              "in average-bitrate mode (SVT-AV1: CBR, its only bitrate mode in the low-delay structure), low delay, "
+              "one key frame, via PyAV; 'bitstream' counts every packet byte over the clip, 'socket' every byte on "
+              "the link, "
+              "'(key frame over 60 s)' spreads the first frame over a 60 s call like our texture - the ratios use "
+              "that one. Named points (crf63: SVT-AV1 at CRF 63 in its low-delay structure; 'crf63, library "
+              "defaults': the library's default preset and random-access structure, not low delay) stand beside "
+              "the rate curves and are not interpolated with them."]
     return "\n".join(lines)
 
 
