@@ -33,8 +33,9 @@ from protocol.session import Delivery, Presence
 
 @dataclass
 class RenderedFrame:
-    """One decoded frame as drawn: the decoded frame (seq, parameters p', frozen, capture time ...), its
-    picture (None when the Decoder does not render) and face mask, and when it was drawn (Unix seconds)."""
+    """One decoded frame as drawn: the decoded frame (seq, parameters p' - None for a face-lost frame before
+    any face, drawn blank - frozen, capture time ...), its picture (None when the Decoder does not render) and
+    face mask, and when it was drawn (Unix seconds)."""
 
     frame: DecodedFrame
     rgb: np.ndarray | None
@@ -130,14 +131,14 @@ class Decoder:
         info = self.info
         if info is None or f.epoch != info.epoch:
             return None          # not this epoch's (cannot happen in the Receiver's order; defensive)
-        if f.params is None:     # before the first decodable (intra) frame of this epoch
+        if f.params is None and not f.face_lost:     # before the first decodable (intra) frame of this epoch
             self.report.frames_waiting_intra += 1
             return None
         rgb = mask = None
         if self.render:
-            rgb, mask = self.animator.draw(f.params)
+            rgb, mask = self.animator.draw(f.params)     # no face seen yet in this epoch (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())
-        self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen)
+        self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen, f.capture_time, shown.rendered_time)
         if self.report.first_rendered_intra_pos is None:
             self.report.first_rendered_intra_pos = f.intra_pos
         return shown

@@ -19,14 +19,17 @@ class DecodeRecord:
 
     def add(self, shown: RenderedFrame) -> None:
         f = shown.frame
-        self.rows.append((f.seq, f.epoch, f.params.copy(), f.frozen, shown.latency_ms, shown.decoder_ms))
+        params = None if f.params is None else f.params.copy()     # None: no face seen yet (a NaN row)
+        self.rows.append((f.seq, f.epoch, params, f.frozen, shown.latency_ms, shown.decoder_ms))
 
     def save(self, path, info: InfoMessage) -> None:
         shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         w, h = info.image_size
         rows = [r for r in self.rows if r[1] == info.epoch]     # the last epoch (its parameter names)
-        params = np.array([r[2] for r in rows], float).reshape(-1, info.n_params)
-        verts = np.array([shape.project(p, w, h) for p in params]).reshape(-1, 113, 2)
+        nan = np.full(info.n_params, np.nan)
+        params = np.array([nan if r[2] is None else r[2] for r in rows], float).reshape(-1, info.n_params)
+        verts = np.array([shape.project(p, w, h) if np.all(np.isfinite(p)) else np.full((113, 2), np.nan)
+                          for p in params]).reshape(-1, 113, 2)
         ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float), verts, (w, h),
                    info.fps, {"seq": np.array([r[0] for r in rows], np.int64),
                               "frozen": np.array([r[3] for r in rows], bool),

@@ -37,7 +37,9 @@ class DecoderReport:
         self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
         self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
         self.setup_bytes = 0              # info + texture messages accepted
-        self.latency_ms: list[float] = []     # capture -> frame rendered
+        self.latency_ms: list[float] = []     # capture -> frame rendered, steady state (see `rendered`)
+        self.startup_ms: float | None = None  # the first frame's capture -> rendered (its start-up delay)
+        self.frames_startup = 0               # frames captured before the first one was rendered
         self.transport_ms: list[float] = []   # encoder put -> sample here (Zenoh timestamp)
         self.decode_ms: list[float] = []      # message in -> frame rendered, in this process
         self.first_capture: float | None = None
@@ -48,6 +50,7 @@ class DecoderReport:
         self.encoder_left = 0
         self.rejected: dict[str, int] = {}
         self.first_rendered_intra_pos: int | None = None   # intra_pos of the first frame drawn with a face
+        self._first_rendered: float | None = None
 
     def encoder_stats(self, msg) -> None:
         """A stats message of the followed encoder: its analysis-by-synthesis PSNR (0 = not measured)."""
@@ -68,11 +71,20 @@ class DecoderReport:
         self.first_capture = capture if self.first_capture is None else min(self.first_capture, capture)
         self.last_capture = capture if self.last_capture is None else max(self.last_capture, capture)
 
-    def rendered(self, latency_ms: float, decode_ms: float, frozen: bool) -> None:
+    def rendered(self, latency_ms: float, decode_ms: float, frozen: bool, capture: float | None = None,
+                 at: float | None = None) -> None:
+        """A frame drawn `latency_ms` after its capture. The first one's latency is the start-up delay; the
+        steady state is the frames captured after it was drawn (`capture`, `at`: Unix seconds), the others
+        having waited at the encoder for the session to start."""
         self.frames_rendered += 1
         self.frames_frozen += int(frozen)
-        self.latency_ms.append(latency_ms)
         self.decode_ms.append(decode_ms)
+        if self.startup_ms is None:
+            self.startup_ms, self._first_rendered = float(latency_ms), at
+        if capture is None or self._first_rendered is None or capture >= self._first_rendered:
+            self.latency_ms.append(latency_ms)
+        else:
+            self.frames_startup += 1
 
     def as_dict(self, frames_lost: int, frames_late: int = 0, fps_nominal: float | None = None) -> dict:
         n = self.frames_received
@@ -93,6 +105,8 @@ class DecoderReport:
             "wire_bitrate_bps": finite(8.0 * self.wire_bytes / duration) if duration > 0 else 0.0,
             "setup_bytes": self.setup_bytes,
             "latency_ms": percentiles(self.latency_ms),
+            "startup_ms": finite(self.startup_ms) if self.startup_ms is not None else 0.0,
+            "frames_startup": self.frames_startup,
             "transport_ms": percentiles(self.transport_ms),
             "decoder_ms_per_frame": {k: v for k, v in percentiles(self.decode_ms).items() if k in ("p50", "p99")},
             "stats_received": self.stats_received,

@@ -39,8 +39,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--report", metavar="FILE", default=None, help="report JSON (default DIR/report.json)")
     p.add_argument("--seconds", type=float, default=None, metavar="S",
                    help=f"embedded default: its length (default {DEFAULT_SECONDS:g} s); a file: send at most S s "
-                        "of it after the enrolment; a camera: stop after S s (default: at Ctrl-C)")
-    p.add_argument("--frames", type=int, default=None, metavar="N", help="send at most N frames (after the enrolment)")
+                        "of it (from its first frame); a camera: stop after S s (default: at Ctrl-C)")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="send at most N frames (from the first)")
     p.add_argument("--truth", metavar="FILE", help="truth parameters of INPUT (default: truth.npz beside it, if any)")
     p.add_argument("--auto-init", action="store_true",
                    help="initialise the tracker automatically (dlib) even where truth exists (default there: "
@@ -196,9 +196,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
                        texture_refresh=texture_refresh, timeout=timeout,
                        save_source=camera if record_source is None else bool(record_source),
                        extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else (), pin=pin)
-    expected = send_frames
-    if expected is None and count is not None:
-        expected = max(1, count - int(round((enrol_seconds or 1.0) * fps)))
+    expected = send_frames if send_frames is not None else count          # every source frame is sent
     stop = stop or threading.Event()
     timer = None
     if camera and seconds is not None:

@@ -16,7 +16,7 @@ import numpy as np
 from decoder.report import percentiles
 
 REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",
-               "texture_bytes", "setup_bytes", "latency_ms", "psnr_db", "encoder_residual_psnr_db",
+               "texture_bytes", "setup_bytes", "startup_ms", "latency_ms", "psnr_db", "encoder_residual_psnr_db",
                "encoder_ms_per_frame", "decoder_ms_per_frame", "iterations_per_frame")
 
 # Issue 6's targets, on the embedded default at 25 fps
@@ -132,6 +132,10 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
             if image is None:
                 break
             decoded = np.asarray(rendered[k])
+            if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
+                if on_frame is not None:
+                    on_frame(image, decoded, np.zeros((h, w), bool))
+                continue
             vertices, depth = shape.project_with_depth(dparams[k], w, h)
             _, mask = renderer.render(vertices, depth)        # where the decoder drew the face
             r = face_residual(image, decoded, mask)
@@ -174,6 +178,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "texture_bytes": int(sent["texture_bytes"]),
         "setup_bytes": int(sent["info_bytes"]) + int(sent["texture_bytes"]),
         "latency_ms": dict(drep["latency_ms"]),
+        "startup_ms": float(drep.get("startup_ms", 0.0)),
         "psnr_db": _stat(decoder_psnr),
         "encoder_residual_psnr_db": _stat(enc_psnr),
         "encoder_ms_per_frame": _p50_p99(sent["total_ms"]),
@@ -186,6 +191,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "nominal_fps": nominal_fps,
         "sent_fps": measured_fps,
         "frames_rendered": int(drep.get("frames_rendered", len(dseq))),
+        "frames_startup": int(drep.get("frames_startup", 0)),
+        "first_source_index": int(sent["source_index"][0]) if n_sent else -1,
         "frames_compared": int(np.isfinite(decoder_psnr).sum()),
         "frames_face_lost": int((~tracked).sum()),
         "ssim": float(np.nanmean(decoder_ssim)) if np.isfinite(decoder_ssim).any() else 0.0,
@@ -275,8 +282,10 @@ def summary_table(report: dict, title: str = "") -> str:
         ("texture / setup bytes", f"{r['texture_bytes']} / {r['setup_bytes']}"),
         ("texture refreshes", f"{r['texture_refreshes']} ({r['texture_refresh_bytes']} bytes; params + "
                               f"refreshes {r['total_bitrate_bps']:.0f} bit/s)"),
+        ("start-up: first frame's latency (ms)", f"{r['startup_ms']:.1f} (frame {r['first_source_index']} of the "
+                                                f"source; {r['frames_startup']} frames held for the start)"),
         ("latency capture->rendered (ms)", f"p50 {lat['p50']:.2f}  p95 {lat['p95']:.2f}  p99 {lat['p99']:.2f}  "
-                                          f"max {lat['max']:.2f}"),
+                                          f"max {lat['max']:.2f} (steady state)"),
         ("face PSNR, decoder (dB)", f"mean {r['psnr_db']['mean']:.2f}  min {r['psnr_db']['min']:.2f}  "
                                     f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
         ("face PSNR, encoder predicted (dB)", f"mean {r['encoder_residual_psnr_db']['mean']:.2f}  "

@@ -229,6 +229,15 @@ class QualityLoop:
                    reinit_cooldown=second, refresh_cooldown=2 * second,
                    learn_frames=0 if threshold is not None else second, can_reinitialise=can_reinitialise)
 
+    @property
+    def knows_fits(self) -> bool:
+        """Whether the good-fit bound comes from the tracker's figures (else every fit counts as good)."""
+        return math.isfinite(self.good_error)
+
+    def learn_fits(self, threshold_info: dict | None) -> None:
+        """The good-fit bound from the tracker's enrolment figures, once they exist."""
+        self.good_error = good_fit_error(threshold_info)
+
     def observe(self, psnr_db: float, error: float = math.nan, lost: bool = False) -> Verdict:
         self.frames += 1
         self._since_reinit += 1

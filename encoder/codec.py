@@ -10,7 +10,7 @@ decoder will show) and the QualityLoop, and acts on the loop's verdicts itself. 
         publish(out.all_packets)              # each a protocol.messages.Packet (channel + bytes)
         publish(encoder.analyse().packets)    # Fig. 1's loop on the frame just sent: its stats (and a refresh)
 
-`process(frame)` is both calls in one. The frame goes out before its analysis-by-synthesis runs, so the
+`process(frame)` is both calls in one; `flush()` ends the input (frames still held go out). The frame goes out before its analysis-by-synthesis runs, so the
 analysis adds nothing to the latency; a caller short of time may skip `analyse()` (the frame then counts as
 not measured).
 """
@@ -48,6 +48,7 @@ class EncoderConfig:
     texture: bool = True                 # send the one-time texture (False: decoders draw a grey face)
     analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
+    live: bool = False                   # a camera: frames before the first face are dropped, not held
 
     def __post_init__(self):
         if self.intra_period is not None and not 1 <= int(self.intra_period) <= 65535:
@@ -122,9 +123,10 @@ class Encoder:
     default (automatic start, or `init`: a given first-frame fit); `replay`: a recorded parameter track,
     frame i of which goes with the i-th frame given (frames may then be None: no texture, no analysis).
 
-    The session starts when the person model is ready (after the tracker's enrolment window, or at once for
-    a replay): that call's packets begin with `info` and `texture`. Frames of the enrolment window are not
-    sent. Single-threaded: call from one thread (the renderer of the analysis belongs to it), except
+    The session starts when the person's shape is known (a fraction of a second after the first face, at
+    once with `init` or a replay): that call's setup holds `info` and `texture`, followed by every frame held
+    until then (for a file, from frame 0; `config.live`: from the first face), so every frame is sent.
+    Single-threaded: call from one thread (the renderer of the analysis belongs to it), except
     `request_intra`, which any thread may call."""
 
     def __init__(self, frame_size, fps: float, config: EncoderConfig | None = None, *,
@@ -138,7 +140,10 @@ class Encoder:
                                    f"the frames are {self.frame_size[0]}x{self.frame_size[1]}")
             self.feed = ReplayFeed(replay)
         else:
-            self.feed = TrackedFeed(AamTracker(self.config.tracker, self.frame_size, self.fps, init, detector))
+            tracker = AamTracker(self.config.tracker, self.frame_size, self.fps, init, detector)
+            if init is None:
+                tracker.detector            # load the face detector now, not on the first frame
+            self.feed = TrackedFeed(tracker, hold_before_face=not self.config.live, max_held=int(10 * self.fps) + 1)
         self.info: InfoMessage | None = None
         self.texture: CapturedTexture | None = None      # the texture the decoder has now
         self.analysis: AnalysisBySynthesis | None = None
@@ -151,6 +156,7 @@ class Encoder:
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
         self._pending_refresh = False        # a refresh went out after the previous frame
         self._to_analyse: list[FrameReport] = []
+        self._captured: dict[int, tuple[int, float]] = {}   # source index -> (capture ns, perf time), until coded
 
     # ---- the codec ---------------------------------------------------------------------------------
     @property
@@ -162,25 +168,35 @@ class Encoder:
         return self.feed.tracker if isinstance(self.feed, TrackedFeed) else None
 
     def encode(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:
-        """Track (or replay) one source frame and code it. Returns the session setup when this frame made
-        the model ready, and the frame message once the session runs; frames before that give nothing."""
+        """Track (or replay) one source frame and code what can be coded: nothing while the person's shape is
+        not known yet (the frames are held); then the session's setup and every held frame, in order; then
+        this frame alone."""
         t0 = time.perf_counter()
         capture_ns = time.time_ns() if capture_ns is None else int(capture_ns)
         self._to_analyse = []                # frames whose analyse() the caller skipped stay not measured
         index = self.frames_in
         self.frames_in += 1
-        was_ready = self.feed.ready
-        f = self.feed.analyse(index, frame)
+        self._captured[index] = (capture_ns, t0)
+        out = self._code_ready(self.feed.analyse(index, frame))
+        if len(self._captured) > 2 * self.fps * 60:      # held frames the feed dropped (it says how many)
+            self._captured = {i: c for i, c in self._captured.items() if i >= index - self.fps * 60}
+        return out
+
+    def finish(self) -> EncoderOutput:
+        """End of input: frames still held (an input shorter than the shape measurement) are fitted with what
+        there is and coded, the session starting for them; nothing when there is nothing held."""
+        self._to_analyse = []
+        return self._code_ready(self.feed.finish())
+
+    def _code_ready(self, ready: list[FeedFrame]) -> EncoderOutput:
         out = EncoderOutput()
-        if self.info is None:
-            if not self.feed.ready:
-                return out
-            out.setup = self._start_session()
-            if not was_ready:
-                return out                   # this frame finished the enrolment (seconds ago): not a live frame
-        report, packet = self._code(f, index, capture_ns, t0)
-        out.packets.append(packet)
-        out.frames.append(report)
+        if ready and self.info is None:
+            out.setup = self._start_session(ready)
+        for f in ready:
+            capture, start = self._captured.pop(f.index)
+            report, packet = self._code(f, f.index, capture, start)
+            out.packets.append(packet)
+            out.frames.append(report)
         return out
 
     def analyse(self) -> EncoderOutput:
@@ -197,6 +213,8 @@ class Encoder:
                 report.residual = r if r.valid else None
             report.analysis_ms = (time.perf_counter() - t) * 1e3
             if self.quality_loop is not None and self.analysis is not None:
+                if not self.quality_loop.knows_fits:         # the tracker's model came after the session
+                    self.quality_loop.learn_fits(self.feed.threshold_info)
                 report.verdict = self.quality_loop.observe(report.psnr_db, report.error,
                                                            report.lost or report.params is None)
             out.packets.append(encode_packet(StatsMessage.measured(
@@ -218,6 +236,12 @@ class Encoder:
         after = self.analyse()
         return EncoderOutput(out.setup, out.packets + after.packets, after.frames or out.frames)
 
+    def flush(self) -> EncoderOutput:
+        """`finish` then `analyse`: the end of input for offline use (what `process` is to `encode`)."""
+        out = self.finish()
+        after = self.analyse()
+        return EncoderOutput(out.setup, out.packets + after.packets, after.frames or out.frames)
+
     def request_intra(self) -> None:
         """The next coded frame will be intra (e.g. a decoder joined late); safe from any thread."""
         if self._coder is not None:
@@ -235,42 +259,34 @@ class Encoder:
         self.close()
 
     # ---- inside ------------------------------------------------------------------------------------
-    def _start_session(self) -> list[Packet]:
-        """Describe the session (info), cut the texture, set up the analysis-by-synthesis and the loop."""
+    def _start_session(self, first: list[FeedFrame]) -> list[Packet]:
+        """Describe the session (info), cut the texture from the most frontal of its `first` frames, set up
+        the analysis-by-synthesis and the loop."""
         feed, cfg = self.feed, self.config
-        source = feed.texture_source() if cfg.texture else None
+        faces = [f for f in first if f.params is not None and f.image is not None] if cfg.texture else []
         try:
             info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
-                                      intra_period=cfg.intra_period,
-                                      texture_size=TEXTURE_SIZE if source is not None else (0, 0))
+                                      intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0))
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
+        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         self.info = info
         self._coder = ParameterEncoder(info)
         packets = [encode_packet(info)]
         self.setup_bytes["info"] = len(packets[0].data)
-        if source is not None:
-            texture = self.texture = capture_texture(*source, info.epoch)
+        if faces:
+            best = min(faces, key=lambda f: abs(f.params[0]) + abs(f.params[1]) + abs(f.params[2]))
+            texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
+                                                     info.epoch)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
             if cfg.analysis:
-                self._start_analysis(texture.decoded)
+                # the encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual; the
+                # loop learns its threshold from the session's first second of frames
+                self.analysis = AnalysisBySynthesis(*info.image_size, shape, texture.decoded)
+                self.quality_loop = QualityLoop.for_session(self.fps, None, feed.threshold_info, cfg.texture_refresh,
+                                                            can_reinitialise=feed.can_reinitialise)
         return packets
-
-    def _start_analysis(self, decoded_texture: np.ndarray) -> None:
-        """The encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual, its threshold
-        learnt from the enrolment frames (quantised fits, decoded texture: what the decoder would have drawn)."""
-        info = self.info
-        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
-        self.analysis = AnalysisBySynthesis(*info.image_size, shape, decoded_texture)
-        enrolment = self.feed.enrolment()
-        psnrs = None
-        if enrolment:
-            q = info.quantiser
-            psnrs = [self.analysis.compare(image, q.dequantise(q.quantise(p))).psnr_db for image, p in enrolment]
-        self.quality_loop = QualityLoop.for_session(self.fps, psnrs, self.feed.threshold_info,
-                                                    self.config.texture_refresh,
-                                                    can_reinitialise=self.feed.can_reinitialise)
 
     def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> tuple[FrameReport, Packet]:
         """Quantise (with the noise gate) and code one frame; the report waits for its analysis."""

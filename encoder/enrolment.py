@@ -8,20 +8,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Callable, NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from common.landmark_fit import FIT_SHAPE_UNITS, LandmarkFit, fit_landmarks, fit_sequence
+from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
 from common.warp import Normaliser
 from encoder.aam import AamSearch, ModelProjection, WorkingImage
 from encoder.landmarks import box_from_points
 from encoder.texture_model import TextureModel
+from encoder.tracker_config import TrackerConfig
 from encoder.update_matrix import UpdateMatrix
-
-if TYPE_CHECKING:
-    from encoder.tracker import TrackerConfig
 
 
 class WindowFrame(NamedTuple):
@@ -85,7 +84,7 @@ def working_image(projection: ModelProjection, frame, p, factor: int, colour: bo
     return WorkingImage.from_frame(frame, factor, (x0 - m, y0 - m, x1 + m, y1 + m), grey=not colour)
 
 
-def learn(shape: FaceShape, frame_size, frames, params, config: "TrackerConfig", normaliser: Normaliser,
+def learn(shape: FaceShape, frame_size, frames, params, config: TrackerConfig, normaliser: Normaliser,
           mirror: np.ndarray, refine: int = 0) -> tuple[PersonModel, list[np.ndarray]]:
     """Sec. V.A and App. A: the texture model and U from `frames` at their fits `params`; `refine` rounds of
     AAM search on the frames with the model so far, then the model again; then the lost threshold.
@@ -110,7 +109,7 @@ def learn(shape: FaceShape, frame_size, frames, params, config: "TrackerConfig",
     return model, params
 
 
-def learn_threshold(model: PersonModel, frames, params, config: "TrackerConfig", normaliser: Normaliser,
+def learn_threshold(model: PersonModel, frames, params, config: TrackerConfig, normaliser: Normaliser,
                     mirror: np.ndarray) -> None:
     """The lost threshold: between the residuals of good fits (e of each enrolment frame at its fit under a
     model trained without it, so out of sample) and those of clearly wrong fits (the model moved by a third
@@ -147,20 +146,23 @@ class Enrolment:
     """The enrolment window of one tracker: the first `n_frames` frames with a face.
 
     Automatic start: `add_landmarked` finds the face in each frame (dlib, in a box around the previous
-    frame's points once there are some) and fits it alone (a provisional result); `from_landmarks` then fits
-    the window jointly (one sigma, Eq. 5) and learns the model. Given start (`--init-from`): `bootstrap`
-    learns a first model on frame 0 alone, the tracker tracks the window with it and `add_tracked` keeps
-    each fit; `from_tracked` learns the model again on the whole window.
+    frame's points once there are some) and fits it. The first `n_shape` of them are fitted alone until
+    `measure_shape` fits them jointly (one sigma, Eq. 5: the person's shape, known from then on); later
+    frames are fitted with that sigma; `from_landmarks` then learns the model at the window's fits. Given
+    start (`--init-from`): `bootstrap` learns a first model on frame 0 alone, the tracker tracks the window
+    with it and `add_tracked` keeps each fit; `from_tracked` learns the model again on the whole window.
     """
 
-    def __init__(self, config: "TrackerConfig", frame_size, n_frames: int, normaliser: Normaliser,
-                 mirror: np.ndarray, detector: Callable[[], object]):
+    def __init__(self, config: TrackerConfig, frame_size, n_frames: int, normaliser: Normaliser,
+                 mirror: np.ndarray, detector: Callable[[], object], n_shape: int | None = None):
         self.config = config
         self.frame_size = (int(frame_size[0]), int(frame_size[1]))
         self.n_frames = int(n_frames)
+        self.n_shape = self.n_frames if n_shape is None else max(1, min(int(n_shape), self.n_frames))
         self.normaliser, self.mirror = normaliser, mirror
         self._detector = detector            # () -> encoder.landmarks.LandmarkDetector, made when first needed
         self.window: list[WindowFrame] = []
+        self.shape: FaceShape | None = None  # the person's shape, once measured (or given)
         self._previous_points: np.ndarray | None = None
 
     @property
@@ -171,9 +173,14 @@ class Enrolment:
     def full(self) -> bool:
         return len(self.window) >= self.n_frames
 
+    @property
+    def shape_due(self) -> bool:
+        """Enough frames to measure the shape, and it is not measured yet."""
+        return self.shape is None and len(self.window) >= self.n_shape
+
     def add_landmarked(self, index: int, frame: np.ndarray) -> LandmarkFit | None:
-        """Landmark `frame` and fit it alone; the frame joins the window. None when no face is found (the
-        window keeps what it has; the next search is a full detection)."""
+        """Landmark `frame` and fit it (alone, or with the measured sigma from the previous frame's fit); the
+        frame joins the window. None when no face is found (the next search is a full detection)."""
         detector = self._detector()
         if self._previous_points is not None:
             points = detector.landmarks(frame, box_from_points(self._previous_points))
@@ -184,9 +191,23 @@ class Enrolment:
         if points is None:
             return None
         w, h = self.frame_size
-        fit = fit_landmarks(points, w, h, self.config.au_names, self.su_names)
+        if self.shape is None:
+            fit = fit_landmarks(points, w, h, self.config.au_names, self.su_names)
+        else:
+            start = FaceParams(self.window[-1].params, self.config.au_names) if self.window else None
+            fit = fit_landmarks(points, w, h, self.config.au_names, self.shape.su_names, sigma=self.shape.sigma,
+                                init=start)
         self.window.append(WindowFrame(index, frame.copy(), points, fit.params.vector()))
         return fit
+
+    def measure_shape(self) -> list[np.ndarray]:
+        """The joint fit of the window's landmarks so far (one sigma, Eq. 5): the person's shape from now on.
+        Returns the window frames' fits under it (they replace the single fits)."""
+        w, h = self.frame_size
+        fits = fit_sequence([wf.points for wf in self.window], w, h, self.config.au_names, self.su_names)
+        self.shape = FaceShape(None, self.config.au_names, fits[0].su_names, fits[0].sigma)
+        self.window = [wf._replace(params=fit.params.vector()) for wf, fit in zip(self.window, fits)]
+        return [wf.params for wf in self.window]
 
     def add_tracked(self, index: int, frame: np.ndarray, params: np.ndarray) -> None:
         self.window.append(WindowFrame(index, frame.copy(), None, np.asarray(params, float)))
@@ -198,11 +219,10 @@ class Enrolment:
         return model
 
     def from_landmarks(self) -> EnrolmentResult:
-        """The joint fit of the window's landmarks (one sigma), then the model learnt at those fits."""
-        w, h = self.frame_size
-        fits = fit_sequence([wf.points for wf in self.window], w, h, self.config.au_names, self.su_names)
-        shape = FaceShape(None, self.config.au_names, fits[0].su_names, fits[0].sigma)
-        return self._learn(shape, [fit.params.vector() for fit in fits])
+        """The model learnt at the window's landmark fits (the shape measured first if it is not yet)."""
+        if self.shape is None:
+            self.measure_shape()
+        return self._learn(self.shape, [wf.params for wf in self.window])
 
     def from_tracked(self, shape: FaceShape, threshold_info: dict | None = None) -> EnrolmentResult:
         """The model learnt again at the window's tracked fits (`threshold_info`: figures to carry over)."""

@@ -1,8 +1,8 @@
 """Where the encoder's parameters come from: the AAM tracker live (Sec. IV-VII), or a recorded parameter track.
 
-A feed turns source frame i into a FeedFrame (p' of Eq. 6, or none when the face is lost), says when the
-session can start (the person model is ready) and what to describe it with (AUs, shape sigma of Eq. 5), and
-where the one-time texture is cut from.
+A feed turns source frames into FeedFrames (p' of Eq. 6, or none when the face is lost), in order, says when
+the session can start (the person's shape, Eq. 5, is known) and what to describe it with (AUs, sigma). Frames
+that come before that are held and handed over, every one, once it is known.
 """
 from __future__ import annotations
 
@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.param_file import ParamTrack
-from common.projection import FaceShape
 from encoder.tracker import AamTracker
 
 
@@ -21,6 +20,7 @@ from encoder.tracker import AamTracker
 class FeedFrame:
     """One frame's worth of encoder input: parameters p' (Eq. 6) and what the tracker says about them."""
 
+    index: int                        # source frame number, from 0
     params: np.ndarray | None         # (P,) or None when the face is lost
     image: np.ndarray | None = None   # RGB source frame, when there is one
     lost: bool = False
@@ -38,19 +38,24 @@ def finite(x) -> float:
 
 
 class TrackedFeed:
-    """Live tracking with the AAM tracker. Frames of the enrolment window (the first second with a face:
-    sigma and the texture model are learnt there) give no parameters; `ready` once the model is final."""
+    """Live tracking with the AAM tracker. Until the person's shape is measured (the first fraction of a
+    second with a face) frames are held; then they all come out, fitted under it, and one per frame after.
+    `hold_before_face` False (a camera) drops the frames before the first face instead of holding them."""
 
     can_reinitialise = True
 
-    def __init__(self, tracker: AamTracker):
+    def __init__(self, tracker: AamTracker, hold_before_face: bool = True, max_held: int = 250):
         self.tracker = tracker
         self.names = list(tracker.names)
-        self._enrol_images: dict[int, np.ndarray] = {}    # source index -> frame, while enrolling
+        self.hold_before_face = bool(hold_before_face)
+        self.max_held = int(max_held)
+        self.dropped = 0                      # frames never handed over (before the face, or past max_held)
+        # (max_held: frames kept at most while the shape is unknown; the oldest go first)
+        self._held: list[FeedFrame] = []
 
     @property
     def ready(self) -> bool:
-        return bool(self.tracker.final)
+        return self.tracker.shape is not None
 
     @property
     def shape_names(self) -> list:
@@ -64,32 +69,47 @@ class TrackedFeed:
     def threshold_info(self) -> dict:
         return dict(self.tracker.threshold_info)
 
-    def analyse(self, i: int, image) -> FeedFrame:
+    def analyse(self, i: int, image) -> list[FeedFrame]:
+        """Track frame i; the frames that can be coded now, in order."""
         tracker = self.tracker
-        if not tracker.final:
-            self._enrol_images[i] = image
         r = tracker.track(image)
-        if not tracker.final and not tracker.collecting and tracker.init is None:
-            self._enrol_images.clear()                   # no face yet: nothing of the window to keep
-        while len(self._enrol_images) > 4 * tracker.n_enrol + 8:
-            self._enrol_images.pop(next(iter(self._enrol_images)))
-        if r.lost or r.enrolling:
-            return FeedFrame(None, image, True, bool(r.recovered), int(r.iterations), finite(r.error))
-        p = r.params if tuple(r.params.au_names) == tuple(tracker.au_names) else r.params.with_aus(tracker.au_names)
-        return FeedFrame(np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
-                         finite(r.error))
+        frame = self._frame(i, image, r)
+        if not self.ready:
+            if r.lost and not self._held and not self.hold_before_face:
+                self.dropped += 1            # a camera before the first face: nothing to hold
+                return []
+            self._held.append(frame)
+            if len(self._held) > self.max_held:
+                self._held.pop(0)
+                self.dropped += 1
+            return []
+        if not self._held:
+            return [frame]
+        resolved = dict(tracker.take_resolved())
+        held = [self._frame(f.index, f.image, resolved[f.index]) if f.index in resolved else f for f in self._held]
+        self._held = []
+        return held + [frame]
 
-    def enrolment(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        """[(source frame, final fit p')] of the enrolment window (the analysis learns its threshold there)."""
+    def finish(self) -> list[FeedFrame]:
+        """End of input before the shape was measured: the tracker enrols on what it has and the held frames
+        come out with their final fits."""
+        if self.ready or not self._held:
+            return []
+        self.tracker.finish()
+        if not self.ready:
+            return []
+        final = dict(zip(self.tracker.enrolment_indices, self.tracker.enrolment_results))
+        held = [self._frame(f.index, f.image, final[f.index]) if f.index in final else f for f in self._held]
+        self._held = []
+        return held
+
+    def _frame(self, i: int, image, r) -> FeedFrame:
         tracker = self.tracker
-        out = [(self._enrol_images[i], r.params.vector())
-               for i, r in zip(tracker.enrolment_indices, tracker.enrolment_results) if i in self._enrol_images]
-        self._enrol_images = {}
-        return out
-
-    def texture_source(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(frame, vertices) the one-time texture is cut from: the most frontal enrolment frame."""
-        return self.tracker.texture_frame
+        if r.lost or r.pending:
+            return FeedFrame(i, None, image, True, bool(r.recovered), int(r.iterations), finite(r.error))
+        p = r.params if tuple(r.params.au_names) == tuple(tracker.au_names) else r.params.with_aus(tracker.au_names)
+        return FeedFrame(i, np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
+                         finite(r.error))
 
     def reinitialise(self) -> None:
         """Re-initialise the tracker on the next frame: a search from a fresh landmark fit (sigma kept)
@@ -110,32 +130,21 @@ class ReplayFeed:
         self.names = list(track.names)
         self.shape_names = list(track.shape_names)
         self.shape = np.asarray(track.shape, float)
-        self._first = None
 
     def __len__(self) -> int:
         return len(self.track)
 
-    def analyse(self, i: int, image) -> FeedFrame:
+    def analyse(self, i: int, image) -> list[FeedFrame]:
         t = self.track
         lost = t.tracker.get("lost")
         is_lost = bool(lost[i]) if lost is not None else not np.all(np.isfinite(t.params[i]))
-        if self._first is None and image is not None and not is_lost:
-            self._first = (image, t.params[i])
         get = lambda k, d: t.tracker[k][i] if k in t.tracker else d     # noqa: E731
-        return FeedFrame(None if is_lost else t.params[i], image, is_lost,
-                         iterations=int(get("iterations", 0)), error=float(get("error", 0.0)))
+        return [FeedFrame(i, None if is_lost else t.params[i], image, is_lost,
+                          iterations=int(get("iterations", 0)), error=float(get("error", 0.0)))]
 
-    def enrolment(self) -> None:
-        """No enrolment: the analysis learns its threshold from the first second of frames instead."""
-        return None
-
-    def texture_source(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """(frame, vertices) of the first frame with a face and an image."""
-        if self._first is None:
-            return None
-        image, p = self._first
-        shape = FaceShape(au_names=self.names[6:], su_names=self.shape_names, sigma=self.shape)
-        return image, shape.project(p, *self.track.image_size)
+    def finish(self) -> list[FeedFrame]:
+        """Nothing is ever held."""
+        return []
 
     def reinitialise(self) -> None:
         """A recording cannot be re-tracked."""

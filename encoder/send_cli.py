@@ -20,7 +20,7 @@ from encoder.codec import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
-from encoder.tracker import TrackerConfig, load_initial_fit
+from encoder.tracker_config import TrackerConfig, load_initial_fit
 from protocol.session import EncoderPublisher, config_for, open_session
 
 PROG = "python -m encoder send"
@@ -39,7 +39,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--as-fast-as-possible", action="store_true",
                    help="do not pace files at their frame rate (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
-    p.add_argument("--frames", type=int, default=None, metavar="N", help="stop after sending N frames")
+    p.add_argument("--frames", type=int, default=None, metavar="N",
+                   help="send the first N source frames (every one is sent, from frame 0)")
     p.add_argument("--intra-period", type=int, default=None, metavar="N",
                    help="an intra frame at least every N frames (default: 2 s of frames)")
     p.add_argument("--hysteresis", type=float, default=0.0, metavar="STEPS",
@@ -97,14 +98,15 @@ def open_input(args):
 
 
 def frames_of(source, replay):
-    """The frames to encode: the source's (as many as the replayed rows, if replaying), or None per row."""
+    """(frame, capture time ns) to encode: the source's (as many as the replayed rows, if replaying), or no
+    frame per row of a bare parameter file."""
     if source is None:
-        yield from (None for _ in range(len(replay)))
+        yield from ((None, time.time_ns()) for _ in range(len(replay)))
         return
-    for i, image in enumerate(source):
+    for i, timed in enumerate(source.timed()):
         if replay is not None and i >= len(replay):
             return
-        yield image
+        yield timed
 
 
 def make_encoder(args, source, replay) -> Encoder:
@@ -112,7 +114,7 @@ def make_encoder(args, source, replay) -> Encoder:
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
-                           args.texture_refresh)
+                           args.texture_refresh, live=source is not None and source.live)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
@@ -141,47 +143,66 @@ def session_started(args, encoder: Encoder, pub: EncoderPublisher, stop: threadi
         time.sleep(0.05)          # the subscriber is there; let its info/texture queries settle
 
 
+def publish(args, encoder: Encoder, pub: EncoderPublisher, out, stop: threading.Event) -> bool:
+    """Put one encode()'s packets on the wire (waiting for a decoder when the session just started); True
+    when it started the session."""
+    for packet in out.setup:
+        pub.publish(packet)
+    if out.session_started:
+        session_started(args, encoder, pub, stop)
+    for packet in out.packets:
+        pub.publish(packet)
+    return out.session_started
+
+
+def analyse(args, encoder: Encoder, pub: EncoderPublisher, totals: SentTotals, record, saver) -> None:
+    """The analysis-by-synthesis of the frames just published, its stats (and any refresh) on the wire."""
+    done = encoder.analyse()
+    for packet in done.packets:
+        pub.publish(packet)
+    for report in done.frames:
+        if report.verdict is Verdict.REFRESH and encoder.refreshes and encoder.refreshes[-1] == report.seq:
+            say(args, f"texture refresh after frame {report.seq} ({len(encoder.texture.packet.data)} bytes): "
+                      f"the residual stayed below {encoder.quality_loop.threshold.psnr_db:.2f} dB with a good fit")
+        if saver is not None:
+            saver.write(report.image)
+        if record is not None:
+            record.add(report)
+        totals.add(report)
+        if totals.frames % max(1, int(round(encoder.fps * 10))) == 0:
+            say(args, totals.summary(encoder))
+
+
 def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, stop: threading.Event,
            record: SendRecord | None, saver: SourceRecorder | None) -> SentTotals:
-    """The frame loop: pace, capture, encode, publish, analyse, publish its stats."""
+    """The frame loop: pace, capture, encode, publish, analyse, publish its stats. A file is paced at its
+    frame rate; when the encoder fell behind by more than a second (the enrolment's learning), the schedule
+    restarts: a file's frames are not owed for that time."""
     totals = SentTotals()
     fps = encoder.fps
     t0 = None            # monotonic time of source frame 0
     i = 0                # source frame index
-    while not stop.is_set() and (args.frames is None or totals.frames < args.frames):
+    while not stop.is_set() and (args.frames is None or i < args.frames):
         if t0 is not None and not (live or args.as_fast_as_possible):
             delay = t0 + i / fps - time.monotonic()
-            if delay > 0 and stop.wait(delay):
+            if delay < -1.0:
+                t0 -= delay
+            elif delay > 0 and stop.wait(delay):
                 break
-        image = next(frames, StopIteration)
-        if image is StopIteration:
+        item = next(frames, StopIteration)
+        if item is StopIteration:
             break
         t0 = time.monotonic() if t0 is None else t0
-        out = encoder.encode(image, time.time_ns())
+        out = encoder.encode(*item)
         i += 1
         if not encoder.started and i == 1:
             say(args, "enrolling the face (the session starts when the model is ready)")
-        for packet in out.setup:
-            pub.publish(packet)
-        if out.session_started:
-            session_started(args, encoder, pub, stop)
-            t0 = time.monotonic() - (i - 1) / fps     # enrolment and waiting took their time: no frames owed
-        for packet in out.packets:
-            pub.publish(packet)
-        done = encoder.analyse()
-        for packet in done.packets:
-            pub.publish(packet)
-        for report in done.frames:
-            if report.verdict is Verdict.REFRESH and encoder.refreshes and encoder.refreshes[-1] == report.seq:
-                say(args, f"texture refresh after frame {report.seq} ({len(encoder.texture.packet.data)} bytes): "
-                          f"the residual stayed below {encoder.quality_loop.threshold.psnr_db:.2f} dB with a good fit")
-            if saver is not None:
-                saver.write(report.image)
-            if record is not None:
-                record.add(report)
-            totals.add(report)
-            if totals.frames % max(1, int(round(fps * 10))) == 0:
-                say(args, totals.summary(encoder))
+        if publish(args, encoder, pub, out, stop):
+            t0 = time.monotonic() - (i - 1) / fps     # the start and the wait took their time: no frames owed
+        analyse(args, encoder, pub, totals, record, saver)
+    if not stop.is_set():
+        publish(args, encoder, pub, encoder.finish(), stop)          # an input shorter than the start
+        analyse(args, encoder, pub, totals, record, saver)
     return totals
 
 

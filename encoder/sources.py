@@ -4,8 +4,12 @@ Input edge of the tracker (Sec. V.B's "video sequences"); OpenCV's BGR is conver
 """
 from __future__ import annotations
 
+import logging
 import os
+import queue
 import re
+import threading
+import time
 from collections.abc import Iterator
 
 import cv2
@@ -33,9 +37,15 @@ class FrameSource:
     size: tuple[int, int]
     frame_count: int | None
     name: str
+    live = False          # a camera: frames come at the device's pace and must be taken when they come
 
     def __iter__(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
+
+    def timed(self) -> Iterator[tuple[np.ndarray, int]]:
+        """(frame, capture time in time.time_ns()) pairs: for a file, when the frame was read."""
+        for frame in self:
+            yield frame, time.time_ns()
 
     def close(self) -> None:
         pass
@@ -88,6 +98,54 @@ class VideoSource(FrameSource):
         self._cap.release()
 
 
+class CameraSource(VideoSource):
+    """A camera: a reader thread takes every frame when the device delivers it (stamping its capture time)
+    into a queue, so a frame loop that stalls for a while (the tracker's enrolment) drops nothing; only a
+    backlog of more than `max_backlog_s` seconds is dropped, oldest first, and counted."""
+
+    live = True
+
+    def __init__(self, index: int, name: str, fps: float = 25.0, max_backlog_s: float = 10.0):
+        super().__init__(index, name, is_camera=True, default_fps=fps)
+        self.dropped = 0
+        self._queue: queue.Queue = queue.Queue()
+        self._max = max(1, int(max_backlog_s * self.fps))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._read, name="camera", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        first, self._first = self._first, None
+        self._queue.put((first, time.time_ns()))
+        while not self._stop.is_set():
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                break
+            self._queue.put((frame, time.time_ns()))
+            if self._queue.qsize() > self._max:
+                self._queue.get_nowait()
+                self.dropped += 1
+                if self.dropped in (1, 10) or self.dropped % 100 == 0:
+                    logging.getLogger("encoder").warning("%s: %d frames dropped (the frame loop is %d s behind)",
+                                                         self.name, self.dropped, self._max / self.fps)
+        self._queue.put(None)
+
+    def timed(self):
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            yield _rgb(item[0]), item[1]
+
+    def __iter__(self):
+        return (frame for frame, _ in self.timed())
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        super().close()
+
+
 class ImageFolderSource(FrameSource):
     """A folder of images, read in sorted file-name order (or one image file); every image must have the
     first one's size."""
@@ -128,7 +186,7 @@ def open_source(spec: str, fps: float | None = None) -> FrameSource:
     spec = str(spec)
     m = _CAMERA.match(spec)
     if m:
-        return VideoSource(int(m.group(1)), spec, is_camera=True, default_fps=fps or 25.0)
+        return CameraSource(int(m.group(1)), spec, fps=fps or 25.0)
     if os.path.isdir(spec):
         return ImageFolderSource(spec, fps or 25.0)
     if not os.path.exists(spec):

@@ -18,7 +18,8 @@ from common.param_file import ParamTrack
 from common.params import PAPER_AUS
 from encoder.sources import open_source
 from encoder.texture_model import MODE_CHOICES
-from encoder.tracker import NORMALISED_SIZES, AamTracker, TrackerConfig, load_initial_fit
+from encoder.tracker import AamTracker
+from encoder.tracker_config import NORMALISED_SIZES, TrackerConfig, load_initial_fit
 
 NO_FACE_SECONDS = 10.0   # give up when no face has been found for enrolment in this much video
 

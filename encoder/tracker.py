@@ -16,68 +16,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.landmark_fit import CORRESPONDENCE, fit_landmarks
-from common.param_file import ParamFileError, load_track
-from common.params import PAPER_AUS, FaceParams
+from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
 from common.warp import normaliser
-from encoder.aam import DEFAULT_MAX_ITERATIONS, SearchResult
+from encoder.aam import SearchResult
 from encoder.block_matcher import BlockMatcher
 from encoder.enrolment import Enrolment, EnrolmentResult, PersonModel
 from encoder.landmarks import LandmarkDetector
-from encoder.texture_model import DEFAULT_MODES, mirror_permutation
-from encoder.update_matrix import DEFAULT_STEP, DEFAULT_STEPS
+from encoder.texture_model import mirror_permutation
+from encoder.tracker_config import InitialFit, TrackerConfig, load_initial_fit  # noqa: F401 (the tracker's API)
 
-NORMALISED_SIZES = ((40, 42), (80, 84), (160, 168))
-
-
-@dataclass
-class TrackerConfig:
-    """The tracker's design choices (Sec. IV.D); the defaults are the paper's."""
-
-    au_names: tuple = PAPER_AUS              # the six AUs of Sec. V.A: Np = 12
-    su_names: tuple | None = None            # shape units estimated at initialisation (None: the fit's set)
-    size: tuple = (40, 42)                   # normalised image (Sec. IV.D: 40x42, 80x84, 160x168)
-    colour: bool = True                      # RGB texture modes (False: grey)
-    n_modes: int = DEFAULT_MODES             # texture modes (5, 10, 20)
-    h: float = DEFAULT_STEP                  # App. A step size
-    K: int = DEFAULT_STEPS                   # App. A number of steps
-    max_iterations: int = DEFAULT_MAX_ITERATIONS
-    tolerance: float = 0.05                  # relative e gain below which a step ends the search (0: paper)
-    motion_estimation: bool = True           # Sec. VII
-    enrol_seconds: float = 1.0               # enrolment window: the first second of video
-    max_enrol_frames: int = 30
-    refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
-    work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
-    lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
-    suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
-    suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
-    min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
-
-    def __post_init__(self):
-        self.au_names = tuple(self.au_names)
-        self.size = (int(self.size[0]), int(self.size[1]))
-        if self.su_names is not None:
-            self.su_names = tuple(self.su_names)
-
-
-@dataclass
-class InitialFit:
-    """A given first-frame adaptation (the paper's manual one; `--init-from`): p' and the shape sigma."""
-
-    params: FaceParams
-    su_names: tuple
-    sigma: np.ndarray
-
-
-def load_initial_fit(path: str, size=None) -> InitialFit:
-    """Frame 0 of a parameter file (its pose, AUs and sigma) - and nothing later, so evaluations stay honest.
-    ParamFileError when the file is bad or made for another frame `size` (W, H)."""
-    truth = load_track(path)
-    if size is not None and tuple(truth.image_size) != tuple(size):
-        raise ParamFileError(f"{path} is for {truth.image_size[0]}x{truth.image_size[1]} frames, the input is "
-                             f"{size[0]}x{size[1]}")
-    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
-                      np.asarray(truth.shape, float))
 
 
 @dataclass
@@ -90,16 +38,18 @@ class FrameResult:
     iterations: int                   # Delta p computations of the search (Eq. 12), 0 when none ran
     lost: bool                        # no trustworthy fit in this frame (params hold the last good fit)
     ms: float                         # time spent on the frame in `track` (decoding excluded)
-    enrolling: bool = False           # a provisional landmark fit of the enrolment window
+    enrolling: bool = False           # a landmark fit of the enrolment window (before the AAM model exists)
+    pending: bool = False             # ... fitted alone, before the person's shape is known: not final yet
     recovered: bool = False           # re-initialised from the detector in this frame
     motion: tuple = (0, 0)            # Sec. VII block displacement applied before the search (pixels)
     search: SearchResult | None = None
 
 
 class TrackerState(enum.Enum):
-    """Where the tracker is. Automatic start: WAITING (no face yet) -> ENROLLING (the window fills) ->
-    TRACKING. Given start (`init`): WAITING -> TRACKING with a model of frame 0 while the window is tracked,
-    then with the final one. LOST: the last frame had no acceptable fit; the next one is recovered."""
+    """Where the tracker is. Automatic start: WAITING (no face yet) -> ENROLLING (the window fills; the
+    person's shape is measured on its first frames) -> TRACKING. Given start (`init`): WAITING -> TRACKING
+    with a model of frame 0 while the window is tracked, then with the final one. LOST: the last frame had no
+    acceptable fit; the next one is recovered."""
 
     WAITING = "waiting"
     ENROLLING = "enrolling"
@@ -116,11 +66,13 @@ class AamTracker:
     """Tracks one face: `track(frame_rgb) -> FrameResult`, one call per frame.
 
     Without `init`, the first `enrol_seconds` of frames with a face are landmarked and fitted one by one
-    (provisional results, `enrolling`); at the end of that window encoder.enrolment fits sigma over them
-    (one shared shape), refines their fits with a first AAM and learns the final person model; their final
-    results appear in `enrolment_results`. With `init` (frame 0's p' and sigma, e.g. `--init-from`), a first
-    model is learnt on frame 0 alone, the rest of the window is tracked with it (bootstrapping), and the
-    model is then learnt again on the window at the tracker's own fits.
+    (results flagged `enrolling`). Over the first `shape_seconds` of them one joint fit measures sigma (the
+    person's shape, Eq. 5); until then their results are `pending` (fitted alone), and once it is measured
+    their fits under it are handed over by `take_resolved`; later frames are fitted with that sigma. At the
+    end of the window encoder.enrolment refines the fits with a first AAM and learns the final person model;
+    their final results appear in `enrolment_results`. With `init` (frame 0's p' and sigma, e.g.
+    `--init-from`), a first model is learnt on frame 0 alone, the rest of the window is tracked with it
+    (bootstrapping), and the model is then learnt again on the window at the tracker's own fits.
     """
 
     def __init__(self, config: TrackerConfig | None = None, frame_size=None, fps: float = 25.0,
@@ -146,11 +98,17 @@ class AamTracker:
         self._recent_errors: collections.deque = collections.deque(maxlen=10)
         self._matcher: BlockMatcher | None = None
         self._used = None
+        self._resolved: list[tuple[int, FrameResult]] = []
 
     # ---- public -----------------------------------------------------------------------------------
     @property
     def n_enrol(self) -> int:
         return int(max(1, min(self.config.max_enrol_frames, round(self.fps * self.config.enrol_seconds))))
+
+    @property
+    def n_shape(self) -> int:
+        """Frames of the automatic start's window that measure the shape (at most the window)."""
+        return int(max(1, min(self.n_enrol, round(self.fps * self.config.shape_seconds))))
 
     @property
     def au_names(self) -> tuple:
@@ -162,15 +120,24 @@ class AamTracker:
 
     @property
     def shape(self) -> FaceShape | None:
-        return self.model.shape if self.model is not None else None
+        """The person's shape (Eq. 5), once known: measured at the start, or given, or the model's."""
+        if self.model is not None:
+            return self.model.shape
+        return self._enrolment.shape if self._enrolment is not None else None
 
     @property
     def su_names(self) -> tuple:
-        return self.model.shape.su_names if self.model is not None else ()
+        return self.shape.su_names if self.shape is not None else ()
 
     @property
     def sigma(self) -> np.ndarray:
-        return self.model.shape.sigma if self.model is not None else np.zeros(0)
+        return self.shape.sigma if self.shape is not None else np.zeros(0)
+
+    def take_resolved(self) -> list[tuple[int, FrameResult]]:
+        """(frame number, result) of the earlier `pending` frames that the shape measurement just gave fits
+        under the person's shape, in order (empty when nothing new); each is handed over once."""
+        out, self._resolved = self._resolved, []
+        return out
 
     @property
     def threshold(self) -> float:
@@ -230,7 +197,7 @@ class AamTracker:
         self._frame_index += 1
         if self._frame_index == 0:
             self._enrolment = Enrolment(self.config, self.frame_size, self.n_enrol, self.normaliser, self._mirror,
-                                        lambda: self.detector)
+                                        lambda: self.detector, self.n_shape)
         if self.model is None and self.init is None:
             result = self._collect(frame)
         elif self.model is None:
@@ -334,17 +301,27 @@ class AamTracker:
 
     # ---- the start: enrolment (encoder.enrolment) -------------------------------------------------
     def _collect(self, frame) -> FrameResult:
-        """Automatic initialisation: landmark the first second's frames, then enrol (Sec. V.A)."""
-        fit = self._enrolment.add_landmarked(self._frame_index, frame)
+        """Automatic initialisation: landmark the first second's frames, measure the shape on its first
+        frames, then enrol (Sec. V.A)."""
+        enrolment = self._enrolment
+        fit = enrolment.add_landmarked(self._frame_index, frame)
         w, h = self.frame_size
         if fit is None:
             p = np.zeros(6 + len(self.au_names))
             return FrameResult(FaceParams(p, self.au_names), FaceShape(None, self.au_names).project(p, w, h),
                                float("nan"), 0, True, 0.0, enrolling=True)
         self.state = TrackerState.ENROLLING
-        result = FrameResult(fit.params, fit.vertices(w, h), float("nan"), 0, False, 0.0, enrolling=True)
-        if self._enrolment.full:
-            self._start_tracking(self._enrolment.from_landmarks())
+        result = FrameResult(fit.params, fit.vertices(w, h), float("nan"), 0, False, 0.0, enrolling=True,
+                             pending=enrolment.shape is None)
+        if enrolment.shape_due:
+            fits = enrolment.measure_shape()
+            resolved = [(wf.index, FrameResult(FaceParams(p, self.au_names), enrolment.shape.project(p, w, h),
+                                               float("nan"), 0, False, 0.0, enrolling=True))
+                        for wf, p in zip(enrolment.window, fits)]
+            self._resolved = resolved[:-1]
+            result = resolved[-1][1]
+        if enrolment.full:
+            self._start_tracking(enrolment.from_landmarks())
             result = self.enrolment_results[-1]
         return result
 

@@ -87,7 +87,8 @@ def test_default_loopback_reports_every_frame_and_the_predicted_quality(default_
     check_report(r)
     assert r["psnr_db"]["mean"] > 27.0 and r["psnr_db"]["min"] > 20.0     # synthetic, truth frame-0 start
     assert r["initialisation"].startswith("truth frame 0") and "pose_error_vs_truth" in r
-    assert r["frames_sent"] == 88 - 22                                    # 3.5 s, a 0.875 s enrolment window
+    assert r["frames_sent"] == 88 and r["first_source_index"] == 0         # 3.5 s: every frame, from frame 0
+    assert r["startup_ms"] > 0 and r["frames_startup"] >= 1
     for name in ("side_by_side.mp4", "parameters.png", "latency.png", "bits.png", "psnr.png",
                  "video.avi", "truth.npz"):
         assert (out / name).stat().st_size > 0, name

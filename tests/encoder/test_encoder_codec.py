@@ -53,14 +53,13 @@ def tracked():
 
 def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
     frames, truth, enc, dec, (reports, rendered, events, packets) = tracked
-    n_enrol = enc.tracker.n_enrol
     assert [p.kind for p in packets[:2]] == [MessageKind.INFO, MessageKind.TEXTURE]
     session = [e for e in events if not isinstance(e, SetupNeeded)]   # (the decoder asks for what is missing)
     assert isinstance(session[0], EpochStarted) and isinstance(session[1], TextureArrived)
     assert session[0].info == enc.info and np.array_equal(session[1].texture, enc.texture.decoded)
-    # the enrolment window is not sent; every later frame is, in order, none frozen
-    assert [reports[r.frame.seq].source_index for r in rendered] == list(range(n_enrol, FRAMES))
-    assert [r.frame.seq for r in rendered] == list(range(FRAMES - n_enrol)) and not any(r.frame.frozen for r in rendered)
+    # every frame is sent, from the first, in order, none frozen
+    assert [reports[r.frame.seq].source_index for r in rendered] == list(range(FRAMES))
+    assert [r.frame.seq for r in rendered] == list(range(FRAMES)) and not any(r.frame.frozen for r in rendered)
     for shown in rendered:
         sent = reports[shown.frame.seq]
         assert np.array_equal(shown.frame.params, sent.params)          # bit-identical dequantised parameters
@@ -155,8 +154,8 @@ def test_the_decoder_rejects_bad_bytes_keeps_going_and_reports_the_encoder_leavi
 
 
 def test_the_readme_embedding_example_prints_one_json_line_per_sent_frame(tmp_path):
-    """The README's embedding example, run as it stands on a synthetic video: one JSON line per frame after
-    the enrolment second, with the pose and the six AUs."""
+    """The README's embedding example, run as it stands on a synthetic video: one JSON line per frame, from
+    the first, with the pose and the six AUs."""
     import json
     import re
     import subprocess
@@ -173,6 +172,37 @@ def test_the_readme_embedding_example_prints_one_json_line_per_sent_frame(tmp_pa
                        cwd=Path(__file__).resolve().parents[2])
     assert p.returncode == 0, p.stderr
     lines = [json.loads(line) for line in p.stdout.splitlines()]
-    assert [x["seq"] for x in lines] == list(range(FRAMES - 25))
+    assert [x["seq"] for x in lines] == list(range(FRAMES))
     assert set(lines[0]["pose"]) == {"rx", "ry", "rz", "scale", "tx", "ty"} and len(lines[0]["aus"]) == 6
     assert "jaw_drop" in lines[0]["aus"] and all(abs(x["pose"]["rx"]) < 0.5 for x in lines)
+
+
+def test_the_automatic_start_sends_every_frame_and_draws_the_faceless_ones_blank():
+    """Frames before the first face (black) go out as face-lost frames the decoder draws blank; the face's
+    first frames are held until its shape is measured, then sent; nothing is left out."""
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    black = [np.zeros_like(frames[0])] * 3
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.8, shape_seconds=0.2))
+    with Encoder((SIZE, SIZE), truth.fps, config) as enc, Decoder() as dec:
+        reports, rendered, _, _ = run_pair(black + frames, enc, dec)
+        n_shape = enc.tracker.n_shape
+    assert n_shape == 5 and sorted(r.source_index for r in reports.values()) == list(range(3 + FRAMES))
+    assert [r.frame.seq for r in rendered] == list(range(3 + FRAMES))
+    for shown in rendered[:3]:
+        assert shown.frame.face_lost and shown.frame.params is None and not shown.rgb.any() and not shown.mask.any()
+    assert all(shown.frame.params is not None and shown.mask.any() for shown in rendered[3:])
+    held = [r for r in reports.values() if r.source_index < 3 + n_shape]
+    assert len({r.capture_ns for r in held}) == len(held)             # each keeps its own capture time
+    assert all(r.params is not None for r in reports.values() if r.source_index >= 3)
+
+
+def test_a_camera_drops_the_frames_before_the_face_and_a_short_input_is_flushed():
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    black = [np.zeros_like(frames[0])] * 3
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.8, shape_seconds=0.4), live=True)
+    with Encoder((SIZE, SIZE), truth.fps, config) as enc:
+        sent = [r.source_index for f in black + frames[:6] for r in enc.process(f).frames]
+        assert sent == [] and not enc.started                        # 6 face frames < the 10 that measure it
+        end = enc.flush()
+        assert end.session_started and [r.source_index for r in end.frames] == list(range(3, 9))
+        assert enc.feed.dropped == 3 and all(r.params is not None for r in end.frames)

@@ -59,7 +59,7 @@ def records_equal(sent_path, dec_path):
     assert len(d["seq"]) > 0
     for seq, row, frozen in zip(d["seq"].tolist(), d["params"], d["frozen"]):
         if not frozen:
-            assert np.array_equal(row, sent[seq]), f"frame {seq} differs"
+            assert np.array_equal(row, sent[seq], equal_nan=True), f"frame {seq} differs"
     return s, d
 
 
@@ -317,6 +317,42 @@ def test_live_tracking_of_a_real_video_reaches_the_decoder(tmp_path):
         assert rep["encoder_residual_psnr_db"]["mean"] > 20          # the tracked face matches the video
         s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
         assert len(s["shape_names"]) > 0 and np.array_equal(s["shape"], d["shape"])   # sigma travelled in info
+    finally:
+        for p in procs:
+            p.close()
+
+
+@pytest.mark.slow
+def test_every_frame_of_a_file_is_decoded_from_the_first(tmp_path):
+    """Issue 13: `encoder send` on a 75-frame file with the automatic start: the decoder receives and draws all
+    75 frames, the first at source frame 0, and its video has 75 frames."""
+    from demo.synth_cli import write_video
+    from synthetic_material import synthetic_sequence
+    frames, _ = synthetic_sequence(75, 256, 5)
+    write_video(str(tmp_path / "video.avi"), frames, 25.0, 256)
+    ep = free_tcp_endpoint()
+    procs = []
+    try:
+        dec = decoder(["--listen", ep], "all", tmp_path / "dec.log", "--exit-on-end", "--out", str(tmp_path / "out.avi"),
+                      "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"))
+        procs.append(dec)
+        dec.wait_for("waiting for session", 60)
+        enc = encoder(["--connect", ep], "all", tmp_path / "video.avi", tmp_path / "enc.log",
+                      "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
+        procs.append(enc)
+        assert enc.wait(240) == 0, enc.text()
+        assert dec.wait(30) == 0, dec.text()
+        rep = json.loads((tmp_path / "rep.json").read_text())
+        assert rep["frames_received"] == 75 and rep["frames_lost"] == 0 and rep["frames_rendered"] == 75
+        assert rep["startup_ms"] > 0 and rep["frames_startup"] >= 1
+        s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
+        assert s["source_index"].tolist() == list(range(75)) and d["seq"].tolist() == list(range(75))
+        cap = cv2.VideoCapture(str(tmp_path / "out.avi"))
+        count = 0
+        while cap.read()[0]:
+            count += 1
+        cap.release()
+        assert count == 75
     finally:
         for p in procs:
             p.close()

@@ -1,0 +1,67 @@
+"""How a tracker is set up: its design choices (Sec. IV.D, V.A) and the given start that replaces the automatic
+one (the paper's manual first-frame adaptation, Sec. V.B; `--init-from`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.param_file import ParamFileError, load_track
+from common.params import PAPER_AUS, FaceParams
+from encoder.aam import DEFAULT_MAX_ITERATIONS
+from encoder.texture_model import DEFAULT_MODES
+from encoder.update_matrix import DEFAULT_STEP, DEFAULT_STEPS
+
+NORMALISED_SIZES = ((40, 42), (80, 84), (160, 168))
+
+
+@dataclass
+class TrackerConfig:
+    """The tracker's design choices (Sec. IV.D); the defaults are the paper's."""
+
+    au_names: tuple = PAPER_AUS              # the six AUs of Sec. V.A: Np = 12
+    su_names: tuple | None = None            # shape units estimated at initialisation (None: the fit's set)
+    size: tuple = (40, 42)                   # normalised image (Sec. IV.D: 40x42, 80x84, 160x168)
+    colour: bool = True                      # RGB texture modes (False: grey)
+    n_modes: int = DEFAULT_MODES             # texture modes (5, 10, 20)
+    h: float = DEFAULT_STEP                  # App. A step size
+    K: int = DEFAULT_STEPS                   # App. A number of steps
+    max_iterations: int = DEFAULT_MAX_ITERATIONS
+    tolerance: float = 0.05                  # relative e gain below which a step ends the search (0: paper)
+    motion_estimation: bool = True           # Sec. VII
+    enrol_seconds: float = 1.0               # enrolment window: the first second of video
+    shape_seconds: float = 0.4               # automatic start: sigma from this much of it (then fixed)
+    max_enrol_frames: int = 30
+    refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
+    work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
+    lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
+    suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
+    suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
+    min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
+
+    def __post_init__(self):
+        self.au_names = tuple(self.au_names)
+        self.size = (int(self.size[0]), int(self.size[1]))
+        if self.su_names is not None:
+            self.su_names = tuple(self.su_names)
+
+
+@dataclass
+class InitialFit:
+    """A given first-frame adaptation (the paper's manual one; `--init-from`): p' and the shape sigma."""
+
+    params: FaceParams
+    su_names: tuple
+    sigma: np.ndarray
+
+
+def load_initial_fit(path: str, size=None) -> InitialFit:
+    """Frame 0 of a parameter file (its pose, AUs and sigma) - and nothing later, so evaluations stay honest.
+    ParamFileError when the file is bad or made for another frame `size` (W, H)."""
+    truth = load_track(path)
+    if size is not None and tuple(truth.image_size) != tuple(size):
+        raise ParamFileError(f"{path} is for {truth.image_size[0]}x{truth.image_size[1]} frames, the input is "
+                             f"{size[0]}x{size[1]}")
+    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
+                      np.asarray(truth.shape, float))
