@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import socket
 import threading
 import time
@@ -65,18 +66,47 @@ def config_for(options: ZenohOptions) -> zenoh.Config:
     return build_config(connect=options.connect, listen=options.listen, mode=options.mode, scout=options.scout)
 
 
+# The files a Zenoh config may name, with the PEM block each must hold (None: any text). They are read before
+# Zenoh opens the session: a listener fails on a missing one with a message that may not name it, and a peer
+# that connects retries for ever, without a word, when it cannot read its CA or its certificate.
+CONFIG_FILES = {
+    "transport/link/tls/root_ca_certificate": "CERTIFICATE",
+    "transport/link/tls/listen_certificate": "CERTIFICATE",
+    "transport/link/tls/listen_private_key": "PRIVATE KEY",
+    "transport/link/tls/connect_certificate": "CERTIFICATE",
+    "transport/link/tls/connect_private_key": "PRIVATE KEY",
+    "transport/auth/usrpwd/dictionary_file": None,
+}
+
+
 def config_from_file(path: str) -> zenoh.Config:
-    """A standard Zenoh JSON5 config file, used unchanged."""
+    """A standard Zenoh JSON5 config file, used unchanged; the certificate, key and password files it names
+    must be readable (and hold PEM certificates or keys where Zenoh expects them)."""
     if not os.path.isfile(path):
         raise SessionError(f"no such Zenoh config file: {path}")
     try:
-        return zenoh.Config.from_file(path)
+        config = zenoh.Config.from_file(path)
     except Exception as e:  # zenoh raises ZError (or ValueError) with its parser's message
         raise SessionError(f"bad Zenoh config file {path}: {_first_line(e)}") from None
+    for key, pem in CONFIG_FILES.items():
+        named = json.loads(config.get_json(key))
+        if named is None:
+            continue
+        try:
+            with open(named, "rb") as f:
+                text = f.read()
+        except OSError as e:
+            raise SessionError(f"bad Zenoh config file {path}: {key} names {named}: {e.strerror}") from None
+        if pem is not None and f"{pem}-----".encode() not in text:   # -----BEGIN [EC |RSA ]PRIVATE KEY-----
+            raise SessionError(f"bad Zenoh config file {path}: {key} names {named}, which holds no PEM "
+                               f"{pem.lower()}")
+    return config
 
 
 def _first_line(e: Exception) -> str:
-    return str(e).splitlines()[0] if str(e) else repr(e)
+    """The first line of a Zenoh error, without the Rust source locations (` at /…/file.rs:123.`) it carries."""
+    text = str(e).splitlines()[0] if str(e) else repr(e)
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text).strip()
 
 
 def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False) -> zenoh.Config:
