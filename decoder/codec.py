@@ -139,6 +139,6 @@ class Decoder:
             rgb, mask = self.animator.draw(f.params)     # no face seen yet in this epoch (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())
         self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen, f.capture_time, shown.rendered_time)
-        if self.report.first_rendered_intra_pos is None:
-            self.report.first_rendered_intra_pos = f.intra_pos
+        if self.report.first_rendered_intra is None and f.params is not None:
+            self.report.first_rendered_intra = f.intra
         return shown

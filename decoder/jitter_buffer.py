@@ -1,8 +1,9 @@
 """A small reorder buffer for the `frames` stream: releases frames in sequence order, waits a bounded time
 for a missing one, then gives it up and counts the gap (aiortc's JitterBuffer idea; transport, no paper section).
 
-The decoder hands released frames to the parameter decoder in order; a frame released with `missing > 0`
+The decoder hands released messages to the parameter decoder in order; one released with `missing > 0`
 follows a gap, so a predicted frame after it cannot be decoded (the face freezes until the next intra frame).
+A message may hold several consecutive frames (a bundle): it is pushed with its `span`.
 """
 from __future__ import annotations
 
@@ -12,19 +13,20 @@ from typing import Any
 
 @dataclass(frozen=True)
 class Released:
-    """A frame leaving the buffer: its sequence number, the payload pushed with it, and how many frames
-    were given up just before it (0 when it follows its predecessor)."""
+    """A message leaving the buffer: its first sequence number, the payload pushed with it, how many frames
+    were given up just before it (0 when it follows its predecessor) and how many frames it holds."""
 
     seq: int
     item: Any
     missing: int = 0
+    span: int = 1
 
 
 class ReorderBuffer:
-    """Sequence numbers are integers modulo `modulus` (wrap-around handled). A frame waits in the buffer only
-    while an earlier one is missing, at most `max_wait` seconds and at most `capacity` frames deep; then the
-    missing ones are counted in `lost` and the buffer moves on. Frames older than the next expected one
-    (duplicates, or too late) are dropped and counted in `late`."""
+    """Sequence numbers are integers modulo `modulus` (wrap-around handled). A message waits in the buffer
+    only while an earlier frame is missing, at most `max_wait` seconds and at most `capacity` frames deep;
+    then the missing frames are counted in `lost` and the buffer moves on. Messages older than the next
+    expected frame (duplicates, or too late) are dropped and counted in `late` (in frames)."""
 
     def __init__(self, capacity: int = 8, max_wait: float = 0.1, modulus: int = 2 ** 32):
         if capacity < 1 or max_wait < 0 or modulus < 2 * capacity:
@@ -37,7 +39,7 @@ class ReorderBuffer:
     def reset(self) -> None:
         """Forget everything (a new encoder epoch: its numbering starts afresh). Counters are kept."""
         self.expected: int | None = None
-        self._pending: dict[int, tuple[Any, float]] = {}   # offset from expected -> (item, arrival time)
+        self._pending: dict[int, tuple[Any, float, int]] = {}   # offset from expected -> (item, arrival, span)
         if not hasattr(self, "lost"):
             self.lost = 0
             self.late = 0
@@ -51,16 +53,17 @@ class ReorderBuffer:
         d = (seq - self.expected) % self.modulus
         return d - self.modulus if d > self.modulus // 2 else d
 
-    def push(self, seq: int, item: Any, now: float) -> list[Released]:
-        """Add a frame that arrived at `now`; returns the frames that can leave, in order."""
+    def push(self, seq: int, item: Any, now: float, span: int = 1) -> list[Released]:
+        """Add a message of `span` frames from `seq` that arrived at `now`; returns the messages that can
+        leave, in order."""
         seq %= self.modulus
         if self.expected is None:
             self.expected = seq           # joined mid-stream: earlier frames were never ours to lose
         off = self._offset(seq)
         if off < 0 or (off in self._pending):
-            self.late += 1
+            self.late += span
             return []
-        self._pending[off] = (item, now)
+        self._pending[off] = (item, now, int(span))
         out = self._release_ready()
         while self._pending and max(self._pending) >= self.capacity:
             out += self._skip_gap()
@@ -69,7 +72,7 @@ class ReorderBuffer:
     def poll(self, now: float) -> list[Released]:
         """Frames whose wait for a missing predecessor has run out (call this regularly)."""
         out = []
-        while self._pending and now - min(t for _, t in self._pending.values()) >= self.max_wait:
+        while self._pending and now - min(t for _, t, _ in self._pending.values()) >= self.max_wait:
             out += self._skip_gap()
         return out
 
@@ -83,16 +86,16 @@ class ReorderBuffer:
     def _release_ready(self, missing: int = 0) -> list[Released]:
         out = []
         while 0 in self._pending:
-            item, _ = self._pending.pop(0)
-            out.append(Released(self.expected, item, missing))
+            item, _, span = self._pending.pop(0)
+            out.append(Released(self.expected, item, missing, span))
             missing = 0
             self.released += 1
-            self.expected = (self.expected + 1) % self.modulus
-            self._pending = {k - 1: v for k, v in self._pending.items()}
+            self.expected = (self.expected + span) % self.modulus
+            self._pending = {k - span: v for k, v in self._pending.items() if k - span >= 0}
         return out
 
     def _skip_gap(self) -> list[Released]:
-        """Give up the missing frames before the first pending one and release what follows."""
+        """Give up the missing frames before the first pending message and release what follows."""
         first = min(self._pending)
         self.lost += first
         self.expected = (self.expected + first) % self.modulus

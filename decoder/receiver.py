@@ -6,6 +6,7 @@ different model, or to an encoder epoch we do not follow, is rejected with a log
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -13,9 +14,9 @@ import numpy as np
 
 from common.candide import default_model
 from decoder.jitter_buffer import ReorderBuffer
-from protocol.messages import (FrameMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
+from protocol.messages import (FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
                                decode_message)
-from protocol.parameter_coder import ParameterDecoder
+from protocol.parameter_coder import FrameKind, ParameterDecoder
 from protocol.session import Delivery, Presence
 from protocol.texture import decode_texture
 
@@ -65,9 +66,8 @@ class DecodedFrame:
     frozen: bool
     face_lost: bool
     intra: bool
-    intra_pos: int
-    capture_time: float               # Unix seconds
-    recv_time: float                  # Unix seconds, when the sample reached this process
+    capture_time: float               # Unix seconds (as coded; estimated from the frame period when unknown)
+    recv_time: float                  # Unix seconds, when the message reached this process
     missing_before: int = 0
 
 
@@ -80,6 +80,15 @@ class Epoch:
         self.coder = ParameterDecoder(info)
         self.texture = None            # RGB image, once the texture message came
         self.last_params = None
+        self.last_time = (0, info.first_capture_ns)    # (seq, capture ns) of the last frame whose time is known
+
+    def capture_ns(self, seq: int, coded: int | None) -> int:
+        """Frame `seq`'s capture time: as coded, else from the last known one and the frame period."""
+        if coded is not None:
+            self.last_time = (seq, coded)
+            return coded
+        s0, t0 = self.last_time
+        return t0 + int(round(((seq - s0) & 0xFFFFFFFF) * self.info.frame_ns))
 
 
 class Receiver:
@@ -97,8 +106,8 @@ class Receiver:
         self.lost_before = 0              # gaps counted in epochs already left
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
-        self._early: dict[int, list] = {}  # epoch id -> frames that came before its info
-        self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_texture, FrameMessage: self._on_frames,
+        self._early: list = []            # frames messages that came before any info
+        self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_texture, FramesMessage: self._on_frames,
                           StatsMessage: self._on_stats}
 
     # ---------------------------------------------------------------------------------------- intake
@@ -175,8 +184,7 @@ class Receiver:
             self._set_texture(*tex)
         elif info.texture_size != (0, 0):
             self._out.append(SetupNeeded(urgent=False))   # make sure the texture comes, by query if need be
-        early = self._early.pop(info.epoch, [])
-        self._early.clear()
+        early, self._early = self._early, []
         for msg, fd in early:
             self._on_frames(msg, fd)
 
@@ -196,28 +204,46 @@ class Receiver:
         self.report.setup_bytes += len(d.data)
         self._out.append(TextureArrived(self.epoch.texture))
 
-    def _on_stats(self, msg, d: Delivery) -> None:
-        if self.epoch is not None and msg.epoch == self.epoch.id:
-            self.report.encoder_stats(msg)
-            self.stats.append(msg)
-            if len(self.stats) > 1024:
-                del self.stats[:512]
+    def _on_stats(self, msg: StatsMessage, d: Delivery) -> None:
+        if self.epoch is None:
+            return                                      # whose report it is, only an info can tell
+        if not msg.matches(self.epoch.id):
+            return self._reject(d, "a stats message whose check fails (another encoder epoch's, or damaged)")
+        self.report.encoder_stats(msg)
+        self.stats.append(msg)
+        if len(self.stats) > 1024:
+            del self.stats[:512]
 
-    def _on_frames(self, msg, d: Delivery) -> None:
-        if self.epoch is None or msg.epoch != self.epoch.id:
-            # An epoch we have no info for (yet): a late joiner, or a new encoder whose info is still on its
-            # way. Keep a bounded number of its frames; they are decoded as soon as the info comes.
-            if msg.epoch not in self._early:
-                log.info("frames of encoder epoch %08x before its info: asking for the session setup", msg.epoch)
-            self._out.append(SetupNeeded(urgent=self.epoch is None))
-            early = self._early.setdefault(msg.epoch, [])
-            if sum(len(v) for v in self._early.values()) >= EARLY_FRAMES:
-                return self._reject(d, "frame of an encoder epoch without info (early-frame buffer full)")
-            early.append((msg, d))
+    def _on_frames(self, msg: FramesMessage, d: Delivery) -> None:
+        if self.epoch is None:
+            # No info yet (a late joiner, or frames overtaking their info): keep a bounded number; they are
+            # placed and decoded as soon as an info tells whose they are.
+            if not self._early:
+                log.info("frames before the session's info: asking for the session setup")
+            self._out.append(SetupNeeded(urgent=True))
+            return self._hold_early(msg, d)
+        coder = self.epoch.coder
+        seq = coder.resolve(msg, d.recv_time)
+        if seq is None and not coder.placed and not coder.states_seq(msg):
+            self.report.message(msg.count, len(msg.coded), len(d.data), None)
+            self.report.frames_waiting_intra += msg.count   # joined late: nothing to place it by yet
+            return
+        if seq is None:
+            if d.via_early:                              # held once already: no info ever claimed it
+                return self._reject(d, "a frames message whose check fails (another encoder epoch's, or damaged)")
+            self._out.append(SetupNeeded(urgent=False))  # perhaps a new encoder whose info has not come yet:
+            self._hold_early(msg, d)                     # held, and tried again against the next info
             return
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
-        self.report.frame(msg.capture_ns * 1e-9, len(msg.coded), len(d.data), transport_ms)
-        self._decode(self.buffer.push(msg.seq, (msg, d), d.recv_time))
+        self.report.message(msg.count, len(msg.coded), len(d.data), transport_ms)
+        self._decode(self.buffer.push(seq, (msg, d), d.recv_time, msg.count))
+
+    def _hold_early(self, msg: FramesMessage, d: Delivery) -> None:
+        """Keep a frames message no followed epoch claims until the next info (bounded: the oldest goes)."""
+        if len(self._early) >= EARLY_FRAMES:
+            _, old = self._early.pop(0)
+            self._reject(old, "frames no info claimed (early-frame buffer full)")
+        self._early.append((msg, dataclasses.replace(d, via_early=True)))
 
     # ------------------------------------------------------------------------------------- decoding
     def _decode(self, released) -> None:
@@ -226,16 +252,23 @@ class Receiver:
         for r in released:
             msg, d = r.item
             try:
-                params = ep.coder.decode(msg)
+                entries = ep.coder.decode(msg, r.seq)
             except ProtocolError as e:
                 self._reject(d, str(e))
-                params = None
-            frozen = params is None
-            if params is not None:
-                ep.last_params = params
-            else:
-                params = ep.last_params
-            if msg.face_lost:
-                self.report.frames_face_lost += 1
-            out.append(DecodedFrame(msg.seq, msg.epoch, params, frozen, msg.face_lost, msg.intra, msg.intra_pos,
-                                    msg.capture_ns * 1e-9, d.recv_time, r.missing))
+                entries = [None] * msg.count
+            for j, entry in enumerate(entries):
+                seq = (r.seq + j) & 0xFFFFFFFF
+                params = ep.coder.dequantise(entry) if entry is not None else None
+                frozen = params is None
+                if params is not None:
+                    ep.last_params = params
+                else:
+                    params = ep.last_params
+                lost = entry is not None and entry.kind is FrameKind.LOST
+                if lost:
+                    self.report.frames_face_lost += 1
+                capture = ep.capture_ns(seq, entry.capture_ns if entry is not None else None)
+                self.report.captured(capture * 1e-9)
+                out.append(DecodedFrame(seq, ep.id, params, frozen, lost,
+                                        entry is not None and entry.kind is FrameKind.INTRA, capture * 1e-9,
+                                        d.recv_time, r.missing if j == 0 else 0))

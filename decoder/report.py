@@ -29,7 +29,8 @@ class DecoderReport:
     """Accumulates per-frame measurements of one decoder run (all epochs together)."""
 
     def __init__(self):
-        self.frames_received = 0          # valid frame messages of a known epoch
+        self.frames_received = 0          # frames in valid frames messages of a known epoch
+        self.messages_received = 0        # frames messages (one per frame, or per bundle)
         self.frames_rendered = 0
         self.frames_frozen = 0            # rendered with the last good face (gap before an intra, face lost)
         self.frames_face_lost = 0
@@ -46,28 +47,34 @@ class DecoderReport:
         self.last_capture: float | None = None
         self.epochs = 0
         self.stats_received = 0
-        self.encoder_psnr_db: list[float] = []   # the encoder's predicted PSNR of what we draw (Fig. 1)
+        self.encoder_psnr: list[tuple[float, float, int]] = []   # the encoder's predicted PSNR of what we draw
+        #                                                          (Fig. 1): (mean, min, frames) per report
         self.encoder_left = 0
         self.rejected: dict[str, int] = {}
-        self.first_rendered_intra_pos: int | None = None   # intra_pos of the first frame drawn with a face
+        self.first_rendered_intra: bool | None = None   # whether the first frame drawn with a face was intra
         self._first_rendered: float | None = None
 
     def encoder_stats(self, msg) -> None:
-        """A stats message of the followed encoder: its analysis-by-synthesis PSNR (0 = not measured)."""
+        """A stats message of the followed encoder: its analysis-by-synthesis PSNR over the frames it covers."""
         self.stats_received += 1
-        if msg.psnr_db > 0:
-            self.encoder_psnr_db.append(float(msg.psnr_db))
+        if msg.measured:
+            self.encoder_psnr.append((float(msg.psnr_mean_db), float(msg.psnr_min_db), int(msg.measured)))
 
     def reject(self, reason: str) -> None:
         key = reason.split(":")[0][:60]
         self.rejected[key] = self.rejected.get(key, 0) + 1
 
-    def frame(self, capture: float, coded: int, wire: int, transport_ms: float | None) -> None:
-        self.frames_received += 1
+    def message(self, frames: int, coded: int, wire: int, transport_ms: float | None) -> None:
+        """A frames message of the followed epoch arrived: `frames` frames, its coded and total bytes."""
+        self.frames_received += frames
+        self.messages_received += 1
         self.coded_bytes += coded
         self.wire_bytes += wire
         if transport_ms is not None:
             self.transport_ms.append(transport_ms)
+
+    def captured(self, capture: float) -> None:
+        """A decoded frame's capture time (Unix seconds): the span of the session's frames."""
         self.first_capture = capture if self.first_capture is None else min(self.first_capture, capture)
         self.last_capture = capture if self.last_capture is None else max(self.last_capture, capture)
 
@@ -110,14 +117,20 @@ class DecoderReport:
             "transport_ms": percentiles(self.transport_ms),
             "decoder_ms_per_frame": {k: v for k, v in percentiles(self.decode_ms).items() if k in ("p50", "p99")},
             "stats_received": self.stats_received,
-            "encoder_residual_psnr_db": {"mean": float(np.mean(self.encoder_psnr_db)) if self.encoder_psnr_db
-                                         else 0.0, "min": float(np.min(self.encoder_psnr_db))
-                                         if self.encoder_psnr_db else 0.0},
+            "encoder_residual_psnr_db": self._encoder_psnr(),
             "epochs": self.epochs,
             "encoder_left": self.encoder_left,
             "rejected": dict(self.rejected),
-            "first_rendered_intra_pos": self.first_rendered_intra_pos,
+            "first_rendered_intra": self.first_rendered_intra,
+            "messages_received": self.messages_received,
         }
+
+
+    def _encoder_psnr(self) -> dict:
+        if not self.encoder_psnr:
+            return {"mean": 0.0, "min": 0.0}
+        means, mins, n = (np.array(x, float) for x in zip(*self.encoder_psnr))
+        return {"mean": float(np.sum(means * n) / np.sum(n)), "min": float(np.min(mins))}
 
 
 def write_report(path: str, report: dict) -> None:

@@ -117,9 +117,9 @@ class StatsMonitor:
             return
         if isinstance(msg, StatsMessage):
             with self._lock:
-                self.frames += 1
-                if msg.psnr_db > 0:
-                    self.psnr_db = float(msg.psnr_db)
+                self.frames = max(self.frames, msg.seq + 1)
+                if msg.measured:
+                    self.psnr_db = float(msg.psnr_mean_db)
 
     def snapshot(self) -> tuple[int, float]:
         with self._lock:

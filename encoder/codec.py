@@ -16,6 +16,7 @@ not measured).
 """
 from __future__ import annotations
 
+import enum
 import math
 import time
 from dataclasses import dataclass, field
@@ -29,13 +30,20 @@ from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Synt
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
-from protocol.messages import (STATS_LOST, STATS_REINITIALISED, STATS_TEXTURE_REFRESHED, InfoMessage, Packet,
-                               ProtocolError, StatsMessage, encode_packet)
-from protocol.parameter_coder import ParameterEncoder
+from protocol.messages import MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage, encode_packet
+from protocol.parameter_coder import FrameKind, ParameterEncoder
 
 
 class EncoderError(InputError):
     """A session the encoder cannot set up (e.g. a parameter set the protocol cannot describe)."""
+
+
+class StatsEvery(enum.Enum):
+    """How often the encoder reports its analysis-by-synthesis (a stats message)."""
+
+    FRAME = "frame"                  # one per frame
+    SECOND = "second"                # one per second of frames, aggregated (the default)
+    OFF = "off"                      # none
 
 
 @dataclass(frozen=True)
@@ -49,8 +57,12 @@ class EncoderConfig:
     analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
     live: bool = False                   # a camera: frames before the first face are dropped, not held
+    bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
+    stats: StatsEvery = StatsEvery.SECOND
 
     def __post_init__(self):
+        if not 1 <= int(self.bundle) <= MAX_BUNDLE:
+            raise EncoderError(f"bundle of {self.bundle} frames outside 1..{MAX_BUNDLE}")
         if self.intra_period is not None and not 1 <= int(self.intra_period) <= 65535:
             raise EncoderError(f"intra period {self.intra_period} outside 1..65535")
         if not self.hysteresis >= 0:
@@ -66,8 +78,8 @@ class FrameReport:
     capture_ns: int
     params: np.ndarray | None            # dequantised p' sent (what the decoder draws); None: face lost
     intra: bool
-    coded_bytes: int                     # entropy-coded parameters
-    wire_bytes: int                      # the whole frame message
+    coded_bytes: int                     # entropy-coded stream of the frames message this frame closed (else 0)
+    wire_bytes: int                      # ... the whole frames message
     lost: bool
     reinitialised: bool                  # the tracker re-initialised from the detector on this frame
     iterations: int
@@ -78,8 +90,7 @@ class FrameReport:
     analysis_ms: float = 0.0
     total_ms: float = 0.0                # encode() called -> analyse() done
     verdict: Verdict = Verdict.OK
-    stats_flags: int = 0
-    texture_refresh_pending: bool = False
+    refreshed: bool = False              # a texture refresh went out after this frame
     image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
     _t0: float = field(default=0.0, repr=False)
 
@@ -154,7 +165,9 @@ class Encoder:
         self.frames_in = 0
         self._coder: ParameterEncoder | None = None
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
-        self._pending_refresh = False        # a refresh went out after the previous frame
+        self._open: list[FrameReport] = []   # frames coded into the frames message not yet closed
+        self._stats_rows: list[tuple] = []   # analysed frames not yet reported
+        self._finished = False
         self._to_analyse: list[FrameReport] = []
         self._captured: dict[int, tuple[int, float]] = {}   # source index -> (capture ns, perf time), until coded
 
@@ -184,9 +197,14 @@ class Encoder:
 
     def finish(self) -> EncoderOutput:
         """End of input: frames still held (an input shorter than the shape measurement) are fitted with what
-        there is and coded, the session starting for them; nothing when there is nothing held."""
+        there is and coded, the session starting for them, and an open bundle goes out; the next `analyse`
+        reports what is left."""
         self._to_analyse = []
-        return self._code_ready(self.feed.finish())
+        out = self._code_ready(self.feed.finish())
+        if self._open:
+            out.packets.append(self._close_message())
+        self._finished = True
+        return out
 
     def _code_ready(self, ready: list[FeedFrame]) -> EncoderOutput:
         out = EncoderOutput()
@@ -194,8 +212,9 @@ class Encoder:
             out.setup = self._start_session(ready)
         for f in ready:
             capture, start = self._captured.pop(f.index)
-            report, packet = self._code(f, f.index, capture, start)
-            out.packets.append(packet)
+            report = self._code(f, f.index, capture, start)
+            if self._coder.full:
+                out.packets.append(self._close_message())
             out.frames.append(report)
         return out
 
@@ -217,17 +236,22 @@ class Encoder:
                     self.quality_loop.learn_fits(self.feed.threshold_info)
                 report.verdict = self.quality_loop.observe(report.psnr_db, report.error,
                                                            report.lost or report.params is None)
-            out.packets.append(encode_packet(StatsMessage.measured(
-                report.seq, self.info.epoch, report.psnr_db, report.ssim,
-                report.energy,
-                report.published_ms, min(report.iterations, 65535), report.stats_flags)))
             if report.verdict is Verdict.REINITIALISE:
                 self.feed.reinitialise()
             elif report.verdict is Verdict.REFRESH:
-                out.packets += self._refresh_texture(image, report)
+                out.packets += self._refresh_texture(report.image, report)
+            self._stats_rows.append((report.seq, report.psnr_db if report.residual is not None else None,
+                                     report.ssim, report.published_ms, report.iterations, report.lost,
+                                     report.reinitialised, report.refreshed))
             report.total_ms = (time.perf_counter() - report._t0) * 1e3
             out.frames.append(report)
         self._to_analyse = []
+        every = {StatsEvery.FRAME: 1, StatsEvery.SECOND: max(1, int(round(self.fps))), StatsEvery.OFF: 0}
+        n = every[self.config.stats]
+        while n and self._stats_rows and (len(self._stats_rows) >= n or self._finished):
+            rows, self._stats_rows = self._stats_rows[:n], self._stats_rows[n:]
+            stats = StatsMessage.of([r[:7] for r in rows], refreshed=sum(r[7] for r in rows))
+            out.packets.append(encode_packet(stats.signed(self.info.epoch)))
         return out
 
     def process(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:
@@ -266,12 +290,13 @@ class Encoder:
         faces = [f for f in first if f.params is not None and f.image is not None] if cfg.texture else []
         try:
             info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
-                                      intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0))
+                                      intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0),
+                                      first_capture_ns=self._captured[first[0].index][0])
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
         shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         self.info = info
-        self._coder = ParameterEncoder(info)
+        self._coder = ParameterEncoder(info, cfg.bundle)
         packets = [encode_packet(info)]
         self.setup_bytes["info"] = len(packets[0].data)
         if faces:
@@ -288,29 +313,36 @@ class Encoder:
                                                             can_reinitialise=feed.can_reinitialise)
         return packets
 
-    def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> tuple[FrameReport, Packet]:
-        """Quantise (with the noise gate) and code one frame; the report waits for its analysis."""
-        refreshed, self._pending_refresh = self._pending_refresh, False
+    def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> FrameReport:
+        """Quantise (with the noise gate) and code one frame into the open frames message; the report waits
+        for its analysis."""
         quantiser = self.info.quantiser
         if f.params is None:
-            msg = self._coder.encode(None, capture_ns=capture_ns, face_lost=True, texture_refresh_pending=refreshed)
+            coded = self._coder.add(None, capture_ns)
             self._q = None
             sent = None
         else:
             x = np.asarray(f.params, float)
             h = self.config.hysteresis
             q = quantiser.quantise_hysteresis(x, self._q, h) if h > 0 else quantiser.quantise(x)
-            msg = self._coder.encode(q, capture_ns=capture_ns, texture_refresh_pending=refreshed)
+            coded = self._coder.add(q, capture_ns)
             self._q = q
             sent = quantiser.dequantise(q)
-        packet = encode_packet(msg)
-        flags = ((STATS_LOST if f.lost else 0) | (STATS_REINITIALISED if f.reinitialised else 0)
-                 | (STATS_TEXTURE_REFRESHED if refreshed else 0))
-        report = FrameReport(msg.seq, index, capture_ns, sent, msg.intra, len(msg.coded), len(packet.data), f.lost,
+        report = FrameReport(coded.seq, index, capture_ns, sent, coded.kind is FrameKind.INTRA, 0, 0, f.lost,
                              f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
-                             stats_flags=flags, texture_refresh_pending=refreshed, image=f.image, _t0=t0)
+                             image=f.image, _t0=t0)
         self._to_analyse.append(report)
-        return report, packet
+        self._open.append(report)
+        return report
+
+    def _close_message(self) -> Packet:
+        """The open frames message, its bytes counted on the frame that closed it."""
+        msg = self._coder.flush()
+        packet = encode_packet(msg)
+        last = self._open[-1]
+        last.coded_bytes, last.wire_bytes = len(msg.coded), len(packet.data)
+        self._open = []
+        return packet
 
     def _refresh_texture(self, image, report: FrameReport) -> list[Packet]:
         """A new texture cut from `image` at the parameters just sent (what the decoder has now), drawn with
@@ -323,5 +355,5 @@ class Encoder:
         self.analysis.set_texture(texture.decoded)
         self.refresh_bytes += len(texture.packet.data)
         self.refreshes.append(report.seq)
-        self._pending_refresh = True
+        report.refreshed = True
         return [texture.packet]

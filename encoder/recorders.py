@@ -37,7 +37,7 @@ class SendRecord:
                      ("coded_bytes", report.coded_bytes), ("wire_bytes", report.wire_bytes),
                      ("psnr_db", report.psnr_db), ("ssim", report.ssim), ("energy", report.energy),
                      ("analysis_ms", report.analysis_ms), ("total_ms", report.total_ms),
-                     ("iterations", report.iterations), ("error", report.error), ("flags", report.stats_flags),
+                     ("iterations", report.iterations), ("error", report.error), ("flags", report.lost | report.reinitialised << 1 | report.refreshed << 2),
                      ("intra", report.intra), ("verdict", report.verdict.value), ("encode_ms", report.published_ms)):
             self.rows[k].append(v)
 

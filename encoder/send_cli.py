@@ -8,19 +8,20 @@ analysis-by-synthesis stats once it is out (encoder.codec).
 """
 from __future__ import annotations
 
+import itertools
 import os
-import re
 import sys
 import threading
 import time
 
 from common.cli import ArgumentParser, InputError, add_zenoh_arguments, run, stop_on_signals, zenoh_options
 from common.param_file import load_track
-from encoder.codec import Encoder, EncoderConfig
+from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit
+from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, open_session
 
 PROG = "python -m encoder send"
@@ -45,6 +46,15 @@ def build_parser() -> ArgumentParser:
                    help="an intra frame at least every N frames (default: 2 s of frames)")
     p.add_argument("--hysteresis", type=float, default=0.0, metavar="STEPS",
                    help="quantiser noise gate in steps (0 = plain rounding)")
+    p.add_argument("--bundle", type=int, default=1, metavar="K",
+                   help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
+                        "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")
+    p.add_argument("--stats", choices=[e.value for e in StatsEvery], default=StatsEvery.SECOND.value,
+                   help="how often the analysis-by-synthesis report goes out: every frame, aggregated over each "
+                        "second (default), or never")
+    p.add_argument("--zenoh-timestamps", action="store_true",
+                   help="put a Zenoh timestamp on every frames message (about 26 bytes each), so a decoder can "
+                        "measure the transport alone")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
     p.add_argument("--no-analysis", action="store_true",
                    help="skip the per-frame analysis-by-synthesis (stats then carry PSNR 0 = not measured)")
@@ -89,24 +99,15 @@ def open_input(args):
     replay = load_track(args.input if args.input.endswith(".npz") else args.params) \
         if args.input.endswith(".npz") or args.params else None
     spec = args.video if args.input.endswith(".npz") else args.input
-    source = open_source(spec) if spec else None
-    if source is not None and replay is not None and tuple(source.size) != tuple(replay.image_size):
-        source.close()
-        raise InputError(f"the parameters are for {replay.image_size[0]}x{replay.image_size[1]} images, "
-                         f"{spec} is {source.size[0]}x{source.size[1]}")
-    return source, replay
+    return (open_source(spec) if spec else None), replay
 
 
 def frames_of(source, replay):
     """(frame, capture time ns) to encode: the source's (as many as the replayed rows, if replaying), or no
     frame per row of a bare parameter file."""
     if source is None:
-        yield from ((None, time.time_ns()) for _ in range(len(replay)))
-        return
-    for i, timed in enumerate(source.timed()):
-        if replay is not None and i >= len(replay):
-            return
-        yield timed
+        return ((None, time.time_ns()) for _ in range(len(replay)))
+    return itertools.islice(source.timed(), len(replay) if replay is not None else None)
 
 
 def make_encoder(args, source, replay) -> Encoder:
@@ -114,7 +115,8 @@ def make_encoder(args, source, replay) -> Encoder:
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
-                           args.texture_refresh, live=source is not None and source.live)
+                           args.texture_refresh, live=source is not None and source.live, bundle=args.bundle,
+                           stats=StatsEvery(args.stats))
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
@@ -124,32 +126,29 @@ def say(args, text: str) -> None:
         print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
 
-def session_started(args, encoder: Encoder, pub: EncoderPublisher, stop: threading.Event) -> None:
-    """The session exists: its liveliness token, a word about it, and the wait for a decoder if asked."""
-    info = encoder.info
-    pub.announce()
-    pub.on_setup_query = encoder.request_intra        # a late joiner gets an intra frame at once
-    tex = f"{len(encoder.texture.message.data)} bytes" if encoder.texture is not None else "none"
-    say(args, f"session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x{info.image_size[1]} at "
-              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture {tex}")
-    if encoder.quality_loop is not None and encoder.quality_loop.threshold is not None:
-        t = encoder.quality_loop.threshold
-        say(args, f"analysis-by-synthesis threshold {t.psnr_db:.2f} dB (enrolment residual PSNR {t.mean_db:.2f} "
-                  f"+- {t.std_db:.2f} dB over {t.frames} frames)")
+def start_session(args, encoder: Encoder, pub: EncoderPublisher, setup, stop: threading.Event) -> None:
+    """The session exists: wait for a decoder if asked, then publish its setup (which a decoder that comes
+    later fetches by query) and declare the liveliness token; a word about it."""
     deadline = time.monotonic() + args.wait_for_decoder
     while not pub.subscribers_present() and time.monotonic() < deadline and not stop.is_set():
         time.sleep(0.01)
+    for packet in setup:
+        pub.publish(packet)
+    pub.announce()
+    pub.on_setup_query = encoder.request_intra        # a late joiner gets an intra frame at once
     if args.wait_for_decoder > 0:
-        time.sleep(0.05)          # the subscriber is there; let its info/texture queries settle
+        time.sleep(0.05)          # the subscriber is there; let the setup reach it before the frames
+    info = encoder.info
+    tex = f"{len(encoder.texture.message.data)} bytes" if encoder.texture is not None else "none"
+    say(args, f"session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x{info.image_size[1]} at "
+              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture {tex}")
 
 
 def publish(args, encoder: Encoder, pub: EncoderPublisher, out, stop: threading.Event) -> bool:
-    """Put one encode()'s packets on the wire (waiting for a decoder when the session just started); True
-    when it started the session."""
-    for packet in out.setup:
-        pub.publish(packet)
+    """Put one encode()'s packets on the wire (the session's setup first when it just started); True when it
+    started the session."""
     if out.session_started:
-        session_started(args, encoder, pub, stop)
+        start_session(args, encoder, pub, out.setup, stop)
     for packet in out.packets:
         pub.publish(packet)
     return out.session_started
@@ -216,10 +215,10 @@ def main(argv=None) -> int:
     saver = None
     try:
         encoder = make_encoder(args, source, replay)
-        live = source is not None and bool(re.match(r"camera:\d+$", source.name or ""))
+        live = source is not None and source.live
         saver = SourceRecorder(args.save_source, encoder.frame_size) if args.save_source else None
         record = SendRecord() if args.record else None
-        with encoder, open_session(config) as zs, EncoderPublisher(zs, args.session) as pub:
+        with encoder, open_session(config) as zs, EncoderPublisher(zs, args.session, args.zenoh_timestamps) as pub:
             if args.frame_cpu is not None:
                 try:
                     os.sched_setaffinity(0, {args.frame_cpu})     # this thread only: Zenoh's run elsewhere

@@ -3,16 +3,16 @@
 Paper Sec. II (model-based coding transmits animation parameters) and the MPEG-4 FAP link of Sec. IV;
 the byte-level specification is protocol/README.md. Zenoh sessions live in protocol/session.py.
 """
-from protocol.keys import SessionKeys, session_keys
-from protocol.messages import (FLAG_FACE_LOST, FLAG_INTRA, FLAG_TEXTURE_REFRESH_PENDING, MAGIC, VERSION, FrameMessage,
-                               InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info, decode_message,
-                               encode_message, message_type, new_epoch)
-from protocol.parameter_coder import ParameterDecoder, ParameterEncoder
+from protocol.keys import MessageKind, SessionKeys, session_keys
+from protocol.messages import (MAGIC, MAX_BUNDLE, VERSION, FramesMessage, InfoMessage, Packet, ProtocolError,
+                               StatsMessage, TextureMessage, check_info, decode_message, encode_message, encode_packet,
+                               message_type, new_epoch)
+from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder
 from protocol.quantiser import Quantiser, QuantiserEntry
 
 __all__ = [
-    "decode_message", "encode_message", "ProtocolError", "check_info", "message_type", "new_epoch",
-    "InfoMessage", "TextureMessage", "FrameMessage", "StatsMessage", "MAGIC", "VERSION",
-    "FLAG_INTRA", "FLAG_FACE_LOST", "FLAG_TEXTURE_REFRESH_PENDING",
-    "ParameterEncoder", "ParameterDecoder", "Quantiser", "QuantiserEntry", "SessionKeys", "session_keys",
+    "decode_message", "encode_message", "encode_packet", "ProtocolError", "check_info", "message_type", "new_epoch",
+    "InfoMessage", "TextureMessage", "FramesMessage", "StatsMessage", "Packet", "MessageKind", "MAGIC", "VERSION",
+    "MAX_BUNDLE", "FrameKind", "ParameterEncoder", "ParameterDecoder", "Quantiser", "QuantiserEntry", "SessionKeys",
+    "session_keys",
 ]

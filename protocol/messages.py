@@ -1,7 +1,9 @@
-"""The four wire messages (`info`, `texture`, `frames`, `stats`) and their strict little-endian codec.
+"""The four wire messages (`info`, `texture`, `frames`, `stats`) of protocol version 2 and their strict codec.
 
-What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description and texture,
-then per-frame animation parameters. Byte layouts are specified in protocol/README.md.
+What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description and texture in a
+robust envelope (magic, version, type, length, CRC-32), then per frame (or per bundle of frames) a compact
+message of a few bytes around the entropy-coded parameters, and once a second the encoder's report, both
+checked by a short CRC keyed by the session's epoch. Byte layouts: protocol/README.md.
 """
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import re
 import secrets
 import struct
 import zlib
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -23,13 +26,19 @@ from protocol.keys import MessageKind
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 
 MAGIC = b"MBVP"
-VERSION = 1
+VERSION = 2
 
 TYPE_INFO = 1
 TYPE_TEXTURE = 2
-TYPE_FRAME = 3
-TYPE_STATS = 4
-TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_FRAME: "frame", TYPE_STATS: "stats"}
+TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture"}
+
+# compact messages (frames, stats): the first byte has bit 7 set (an envelope starts with "M", 0x4D)
+COMPACT = 0x80
+COMPACT_STATS = 0x40          # bit 6: a stats message (else frames)
+FRAMES_BUNDLE = 0x20          # frames, bit 5: a bundle (a count byte follows)
+SEQ_BITS = 5                  # frames, bits 4..0: the first frame's sequence number mod 32
+SEQ_MOD = 1 << SEQ_BITS
+MAX_BUNDLE = 8                # frames in one message
 
 HEADER = struct.Struct("<4sBBI")     # magic, version, type, payload length
 TRAILER = struct.Struct("<I")        # CRC-32 (zlib / IEEE 802.3) of header + payload
@@ -38,7 +47,7 @@ OVERHEAD = HEADER.size + TRAILER.size
 # Caps: anything larger is rejected before it is parsed.
 MAX_INFO_PAYLOAD = 64 * 1024
 MAX_TEXTURE_BYTES = 4 * 1024 * 1024   # compressed image bytes
-MAX_CODED_BYTES = 1024                # entropy-coded parameters of one frame
+MAX_CODED_BYTES = 1024 * MAX_BUNDLE   # the entropy-coded stream of one frames message
 MAX_TEXTURE_SIDE = 4096
 MAX_TEXTURE_PIXELS = 2048 * 2048      # declared width * height, checked before any image decoding
 MAX_IMAGE_SIDE = 16384
@@ -50,16 +59,6 @@ MAX_SHAPE_VALUE = 100.0
 MAX_STEP = 1000.0
 PSNR_MAX = 200.0                      # the PSNR of identical images is sent as 200 dB
 
-# frame flags
-FLAG_INTRA = 0x01
-FLAG_FACE_LOST = 0x02
-FLAG_TEXTURE_REFRESH_PENDING = 0x04
-FRAME_FLAGS = FLAG_INTRA | FLAG_FACE_LOST | FLAG_TEXTURE_REFRESH_PENDING
-# stats flags
-STATS_LOST = 0x01
-STATS_REINITIALISED = 0x02
-STATS_TEXTURE_REFRESHED = 0x04
-STATS_FLAGS = STATS_LOST | STATS_REINITIALISED | STATS_TEXTURE_REFRESHED
 
 # texture codecs and texture-coordinate conventions
 CODEC_WEBP = 1
@@ -141,6 +140,7 @@ class InfoMessage:
     fps: float
     intra_period: int                 # an intra frame at least every `intra_period` frames
     texture_size: tuple = (0, 0)      # (w, h) of the texture that will be sent; (0, 0) = none
+    first_capture_ns: int = 0         # capture time of frame 0 (Unix ns): the reference of the frames' times
     protocol_version: int = VERSION
 
     def __post_init__(self):
@@ -178,6 +178,12 @@ class InfoMessage:
               f"texture size {tw}x{th} outside 1..{MAX_TEXTURE_SIDE}")
         _need(tw * th <= MAX_TEXTURE_PIXELS, f"texture size {tw}x{th} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
         object.__setattr__(self, "texture_size", (tw, th))
+        _set_u(self, "first_capture_ns", 64, "first capture time")
+
+    @property
+    def frame_ns(self) -> float:
+        """The nominal frame period in ns."""
+        return 1e9 / self.fps
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -190,7 +196,7 @@ class InfoMessage:
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
                texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
-               step_scale=1.0) -> "InfoMessage":
+               step_scale=1.0, first_capture_ns=0) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
         `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
         model = model or default_model()
@@ -200,7 +206,7 @@ class InfoMessage:
         quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
-                   int(intra_period), tuple(texture_size))
+                   int(intra_period), tuple(texture_size), int(first_capture_ns))
 
 
 @dataclass(frozen=True)
@@ -236,93 +242,113 @@ class TextureMessage:
 
 
 @dataclass(frozen=True)
-class FrameMessage:
-    """One video frame (`mbvp/<session>/frames`): header fields and the entropy-coded parameters."""
+class FramesMessage:
+    """One video frame, or a bundle of up to MAX_BUNDLE consecutive ones (`mbvp/<session>/frames`): the first
+    frame's sequence number mod 32, how many frames, a CRC-8 keyed by the epoch and the full sequence number,
+    and one entropy-coded stream with each frame's kind, capture time and parameters (parameter_coder).
+    Built by `FramesMessage.make(epoch, seq, count, coded)`; `matches(epoch, seq)` checks a received one."""
 
     kind: ClassVar[MessageKind] = MessageKind.FRAMES
-    seq: int
-    epoch: int
-    capture_ns: int          # time.time_ns() of the source frame's capture
-    flags: int
-    intra_pos: int           # frames since the last intra frame (0 on an intra frame)
+    seq_low: int                      # the first frame's sequence number mod 32
+    count: int                        # frames in the message, 1..MAX_BUNDLE
+    check: int                        # CRC-8 (README "frames")
     coded: bytes = b""
 
     def __post_init__(self):
-        _set_u(self, "seq", 32, "sequence number")
-        _set_u(self, "epoch", 32, "epoch")
-        _set_u(self, "capture_ns", 64, "capture timestamp")
-        _set_u(self, "flags", 8, "frame flags")
-        _need(self.flags & ~FRAME_FLAGS == 0, f"unknown frame flags 0x{self.flags & ~FRAME_FLAGS:02x}")
-        _set_u(self, "intra_pos", 16, "intra position")
+        _need(isinstance(self.seq_low, _INTS) and 0 <= int(self.seq_low) < SEQ_MOD,
+              f"sequence number low bits {self.seq_low!r} outside 0..{SEQ_MOD - 1}")
+        object.__setattr__(self, "seq_low", int(self.seq_low))
+        _need(isinstance(self.count, _INTS) and 1 <= int(self.count) <= MAX_BUNDLE,
+              f"{self.count!r} frames in a message (1..{MAX_BUNDLE})")
+        object.__setattr__(self, "count", int(self.count))
+        _set_u(self, "check", 8, "frames check")
         _need(isinstance(self.coded, (bytes, bytearray)), "coded parameters must be bytes")
         object.__setattr__(self, "coded", bytes(self.coded))
         _need(len(self.coded) <= MAX_CODED_BYTES, f"{len(self.coded)} coded bytes (at most {MAX_CODED_BYTES})")
-        if self.face_lost:
-            _need(not self.intra, "a face-lost frame cannot be intra")
-            _need(not self.coded, "a face-lost frame carries no parameters")
-            _need(self.intra_pos == 0, "a face-lost frame has intra position 0")
-        elif self.intra:
-            _need(self.intra_pos == 0, f"intra frame with intra position {self.intra_pos}")
-        else:
-            _need(self.intra_pos >= 1, "predicted frame with intra position 0")
+
+    @classmethod
+    def make(cls, epoch: int, seq: int, count: int, coded: bytes) -> "FramesMessage":
+        """The message of `count` frames from sequence number `seq` (full, u32) of encoder `epoch`."""
+        seq = _u(seq, 32, "sequence number")
+        head = _frames_head(seq % SEQ_MOD, count)
+        return cls(seq % SEQ_MOD, count, crc8(_check_prefix(epoch, seq) + head + bytes(coded)), coded)
+
+    def matches(self, epoch: int, seq: int) -> bool:
+        """Whether this message is frame `seq` (full) onwards of `epoch`: its CRC-8 holds (a foreign or
+        damaged message passes with probability 1/256)."""
+        if seq % SEQ_MOD != self.seq_low:
+            return False
+        return crc8(_check_prefix(epoch, seq) + _frames_head(self.seq_low, self.count) + self.coded) == self.check
 
     @property
-    def intra(self) -> bool:
-        return bool(self.flags & FLAG_INTRA)
-
-    @property
-    def face_lost(self) -> bool:
-        return bool(self.flags & FLAG_FACE_LOST)
-
-    @property
-    def texture_refresh_pending(self) -> bool:
-        return bool(self.flags & FLAG_TEXTURE_REFRESH_PENDING)
+    def overhead_bytes(self) -> int:
+        """Our header bytes (head, count, check) around the coded stream."""
+        return 2 + (self.count > 1)
 
 
 @dataclass(frozen=True)
 class StatsMessage:
-    """Per-frame encoder report (`mbvp/<session>/stats`): the analysis-by-synthesis residual (Fig. 1).
-    Floats travel as float32 and are rounded to it on construction."""
+    """The encoder's report (`mbvp/<session>/stats`), aggregated over the `frames` frames up to `seq`
+    (one second of them by default; one with `--stats frame`): the analysis-by-synthesis residual (Fig. 1)
+    and the encoder's figures. Values travel as u16 in fixed units and are rounded to them on construction."""
 
     kind: ClassVar[MessageKind] = MessageKind.STATS
-    seq: int
-    epoch: int
-    psnr_db: float
-    ssim: float
-    residual_energy: float
-    encoder_ms: float
-    iterations: int
-    flags: int = 0
+    seq: int                          # the last frame it covers (full sequence number)
+    frames: int                       # frames covered, 1..255
+    measured: int                     # ... of which had a residual measured
+    lost: int                         # ... the tracker had no face
+    reinitialised: int                # ... the tracker re-initialised from the detector
+    refreshed: int                    # texture refreshes sent after them
+    psnr_mean_db: float               # over the measured frames (0 when none): 0.01 dB units
+    psnr_min_db: float
+    ssim_mean: float                  # -1..1, in 1/32767 units
+    encoder_ms_p50: float             # capture -> published: 0.01 ms units, at most 655.35
+    encoder_ms_max: float
+    iterations_mean: float            # AAM iterations per tracked frame: 0.01 units
+    check: int = 0                    # CRC-16 keyed by the epoch (`signed`, `matches`)
 
     def __post_init__(self):
         _set_u(self, "seq", 32, "sequence number")
-        _set_u(self, "epoch", 32, "epoch")
-        object.__setattr__(self, "psnr_db", _f32(_finite(self.psnr_db, "PSNR", 0.0, PSNR_MAX)))
-        object.__setattr__(self, "ssim", _f32(_finite(self.ssim, "SSIM", -1.0, 1.0)))
-        object.__setattr__(self, "residual_energy", _f32(_finite(self.residual_energy, "residual energy", 0.0, 3.0e38)))
-        object.__setattr__(self, "encoder_ms", _f32(_finite(self.encoder_ms, "encoder ms", 0.0, 1.0e6)))
-        _set_u(self, "iterations", 16, "iterations")
-        _set_u(self, "flags", 8, "stats flags")
-        _need(self.flags & ~STATS_FLAGS == 0, f"unknown stats flags 0x{self.flags & ~STATS_FLAGS:02x}")
+        _need(isinstance(self.frames, _INTS) and 1 <= int(self.frames) <= 255, f"stats of {self.frames!r} frames")
+        for name in ("frames", "measured", "lost", "reinitialised", "refreshed"):
+            _set_u(self, name, 8, f"stats {name}")
+            _need(getattr(self, name) <= self.frames, f"stats: {name} {getattr(self, name)} > frames {self.frames}")
+        for name, unit, lo, hi in _STATS_FIXED:
+            v = _finite(getattr(self, name), f"stats {name}", -math.inf, math.inf)
+            object.__setattr__(self, name, round(min(max(v, lo), hi) / unit) * unit)
+        _set_u(self, "check", 16, "stats check")
 
-    @property
-    def lost(self) -> bool:
-        return bool(self.flags & STATS_LOST)
+    def signed(self, epoch: int) -> "StatsMessage":
+        """This report with its check for encoder `epoch`."""
+        return dataclasses.replace(self, check=crc16(_check_prefix(epoch, self.seq) + _stats_body(self)))
+
+    def matches(self, epoch: int) -> bool:
+        """Whether this report is of `epoch`: its CRC-16 holds (a foreign one passes with probability 2^-16)."""
+        return crc16(_check_prefix(epoch, self.seq) + _stats_body(self)) == self.check
 
     @classmethod
-    def measured(cls, seq, epoch, psnr_db, ssim, residual_energy, encoder_ms, iterations, flags=0):
-        """From raw measurements: PSNR clipped to [0, 200] dB (identical images give inf), SSIM to [-1, 1];
-        NaN still raises."""
-        psnr = float(psnr_db)
-        if not math.isnan(psnr):
-            psnr = min(max(psnr, 0.0), PSNR_MAX)
-        s = float(ssim)
-        if not math.isnan(s):
-            s = min(max(s, -1.0), 1.0)
-        return cls(seq, epoch, psnr, s, residual_energy, encoder_ms, iterations, flags)
+    def of(cls, reports, refreshed: int = 0) -> "StatsMessage":
+        """Aggregate per-frame figures: `reports` is a non-empty sequence of (seq, psnr_db or None, ssim,
+        encoder_ms, iterations, lost, reinitialised); PSNR is clipped to [0, 200] (identical images: inf)."""
+        rows = list(reports)
+        measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and math.isfinite(p) and p > 0]
+        ms = sorted(r[3] for r in rows)
+        tracked = [r[4] for r in rows if not r[5]]
+        psnr = [min(p, PSNR_MAX) for p, _ in measured]
+        return cls(rows[-1][0], len(rows), len(measured), sum(bool(r[5]) for r in rows),
+                   sum(bool(r[6]) for r in rows), refreshed,
+                   float(np.mean(psnr)) if psnr else 0.0, float(min(psnr)) if psnr else 0.0,
+                   float(np.mean([s for _, s in measured])) if measured else 0.0,
+                   ms[(len(ms) - 1) // 2], ms[-1], float(np.mean(tracked)) if tracked else 0.0)
 
 
-Message = InfoMessage | TextureMessage | FrameMessage | StatsMessage
+# (field, unit, lowest, highest) of the stats' fixed-point values: u16 on the wire (SSIM: i16)
+_STATS_FIXED = (("psnr_mean_db", 0.01, 0.0, PSNR_MAX), ("psnr_min_db", 0.01, 0.0, PSNR_MAX),
+                ("ssim_mean", 1 / 32767, -1.0, 1.0), ("encoder_ms_p50", 0.01, 0.0, 655.35),
+                ("encoder_ms_max", 0.01, 0.0, 655.35), ("iterations_mean", 0.01, 0.0, 655.35))
+
+
+Message = InfoMessage | TextureMessage | FramesMessage | StatsMessage
 
 
 @dataclass(frozen=True)
@@ -376,8 +402,8 @@ def _str8(s: str) -> bytes:
 
 
 def _encode_info(m: InfoMessage) -> bytes:
-    out = [struct.pack("<BIHHdHHH", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
-                       m.intra_period, m.texture_size[0], m.texture_size[1]),
+    out = [struct.pack("<BIHHdHHHQ", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+                       m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns),
            _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
     out += [_str8(n) for n in m.au_names]
     out.append(struct.pack("<B", len(m.shape_names)))
@@ -390,7 +416,7 @@ def _encode_info(m: InfoMessage) -> bytes:
 
 def _decode_info(payload: bytes) -> InfoMessage:
     r = _Reader(payload, "info")
-    version, epoch, w, h, fps, period, tw, th = r.unpack("BIHHdHHH")
+    version, epoch, w, h, fps, period, tw, th, first = r.unpack("BIHHdHHHQ")
     _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
     model_id = r.string("model id")
     checksum = r.take(32).hex()
@@ -406,7 +432,7 @@ def _decode_info(payload: bytes) -> InfoMessage:
     entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus)]
     r.done()
     return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
-                       Quantiser(entries), (w, h), fps, period, (tw, th), version)
+                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version)
 
 
 _TEXTURE_HEAD = struct.Struct("<IBBHH")
@@ -422,46 +448,85 @@ def _decode_texture(payload: bytes) -> TextureMessage:
     return TextureMessage(epoch, codec, w, h, r.rest(), convention)
 
 
-_FRAME_HEAD = struct.Struct("<IIQBH")
-
-
-def _encode_frame(m: FrameMessage) -> bytes:
-    return _FRAME_HEAD.pack(m.seq, m.epoch, m.capture_ns, m.flags, m.intra_pos) + m.coded
-
-
-def _decode_frame(payload: bytes) -> FrameMessage:
-    r = _Reader(payload, "frame")
-    seq, epoch, ts, flags, pos = r.unpack("IIQBH")
-    return FrameMessage(seq, epoch, ts, flags, pos, r.rest())
-
-
-_STATS = struct.Struct("<IIffffHB")
-
-
-def _encode_stats(m: StatsMessage) -> bytes:
-    return _STATS.pack(m.seq, m.epoch, m.psnr_db, m.ssim, m.residual_energy, m.encoder_ms, m.iterations, m.flags)
-
-
-def _decode_stats(payload: bytes) -> StatsMessage:
-    r = _Reader(payload, "stats")
-    fields = r.unpack("IIffffHB")
-    r.done()
-    for name, v in zip(("PSNR", "SSIM", "residual energy", "encoder ms"), fields[2:6]):
-        _need(math.isfinite(v), f"stats {name} is not finite ({v})")
-    return StatsMessage(*fields)
-
-
 _CODECS = {
     TYPE_INFO: (InfoMessage, _encode_info, _decode_info, MAX_INFO_PAYLOAD),
     TYPE_TEXTURE: (TextureMessage, _encode_texture, _decode_texture, _TEXTURE_HEAD.size + MAX_TEXTURE_BYTES),
-    TYPE_FRAME: (FrameMessage, _encode_frame, _decode_frame, _FRAME_HEAD.size + MAX_CODED_BYTES),
-    TYPE_STATS: (StatsMessage, _encode_stats, _decode_stats, _STATS.size),
 }
 _TYPE_OF = {cls: t for t, (cls, _, _, _) in _CODECS.items()}
 
 
+# ---- compact messages: frames and stats ----------------------------------------------------------
+def _crc(data: bytes, poly: int, bits: int) -> int:
+    top, mask, reg = 1 << (bits - 1), (1 << bits) - 1, 0
+    for byte in data:
+        reg ^= byte << (bits - 8)
+        for _ in range(8):
+            reg = ((reg << 1) ^ poly) & mask if reg & top else (reg << 1) & mask
+    return reg
+
+
+def crc8(data: bytes) -> int:
+    """CRC-8, polynomial x^8 + x^2 + x + 1 (0x07), register 0, no reflection, no final XOR."""
+    return _crc(data, 0x07, 8)
+
+
+def crc16(data: bytes) -> int:
+    """CRC-16/XMODEM: polynomial 0x1021, register 0, no reflection, no final XOR."""
+    return _crc(data, 0x1021, 16)
+
+
+def _check_prefix(epoch: int, seq: int) -> bytes:
+    """What keys a compact message's check: the epoch and the full sequence number (u32 LE each)."""
+    return struct.pack("<II", epoch & 0xFFFFFFFF, seq & 0xFFFFFFFF)
+
+
+def _frames_head(seq_low: int, count: int) -> bytes:
+    if count == 1:
+        return bytes([COMPACT | seq_low])
+    return bytes([COMPACT | FRAMES_BUNDLE | seq_low, count - 2])
+
+
+_STATS = struct.Struct("<BIBBBBBHHhHHH")
+_STATS_CHECK = struct.Struct("<H")
+
+
+def _stats_body(m: StatsMessage) -> bytes:
+    return _STATS.pack(COMPACT | COMPACT_STATS, m.seq, m.frames, m.measured, m.lost, m.reinitialised, m.refreshed,
+                       round(m.psnr_mean_db * 100), round(m.psnr_min_db * 100), round(m.ssim_mean * 32767),
+                       round(m.encoder_ms_p50 * 100), round(m.encoder_ms_max * 100), round(m.iterations_mean * 100))
+
+
+def _encode_compact(msg) -> bytes:
+    if isinstance(msg, FramesMessage):
+        head = _frames_head(msg.seq_low, msg.count)
+        return head + bytes([msg.check]) + msg.coded
+    return _stats_body(msg) + _STATS_CHECK.pack(msg.check)
+
+
+def _decode_compact(data: bytes):
+    head = data[0]
+    if head & COMPACT_STATS:
+        _need(len(data) == _STATS.size + _STATS_CHECK.size,
+              f"stats message of {len(data)} bytes (a stats message has {_STATS.size + _STATS_CHECK.size})")
+        _need(head == COMPACT | COMPACT_STATS, f"reserved bits set in the stats head 0x{head:02x}")
+        f = _STATS.unpack_from(data)
+        (check,) = _STATS_CHECK.unpack_from(data, _STATS.size)
+        return StatsMessage(f[1], f[2], f[3], f[4], f[5], f[6], f[7] * 0.01, f[8] * 0.01, f[9] / 32767,
+                            f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check)
+    seq_low = head & (SEQ_MOD - 1)
+    if head & FRAMES_BUNDLE:
+        _need(len(data) >= 3, f"truncated frames bundle: {len(data)} bytes")
+        _need(data[1] <= MAX_BUNDLE - 2, f"frames bundle count byte {data[1]} (the count less 2: 0..{MAX_BUNDLE - 2})")
+        return FramesMessage(seq_low, data[1] + 2, data[2], data[3:])
+    _need(len(data) >= 2, f"truncated frames message: {len(data)} bytes")
+    return FramesMessage(seq_low, 1, data[1], data[2:])
+
+
 def encode_message(msg) -> bytes:
-    """Header + payload + CRC-32 of a message object (README "Envelope")."""
+    """The bytes of a message object: an envelope (header + payload + CRC-32, README "Envelope") for info
+    and texture, the compact form for frames and stats."""
+    if isinstance(msg, (FramesMessage, StatsMessage)):
+        return _encode_compact(msg)
     t = _TYPE_OF.get(type(msg))
     if t is None:
         raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
@@ -497,7 +562,15 @@ def _check_envelope_head(data) -> None:
 
 
 def decode_message(data: bytes) -> Message:
-    """Parse one envelope strictly. Raises only ProtocolError, with the precise reason."""
+    """Parse one message strictly (an envelope, or a compact frames or stats message). Raises only
+    ProtocolError, with the precise reason. A compact message's check needs the epoch: `matches`."""
+    if isinstance(data, (bytes, bytearray, memoryview)) and len(data) and data[0] & COMPACT:
+        try:
+            return _decode_compact(bytes(data))
+        except ProtocolError:
+            raise
+        except (struct.error, ValueError, OverflowError) as e:   # defensive
+            raise ProtocolError(f"malformed compact message: {e}") from None
     _check_envelope_head(data)
     data = bytes(data)
     _, _, t, length = HEADER.unpack_from(data)

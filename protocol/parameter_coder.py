@@ -1,18 +1,21 @@
-"""Intra/predicted coding of quantised animation parameters, in the style of MPEG-4 FAP coding.
+"""Intra/predicted coding of quantised animation parameters, in the style of MPEG-4 FAP coding, one range-coded
+stream per frames message (a frame, or a bundle of consecutive frames).
 
 Paper Sec. II (the parameters p', Eq. 6, are what travels). Intra frames carry absolute values; predicted
 frames carry the residual from the previous decoded frame through context-adaptive range coding whose
-state resets at every intra frame, so a decoder can start at any intra frame. protocol/README.md specifies it.
+state resets at every intra frame, so a decoder can start at any intra frame. Each frame's kind and its capture
+time (a deviation from the nominal frame time, in ms) travel in the same stream. protocol/README.md specifies it.
 """
 from __future__ import annotations
 
-import time
+import enum
+import math
+from dataclasses import dataclass
 
 import numpy as np
 
 from protocol.entropy import CodingError, RangeDecoder, RangeEncoder, unzigzag, zigzag
-from protocol.messages import (FLAG_FACE_LOST, FLAG_INTRA, FLAG_TEXTURE_REFRESH_PENDING, FrameMessage,
-                               InfoMessage, ProtocolError)
+from protocol.messages import MAX_BUNDLE, SEQ_MOD, FramesMessage, InfoMessage, ProtocolError
 
 MASK32 = 0xFFFFFFFF
 N_BUCKETS = 6           # activity buckets (README "Context models")
@@ -27,6 +30,23 @@ ADAPTIVE_WEIGHTS = (0, 2, 4)
 ZERO_INIT = (3300, 2700, 2000, 1400, 900, 500)   # bit 0 = "residual is zero", by bucket
 SIGN_INIT = 2048                                  # bit 0 = "positive", by (parameter, last sign)
 MAG_INIT = 2048                                   # bit 0 = "stop", by (bucket, bin)
+# ... of the per-message contexts (fresh in every message): a frame's kind and its capture time
+LOST_INIT = 3900                                  # bit 0 = "the frame has a face"
+INTRA_INIT = 3840                                 # bit 0 = "predicted"
+ON_TIME_INIT = 3600                               # bit 0 = "captured at the nominal time" (to the ms)
+LATE_INIT = 2048                                  # bit 0 = "later than nominal"
+STATED_INIT = 2048                                # bit 0 = "a face-lost first frame does not state its number"
+RESTATE = 32                                      # ... it does when the number was last stated this long ago
+TIME_ORDER = 2                                    # Exp-Golomb order of |deviation| - 1 (ms)
+MS = 1_000_000                                    # ns
+
+
+class FrameKind(enum.Enum):
+    """What a frame of a frames message is."""
+
+    INTRA = "intra"                  # absolute values; the decoder's model starts here
+    PREDICTED = "predicted"          # residuals from the previous decoded frames
+    LOST = "lost"                    # the tracker had no face: no parameters; the next face frame is intra
 
 
 def bucket(activity: int) -> int:
@@ -126,7 +146,7 @@ def _decode_residual(dec: RangeDecoder, m: _Model, i: int) -> int:
 
 class _SessionCoding:
     """What encoder and decoder both take from `info`: the quantiser, its limits, each parameter's
-    predictor weight and intra order."""
+    predictor weight and intra order, the frame period and the capture-time reference."""
 
     def __init__(self, info: InfoMessage):
         self.info = info
@@ -135,63 +155,163 @@ class _SessionCoding:
         self.limits = [int(x) for x in info.quantiser.limits]
         self.weights = [e.predictor for e in info.quantiser.entries]
         self.orders = [e.intra_order for e in info.quantiser.entries]
+        self.period_ns = int(round(info.frame_ns))
+
+    def nominal_ns(self, seq: int) -> int:
+        """Frame `seq`'s nominal capture time: info's first capture time plus `seq` frame periods."""
+        return self.info.first_capture_ns + int(round(seq * self.info.frame_ns))
+
+
+class _MessageContexts:
+    """The per-message adaptive probabilities: fresh at the start of every frames message."""
+
+    __slots__ = ("lost", "intra", "on_time", "late", "stated")
+
+    def __init__(self):
+        self.lost, self.intra, self.on_time, self.late = [LOST_INIT], [INTRA_INIT], [ON_TIME_INIT], [LATE_INIT]
+        self.stated = [STATED_INIT]
+
+
+def _encode_time(enc: RangeEncoder, ctx: _MessageContexts, deviation_ms: int) -> None:
+    enc.encode_bit(ctx.on_time, 0, 0 if deviation_ms == 0 else 1)
+    if deviation_ms:
+        enc.encode_bit(ctx.late, 0, 0 if deviation_ms > 0 else 1)
+        enc.encode_exp_golomb(abs(deviation_ms) - 1, TIME_ORDER)
+
+
+def _decode_time(dec: RangeDecoder, ctx: _MessageContexts) -> int:
+    if not dec.decode_bit(ctx.on_time, 0):
+        return 0
+    early = dec.decode_bit(ctx.late, 0)
+    m = dec.decode_exp_golomb(TIME_ORDER) + 1
+    return -m if early else m
+
+
+def _decode_kind(dec: RangeDecoder, ctx: _MessageContexts) -> FrameKind:
+    if dec.decode_bit(ctx.lost, 0):
+        return FrameKind.LOST
+    return FrameKind.INTRA if dec.decode_bit(ctx.intra, 0) else FrameKind.PREDICTED
+
+
+def _states_seq(dec: RangeDecoder, ctx: _MessageContexts, first_kind: FrameKind) -> bool:
+    """Whether a message's first frame, of `first_kind`, states its sequence number (what follows)."""
+    if first_kind is FrameKind.INTRA:
+        return True
+    return first_kind is FrameKind.LOST and bool(dec.decode_bit(ctx.stated, 0))
+
+
+@dataclass(frozen=True)
+class CodedFrame:
+    """One frame as the encoder coded it: its number, kind, and capture time as the decoder will have it."""
+
+    seq: int
+    kind: FrameKind
+    capture_ns: int
 
 
 class ParameterEncoder(_SessionCoding):
-    """Quantised parameter vectors in, FrameMessages out. An intra frame is sent on the first frame, every
-    `info.intra_period` frames, after a face-lost frame, and when asked (`force_intra`, `request_intra`)."""
+    """Quantised parameter vectors in, FramesMessages out: `add(q, capture_ns)` codes one frame into the open
+    message (`q` None: the face is lost), `flush()` closes it. With `bundle` K the caller flushes every K
+    frames (`full`). A frame is intra when it is the session's first, the first after a face-lost frame, or,
+    at the start of a message, when a decoder asked (`request_intra`) or when waiting for the next message
+    would pass `info.intra_period` frames without one; so every intra frame that follows a predicted one
+    opens its message, where a decoder that lost frames can start again. A message whose first frame is intra
+    states that frame's full sequence number, and so does one that starts with a face-lost frame after a face
+    frame, or RESTATE frames after the number was last stated: where a decoder finds its place."""
 
-    def __init__(self, info: InfoMessage):
+    def __init__(self, info: InfoMessage, bundle: int = 1):
         super().__init__(info)
-        self.seq = 0
-        self._pos = 0
-        self._force = True
-        self._model = None
+        if not 1 <= int(bundle) <= MAX_BUNDLE:
+            raise ValueError(f"bundle of {bundle} frames outside 1..{MAX_BUNDLE}")
+        self.bundle = int(bundle)
+        self.seq = 0                 # the next frame's sequence number
+        self._pos = 0                # frames since the last intra frame
+        self._requested = False
+        self._model = None           # None: the next face frame is intra
+        self._enc: RangeEncoder | None = None
+        self._ctx: _MessageContexts | None = None
+        self._first = 0              # the open message's first sequence number
+        self._count = 0
+        self._last_ns = None         # the previous frame's capture time as the decoder reconstructs it
+        self._stated = None          # the sequence number last stated in a message
+        self._last_lost = False
 
     def request_intra(self) -> None:
-        """The next coded frame will be intra (e.g. a new decoder asked for one)."""
-        self._force = True
+        """The next message starts with an intra frame (e.g. a new decoder asked for one)."""
+        self._requested = True
 
-    def next_is_intra(self, force_intra: bool = False) -> bool:
-        return force_intra or self._force or self._model is None or self._pos >= self.info.intra_period
+    @property
+    def full(self) -> bool:
+        return self._count >= self.bundle
 
-    def encode(self, q, force_intra: bool = False, capture_ns: int | None = None, face_lost: bool = False,
-               texture_refresh_pending: bool = False) -> FrameMessage:
-        """Code one frame. `q`: integer vector (Quantiser.quantise) of info.n_params values, ignored when
-        `face_lost` (the frame then carries no parameters and the next one is intra)."""
-        capture_ns = time.time_ns() if capture_ns is None else int(capture_ns)
-        extra = FLAG_TEXTURE_REFRESH_PENDING if texture_refresh_pending else 0
-        seq = self.seq
-        self.seq = (self.seq + 1) & MASK32
-        if face_lost:
-            self._force = True
-            self._pos = 0
-            return FrameMessage(seq, self.info.epoch, capture_ns, FLAG_FACE_LOST | extra, 0, b"")
-        q = self._check(q)
-        enc = RangeEncoder()
-        if self.next_is_intra(force_intra):
+    def next_is_intra(self) -> bool:
+        if self._model is None:
+            return True
+        return self._count == 0 and (self._requested or self._pos + self.bundle > self.info.intra_period)
+
+    def add(self, q, capture_ns: int) -> CodedFrame:
+        """Code one frame (`q`: integer vector of info.n_params values from Quantiser.quantise, or None when
+        the face is lost) captured at `capture_ns` (Unix ns) into the open message."""
+        if self._count >= MAX_BUNDLE:
+            raise ValueError(f"a frames message holds at most {MAX_BUNDLE} frames: flush first")
+        if self._enc is None:
+            self._enc, self._ctx, self._first = RangeEncoder(), _MessageContexts(), self.seq
+        enc, ctx, seq = self._enc, self._ctx, self.seq
+        if q is None:
+            kind = FrameKind.LOST
+        else:
+            q = self._check(q)
+            kind = FrameKind.INTRA if self.next_is_intra() else FrameKind.PREDICTED
+        enc.encode_bit(ctx.lost, 0, kind is FrameKind.LOST)
+        if kind is not FrameKind.LOST:
+            enc.encode_bit(ctx.intra, 0, kind is FrameKind.INTRA)
+        if self._count == 0 and kind is not FrameKind.PREDICTED:
+            state = kind is FrameKind.INTRA or not self._last_lost or self._stated is None \
+                or ((seq - self._stated) & MASK32) >= RESTATE
+            if kind is FrameKind.LOST:
+                enc.encode_bit(ctx.stated, 0, state)
+            if state:
+                enc.encode_direct(seq, 32)                  # a decoder can find its place here
+                self._stated = seq
+        self._last_lost = kind is FrameKind.LOST
+        absolute = kind is FrameKind.INTRA or seq == 0      # else: relative to the previous frame's time
+        nominal = self.nominal_ns(seq) if absolute else self._last_ns + self.period_ns
+        deviation = int(round((int(capture_ns) - nominal) / MS))
+        _encode_time(enc, ctx, deviation)
+        self._last_ns = nominal + deviation * MS
+        if kind is FrameKind.INTRA:
             for i in range(self.n):
                 enc.encode_exp_golomb(zigzag(q[i]), self.orders[i])
             self._model = _Model(q, self.weights)
-            self._pos, self._force = 0, False
-            flags = FLAG_INTRA
-        else:
+            self._pos, self._requested = 0, False
+        elif kind is FrameKind.PREDICTED:
             m = self._model
             pred = m.prediction()
             for i in range(self.n):
                 _encode_residual(enc, m, i, q[i] - pred[i])
             m.update(q)
-            flags = 0
-        msg = FrameMessage(seq, self.info.epoch, capture_ns, flags | extra, self._pos, enc.finish())
-        self._pos += 1
+        else:
+            self._model = None
+            self._pos = 0
+        self._pos += kind is not FrameKind.LOST
+        self._count += 1
+        self.seq = (seq + 1) & MASK32
+        return CodedFrame(seq, kind, self._last_ns)
+
+    def flush(self) -> FramesMessage | None:
+        """The message of the frames added since the last flush (None when there are none)."""
+        if self._enc is None:
+            return None
+        msg = FramesMessage.make(self.info.epoch, self._first, self._count, self._enc.finish())
+        self._enc, self._ctx, self._count = None, None, 0
         return msg
 
-    def quantise(self, x, deadzone: float = 0.0, force_intra: bool = False) -> np.ndarray:
+    def quantise(self, x, deadzone: float = 0.0) -> np.ndarray:
         """Quantise p' for the next frame. With `deadzone` = theta > 0 (encoder-side rate control, the
         decoder needs nothing), a predicted frame's residual e = x/step - prediction is coded as
         sign(e) max(0, floor(|e| + 0.5 - theta)): small jitter around the prediction costs nothing, the
         error stays <= 0.5 + theta steps."""
-        if deadzone <= 0.0 or self.next_is_intra(force_intra):
+        if deadzone <= 0.0 or self.next_is_intra():
             return self.quantiser.quantise(x)
         x = np.asarray(x, dtype=np.float64).reshape(self.n)
         if not np.all(np.isfinite(x)):
@@ -201,11 +321,6 @@ class ParameterEncoder(_SessionCoding):
         r = np.sign(e) * np.maximum(0.0, np.floor(np.abs(e) + 0.5 - deadzone))
         lim = self.quantiser.limits
         return np.clip(pred + r, -lim, lim).astype(np.int64)
-
-    def encode_values(self, x, deadzone: float = 0.0, force_intra: bool = False, **kw):
-        """Quantise (see `quantise`) and code p'; returns (FrameMessage, q)."""
-        q = self.quantise(x, deadzone, force_intra)
-        return self.encode(q, force_intra=force_intra, **kw), q
 
     def _check(self, q) -> list[int]:
         a = np.asarray(q)
@@ -218,81 +333,161 @@ class ParameterEncoder(_SessionCoding):
         return out
 
 
+@dataclass(frozen=True)
+class DecodedEntry:
+    """One frame of a decoded message: its number, kind (None: not decodable - a predicted frame while
+    waiting for an intra one, or after a corrupt part), quantised values (INTRA/PREDICTED) and capture time
+    (None when it cannot be reconstructed)."""
+
+    seq: int
+    kind: FrameKind | None
+    q: np.ndarray | None
+    capture_ns: int | None
+
+
 class ParameterDecoder(_SessionCoding):
-    """FrameMessages in (in sequence order), quantised vectors out. After a gap in the sequence numbers,
-    a face-lost frame or a corrupt frame it returns None until the next intra frame: the face freezes,
-    the state is never corrupted. Duplicates and frames older than the last one are ignored (None)."""
+    """FramesMessages in, in sequence order; per frame its kind, quantised values and capture time out.
+
+    `resolve(msg, now)` finds a message's full first sequence number (its low 5 bits, the decoder's
+    expectation and the time since the last message bound the candidates; the CRC-8 keyed by the epoch picks
+    one), or None for a message of another epoch or a damaged one. `decode(msg, seq)` then decodes it. After a
+    gap, a face-lost frame or a corrupt message, predicted frames are not decodable until the next intra
+    frame: the face freezes, the state is never corrupted. Duplicates and late messages are ignored."""
 
     def __init__(self, info: InfoMessage):
         super().__init__(info)
         self.waiting_for_intra = True
-        self.last_seq = None
+        self.expected: int | None = None    # the next sequence number in order (None before the first message)
+        self._newest: int | None = None     # the end of the newest message resolved so far
+        self._newest_at: float | None = None
         self.frames_decoded = 0
-        self.frames_missing = 0      # sequence numbers never seen
-        self.frames_skipped = 0      # received but not decodable (waiting for an intra frame)
-        self.frames_stale = 0        # duplicates and late arrivals
+        self.frames_missing = 0             # sequence numbers never seen
+        self.frames_skipped = 0             # received but not decodable (waiting for an intra frame)
+        self.frames_stale = 0               # duplicates and late arrivals
         self.last_q = None
         self._pos = 0
         self._model = None
+        self._last_ns: int | None = None    # the previous frame's capture time, when it was decoded
 
-    def decode(self, msg: FrameMessage) -> np.ndarray | None:
-        """Dequantised p' (float64, bit-identical to the encoder's Quantiser.dequantise) or None."""
-        q = self.decode_q(msg)
-        return None if q is None else self.quantiser.dequantise(q)
+    # ---- where a message belongs ------------------------------------------------------------------
+    @property
+    def placed(self) -> bool:
+        """Whether a message was placed yet (before that, only one that states its number can be)."""
+        return self._newest is not None
 
-    def decode_q(self, msg: FrameMessage) -> np.ndarray | None:
-        """The quantised vector (int64) of `msg`, or None (waiting for an intra frame, face lost, stale)."""
-        if msg.epoch != self.info.epoch:
-            raise ProtocolError(f"frame of encoder epoch {msg.epoch:08x}, info is epoch {self.info.epoch:08x}")
-        if self.last_seq is not None:
-            d = (msg.seq - self.last_seq) & MASK32
-            if d == 0 or d >= 1 << 31:
-                self.frames_stale += 1
-                return None
-            if d > 1:
-                self.frames_missing += d - 1
-                self.waiting_for_intra = True
-        self.last_seq = msg.seq
-        if msg.face_lost:
-            self.waiting_for_intra = True
-            return None
-        if not msg.intra:
-            if self.waiting_for_intra:
-                self.frames_skipped += 1
-                return None
-            if msg.intra_pos != self._pos + 1:
-                self.waiting_for_intra = True
-                raise ProtocolError(f"frame {msg.seq}: intra position {msg.intra_pos}, expected {self._pos + 1}")
-        if msg.intra_pos >= self.info.intra_period:
-            self.waiting_for_intra = True
-            raise ProtocolError(f"frame {msg.seq}: intra position {msg.intra_pos} past the intra period "
-                                f"{self.info.intra_period}")
+    def states_seq(self, msg: FramesMessage) -> bool:
+        """Whether `msg`'s first frame states its full sequence number."""
+        return self._stated_seq(msg) is not None
+
+    def resolve(self, msg: FramesMessage, now: float | None = None) -> int | None:
+        """The full sequence number of `msg`'s first frame, or None when no candidate's check holds."""
+        if self._newest is not None:
+            elapsed = 0.0 if now is None or self._newest_at is None else max(0.0, now - self._newest_at)
+            ahead = SEQ_MOD + int(math.ceil(2.0 * elapsed * self.info.fps))      # frames that may have gone
+            d = (msg.seq_low - self._newest + SEQ_MOD // 2) % SEQ_MOD - SEQ_MOD // 2  # nearest: -16 .. 15
+            while d <= ahead:
+                seq = (self._newest + d) & MASK32
+                if msg.matches(self.info.epoch, seq):
+                    return self._note(seq, msg, now)
+                d += SEQ_MOD
+        seq = self._stated_seq(msg)              # an intra frame first: its number is in the stream
+        if seq is not None and msg.matches(self.info.epoch, seq):
+            return self._note(seq, msg, now)
+        return None
+
+    def _note(self, seq: int, msg: FramesMessage, now) -> int:
+        end = (seq + msg.count) & MASK32
+        if self._newest is None or ((end - self._newest) & MASK32) < 1 << 31:
+            self._newest, self._newest_at = end, now
+        return seq
+
+    @staticmethod
+    def _stated_seq(msg: FramesMessage) -> int | None:
+        """The sequence number the first frame states (32 direct bits after its kind), else None."""
         try:
-            q = self._decode_intra(msg.coded) if msg.intra else self._decode_predicted(msg.coded)
+            dec, ctx = RangeDecoder(msg.coded), _MessageContexts()
+            kind = _decode_kind(dec, ctx)
+            return dec.decode_direct(32) if _states_seq(dec, ctx, kind) else None
+        except CodingError:
+            return None
+
+    # ---- decoding ---------------------------------------------------------------------------------
+    def decode(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
+        """The frames of `msg` (whose first frame is `seq`, from `resolve`), in order; [] for a duplicate or a
+        late message. Raises ProtocolError for a corrupt one (its frames are then lost; wait for intra)."""
+        if self.expected is not None:
+            d = (seq - self.expected) & MASK32
+            if d >= 1 << 31:
+                self.frames_stale += msg.count
+                return []
+            if d > 0:
+                self.frames_missing += d
+                self.waiting_for_intra = True
+                self._last_ns = None
+        self.expected = (seq + msg.count) & MASK32
+        try:
+            return self._decode_stream(msg, seq)
         except (CodingError, ProtocolError) as e:
             self.waiting_for_intra = True
-            raise ProtocolError(f"frame {msg.seq}: {e}") from None
-        self._pos = msg.intra_pos
-        self.waiting_for_intra = False
-        self.frames_decoded += 1
-        out = np.array(q, dtype=np.int64)
-        self.last_q = out
-        return out.copy()
+            self._model, self._last_ns = None, None
+            raise ProtocolError(f"frames {seq}..{seq + msg.count - 1}: {e}") from None
 
-    def _decode_intra(self, coded: bytes) -> list[int]:
-        dec = RangeDecoder(coded)
-        q = [unzigzag(dec.decode_exp_golomb(self.orders[i])) for i in range(self.n)]
+    def _decode_stream(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
+        dec, ctx = RangeDecoder(msg.coded), _MessageContexts()
+        out = []
+        for j in range(msg.count):
+            s = (seq + j) & MASK32
+            kind = _decode_kind(dec, ctx)
+            if kind is FrameKind.PREDICTED and (self.waiting_for_intra or self._model is None):
+                self.frames_skipped += msg.count - j     # the rest needs this frame's model: not decodable
+                out += [DecodedEntry((seq + k) & MASK32, None, None, None) for k in range(j, msg.count)]
+                self._last_ns = None
+                return out
+            if j == 0 and _states_seq(dec, ctx, kind) and dec.decode_direct(32) != seq:
+                raise ProtocolError("the first frame states another sequence number")
+            deviation = _decode_time(dec, ctx)
+            if kind is FrameKind.INTRA or s == 0:
+                capture = self.nominal_ns(s) + deviation * MS
+            elif self._last_ns is not None:
+                capture = self._last_ns + self.period_ns + deviation * MS
+            else:
+                capture = None                           # relative to a frame this decoder does not have
+            self._last_ns = capture
+            q = None
+            if kind is FrameKind.INTRA:
+                q = self._decode_intra(dec)
+                self._pos = 0
+                self.waiting_for_intra = False
+            elif kind is FrameKind.PREDICTED:
+                if self._pos + 1 >= self.info.intra_period:
+                    raise ProtocolError(f"frame {s}: {self._pos + 1} frames after an intra frame, past the intra "
+                                        f"period {self.info.intra_period}")
+                q = self._decode_predicted(dec)
+                self._pos += 1
+            else:
+                self.waiting_for_intra = True
+                self._model = None
+            if q is not None:
+                self.frames_decoded += 1
+                self.last_q = np.array(q, dtype=np.int64)
+            out.append(DecodedEntry(s, kind, None if q is None else np.array(q, dtype=np.int64), capture))
         dec.check_consumed()
+        return out
+
+    def dequantise(self, entry: DecodedEntry) -> np.ndarray | None:
+        """p' of a decoded frame (float64, bit-identical to the encoder's Quantiser.dequantise), or None."""
+        return None if entry.q is None else self.quantiser.dequantise(entry.q)
+
+    def _decode_intra(self, dec: RangeDecoder) -> list[int]:
+        q = [unzigzag(dec.decode_exp_golomb(self.orders[i])) for i in range(self.n)]
         self._check_range(q)
         self._model = _Model(q, self.weights)
         return q
 
-    def _decode_predicted(self, coded: bytes) -> list[int]:
-        dec = RangeDecoder(coded)
+    def _decode_predicted(self, dec: RangeDecoder) -> list[int]:
         m = self._model
         pred = m.prediction()
         q = [pred[i] + _decode_residual(dec, m, i) for i in range(self.n)]
-        dec.check_consumed()
         self._check_range(q)
         m.update(q)
         return q

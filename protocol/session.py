@@ -1,19 +1,22 @@
 """Zenoh sessions of the videophone: explicit configuration, the encoder's publishers, queryables and liveliness
 token, and the decoder's subscriptions (the transport of ARCHITECTURE.md's wire protocol; no paper section).
 
-Quality of service, chosen per key (`mbvp/<session>/...`):
-  frames   express, CongestionControl.DROP, Priority.INTERACTIVE_HIGH, reliable. A frame is worth nothing once
-           the next one exists, so a full transmission queue drops instead of stalling the encoder (the decoder
-           sees a gap, freezes the face until the next intra frame); express skips Zenoh's batching (no added
-           wait, ~tens of bytes per frame anyway). On a link with room (always, at ~1 kbit/s) nothing is dropped.
-  info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch, a decoder
-           cannot render without them, so they wait for room rather than vanish; also served by a queryable
-           (late joiners fetch them with `get`).
-  stats    CongestionControl.DROP, Priority.DATA_LOW: diagnostics, never allowed to delay frames.
+Quality of service, chosen per key (`mbvp/<session>/...`), with the bytes they cost on the socket in mind (a
+put on a declared key, to a subscriber of that very key, costs 11 bytes of Zenoh framing on TCP here; a
+priority other than the default, `express`, a wildcard subscription, a timestamp each add to that):
+  frames   CongestionControl.DROP, the default priority (DATA), reliable, not express, no timestamp (unless
+           asked for). A frame is worth nothing once the next one exists, so a full transmission queue drops
+           instead of stalling the encoder (the decoder sees a gap, freezes the face until the next intra frame).
+           Zenoh sends a lone message at once whether express or not (measured: the same latency).
+  stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
+  info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a texture
+           again on a refresh), ahead of any frame queued behind them, and a decoder cannot render without them,
+           so they wait for room rather than vanish; also served by a queryable (late joiners fetch them).
   alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
            to learn that an encoder is present and when it leaves (session closed, process killed, link lost).
-Every frame sample carries a Zenoh timestamp taken just before `put`, so a receiver can measure the transport
-alone (`sent_time`); the capture timestamp inside the message measures the whole chain.
+The decoder subscribes to each message key by name, not to `mbvp/<session>/**`: a wildcard subscription makes
+every put carry its key's suffix. Shared memory is off (on one host Zenoh passes messages of 3 KB or more
+through it, which would hide them from a byte count on the socket, and it is of no use between two machines).
 """
 from __future__ import annotations
 
@@ -33,16 +36,15 @@ from common.errors import InputError
 from protocol.keys import MessageKind, SessionKeys
 from protocol.messages import Packet
 
-FRAMES_QOS = dict(express=True, congestion_control=zenoh.CongestionControl.DROP,
-                  priority=zenoh.Priority.INTERACTIVE_HIGH, reliability=zenoh.Reliability.RELIABLE)
+FRAMES_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
 SETUP_QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH,
                  reliability=zenoh.Reliability.RELIABLE)
-STATS_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.DATA_LOW)
+STATS_QOS = dict(congestion_control=zenoh.CongestionControl.DROP)
 
-# Zenoh queues 2 batches per priority before a DROP message is dropped (after waiting 1 ms); an express
-# message is a batch of its own, so a sender thread descheduled for 2 frame periods (a loaded machine) would
-# drop frames although the link has room. 16 frames (0.6 s at 25 fps) ride out such stalls; real congestion
-# (a link slower than the stream) still drops instead of stalling the encoder.
+# Zenoh queues 2 batches per priority before a DROP message is dropped (after waiting 1 ms), so a sender thread
+# descheduled for 2 frame periods (a loaded machine) would drop frames although the link has room. 16 batches
+# (0.6 s at 25 fps) ride out such stalls; real congestion (a link slower than the stream) still drops instead of
+# stalling the encoder.
 FRAME_QUEUE = 16
 
 # A peer that connects before the other side listens retries quickly (Zenoh's default backs off to 4 s),
@@ -120,7 +122,8 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("connect/endpoints", json.dumps(list(connect)))
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
         c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
-        c.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(FRAME_QUEUE))
+        c.insert_json5("transport/link/tx/queue/size/data", json.dumps(FRAME_QUEUE))
+        c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
     except Exception as e:
         raise SessionError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: {_first_line(e)}") from None
     return c
@@ -155,9 +158,10 @@ class EncoderPublisher:
     stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
     `on_setup_query`, when set, is called after each info query it answered (a decoder joining)."""
 
-    def __init__(self, zsession: zenoh.Session, name: str):
+    def __init__(self, zsession: zenoh.Session, name: str, timestamps: bool = False):
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
+        self.timestamps = bool(timestamps)   # a Zenoh timestamp on every frames put (~26 bytes more each)
         self._lock = threading.Lock()
         self._setup = {}          # MessageKind -> bytes, the latest info / texture, served by the queryables
         self.bytes_sent = {kind: 0 for kind in MessageKind}
@@ -217,7 +221,10 @@ class EncoderPublisher:
         self.bytes_sent[MessageKind.TEXTURE] += len(data)
 
     def send_frame(self, data: bytes) -> None:
-        self._frames.put(data, timestamp=self.zsession.new_timestamp())
+        if self.timestamps:
+            self._frames.put(data, timestamp=self.zsession.new_timestamp())
+        else:
+            self._frames.put(data)
         self.bytes_sent[MessageKind.FRAMES] += len(data)
 
     def send_stats(self, data: bytes) -> None:
@@ -263,6 +270,7 @@ class Delivery:
     recv_time: float
     key: str = ""
     via_query: bool = False
+    via_early: bool = False       # the decoder held it once for an info to come (decoder.receiver)
 
 
 @dataclass
@@ -286,7 +294,7 @@ class DecoderSubscription:
         self._setup_lock = threading.Lock()
         self._setup_running = self._setup_again = False
         self._setup_last = -SETUP_RETRY
-        self._sub = zsession.declare_subscriber(self.keys.all, self._on_sample)
+        self._subs = [zsession.declare_subscriber(self.keys.key(kind), self._on_sample) for kind in MessageKind]
         self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
 
     def _on_sample(self, sample) -> None:
@@ -346,7 +354,8 @@ class DecoderSubscription:
 
     def close(self) -> None:
         self._alive.undeclare()
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
 
     def __enter__(self):
         return self

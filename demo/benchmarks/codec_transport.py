@@ -2,7 +2,7 @@
 codecs and ours are compared by the bytes they put on the link (issue 14 item 6; transport, no paper section).
 
 `PacketLink` is the videophone's own transport for the frames key: a publisher with protocol.session's
-FRAMES_QOS (express, DROP, INTERACTIVE_HIGH, reliable) and no per-put timestamp, in one Zenoh session that
+FRAMES_QOS (DROP, the default priority, reliable) and no per-put timestamp, in one Zenoh session that
 connects through a demo.link_relay.LinkRelay (TCP by default) to a second session that listens and
 subscribes; both with Zenoh's shared memory off (demo.link_relay.without_shared_memory: on one host it would
 carry every packet of 3 KB or more past the socket). `send(packets)` publishes one put per packet and returns
@@ -10,9 +10,9 @@ the bytes the relay counted both ways (TCP payload: Zenoh's framing included, TC
 first packet (a codec's key frame) is counted alone. The setup (Zenoh's handshake and declarations, before the
 first put) is counted apart.
 
-The packets go out back to back (PACE_S apart), not at the clip's frame rate, so that the bench stays short;
-Zenoh frames each express put on its own, so the bytes per put do not depend on the pace (checked in
-tests/demo/test_link_relay.py). What the window misses are the keep-alives an idle direction sends (Zenoh's
+The packets go out PACE_S apart, not at the clip's frame rate, so that the bench stays short; that is far
+enough apart that Zenoh frames each put on its own, as at the frame rate, so the bytes per put do not depend on
+the pace (checked in tests/demo/test_link_relay.py). What the window misses are the keep-alives an idle direction sends (Zenoh's
 default: a lease of 10 s, a keep-alive every 2.5 s, 3 bytes on TCP): the receiver's, about 10 bit/s; `PacketLink`
 reports the rate it saw over its lifetime (`keepalive_bps`).
 """
@@ -27,7 +27,7 @@ from demo.link_relay import LinkRelay, free_port, without_shared_memory
 from protocol.session import FRAMES_QOS, build_config, open_session
 
 KEY = "bench/codecs/frames"
-PACE_S = 0.001
+PACE_S = 0.01           # apart enough that Zenoh does not batch two puts (it does when a put finds the last queued)
 MATCH_TIMEOUT_S = 5.0
 
 

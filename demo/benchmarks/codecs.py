@@ -206,9 +206,10 @@ def coded_parameter_bitrate(params: np.ndarray, au_names, image_size, fps, shape
     info = InfoMessage.create(au_names, image_size, fps, shape_names, shape)
     enc = ParameterEncoder(info)
     payloads, rows = [], []
-    for row in params:
+    for k, row in enumerate(params):
         q = enc.quantise(row)
-        payloads.append(bytes(enc.encode(q).coded))
+        enc.add(q, int(round(k * 1e9 / fps)))
+        payloads.append(bytes(enc.flush().coded))
         rows.append(info.quantiser.dequantise(q))
     bits = 8 * sum(map(len, payloads))
     return {"bitrate_bps": bits / (len(params) / fps), "dequantised": np.array(rows), "payloads": payloads}

@@ -71,13 +71,16 @@ def code_track(track: ParamTrack, fps: float | None = None, intra_period: int | 
     enc, dec = ParameterEncoder(info), ParameterDecoder(info)
     quant = info.quantiser
     bits, wire_bytes, intra, t_enc, t_dec, xq = [], 0, [], [], [], []
-    for row in track.params:
+    period_ns = 1e9 / fps
+    for k, row in enumerate(track.params):
         t0 = time.perf_counter()
         q = enc.quantise(row, deadzone)
-        msg = enc.encode(q)
+        coded = enc.add(q, int(round(k * period_ns)))       # frames on time: the capture time costs ~nothing
+        msg = enc.flush()
         t1 = time.perf_counter()
         wire = encode_message(msg)
-        back = dec.decode(decode_message(wire))
+        got = decode_message(wire)
+        back = dec.dequantise(dec.decode(got, dec.resolve(got))[0])
         t2 = time.perf_counter()
         if back is None or not np.array_equal(back, quant.dequantise(q)):
             raise AssertionError("decoder disagrees with the encoder")
@@ -85,7 +88,7 @@ def code_track(track: ParamTrack, fps: float | None = None, intra_period: int | 
         t_dec.append(t2 - t1)
         bits.append(8 * len(msg.coded))
         wire_bytes += len(wire)
-        intra.append(msg.intra)
+        intra.append(coded.kind.value == "intra")
         xq.append(back)
     xq = np.array(xq)
     n = len(track.params)

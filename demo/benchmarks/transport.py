@@ -74,7 +74,7 @@ def probe_run(track: str, n: int, seconds: float, workdir: str) -> dict:
         sub = _spawn(["-m", "demo.benchmarks.transport", "probe", ep, out], log)
         time.sleep(1.0)
         enc = _spawn(["-m", "encoder", "send", track, "--session", "bench", "--connect", ep, "--quiet",
-                      "--wait-for-decoder", "20"], log)
+                      "--wait-for-decoder", "20", "--zenoh-timestamps"], log)
         codes = _finish([enc, sub], seconds + 60)
     r = json.load(open(out)) if os.path.exists(out) else {"transport_ms": [], "seqs": []}
     seqs = r["seqs"]
@@ -93,7 +93,7 @@ def pair_run(track: str, n: int, seconds: float, workdir: str) -> dict:
                       "--report", rep], log)
         time.sleep(1.0)
         enc = _spawn(["-m", "encoder", "send", track, "--session", "bench", "--connect", ep, "--quiet",
-                      "--no-analysis", "--wait-for-decoder", "20"], log)
+                      "--no-analysis", "--wait-for-decoder", "20", "--zenoh-timestamps"], log)
         codes = _finish([enc, dec], seconds + 60)
     r = json.load(open(rep)) if os.path.exists(rep) else {}
     return {"frames_sent": n, "frames_received": int(r.get("frames_received", 0)),
@@ -149,29 +149,34 @@ def markdown(result: dict) -> str:
 
 
 def _probe(ep: str, out: str) -> int:
-    """Subscriber that only timestamps: `python -m demo.benchmarks.transport probe EP OUT.json`."""
+    """Subscriber that only timestamps: `python -m demo.benchmarks.transport probe EP OUT.json` (the frames are
+    placed by a parameter-only decoder.Decoder, which needs the session's info: it asks for it)."""
     import queue
-    import struct
 
+    from decoder.codec import Decoder, RenderedFrame, SetupNeeded
     from protocol.keys import MessageKind
     from protocol.session import DecoderSubscription, Presence, build_config, open_session
     q: queue.Queue = queue.Queue()
     transport, seqs = [], []
     seen_frames = False
-    with open_session(build_config(listen=[ep])) as zs, DecoderSubscription(zs, "bench", q.put):
+    decoder = Decoder(render=False)
+    with open_session(build_config(listen=[ep])) as zs, DecoderSubscription(zs, "bench", q.put) as sub:
         deadline = time.monotonic() + 600
         while time.monotonic() < deadline:
             try:
                 d = q.get(timeout=0.5)
             except queue.Empty:
                 continue
-            if isinstance(d, Presence):
-                if not d.alive and seen_frames:
-                    break
-            elif d.kind is MessageKind.FRAMES and d.sent_time is not None:
+            if isinstance(d, Presence) and not d.alive and seen_frames:
+                break
+            if not isinstance(d, Presence) and d.kind is MessageKind.FRAMES and d.sent_time is not None:
                 transport.append((d.recv_time - d.sent_time) * 1e3)
-                seqs.append(struct.unpack_from("<I", d.data, 10)[0])   # header (10 bytes), then seq
-                seen_frames = True
+            for item in decoder.deliver(d):
+                if isinstance(item, SetupNeeded):
+                    sub.request_setup_soon(urgent=item.urgent)
+                elif isinstance(item, RenderedFrame):
+                    seqs.append(item.frame.seq)
+                    seen_frames = True
     with open(out, "w") as fh:
         json.dump({"transport_ms": transport, "seqs": seqs}, fh)
     return 0

@@ -16,7 +16,8 @@ AUS = ("jaw_drop", "lip_stretcher")
 
 def session(period=10, epoch=None, n=40, seed=0):
     """info bytes, [(frame bytes, dequantised params)] for n frames of a smooth random walk."""
-    info = InfoMessage.create(AUS, (64, 48), 25.0, intra_period=period, texture_size=(0, 0), epoch=epoch)
+    info = InfoMessage.create(AUS, (64, 48), 25.0, intra_period=period, texture_size=(0, 0), epoch=epoch,
+                              first_capture_ns=1_000_000_000)
     enc = ParameterEncoder(info)
     rng = np.random.default_rng(seed)
     x = np.zeros(info.n_params)
@@ -24,7 +25,8 @@ def session(period=10, epoch=None, n=40, seed=0):
     for i in range(n):
         x = x + rng.normal(0, 0.01, x.shape)
         q = info.quantiser.quantise(x)
-        frames.append((encode_message(enc.encode(q, capture_ns=1_000_000_000 + i)), info.quantiser.dequantise(q)))
+        enc.add(q, 1_000_000_000 + 40_000_000 * i)
+        frames.append((encode_message(enc.flush()), info.quantiser.dequantise(q)))
     return info, encode_message(info), frames
 
 
@@ -99,8 +101,9 @@ def test_late_joiner_waits_for_an_intra_frame():
     info, info_b, frames = session(period=10)
     rx = Receiver(DecoderReport())
     out = feed(rx, [d("info", info_b)] + [d("frames", f) for f, _ in frames[15:]])
-    assert [f.params is None for f in out[:5]] == [True] * 5 and out[5].seq == 20 and out[5].intra
-    assert all(f.params is not None for f in out[5:])
+    assert rx.report.frames_waiting_intra == 5                  # 15..19: nothing yet to place them by
+    assert out[0].seq == 20 and out[0].intra and [f.seq for f in out] == list(range(20, 40))
+    assert all(f.params is not None and not f.frozen for f in out) and rx.report.rejected == {}
 
 
 def test_a_new_epoch_replaces_the_old_one():
@@ -127,7 +130,8 @@ def test_rejections_are_counted_with_their_reasons_and_change_nothing():
     assert [f.seq for f in out] == list(range(5))
     reasons = " ".join(rx.report.rejected)
     assert sum(rx.report.rejected.values()) == 5
-    for why in ("bad magic", "CRC", "an info message on the frames key", "frames message on the info key"):
+    for why in ("bad magic", "check fails", "an info message on the frames key", "frames message on the info key",
+                "unknown protocol version 1"):
         assert why in reasons, rx.report.rejected
 
 

@@ -258,13 +258,14 @@ def test_zenoh_puts_all_arrive_and_cost_their_framing(kind, record_property):
         assert setup.connections == 1 and setup.up.bytes > 0 and setup.down.bytes > 0
         six = link.send([b"abcdef"] * 50)
         mixed = link.send([bytes([i]) * (1 + 37 * i) for i in range(40)])   # 1..1444 B: one datagram each on UDP
-        slow = link.send([b"abcdef"] * 25, pace_s=0.04)                      # 25 fps instead of back to back
+        slow = link.send([b"abcdef"] * 25, pace_s=0.04)                      # 25 fps instead of 10 ms apart
         c = link.relay.counts()
     for cost in (six, mixed, slow):
         assert cost.received == cost.packets
         assert cost.socket_bytes > cost.payload_bytes
         assert 5 <= cost.framing_per_packet <= 60, cost
-    assert slow.framing_per_packet == six.framing_per_packet       # the pace does not change the bytes per put
+    # the pace hardly changes the bytes per put: at 10 ms a loaded machine may let Zenoh batch a put or two
+    assert slow.framing_per_packet - 1.0 <= six.framing_per_packet <= slow.framing_per_packet
     if kind == "udp":
         assert c.up.datagrams - setup.up.datagrams >= 50 + 40 + 25
     record_property(f"zenoh_{kind}_framing_per_6B_put", six.framing_per_packet)

@@ -10,10 +10,11 @@ from common.params import FaceParams
 from decoder import Decoder, RenderedFrame
 from decoder.codec import EncoderLeft, EpochStarted, SetupNeeded, TextureArrived
 from encoder import Encoder, EncoderConfig
+from encoder.codec import StatsEvery
 from encoder.analysis_by_synthesis import Verdict, face_residual
 from encoder.tracker import InitialFit, TrackerConfig
 from protocol.keys import MessageKind
-from protocol.messages import FrameMessage, StatsMessage, decode_message
+from protocol.messages import FramesMessage, StatsMessage, decode_message
 from protocol.session import Presence
 from synthetic_material import synthetic_sequence
 
@@ -68,10 +69,14 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
         assert r.ssim == pytest.approx(sent.ssim, abs=1e-9)
         assert sent.verdict is Verdict.OK and sent.published_ms >= sent.coded_ms > 0
     assert np.mean([r.psnr_db for r in reports.values()]) > 28.0        # a fair picture of the synthetic face
-    # the stats carry the same residual; the decoder's report counts every frame
+    # the stats carry the same residual, one report per second of frames; the decoder counts every frame
     stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
-    assert [s.seq for s in stats] == sorted(reports)
-    assert all(math.isclose(s.psnr_db, reports[s.seq].psnr_db, rel_tol=1e-6) for s in stats)
+    assert all(s.matches(enc.info.epoch) and not s.matches(enc.info.epoch ^ 1) for s in stats)
+    assert [s.frames for s in stats] == [25] and stats[0].seq == 24 and stats[0].measured == 25
+    assert stats[0].psnr_mean_db == pytest.approx(np.mean([reports[k].psnr_db for k in range(25)]), abs=0.006)
+    assert stats[0].psnr_min_db == pytest.approx(min(reports[k].psnr_db for k in range(25)), abs=0.006)
+    ends = [p for p in enc.flush().packets if p.kind is MessageKind.STATS]        # the last 15 frames' report
+    assert [decode_message(p.data).frames for p in ends] == [FRAMES - 25]
     assert dec.report.frames_received == len(rendered) and dec.frames_lost == 0
 
 
@@ -115,10 +120,11 @@ def test_request_intra_makes_the_next_frame_intra_and_no_analysis_leaves_frames_
         enc.request_intra()
         out = enc.process(frames[2])
         assert out.frames[0].intra and out.frames[0].residual is None and enc.analysis is None
-        stats = decode_message(out.packets[-1].data)
-        assert isinstance(stats, StatsMessage) and stats.psnr_db == 0.0        # not measured
         frame = decode_message(out.packets[0].data)
-        assert isinstance(frame, FrameMessage) and frame.seq == 2
+        assert isinstance(frame, FramesMessage) and frame.count == 1 and frame.matches(enc.info.epoch, 2)
+    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(analysis=False, stats=StatsEvery.FRAME), replay=truth) as enc:
+        stats = decode_message(enc.process(frames[0]).packets[-1].data)
+        assert isinstance(stats, StatsMessage) and stats.frames == 1 and stats.measured == 0    # not measured
 
 
 def test_a_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows():
@@ -132,7 +138,7 @@ def test_a_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows(
     refresh = enc.refreshes[0]
     assert reports[refresh].verdict is Verdict.REFRESH and reports[refresh].source_index >= 50
     assert sum(isinstance(e, TextureArrived) for e in events) == 1 + len(enc.refreshes)
-    assert reports[refresh + 1].texture_refresh_pending
+    assert reports[refresh].refreshed and not reports[refresh + 1].refreshed
     threshold = enc.quality_loop.threshold.psnr_db
     assert all(r.psnr_db > threshold for s, r in reports.items() if refresh < s <= refresh + 10)
     for shown in rendered:                            # the decoder follows the refresh: still the prediction

@@ -189,7 +189,8 @@ def test_frames_cross_a_real_link_with_the_latency_its_delay_implies(tmp_path, t
         if topology == "direct":
             time.sleep(0.5)
         enc = in_namespace(net.enc, ["-m", "encoder", "send", str(tmp_path / "truth.npz"), "--session", "net", *enc_z,
-                               "--wait-for-decoder", "20", "--linger", "1.0", "--record", str(tmp_path / "sent.npz")],
+                               "--wait-for-decoder", "20", "--linger", "1.0", "--record", str(tmp_path / "sent.npz"),
+                               "--zenoh-timestamps"],
                      tmp_path / "enc.log")
         procs.append(enc)
         assert enc.wait(90) == 0, enc.text()

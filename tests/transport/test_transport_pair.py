@@ -136,7 +136,7 @@ def test_late_joiner_renders_within_one_intra_period_next_to_a_first_decoder(tmp
         records_equal(tmp_path / "sent.npz", tmp_path / "a.npz")
         assert 0 < rb["frames_received"] < n and rb["frames_lost"] == 0
         assert rb["frames_waiting_intra"] < period           # drew within one intra period of joining
-        assert rb["first_rendered_intra_pos"] == 0           # ... starting at an intra frame
+        assert rb["first_rendered_intra"] is True             # ... starting at an intra frame
         assert rb["frames_rendered"] == rb["frames_received"] - rb["frames_waiting_intra"]
         s, d = records_equal(tmp_path / "sent.npz", tmp_path / "b.npz")
         assert d["seq"][-1] == n - 1 and not d["frozen"].any()

@@ -109,7 +109,7 @@ def test_frames_setup_query_and_liveliness_over_loopback():
     q = queue.Queue()
     with open_session(build_config(listen=[ep])) as enc_z, open_session(build_config(connect=[ep])) as dec_z:
         with DecoderSubscription(dec_z, "t1", q.put) as sub:
-            with EncoderPublisher(enc_z, "t1") as pub:
+            with EncoderPublisher(enc_z, "t1", timestamps=True) as pub:
                 deadline = time.monotonic() + 5
                 while not pub.subscribers_present() and time.monotonic() < deadline:
                     time.sleep(0.02)
