@@ -78,6 +78,15 @@ def _bilinear_samples(image, corners, bary, v, out) -> bool:
     return True
 
 
+@njit(cache=True, nogil=True)
+def _bilinear_samples_batch(image, corners, bary, vertex_sets, out) -> bool:
+    """`_bilinear_samples` for each (113, 2) set of `vertex_sets` (B, 113, 2) into out (B, n, C)."""
+    for b in range(vertex_sets.shape[0]):
+        if not _bilinear_samples(image, corners, bary, vertex_sets[b], out[b]):
+            return False
+    return True
+
+
 def texture_coords(model: Candide | None = None) -> np.ndarray:
     """Per-vertex texture coordinates (113, 2) in [0, 1]: (u right, v down) of the frontal s-bar.
 
@@ -197,6 +206,25 @@ class Normaliser:
         `image` RGB uint8 (h, w, 3) or grey (h, w) (any real dtype; a grey Normaliser takes the BT.601 luma
         of an RGB image, a colour one repeats a grey image's value); `vertices` (113, 2) pixels."""
         return self._sample(image, vertices).reshape(-1)
+
+    def vectors(self, image: np.ndarray, vertex_sets) -> np.ndarray:
+        """`vector` for each of a batch of vertex sets (B, 113, 2): (B, vector_length) float32, in one
+        compiled pass (App. A's training samples hundreds of perturbed fits of one image)."""
+        v = np.ascontiguousarray(vertex_sets, dtype=np.float64)
+        if v.ndim != 3 or v.shape[1:] != (len(self.model.vertices), 2):
+            raise ValueError(f"vertex sets must be (B, {len(self.model.vertices)}, 2), got {v.shape}")
+        image = np.asarray(image)
+        if image.dtype not in (np.float32, np.uint8):
+            image = image.astype(np.float32)
+        planes = np.ascontiguousarray(image if image.ndim == 3 else image[:, :, None])
+        out = np.empty((len(v), self.n_pixels, planes.shape[2]), np.float32)
+        if not _bilinear_samples_batch(planes, self._corners, self._bary, v, out):
+            raise ValueError("vertices must be finite")
+        if self.colour and out.shape[2] == 1:
+            out = np.repeat(out, 3, axis=2)
+        elif not self.colour and out.shape[2] == 3:
+            out = out @ _LUMA
+        return out.reshape(len(v), -1)
 
     def normalise(self, image: np.ndarray, vertices) -> np.ndarray:
         """The normalised image (H, W, 3) float32 (or (H, W) when grey), zero outside the mask."""

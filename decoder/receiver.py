@@ -229,20 +229,22 @@ class Receiver:
             self.report.frames_waiting_intra += msg.count   # joined late: nothing to place it by yet
             return
         if seq is None:
-            if d.via_early:                              # held once already: no info ever claimed it
-                return self._reject(d, "a frames message whose check fails (another encoder epoch's, or damaged)")
-            self._out.append(SetupNeeded(urgent=False))  # perhaps a new encoder whose info has not come yet:
-            self._hold_early(msg, d)                     # held, and tried again against the next info
+            self._reject(d, "a frames message whose check fails (another encoder epoch's, or damaged)")
+            if not d.via_early:                          # perhaps a new encoder whose info has not come yet:
+                self._out.append(SetupNeeded(urgent=False))
+                self._hold_early(msg, d)                 # held, and tried again against the next info
             return
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
         self.report.message(msg.count, len(msg.coded), len(d.data), transport_ms)
         self._decode(self.buffer.push(seq, (msg, d), d.recv_time, msg.count))
 
     def _hold_early(self, msg: FramesMessage, d: Delivery) -> None:
-        """Keep a frames message no followed epoch claims until the next info (bounded: the oldest goes)."""
+        """Keep a frames message no followed epoch claims until the next info (bounded: the oldest goes,
+        counted as rejected unless it was counted already)."""
         if len(self._early) >= EARLY_FRAMES:
             _, old = self._early.pop(0)
-            self._reject(old, "frames no info claimed (early-frame buffer full)")
+            if self.epoch is None:
+                self._reject(old, "frames before any info (early-frame buffer full)")
         self._early.append((msg, dataclasses.replace(d, via_early=True)))
 
     # ------------------------------------------------------------------------------------- decoding

@@ -239,6 +239,7 @@ class LinkCounts:
     first_byte_s: float | None
     elapsed_s: float
     series: tuple = ()
+    started_unix: float = 0.0      # time.time() when the relay started: its times + this = Unix seconds
 
     @property
     def total_bytes(self) -> int:
@@ -436,6 +437,7 @@ class LinkRelay:
         self.kind, self.impairment = kind, imp
         self.target = (target_host, int(target_port))
         self._t0 = time.monotonic()
+        self.started_unix = time.time()
         self._lock = threading.Lock()
         self._up, self._down = _Tally(self._lock), _Tally(self._lock)
         self._connections = 0
@@ -472,7 +474,7 @@ class LinkRelay:
             series = tuple(self._series)
             first = None if self._first_byte is None else self._first_byte - self._t0
             connections = self._connections
-        return LinkCounts(self.kind, up, down, connections, first, self.now(), series)
+        return LinkCounts(self.kind, up, down, connections, first, self.now(), series, self.started_unix)
 
     def rate_bps(self, t0: float, t1: float, direction: str = "both") -> float:
         """Bits per second on the link between t0 and t1 (relay seconds: now()), both directions or "up" or

@@ -16,7 +16,8 @@ import numpy as np
 from decoder.report import percentiles
 
 REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",
-               "texture_bytes", "setup_bytes", "startup_ms", "latency_ms", "psnr_db", "encoder_residual_psnr_db",
+               "socket_bitrate_bps", "texture_bytes", "setup_bytes", "startup_ms", "latency_ms", "psnr_db",
+               "encoder_residual_psnr_db",
                "encoder_ms_per_frame", "decoder_ms_per_frame", "iterations_per_frame")
 
 # Issue 6's targets, on the embedded default at 25 fps
@@ -212,6 +213,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "image_size": [w, h],
         "rejected": dict(drep.get("rejected", {})),
     }
+    if getattr(files, "link", None) is not None and files.link.exists():
+        report.update(socket_figures(json.loads(files.link.read_text()), sent, report["startup_ms"], duration))
     truth_rows = None
     truth_names: list = []
     if truth is not None:
@@ -229,6 +232,42 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                     threshold["psnr_db"] if threshold else None,
                     sent["refresh_seq"].astype(np.int64))
     return report, series
+
+
+STEADY_AFTER_S = 1.0       # the steady state starts this long after the first frame was drawn
+
+
+def socket_figures(link: dict, sent, startup_ms: float, duration: float) -> dict:
+    """What the encoder-decoder connection carried (the relay's counts: TCP payload both ways, Zenoh's framing
+    and keep-alives and the setup included, TCP/IP headers excluded): over the whole run (per second of
+    video), and in steady state - from STEADY_AFTER_S after the first frame was drawn to the last frame's
+    capture - with the per-frame split into coded parameters, our message headers, stats and Zenoh."""
+    series = np.array([[0.0, 0, 0]] + [list(x) for x in link["series"]] +
+                      [[link["elapsed_s"], link["up"]["bytes"], link["down"]["bytes"]]], float)
+    cumulative = series[:, 1] + series[:, 2]
+    at = lambda unix: float(np.interp(unix - link["started_unix"], series[:, 0], cumulative))   # noqa: E731
+    capture = sent["capture_ns"].astype(np.float64) * 1e-9
+    total = int(link["total_bytes"])
+    out = {"socket_bytes": total, "socket_bitrate_bps": 8.0 * total / duration if duration > 0 else 0.0,
+           "socket_connections": int(link["connections"])}
+    t0 = capture[0] + startup_ms * 1e-3 + STEADY_AFTER_S
+    t1 = capture[-1]
+    steady = (capture >= t0) & (capture <= t1)
+    if t1 - t0 < 2.0 or steady.sum() < 2:
+        out["socket_bitrate_steady_bps"] = out["socket_bitrate_bps"]
+        out["socket_steady_window_s"] = 0.0
+        return out
+    n = int(steady.sum())
+    socket_bytes = at(t1) - at(t0)
+    coded = float(sent["coded_bytes"][steady].sum())
+    headers = float(sent["wire_bytes"][steady].sum()) - coded
+    stats = float(sent["stats_bytes"][steady].sum()) if "stats_bytes" in sent.files else 0.0
+    out.update({"socket_bitrate_steady_bps": 8.0 * socket_bytes / (t1 - t0), "socket_steady_window_s": t1 - t0,
+                "socket_bytes_per_frame": {"coded_parameters": coded / n, "our_headers": headers / n,
+                                           "stats": stats / n,
+                                           "zenoh": (socket_bytes - coded - headers - stats) / n,
+                                           "total": socket_bytes / n, "frames": n}})
+    return out
 
 
 def pose_errors(est, est_names, truth, truth_names) -> dict:
@@ -279,6 +318,8 @@ def summary_table(report: dict, title: str = "") -> str:
         ("bit rate, coded parameters", f"{r['bitrate_bps']:.0f} bit/s ({r['coded_bytes']} bytes in "
                                         f"{r['duration_s']:.2f} s)"),
         ("bit rate on the wire (headers)", f"{r['wire_bitrate_bps']:.0f} bit/s"),
+        ("bit rate on the socket", f"{r.get('socket_bitrate_steady_bps', 0):.0f} bit/s steady ("
+                                   f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included)"),
         ("texture / setup bytes", f"{r['texture_bytes']} / {r['setup_bytes']}"),
         ("texture refreshes", f"{r['texture_refreshes']} ({r['texture_refresh_bytes']} bytes; params + "
                               f"refreshes {r['total_bitrate_bps']:.0f} bit/s)"),

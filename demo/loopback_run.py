@@ -13,6 +13,7 @@ colder; `--no-pin` leaves the placement to the scheduler.
 """
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -23,6 +24,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.cli import InputError
+from demo.link_relay import LinkRelay
+from protocol.keys import SessionKeys
+from protocol.messages import ProtocolError, StatsMessage, decode_message
+from protocol.session import build_config, free_tcp_endpoint, open_session
 
 PY = sys.executable
 REPO = Path(__file__).resolve().parents[1]
@@ -101,8 +106,6 @@ class StatsMonitor:
     so far and the latest residual PSNR, for the progress bar. Never on the encoder -> decoder path."""
 
     def __init__(self, session: str, endpoint: str):
-        from protocol.keys import SessionKeys
-        from protocol.session import build_config, open_session
         self.frames = 0
         self.psnr_db = 0.0
         self._lock = threading.Lock()
@@ -110,7 +113,6 @@ class StatsMonitor:
         self._sub = self._z.declare_subscriber(SessionKeys.of(session).stats, self._on_sample)
 
     def _on_sample(self, sample) -> None:
-        from protocol.messages import ProtocolError, StatsMessage, decode_message
         try:
             msg = decode_message(sample.payload.to_bytes())
         except ProtocolError:
@@ -142,6 +144,7 @@ class PairFiles:
     decoder_report: Path = field(init=False)
     frames: Path = field(init=False)        # decoder --frames-raw: every rendered frame's RGB bytes, lossless
     source: Path = field(init=False)        # encoder --save-source (a camera): every sent frame's source image
+    link: Path = field(init=False)          # the relay's byte counts between encoder and decoder (LinkCounts)
     encoder_log: Path = field(init=False)
     decoder_log: Path = field(init=False)
     cpus: dict | None = field(init=False, default=None)   # the cpu_plan the pair ran with (None: the scheduler's)
@@ -151,6 +154,7 @@ class PairFiles:
         self.sent, self.decoded, self.decoder_report = w / "sent.npz", w / "decoded.npz", w / "decoder.json"
         self.frames, self.encoder_log, self.decoder_log = w / "decoded_frames.rgb", w / "encoder.log", w / "decoder.log"
         self.source = w / "source_frames.rgb"
+        self.link = w / "link.json"
 
 
 @dataclass
@@ -182,13 +186,13 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
     """Run decoder and encoder to the end of the input (or until `stop` is set: the encoder is interrupted
     and the decoder drains). `progress(frames_reported, psnr_db)` is called about ten times a second.
     Raises InputError with the child's own line when a child fails; children never outlive this call."""
-    from protocol.session import free_tcp_endpoint
     files = PairFiles(Path(work))
     session = f"loopback-{os.getpid()}-{int(time.time() * 1000) % 100000}"
     dec_ep, mon_ep = free_tcp_endpoint(), free_tcp_endpoint()
     stop = stop or threading.Event()
     children: list[Child] = []
     monitor = None
+    relay = LinkRelay("tcp", int(dec_ep.rsplit(":", 1)[1]))     # counts every byte between encoder and decoder
     files.cpus = cpu_plan(opts.pin)
     plan = files.cpus or {}
     own_cpus = os.sched_getaffinity(0) if plan else None
@@ -200,7 +204,7 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
                                     "--frames-raw", str(files.frames)], files.decoder_log, plan.get("decoder"))
         children.append(decoder)
         _wait_for(decoder, "waiting for session", 60.0)
-        enc_args = ["-m", "encoder", "send", opts.input, "--session", session, "--connect", dec_ep,
+        enc_args = ["-m", "encoder", "send", opts.input, "--session", session, "--connect", relay.endpoint,
                     "--connect", mon_ep, "--wait-for-decoder", "30", "--record", str(files.sent), "--linger", "0.5"]
         if opts.init_from:
             enc_args += ["--init-from", opts.init_from]
@@ -257,10 +261,12 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
         for path in (files.sent, files.decoded, files.decoder_report):
             if not path.exists():
                 raise InputError(f"the loopback left no {path.name}: see {files.encoder_log} and {files.decoder_log}")
+        files.link.write_text(json.dumps(relay.counts().to_dict()))
         return files
     finally:
         for child in reversed(children):
             child.close()
+        relay.close()
         if monitor is not None:
             monitor.close()
         if own_cpus is not None:

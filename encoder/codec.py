@@ -91,6 +91,7 @@ class FrameReport:
     total_ms: float = 0.0                # encode() called -> analyse() done
     verdict: Verdict = Verdict.OK
     refreshed: bool = False              # a texture refresh went out after this frame
+    stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
     image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
     _t0: float = field(default=0.0, repr=False)
 
@@ -252,6 +253,8 @@ class Encoder:
             rows, self._stats_rows = self._stats_rows[:n], self._stats_rows[n:]
             stats = StatsMessage.of([r[:7] for r in rows], refreshed=sum(r[7] for r in rows))
             out.packets.append(encode_packet(stats.signed(self.info.epoch)))
+            if out.frames:
+                out.frames[-1].stats_bytes += len(out.packets[-1].data)
         return out
 
     def process(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:

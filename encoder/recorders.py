@@ -16,7 +16,7 @@ from encoder.codec import Encoder, FrameReport
 COLUMNS = {"source_index": np.int64, "capture_ns": np.int64, "coded_bytes": np.int64, "wire_bytes": np.int64,
            "psnr_db": float, "ssim": float, "energy": float, "analysis_ms": float, "total_ms": float,
            "iterations": np.int64, "error": float, "flags": np.int64, "intra": bool, "verdict": str,
-           "encode_ms": float}
+           "encode_ms": float, "stats_bytes": np.int64}
 
 
 class SendRecord:
@@ -38,7 +38,7 @@ class SendRecord:
                      ("psnr_db", report.psnr_db), ("ssim", report.ssim), ("energy", report.energy),
                      ("analysis_ms", report.analysis_ms), ("total_ms", report.total_ms),
                      ("iterations", report.iterations), ("error", report.error), ("flags", report.lost | report.reinitialised << 1 | report.refreshed << 2),
-                     ("intra", report.intra), ("verdict", report.verdict.value), ("encode_ms", report.published_ms)):
+                     ("intra", report.intra), ("verdict", report.verdict.value), ("encode_ms", report.published_ms), ("stats_bytes", report.stats_bytes)):
             self.rows[k].append(v)
 
     def save(self, path, encoder: Encoder) -> None:

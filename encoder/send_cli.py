@@ -25,6 +25,7 @@ from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, open_session
 
 PROG = "python -m encoder send"
+STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
 
 
 def build_parser() -> ArgumentParser:
@@ -40,8 +41,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--as-fast-as-possible", action="store_true",
                    help="do not pace files at their frame rate (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
-    p.add_argument("--frames", type=int, default=None, metavar="N",
-                   help="send the first N source frames (every one is sent, from frame 0)")
+    p.add_argument("--frames", type=int, default=None, metavar="N", help="send the first N source frames")
     p.add_argument("--intra-period", type=int, default=None, metavar="N",
                    help="an intra frame at least every N frames (default: 2 s of frames)")
     p.add_argument("--hysteresis", type=float, default=0.0, metavar="STEPS",
@@ -56,8 +56,7 @@ def build_parser() -> ArgumentParser:
                    help="put a Zenoh timestamp on every frames message (about 26 bytes each), so a decoder can "
                         "measure the transport alone")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
-    p.add_argument("--no-analysis", action="store_true",
-                   help="skip the per-frame analysis-by-synthesis (stats then carry PSNR 0 = not measured)")
+    p.add_argument("--no-analysis", action="store_true", help="skip the analysis-by-synthesis (nothing measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
     p.add_argument("--linger", type=float, default=0.3, metavar="SECONDS",
@@ -175,16 +174,19 @@ def analyse(args, encoder: Encoder, pub: EncoderPublisher, totals: SentTotals, r
 def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, stop: threading.Event,
            record: SendRecord | None, saver: SourceRecorder | None) -> SentTotals:
     """The frame loop: pace, capture, encode, publish, analyse, publish its stats. A file is paced at its
-    frame rate; when the encoder fell behind by more than a second (the enrolment's learning), the schedule
-    restarts: a file's frames are not owed for that time."""
+    frame rate, each frame captured at its time on that schedule (a frame read late is late from then on);
+    when the encoder fell behind by more than STALL_FRAMES frames (the enrolment's learning), the schedule
+    restarts: a file's frames are not owed for that time. A camera's frames carry the time they were taken."""
     totals = SentTotals()
     fps = encoder.fps
+    paced = not (live or args.as_fast_as_possible)
+    wall = time.time() - time.monotonic()          # monotonic -> Unix seconds
     t0 = None            # monotonic time of source frame 0
     i = 0                # source frame index
     while not stop.is_set() and (args.frames is None or i < args.frames):
-        if t0 is not None and not (live or args.as_fast_as_possible):
+        if t0 is not None and paced:
             delay = t0 + i / fps - time.monotonic()
-            if delay < -1.0:
+            if delay < -STALL_FRAMES / fps:
                 t0 -= delay
             elif delay > 0 and stop.wait(delay):
                 break
@@ -192,7 +194,10 @@ def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, st
         if item is StopIteration:
             break
         t0 = time.monotonic() if t0 is None else t0
-        out = encoder.encode(*item)
+        image, capture_ns = item
+        if paced:
+            capture_ns = int((wall + t0 + i / fps) * 1e9)
+        out = encoder.encode(image, capture_ns)
         i += 1
         if not encoder.started and i == 1:
             say(args, "enrolling the face (the session starts when the model is ready)")

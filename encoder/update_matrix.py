@@ -5,12 +5,12 @@ h (1 + scale); Eq. (16) counts the residual images: K/2 * Np * Ni.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
-
-from encoder.texture_model import photometric_normalise
+from numba import njit
 
 DEFAULT_STEP = 0.01      # h (Sec. IV.D)
 DEFAULT_STEPS = 40       # K
@@ -22,6 +22,33 @@ def parameter_steps(p: np.ndarray, h: float = DEFAULT_STEP) -> np.ndarray:
     steps = np.full(len(p), float(h))
     steps[4:6] = h * (1.0 + p[3])
     return steps
+
+
+@njit(cache=True, nogil=True)
+def _add_differences(J, delta, G) -> None:
+    """Eq. (25) for one frame, accumulated into G (L, Np): for parameter j and step k, rows 2 (j K/2 + k) and
+    the next of J (the normalised images at p + k h_j q_j and p - k h_j q_j) are photometrically normalised
+    (Sec. V.A: DC removed, unit norm; a flat image is all zeros), and their difference over 2 k h_j, averaged
+    over k, is added to column j. In float64, one pass per row pair, no temporaries."""
+    n_p, half = delta.shape
+    length = J.shape[1]
+    for j in range(n_p):
+        for k in range(half):
+            a, b = J[2 * (j * half + k)], J[2 * (j * half + k) + 1]
+            sa = sb = qa = qb = 0.0
+            for c in range(length):
+                xa, xb = np.float64(a[c]), np.float64(b[c])
+                sa += xa
+                sb += xb
+                qa += xa * xa
+                qb += xb * xb
+            ma, mb = sa / length, sb / length
+            na, nb = math.sqrt(max(qa - sa * ma, 0.0)), math.sqrt(max(qb - sb * mb, 0.0))
+            ia = 1.0 / na if na > 1e-12 else 0.0
+            ib = 1.0 / nb if nb > 1e-12 else 0.0
+            w = 1.0 / (2.0 * delta[j, k] * half)
+            for c in range(length):
+                G[c, j] += ((np.float64(a[c]) - ma) * ia - (np.float64(b[c]) - mb) * ib) * w
 
 
 def project_out_modes(texture, vectors: np.ndarray) -> np.ndarray:
@@ -72,10 +99,8 @@ class UpdateMatrix:
             P = np.repeat(p[None], n_p * half * 2, 0).reshape(n_p, half, 2, n_p)
             P[np.arange(n_p), :, :, np.arange(n_p)] += delta
             verts = projection.vertices(P.reshape(-1, n_p), work)
-            J = np.stack([normaliser.vector(work.image, v) for v in verts])
-            Jn = photometric_normalise(J).reshape(n_p, half, 2, -1)               # j' (Sec. V.A)
-            diff = (Jn[:, :, 0] - Jn[:, :, 1]) / (2.0 * delta[:, :, 0, None])   # Eq. (25) per k
-            G += diff.mean(1).T
+            J = normaliser.vectors(work.image, verts)
+            _add_differences(J, np.ascontiguousarray(delta[:, :, 0]), G)       # Eq. (25), j' of Sec. V.A
         G = project_out_modes(texture, (G / len(params)).T).T                     # Eq. (26)
         U = -np.linalg.pinv(G)                                                   # Eq. (23)
         return cls(G, U, float(h), int(K), len(params), time.perf_counter() - t0)

@@ -31,13 +31,15 @@ ZERO_INIT = (3300, 2700, 2000, 1400, 900, 500)   # bit 0 = "residual is zero", b
 SIGN_INIT = 2048                                  # bit 0 = "positive", by (parameter, last sign)
 MAG_INIT = 2048                                   # bit 0 = "stop", by (bucket, bin)
 # ... of the per-message contexts (fresh in every message): a frame's kind and its capture time
-LOST_INIT = 3900                                  # bit 0 = "the frame has a face"
-INTRA_INIT = 3840                                 # bit 0 = "predicted"
-ON_TIME_INIT = 3600                               # bit 0 = "captured at the nominal time" (to the ms)
+LOST_INIT = 4000                                  # bit 0 = "the frame has a face"
+INTRA_INIT = 4000                                 # bit 0 = "predicted"
+ON_TIME_INIT = 3900                               # bit 0 = "captured at the nominal time" (within the tolerance)
 LATE_INIT = 2048                                  # bit 0 = "later than nominal"
 STATED_INIT = 2048                                # bit 0 = "a face-lost first frame does not state its number"
 RESTATE = 32                                      # ... it does when the number was last stated this long ago
 TIME_ORDER = 2                                    # Exp-Golomb order of |deviation| - 1 (ms)
+TIME_TOLERANCE_MS = 2                             # the encoder sends no deviation within this: the decoder's
+#                                                   capture times are within 2 ms (0.5 ms past it)
 MS = 1_000_000                                    # ns
 
 
@@ -277,6 +279,8 @@ class ParameterEncoder(_SessionCoding):
         absolute = kind is FrameKind.INTRA or seq == 0      # else: relative to the previous frame's time
         nominal = self.nominal_ns(seq) if absolute else self._last_ns + self.period_ns
         deviation = int(round((int(capture_ns) - nominal) / MS))
+        if abs(int(capture_ns) - nominal) <= TIME_TOLERANCE_MS * MS:
+            deviation = 0                                   # on time, as far as a decoder needs to know
         _encode_time(enc, ctx, deviation)
         self._last_ns = nominal + deviation * MS
         if kind is FrameKind.INTRA:
