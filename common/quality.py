@@ -20,6 +20,24 @@ SSIM_RADIUS = SSIM_WINDOW[0] // 2
 SSIM_REFERENCE_SIZE = 256        # Wang et al.'s ssim.m: downsample until the smaller side is about 256 pixels
 
 
+OUTLINE_SHIFT = 4                # fillConvexPoly's fractional bits: the outline to 1/16 pixel
+
+
+def outline_mask(vertices, which, shape, origin=(0, 0)) -> np.ndarray:
+    """The face region a viewer sees: the filled convex outline of the vertices `which` (indices) of the
+    projected model `vertices` (113, 2 pixels, ARCHITECTURE.md's convention: pixel (c, r) covers [c, c+1) x
+    [r, r+1)) - the mouth opening and the eyes included - as a bool mask of `shape` (rows, cols) whose (0, 0)
+    is frame pixel `origin` (col, row). A pixel is in when its centre is inside the outline (OpenCV's rule).
+    Empty when a vertex is not finite."""
+    out = np.zeros(shape, np.uint8)
+    v = np.asarray(vertices, np.float64)[np.asarray(which)]
+    if not np.isfinite(v).all():
+        return out.view(bool)
+    pts = np.round((v - (origin[0] + 0.5, origin[1] + 0.5)) * (1 << OUTLINE_SHIFT)).astype(np.int32)
+    cv2.fillConvexPoly(out, cv2.convexHull(pts), 1, lineType=cv2.LINE_8, shift=OUTLINE_SHIFT)
+    return out.view(bool)
+
+
 def _pair(a, b, mask, dtype=np.float64):
     a = np.asarray(a, dtype)
     b = np.asarray(b, dtype)

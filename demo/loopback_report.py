@@ -13,7 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.projection import FaceShape
+from common.quality import outline_mask
 from decoder.report import percentiles
+from encoder.analysis_by_synthesis import face_residual
 
 REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",
                "socket_bitrate_bps", "texture_bytes", "setup_bytes", "startup_ms", "latency_ms", "psnr_db",
@@ -90,9 +93,6 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     """The report and Series of one loopback run. `source`: an open FrameSource of the input (read once,
     from its first frame); `truth`: a ParamTrack of the input or None; `on_frame(source_rgb, decoded_rgb,
     mask)` is called for every decoded frame in order (the side-by-side video)."""
-    from common.projection import FaceShape
-    from common.renderer import Renderer
-    from encoder.analysis_by_synthesis import face_residual
 
     sent = np.load(files.sent, allow_pickle=False)
     dec = np.load(files.decoded, allow_pickle=False)
@@ -116,38 +116,34 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     decoder_ssim = np.full(n_sent, np.nan)
     decoded_params = np.full((n_sent, len(names)), np.nan)
     order = sorted(range(len(dseq)), key=lambda k: src_of.get(int(dseq[k]), -1))
-    renderer = Renderer(w, h, shape.model)
-    try:
-        frames = iter(source)
-        j, image = -1, None
-        for k in order:
-            s = int(dseq[k])
-            if s not in src_of:
-                continue
-            target = src_of[s]
-            while j < target:
-                image = next(frames, None)
-                j += 1
-                if image is None:
-                    break
+    outline = shape.model.used_vertices()
+    frames = iter(source)
+    j, image = -1, None
+    for k in order:
+        s = int(dseq[k])
+        if s not in src_of:
+            continue
+        target = src_of[s]
+        while j < target:
+            image = next(frames, None)
+            j += 1
             if image is None:
                 break
-            decoded = np.asarray(rendered[k])
-            if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
-                if on_frame is not None:
-                    on_frame(image, decoded, np.zeros((h, w), bool))
-                continue
-            vertices, depth = shape.project_with_depth(dparams[k], w, h)
-            _, mask = renderer.render(vertices, depth)        # where the decoder drew the face
-            r = face_residual(image, decoded, mask)
-            if r.valid:
-                decoder_psnr[row_of[s]] = min(r.psnr_db, 200.0)
-                decoder_ssim[row_of[s]] = r.ssim
-            decoded_params[row_of[s]] = dparams[k]
+        if image is None:
+            break
+        decoded = np.asarray(rendered[k])
+        if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
             if on_frame is not None:
-                on_frame(image, decoded, mask)
-    finally:
-        renderer.release()
+                on_frame(image, decoded, np.zeros((h, w), bool))
+            continue
+        mask = outline_mask(shape.project(dparams[k], w, h), outline, (h, w))   # the face a viewer sees
+        r = face_residual(image, decoded, mask)
+        if r.valid:
+            decoder_psnr[row_of[s]] = min(r.psnr_db, 200.0)
+            decoder_ssim[row_of[s]] = r.ssim
+        decoded_params[row_of[s]] = dparams[k]
+        if on_frame is not None:
+            on_frame(image, decoded, mask)
 
     # ---- the encoder's own figures
     enc_psnr = np.where(sent["psnr_db"] > 0, sent["psnr_db"], np.nan)
@@ -250,18 +246,18 @@ def socket_figures(link: dict, sent, startup_ms: float, duration: float) -> dict
     total = int(link["total_bytes"])
     out = {"socket_bytes": total, "socket_bitrate_bps": 8.0 * total / duration if duration > 0 else 0.0,
            "socket_connections": int(link["connections"])}
-    t0 = capture[0] + startup_ms * 1e-3 + STEADY_AFTER_S
-    t1 = capture[-1]
-    steady = (capture >= t0) & (capture <= t1)
-    if t1 - t0 < 2.0 or steady.sum() < 2:
+    after = np.flatnonzero(capture >= capture[0] + startup_ms * 1e-3 + STEADY_AFTER_S)
+    if len(after) < 2 or capture[-1] - capture[after[0]] < 2.0:
         out["socket_bitrate_steady_bps"] = out["socket_bitrate_bps"]
         out["socket_steady_window_s"] = 0.0
         return out
-    n = int(steady.sum())
+    k0, k1 = int(after[0]), len(capture) - 1           # frames k0 .. k1-1: one frame period each
+    t0, t1 = capture[k0], capture[k1]
+    n = k1 - k0
     socket_bytes = at(t1) - at(t0)
-    coded = float(sent["coded_bytes"][steady].sum())
-    headers = float(sent["wire_bytes"][steady].sum()) - coded
-    stats = float(sent["stats_bytes"][steady].sum()) if "stats_bytes" in sent.files else 0.0
+    coded = float(sent["coded_bytes"][k0:k1].sum())
+    headers = float(sent["wire_bytes"][k0:k1].sum()) - coded
+    stats = float(sent["stats_bytes"][k0:k1].sum()) if "stats_bytes" in sent.files else 0.0
     out.update({"socket_bitrate_steady_bps": 8.0 * socket_bytes / (t1 - t0), "socket_steady_window_s": t1 - t0,
                 "socket_bytes_per_frame": {"coded_parameters": coded / n, "our_headers": headers / n,
                                            "stats": stats / n,

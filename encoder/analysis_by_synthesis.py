@@ -1,7 +1,9 @@
 """Analysis-by-synthesis (paper Sec. II.A, Fig. 1): the encoder's copy of the decoder, and what it acts on.
 
 Renders exactly what the decoder will show - dequantised parameters, the texture after its compression,
-the common Renderer - and compares it with the source frame over the face mask (PSNR, SSIM, residual energy).
+the common Renderer - and compares it with the source frame over the face region a viewer sees (the filled
+outline of the model, mouth opening and eyes included: common.quality.outline_mask): PSNR, SSIM, residual
+energy.
 The QualityLoop turns that residual into actions: re-initialise the tracker, or refresh the texture.
 
 How the loop decides (per frame, after the frame is published):
@@ -31,7 +33,7 @@ import numpy as np
 
 from common.projection import FaceShape
 from common.fused_quality import box_figures, prepare as prepare_figures
-from common.quality import SSIM_RADIUS, psnr_from_mse, ssim_scale
+from common.quality import SSIM_RADIUS, outline_mask, psnr_from_mse, ssim_scale
 from common.renderer import Renderer, grown_box
 
 
@@ -115,27 +117,33 @@ class AnalysisBySynthesis:
         prepare_figures()                  # compiled before the first frame, not during it
         self.renderer = Renderer(self.width, self.height, shape.model)
         self.renderer.set_texture(decoded_texture)
+        self.outline = shape.model.used_vertices()      # the vertices whose outline is the face region
 
     def set_texture(self, decoded_texture: np.ndarray) -> None:
         """A texture refresh: the decoder will use this texture from now on."""
         self.renderer.set_texture(decoded_texture)
 
     def synthesise(self, params) -> tuple[np.ndarray, np.ndarray]:
-        """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, face mask)."""
+        """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, the face
+        region: the model's filled outline)."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
-        return self.renderer.render(vertices, depth)
+        frame, _ = self.renderer.render(vertices, depth)
+        return frame, outline_mask(vertices, self.outline, (self.height, self.width))
 
     def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
-        """Render `params` and measure the residual against `source_rgb` over the rendered face mask.
-        Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are the
-        decoder's (Renderer.render_region_rgba), and the residual over the mask is that of the whole frame."""
+        """Render `params` and measure the residual against `source_rgb` over the face region (the model's
+        filled outline). Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are
+        the decoder's (Renderer.render_region_rgba), and the residual over the region is that of the whole
+        frame."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         f = self.ssim_scale
         region = self.renderer.render_region_rgba(vertices, depth, ssim_margin(f), align=f)
         if region is None:
             return NO_FACE
         rgba, box = region
-        return _residual(source_rgb, box, rgba, None, self.min_face_pixels, f)    # the alpha is the mask
+        rows, cols = box
+        mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
+        return _residual(source_rgb, box, rgba, mask, self.min_face_pixels, f)
 
     def close(self) -> None:
         self.renderer.release()

@@ -96,3 +96,17 @@ def test_ssim_at_a_scale_is_ssim_of_the_block_means():
     lone[1, 1] = True
     with pytest.raises(ValueError):
         ssim(a, b, lone, scale=2)                         # one pixel covers no 2 x 2 block by half
+
+
+def test_outline_mask_is_the_filled_convex_hull_of_the_vertices_at_pixel_centres():
+    from common.quality import outline_mask
+    square = np.array([[2.0, 3.0], [10.0, 3.0], [10.0, 9.0], [2.0, 9.0], [6.0, 6.0]])   # an inner point too
+    m = outline_mask(square, [0, 1, 2, 3, 4], (12, 14))
+    rows, cols = np.nonzero(m)
+    # pixel (c, r) covers [c, c+1): centres 2.5 .. 9.5 lie inside [2, 10] x [3, 9] (edges to OpenCV's rule)
+    assert cols.min() == 2 and cols.max() in (9, 10) and rows.min() == 3 and rows.max() in (8, 9)
+    assert m[6, 6] and not m[0, 0] and m.sum() >= 8 * 6
+    shifted = outline_mask(square, [0, 1, 2, 3, 4], (12, 14), origin=(2, 3))
+    assert shifted[0, 0] and shifted.sum() <= m.sum()
+    square[1, 0] = np.nan
+    assert not outline_mask(square, [0, 1, 2, 3], (12, 14)).any()

@@ -67,6 +67,9 @@ def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=
     with open(files.frames, "wb") as fh:
         for s in rows:
             fh.write(rendered[s].tobytes())
+    files.link.write_text(json.dumps({          # what the relay counted: 1400 bytes up, 100 down
+        "kind": "tcp", "up": {"bytes": 1400}, "down": {"bytes": 100}, "connections": 1, "first_byte_s": 0.1,
+        "elapsed_s": 1.0, "series": [[0.5, 700, 50]], "started_unix": t0 * 1e-9 - 0.5, "total_bytes": 1500}))
     files.decoder_report.write_text(json.dumps({
         "frames_received": len(rows), "frames_lost": n - len(rows), "fps": FPS, "frames_rendered": len(rows),
         "latency_ms": {"p50": 4.5, "p95": 8.4, "p99": 8.9, "max": 9.0}, "decoder_ms_per_frame": {"p50": 1.0, "p99": 1.0},
@@ -89,6 +92,8 @@ def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_fac
     assert report["bitrate_bps"] == pytest.approx(8 * 33 / (5 / FPS))
     assert report["wire_bitrate_bps"] == pytest.approx(8 * 173 / (5 / FPS))
     assert report["setup_bytes"] == 3600 and report["texture_bytes"] == 3000
+    assert report["socket_bytes"] == 1500 and report["socket_bitrate_bps"] == pytest.approx(8 * 1500 / (5 / FPS))
+    assert report["socket_bitrate_steady_bps"] == report["socket_bitrate_bps"]      # too short for a steady state
     assert report["encoder_ms_per_frame"]["p50"] == pytest.approx(6.0)
     assert report["iterations_per_frame"] == pytest.approx(5.0)
     assert series.threshold_db == 25.0
@@ -132,3 +137,27 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": bench_checks(med)}
     md = markdown(result)
     assert "| latency capture->rendered p50 (ms) | 6.500 | <= 8 | met |" in md
+
+
+def test_socket_figures_split_the_steady_state_per_frame():
+    """10 s of 25 fps frames; a 3000-byte setup burst, then 500 B/s: the steady rate is 4000 bit/s and each
+    frame's 20 bytes split into coded parameters, our headers, stats and Zenoh."""
+    from demo.loopback_report import socket_figures
+    n, t0 = 250, 1000.0
+    capture = ((t0 + np.arange(n) / 25.0) * 1e9).astype(np.int64)
+    times = np.arange(0.0, 12.01, 0.1)                          # relay seconds; it started at t0 - 1
+    total = np.where(times < 1.0, 0.0, 3000.0 + 500.0 * (times - 1.0))
+    link = {"series": [[t, int(b), 0] for t, b in zip(times, total)], "elapsed_s": 12.0,
+            "up": {"bytes": int(total[-1])}, "down": {"bytes": 0}, "total_bytes": int(total[-1]),
+            "connections": 1, "started_unix": t0 - 1.0}
+    sent = {"capture_ns": capture, "coded_bytes": np.full(n, 5), "wire_bytes": np.full(n, 7),
+            "stats_bytes": np.where(np.arange(n) % 25 == 24, 25, 0)}
+
+    class Sent(dict):
+        files = ("stats_bytes",)
+    r = socket_figures(link, Sent(sent), startup_ms=10.0, duration=n / 25.0)
+    assert r["socket_bitrate_bps"] == pytest.approx(8 * total[-1] / 10.0)
+    assert r["socket_bitrate_steady_bps"] == pytest.approx(4000.0, rel=1e-6)
+    per = r["socket_bytes_per_frame"]
+    assert per["total"] == pytest.approx(20.0, rel=1e-3) and per["coded_parameters"] == 5 and per["our_headers"] == 2
+    assert 0.85 < per["stats"] <= 1.0 and per["zenoh"] == pytest.approx(20.0 - 7.0 - per["stats"], rel=1e-3)

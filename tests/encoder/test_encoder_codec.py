@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 
 from common.params import FaceParams
+from common.projection import FaceShape
+from common.quality import outline_mask
 from decoder import Decoder, RenderedFrame
 from decoder.codec import EncoderLeft, EpochStarted, SetupNeeded, TextureArrived
 from encoder import Encoder, EncoderConfig
@@ -24,6 +26,12 @@ SIZE, FRAMES = 256, 40
 def truth_start(truth) -> InitialFit:
     return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
                       np.asarray(truth.shape, float))
+
+
+def outline(enc: Encoder, shown: RenderedFrame) -> np.ndarray:
+    """The face region a viewer sees of a decoded frame: the filled outline of the model the decoder drew."""
+    shape = FaceShape(au_names=enc.info.au_names, su_names=enc.info.shape_names, sigma=enc.info.shape)
+    return outline_mask(shape.project(shown.frame.params, SIZE, SIZE), shape.model.used_vertices(), (SIZE, SIZE))
 
 
 def run_pair(frames, encoder: Encoder, decoder: Decoder):
@@ -64,11 +72,11 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
     for shown in rendered:
         sent = reports[shown.frame.seq]
         assert np.array_equal(shown.frame.params, sent.params)          # bit-identical dequantised parameters
-        r = face_residual(frames[sent.source_index], shown.rgb, shown.mask)
+        r = face_residual(frames[sent.source_index], shown.rgb, outline(enc, shown))
         assert sent.residual is not None and r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
         assert r.ssim == pytest.approx(sent.ssim, abs=1e-9)
         assert sent.verdict is Verdict.OK and sent.published_ms >= sent.coded_ms > 0
-    assert np.mean([r.psnr_db for r in reports.values()]) > 28.0        # a fair picture of the synthetic face
+    assert np.mean([r.psnr_db for r in reports.values()]) > 25.0        # over the outline, mouth opening included
     # the stats carry the same residual, one report per second of frames; the decoder counts every frame
     stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
     assert all(s.matches(enc.info.epoch) and not s.matches(enc.info.epoch ^ 1) for s in stats)
@@ -143,7 +151,7 @@ def test_a_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows(
     assert all(r.psnr_db > threshold for s, r in reports.items() if refresh < s <= refresh + 10)
     for shown in rendered:                            # the decoder follows the refresh: still the prediction
         sent = reports[shown.frame.seq]
-        r = face_residual(dimmed[sent.source_index], shown.rgb, shown.mask)
+        r = face_residual(dimmed[sent.source_index], shown.rgb, outline(enc, shown))
         assert r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
 
 

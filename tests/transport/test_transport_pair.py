@@ -236,12 +236,16 @@ def test_garbage_on_the_session_keys_does_not_stop_the_decoder(tmp_path):
         assert dec.wait(30) == 0, dec.text()
         assert junk.wait(30) == 0, junk.text()
         rep = json.loads((tmp_path / "rep.json").read_text())
-        assert rep["frames_received"] == n and rep["frames_lost"] == 0 and rep["epochs"] == 1
+        # random bytes on the frames key that happen to pass the CRC-8 (1/256 per candidate position,
+        # protocol/README.md) are taken for frames: a few at most, each at most a bundle of 8
+        assert n <= rep["frames_received"] <= n + 16 and rep["frames_lost"] == 0 and rep["epochs"] == 1
         assert sum(rep["rejected"].values()) > 50
         reasons = " ".join(rep["rejected"])
-        for why in ("CRC", "truncated", "model checksum", "message on the"):
+        for why in ("CRC", "truncated", "model checksum", "message on the", "check fails"):
             assert why in reasons, rep["rejected"]
-        records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
+        s, d = np.load(tmp_path / "sent.npz"), np.load(tmp_path / "dec.npz")
+        assert set(s["seq"].tolist()) <= set(d["seq"].tolist())            # every real frame was drawn
+        assert np.array_equal(d["params"][-1], s["params"][-1])              # and the last exactly
         assert "rejected a sample" in dec.text()            # logged, with the reason
     finally:
         for p in procs:
