@@ -173,6 +173,8 @@ def _codec_inputs(results: dict) -> dict:
             if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
                 entry["source"] = "demo loopback (face PSNR and SSIM, coded parameters + texture)"
+            if isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
+                entry["socket_bitrate_bps"] = float(report["socket_bitrate_steady_bps"])   # counted at the socket
             ours[clip] = entry
     return {"ours": ours} if ours else {}
 

@@ -20,13 +20,15 @@ from pathlib import Path
 import numpy as np
 
 from common.cli import ArgumentParser, InputError, run, stop_on_signals
+from encoder.codec import EncoderConfig
+from protocol.messages import MAX_BUNDLE
 
 PROG = "python -m demo loopback"
 DEFAULT_OUT = "loopback-out"
 DEFAULT_SECONDS = 10.0
 DEFAULT_SIZE = 512
 DEFAULT_FPS = 25.0
-DEFAULT_HYSTERESIS = 2.0    # quantiser noise gate: tracking jitter under 2 steps (0.23 deg, 0.02 AU) is not sent
+DEFAULT_HYSTERESIS = EncoderConfig.hysteresis   # the encoder's own default noise gate
 FACE_PROBE_SECONDS = 2.0     # a face must show within this much of the input (checked before the run)
 
 
@@ -47,6 +49,8 @@ def build_parser() -> ArgumentParser:
                         "frame 0 of the truth, like the paper's manual first-frame adaptation)")
     p.add_argument("--texture-refresh", action="store_true",
                    help="let the encoder refresh the texture when its analysis-by-synthesis asks (lighting)")
+    p.add_argument("--bundle", type=int, default=1, metavar="K",
+                   help="the encoder sends K frames per message (K - 1 frame periods of added latency)")
     p.add_argument("--hysteresis", type=float, default=DEFAULT_HYSTERESIS, metavar="STEPS",
                    help=f"the encoder's quantiser noise gate in steps (default {DEFAULT_HYSTERESIS:g}; 0: plain rounding)")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video")
@@ -155,7 +159,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              auto_init: bool = False, texture_refresh: bool = False, video: bool = True, plots: bool = True,
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
              stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
-             record_source: bool | None = None, pin: bool = True) -> LoopbackResult:
+             record_source: bool | None = None, pin: bool = True, bundle: int = 1) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
@@ -166,6 +170,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         raise InputError("--seconds must be positive")
     if hysteresis < 0 or (timeout is not None and timeout <= 0):
         raise InputError("--hysteresis must be >= 0 and --timeout > 0")
+    if not 1 <= bundle <= MAX_BUNDLE:
+        raise InputError(f"--bundle must be in 1..{MAX_BUNDLE}")
     out_dir = prepare_out(out)
     if input is None:
         input, truth = embedded_default(out_dir, seconds or DEFAULT_SECONDS)
@@ -195,7 +201,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
     opts = PairOptions(input, init_from=init_from, frames=send_frames, enrol_seconds=enrol_seconds,
                        texture_refresh=texture_refresh, timeout=timeout,
                        save_source=camera if record_source is None else bool(record_source),
-                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}") if hysteresis else (), pin=pin)
+                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}")
+                       + (("--bundle", str(bundle)) if bundle > 1 else ()), pin=pin)
     expected = send_frames if send_frames is not None else count          # every source frame is sent
     stop = stop or threading.Event()
     timer = None
@@ -268,6 +275,8 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
                        if Path(input).name == "video.avi" and made.exists() else str(input))
     report["texture_refresh_enabled"] = bool(opts.texture_refresh)
     report["encoder_options"] = list(opts.extra_encoder_args)
+    ex = list(opts.extra_encoder_args)
+    report["bundle"] = int(ex[ex.index("--bundle") + 1]) if "--bundle" in ex else 1
     report["cpus"] = files.cpus                  # None: placed by the scheduler
     if plots:
         paths.update({f"plot_{k}": v for k, v in write_plots(series, report, str(out_dir), TARGETS).items()})
@@ -289,7 +298,7 @@ def main(argv=None) -> int:
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
-                          not args.quiet, stop, args.hysteresis, pin=not args.no_pin)
+                          not args.quiet, stop, args.hysteresis, pin=not args.no_pin, bundle=args.bundle)
     except Interrupted as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 130

@@ -23,9 +23,15 @@ REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_
                "encoder_residual_psnr_db",
                "encoder_ms_per_frame", "decoder_ms_per_frame", "iterations_per_frame")
 
-# Issue 6's targets, on the embedded default at 25 fps
-TARGETS = {"latency_p50_ms": 8.0, "latency_p99_ms": 20.0, "bitrate_bps": 1000.0, "psnr_db": 30.0,
-           "encoder_ms_per_frame": 5.0}
+# The open issues' targets (issue numbers beside): the embedded default and franck.mp4, default options
+TARGETS = {"latency_p50_ms": 8.0,             # 6, one frame per message
+           "latency_p99_ms": 20.0,            # 14, one frame per message
+           "socket_bps": 4000.0,              # 14, steady state, one frame per message
+           "socket_bundle4_bps": 2000.0,      # 14, --bundle 4
+           "coded_stream_bps": 2500.0,        # 15, parameters + appearance, the setup amortised over 60 s
+           "psnr_db": 31.0, "ssim": 0.90,     # 15, over the model's filled outline
+           "encoder_ms_per_frame": 5.0}       # 15, analysis-by-synthesis included
+AMORTISE_S = 60.0          # one-time bytes (info, texture) spread over a 60 s call
 FIDELITY_DB = 0.1          # decoder PSNR = encoder prediction within this (same renderer, parameters, texture)
 
 
@@ -203,6 +209,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "texture_refreshes": int(sent["refresh_seq"].size),
         "texture_refresh_bytes": refresh_bytes,
         "total_bitrate_bps": per_s(coded_bytes + refresh_bytes),
+        "coded_stream_bps": per_s(coded_bytes + refresh_bytes) + 8.0 * (int(sent["info_bytes"])
+                                                                       + int(sent["texture_bytes"])) / AMORTISE_S,
         "reinitialisations": int(np.count_nonzero(flags & 0x02)),
         "quality_loop": loop,
         "initialisation": initialisation,
@@ -287,20 +295,29 @@ def _check(ok: bool) -> str:
 
 
 def target_checks(report: dict) -> dict:
-    """{target: (figure, limit, met)} for issue 6's targets."""
+    """{target: (figure, limit text, met)} for the open issues' targets (TARGETS)."""
     lat = report["latency_ms"]
-    return {
-        "latency p50 (ms)": (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"]),
-        "latency p99 (ms)": (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"]),
-        "bit rate (bit/s)": (report["bitrate_bps"], f"<= {TARGETS['bitrate_bps']:g}",
-                             report["bitrate_bps"] <= TARGETS["bitrate_bps"]),
+    bundle = int(report.get("bundle", 1))
+    single = bundle == 1
+    socket_limit = TARGETS["socket_bps"] if single else TARGETS["socket_bundle4_bps"]
+    rows = {
+        "frames lost": (report["frames_lost"], "= 0", report["frames_lost"] == 0),
+        "socket steady (bit/s)": (report.get("socket_bitrate_steady_bps", math.nan), f"<= {socket_limit:g}",
+                                  report.get("socket_bitrate_steady_bps", math.inf) <= socket_limit),
+        "coded stream (bit/s)": (report["coded_stream_bps"], f"<= {TARGETS['coded_stream_bps']:g}",
+                                 report["coded_stream_bps"] <= TARGETS["coded_stream_bps"]),
         "face PSNR (dB)": (report["psnr_db"]["mean"], f">= {TARGETS['psnr_db']:g}",
                            report["psnr_db"]["mean"] >= TARGETS["psnr_db"]),
+        "face SSIM": (report["ssim"], f">= {TARGETS['ssim']:g}", report["ssim"] >= TARGETS["ssim"]),
         "encoder ms/frame p50": (report["encoder_ms_per_frame"]["p50"], f"<= {TARGETS['encoder_ms_per_frame']:g}",
                                  report["encoder_ms_per_frame"]["p50"] <= TARGETS["encoder_ms_per_frame"]),
         "decoder = encoder PSNR (dB)": (report["psnr_fidelity_db"]["max_abs_diff"], f"<= {FIDELITY_DB:g}",
                                         report["psnr_fidelity_db"]["max_abs_diff"] <= FIDELITY_DB),
     }
+    if single:
+        rows["latency p50 (ms)"] = (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"])
+        rows["latency p99 (ms)"] = (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"])
+    return rows
 
 
 def summary_table(report: dict, title: str = "") -> str:
@@ -347,7 +364,8 @@ def summary_table(report: dict, title: str = "") -> str:
     width = max(len(k) for k, _ in rows)
     lines = [title] if title else []
     lines += [f"  {k:<{width}}  {v}" for k, v in rows]
-    lines.append("  targets (issue 6, embedded default at 25 fps):")
+    lines.append(f"  targets (issues 6, 14, 15; {'one frame' if r.get('bundle', 1) == 1 else str(r['bundle']) + ' frames'}"
+                 " per message):")
     for name, (value, limit, met) in target_checks(r).items():
         lines.append(f"    {name:<28} {value:10.3f}   {limit:<8} {_check(met)}")
     return "\n".join(lines)

@@ -52,7 +52,8 @@ class EncoderConfig:
 
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     intra_period: int | None = None      # an intra frame at least every N frames (None: 2 s of frames)
-    hysteresis: float = 0.0              # quantiser noise gate in steps (0: plain rounding)
+    hysteresis: float = 2.0              # quantiser noise gate in steps (0: plain rounding): tracking jitter
+    #                                      under 2 steps (0.23 deg, 0.02 AU, 0.2 px) is not sent
     texture: bool = True                 # send the one-time texture (False: decoders draw a grey face)
     analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good

@@ -44,8 +44,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--frames", type=int, default=None, metavar="N", help="send the first N source frames")
     p.add_argument("--intra-period", type=int, default=None, metavar="N",
                    help="an intra frame at least every N frames (default: 2 s of frames)")
-    p.add_argument("--hysteresis", type=float, default=0.0, metavar="STEPS",
-                   help="quantiser noise gate in steps (0 = plain rounding)")
+    p.add_argument("--hysteresis", type=float, default=EncoderConfig.hysteresis, metavar="STEPS",
+                   help=f"quantiser noise gate in steps (default {EncoderConfig.hysteresis:g}; 0 = plain rounding)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")

@@ -1,12 +1,14 @@
-"""Benchmark of the whole loop (Fig. 1): `demo loopback` on the embedded default at 25 fps, against issue 6's
-targets - latency capture -> rendered p50 <= 8 ms and p99 <= 20 ms, <= 1000 bit/s, face PSNR >= 30 dB,
-encoder <= 5 ms per frame including the analysis-by-synthesis - plus franck.mp4 and an automatic start.
+"""Benchmark of the whole loop (Fig. 1): `demo loopback` against the open issues' targets (demo.loopback_report.
+TARGETS: latency capture -> rendered p50 <= 8 ms and p99 <= 20 ms, the socket <= 4000 bit/s in steady state with
+one frame per message and <= 2000 with --bundle 4, face PSNR >= 31 dB and SSIM >= 0.90 over the model's filled
+outline, encoder <= 5 ms per frame including the analysis-by-synthesis), on the embedded default and franck.mp4.
 
 Full: five 10 s runs of the default (medians quoted: the machine's own noise moves a single run's encoder
 time by a millisecond or more; the tracker starts from frame 0 of the truth, the paper's manual first-frame
-adaptation; the encoder's frame loop on a CPU of its own, demo.loopback_run.cpu_plan), one run with the CPUs left to the
-scheduler (--no-pin), one with the automatic (dlib) start, 10 s of franck.mp4 when ../shared/data has it.
-Quick: one 4 s run of the default.
+adaptation; the encoder's frame loop on a CPU of its own, demo.loopback_run.cpu_plan), one with --bundle 4, one
+with the CPUs left to the scheduler (--no-pin), one with the automatic (dlib) start, and 30 s of franck.mp4
+(automatic start) with one frame per message and with --bundle 4 when ../shared/data has it. Quick: one 4 s
+run of the default and one with --bundle 4.
 """
 from __future__ import annotations
 
@@ -17,12 +19,14 @@ from pathlib import Path
 
 import numpy as np
 
-from demo.loopback_report import FIDELITY_DB, TARGETS
+from demo.loopback_cli import embedded_default, loopback
+from demo.loopback_report import target_checks
 
 REPO = Path(__file__).resolve().parents[2]
 FRANCK = REPO.parent / "shared" / "data" / "franck.mp4"
 
 MEDIAN_FIGURES = ("fps", "bitrate_bps", "wire_bitrate_bps", "total_bitrate_bps", "iterations_per_frame", "ssim",
+                  "socket_bitrate_bps", "socket_bitrate_steady_bps", "coded_stream_bps", "startup_ms",
                   ("latency_ms", "p50"), ("latency_ms", "p95"), ("latency_ms", "p99"), ("latency_ms", "max"),
                   ("psnr_db", "mean"), ("psnr_db", "min"), ("encoder_residual_psnr_db", "mean"),
                   ("encoder_residual_psnr_db", "min"), ("encoder_ms_per_frame", "p50"),
@@ -57,29 +61,20 @@ def median_report(reports: list[dict]) -> dict:
 
 def _compact(r: dict) -> dict:
     """The headline figures of a run (not report-shaped, so the bench's codec section ignores it)."""
-    return {"psnr_db_mean": r["psnr_db"]["mean"], "psnr_db_min": r["psnr_db"]["min"],
-            "bitrate_bps": r["bitrate_bps"], "latency_p50_ms": r["latency_ms"]["p50"],
-            "latency_p99_ms": r["latency_ms"]["p99"], "encoder_ms_p50": r["encoder_ms_per_frame"]["p50"],
-            "frames_sent": r["frames_sent"], "frames_received": r["frames_received"],
+    return {"psnr_db_mean": r["psnr_db"]["mean"], "psnr_db_min": r["psnr_db"]["min"], "ssim": r["ssim"],
+            "bitrate_bps": r["bitrate_bps"], "socket_steady_bps": r.get("socket_bitrate_steady_bps", 0.0),
+            "latency_p50_ms": r["latency_ms"]["p50"], "latency_p99_ms": r["latency_ms"]["p99"],
+            "encoder_ms_p50": r["encoder_ms_per_frame"]["p50"], "frames_sent": r["frames_sent"],
+            "frames_received": r["frames_received"], "bundle": r.get("bundle", 1),
             "initialisation": r["initialisation"], "pose_error_vs_truth": r.get("pose_error_vs_truth", {})}
 
 
 def checks(r: dict) -> dict:
-    lat = r["latency_ms"]
-    return {
-        "latency_p50_ms": {"value": lat["p50"], "target": TARGETS["latency_p50_ms"], "met": lat["p50"] <= TARGETS["latency_p50_ms"]},
-        "latency_p99_ms": {"value": lat["p99"], "target": TARGETS["latency_p99_ms"], "met": lat["p99"] <= TARGETS["latency_p99_ms"]},
-        "bitrate_bps": {"value": r["bitrate_bps"], "target": TARGETS["bitrate_bps"], "met": r["bitrate_bps"] <= TARGETS["bitrate_bps"]},
-        "psnr_db": {"value": r["psnr_db"]["mean"], "target": TARGETS["psnr_db"], "met": r["psnr_db"]["mean"] >= TARGETS["psnr_db"]},
-        "encoder_ms_per_frame": {"value": r["encoder_ms_per_frame"]["p50"], "target": TARGETS["encoder_ms_per_frame"],
-                                 "met": r["encoder_ms_per_frame"]["p50"] <= TARGETS["encoder_ms_per_frame"]},
-        "decoder_psnr_equals_prediction_db": {"value": r["psnr_fidelity_db"]["max_abs_diff"], "target": FIDELITY_DB,
-                                              "met": r["psnr_fidelity_db"]["max_abs_diff"] <= FIDELITY_DB},
-    }
+    return {name: {"value": float(value), "target": limit, "met": bool(met)}
+            for name, (value, limit, met) in target_checks(r).items()}
 
 
 def run(quick: bool) -> dict:
-    from demo.loopback_cli import embedded_default, loopback
     seconds = 4.0 if quick else 10.0
     runs = 1 if quick else 5
     common = dict(video=False, plots=False, progress=False)
@@ -88,45 +83,55 @@ def run(quick: bool) -> dict:
         reports = [loopback(video, os.path.join(tmp, f"run{k}"), **common).report for k in range(runs)]
         result = {"fps": 25.0, "seconds": seconds, "runs": runs, "synthetic": median_report(reports),
                   "synthetic_runs": [_compact(r) for r in reports]}
+        bundled = loopback(video, os.path.join(tmp, "bundle4"), bundle=4, **common).report
+        bundled.pop("outputs", None)
+        result["synthetic_bundle4"] = bundled
         if not quick:
             unpinned = loopback(video, os.path.join(tmp, "unpinned"), pin=False, **common).report
             result["synthetic_unpinned"] = _compact(unpinned)
             auto = loopback(video, os.path.join(tmp, "auto"), auto_init=True, **common).report
             result["synthetic_automatic_start"] = _compact(auto)
             if FRANCK.exists():
-                franck = loopback(str(FRANCK), os.path.join(tmp, "franck"), seconds=10.0, **common).report
-                franck.pop("outputs", None)
-                result["franck"] = franck
-    result["targets"] = checks(result["synthetic"])
-    result["all_targets_met"] = all(c["met"] for c in result["targets"].values())
+                for name, bundle in (("franck", 1), ("franck_bundle4", 4)):
+                    r = loopback(str(FRANCK), os.path.join(tmp, name), seconds=30.0, bundle=bundle, **common).report
+                    r.pop("outputs", None)
+                    result[name] = r
+    result["targets"] = {key: checks(result[key]) for key in ("synthetic", "synthetic_bundle4", "franck",
+                                                               "franck_bundle4") if key in result}
+    result["all_targets_met"] = all(c["met"] for t in result["targets"].values() for c in t.values())
     return result
 
 
 def markdown(result: dict) -> str:
-    s = result["synthetic"]
-    names = {"latency_p50_ms": "latency capture->rendered p50 (ms)", "latency_p99_ms": "latency p99 (ms)",
-             "bitrate_bps": "coded parameters (bit/s)", "psnr_db": "face-region PSNR, decoder (dB)",
-             "encoder_ms_per_frame": "encoder ms/frame p50 (incl. analysis-by-synthesis)",
-             "decoder_psnr_equals_prediction_db": "decoder PSNR - encoder prediction, max (dB)"}
-    lines = [f"### Loopback (embedded default, {result['fps']:g} fps, {result['runs']} x {result['seconds']:g} s, "
-             f"medians; {s['initialisation']})", "",
-             "| figure | measured | target | |", "|---|---|---|---|"]
-    for key, c in result["targets"].items():
-        cmp = ">=" if key == "psnr_db" else "<="
-        lines.append(f"| {names[key]} | {c['value']:.3f} | {cmp} {c['target']:g} | {'met' if c['met'] else 'NOT met'} |")
-    lines += ["", "| run | frames sent/received | bit/s | wire bit/s | texture B | latency p50/p99 ms | "
-                  "PSNR mean/min dB | predicted dB | encoder ms p50 (track / A-b-S) | decoder ms p50 |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
-    rows = [("synthetic (median)", s)]
-    if "franck" in result:
-        rows.append(("franck.mp4, 10 s (automatic start)", result["franck"]))
-    for name, r in rows:
+    runs = [("synthetic", f"embedded default, median of {result['runs']} x {result['seconds']:g} s"),
+            ("synthetic_bundle4", "embedded default, --bundle 4"), ("franck", "franck.mp4, 30 s, automatic start"),
+            ("franck_bundle4", "franck.mp4, 30 s, --bundle 4")]
+    runs = [(k, title) for k, title in runs if k in result]
+    lines = [f"### Loopback ({result['fps']:g} fps; {result['synthetic']['initialisation']} on the default)", "",
+             "| target | " + " | ".join(title for _, title in runs) + " | limit |",
+             "|---|" + "---|" * (len(runs) + 1)]
+    names = list(dict.fromkeys(n for k, _ in runs for n in result["targets"][k]))
+    for name in names:
+        cells, limit = [], ""
+        for k, _ in runs:
+            c = result["targets"][k].get(name)
+            cells.append("—" if c is None else f"{c['value']:.2f} {'met' if c['met'] else '**not met**'}")
+            limit = c["target"] if c is not None else limit
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {limit} |")
+    lines += ["", "| run | frames sent/received/lost | coded bit/s | socket bit/s steady (whole run) | bytes/frame: "
+                  "coded / headers / stats / Zenoh | start-up ms | latency p50/p99 ms | face PSNR mean/min dB, SSIM | "
+                  "encoder ms p50 (track / A-b-S) |", "|---|---|---|---|---|---|---|---|---|"]
+    for k, title in runs:
+        r = result[k]
+        per = r.get("socket_bytes_per_frame", {})
+        split = " / ".join(f"{per.get(x, 0.0):.2f}" for x in ("coded_parameters", "our_headers", "stats", "zenoh"))
         lines.append(
-            f"| {name} | {r['frames_sent']}/{r['frames_received']} | {r['bitrate_bps']:.0f} | {r['wire_bitrate_bps']:.0f} | "
-            f"{r['texture_bytes']} | {r['latency_ms']['p50']:.2f} / {r['latency_ms']['p99']:.2f} | "
-            f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f} | {r['encoder_residual_psnr_db']['mean']:.2f} | "
+            f"| {title} | {r['frames_sent']}/{r['frames_received']}/{r['frames_lost']} | {r['bitrate_bps']:.0f} | "
+            f"{r.get('socket_bitrate_steady_bps', 0):.0f} ({r.get('socket_bitrate_bps', 0):.0f}) | {split} | "
+            f"{r.get('startup_ms', 0):.0f} | {r['latency_ms']['p50']:.2f} / {r['latency_ms']['p99']:.2f} | "
+            f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f}, {r['ssim']:.3f} | "
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
-            f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) | {r['decoder_ms_per_frame']['p50']:.2f} |")
+            f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) |")
     lines += ["", "Encoder ms/frame p50 of each run: " + ", ".join(f"{r['encoder_ms_p50']:.2f}"
                                                             for r in result.get("synthetic_runs", []))
               + (f"; CPUs left to the scheduler (--no-pin): {result['synthetic_unpinned']['encoder_ms_p50']:.2f}, "
@@ -136,7 +141,10 @@ def markdown(result: dict) -> str:
     if "synthetic_automatic_start" in result:
         a = result["synthetic_automatic_start"]
         lines += ["", f"Automatic (dlib) start on the same default: PSNR {a['psnr_db_mean']:.2f} dB mean, "
-                      f"{a['bitrate_bps']:.0f} bit/s, latency p50 {a['latency_p50_ms']:.2f} ms."]
-    lines += ["", "Latency and encoder time are wall-clock on a shared 2-core machine (other work running); "
-                  "PSNR is over the rendered face mask, decoder frames stored losslessly."]
+                      f"{a['bitrate_bps']:.0f} bit/s coded, socket {a['socket_steady_bps']:.0f} bit/s, latency p50 "
+                      f"{a['latency_p50_ms']:.2f} ms."]
+    lines += ["", "Socket: every byte of the encoder-decoder TCP connection both ways (Zenoh's framing and keep-alives "
+                  "included, TCP/IP headers excluded), counted by demo.link_relay between the two processes; steady "
+                  "state from 1 s after the first frame was drawn. Face PSNR/SSIM over the decoded model's filled outline "
+                  "(mouth opening and eyes included). Latency and encoder time are wall-clock on a shared 2-core machine."]
     return "\n".join(lines)
