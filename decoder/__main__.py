@@ -5,6 +5,9 @@ decoder.Decoder, which decodes the animation parameters in order and renders the
 A decoder started before its encoder waits for it; one joining late fetches info and texture by query and
 starts drawing at the next intra frame; an encoder that leaves or restarts (new epoch) is followed without a
 restart. `--report FILE` writes the decoder's share of the loopback report keys (ARCHITECTURE.md).
+On a lossy link (UDP) it asks the encoder, over the back channel (protocol.feedback), for frames it missed and
+for an intra frame when it cannot decode, keeps asking for the setup until it has it, opens a new Zenoh session
+when the link's state is broken and ends a session whose end it never heard of (decoder.link_watch).
 """
 from __future__ import annotations
 
@@ -18,15 +21,17 @@ import cv2
 
 from common.cli import ArgumentParser, InputError, add_zenoh_arguments, run, stop_on_signals, zenoh_options
 from decoder.codec import Decoder, EncoderLeft, EpochStarted, RenderedFrame, SetupNeeded
+from decoder.link_watch import LinkWatch, Verdict
 from decoder.record import DecodeRecord
 from decoder.report import write_report
 from decoder.sink import FrameSink, check_video_path
-from protocol.session import DecoderSubscription, config_for, open_session
+from protocol.session import DecoderSubscription, SessionError, config_for, open_session
 
 PROG = "python -m decoder"
 log = logging.getLogger("decoder")
 
 END_GRACE = 0.5          # seconds to wait for straggling frames after the encoder's token went away
+REOPEN_TRIES = 20        # a new Zenoh session: its listener may need the old one's port a moment longer
 
 
 def build_parser() -> ArgumentParser:
@@ -46,6 +51,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--reorder-frames", type=int, default=8, metavar="N", help="reorder buffer depth (frames)")
     p.add_argument("--reorder-ms", type=float, default=100.0, metavar="MS",
                    help="longest wait for a missing frame before it is counted lost")
+    p.add_argument("--no-feedback", action="store_true",
+                   help="never ask the encoder for missed frames, intra frames or the setup (no back channel)")
     p.add_argument("--quiet", action="store_true", help="warnings and the final line only")
     return p
 
@@ -73,8 +80,10 @@ class Outputs:
             self.record.add(shown)
 
 
-def receive(args, decoder: Decoder, outputs: Outputs, sub: DecoderSubscription, deliveries, stop, started) -> None:
-    """The loop: samples in, frames drawn and written, until stopped (signal, --max-seconds, --exit-on-end)."""
+def receive(args, decoder: Decoder, outputs: Outputs, sub: DecoderSubscription, deliveries, stop, started,
+            watch: LinkWatch) -> bool:
+    """The loop: samples in, frames drawn and written, until stopped (signal, --max-seconds, --exit-on-end);
+    True when it stopped for a new Zenoh session (the link watch's verdict)."""
     end_at = None
     last_progress = time.monotonic()
     report = decoder.report
@@ -86,9 +95,13 @@ def receive(args, decoder: Decoder, outputs: Outputs, sub: DecoderSubscription, 
             d = deliveries.get(timeout=0.005 if len(decoder.receiver.buffer) or end_at is not None else 0.1)
         except queue.Empty:
             d = None
+        if d is not None:
+            watch.arrived(d)
         items = decoder.deliver(d) if d is not None else []
-        items += decoder.poll(time.time())
+        if deliveries.empty():      # what came while this process was descheduled first: a resend may be there
+            items += decoder.poll(time.time())
         for item in items:                       # frames and events, in the order they happened
+            watch.event(item)
             if isinstance(item, RenderedFrame):
                 outputs.show(item)
             elif isinstance(item, SetupNeeded):
@@ -102,10 +115,26 @@ def receive(args, decoder: Decoder, outputs: Outputs, sub: DecoderSubscription, 
                     end_at = time.monotonic() + END_GRACE
         if end_at is not None and time.monotonic() >= end_at and deliveries.empty():
             break
+        verdict = watch.tick(time.monotonic())
+        if verdict is Verdict.ENDED:
+            break
+        if verdict is Verdict.RESTART:
+            return True
         if not args.quiet and report.frames_received and time.monotonic() - last_progress >= 10.0:
             last_progress = time.monotonic()
             log.info("%d frames received, %d lost, %d rendered", report.frames_received, decoder.frames_lost,
                      report.frames_rendered)
+
+
+def reopen(config):
+    """A new Zenoh session for the decoder, retried while the old one's listener still holds its port."""
+    for attempt in range(REOPEN_TRIES):
+        try:
+            return open_session(config)
+        except SessionError:
+            if attempt == REOPEN_TRIES - 1:
+                raise
+            time.sleep(0.1)
 
 
 def main(argv=None) -> int:
@@ -123,18 +152,25 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     deliveries: queue.Queue = queue.Queue()
     started = time.monotonic()
+    watch = LinkWatch(decoder, args.session, not args.no_feedback, args.exit_on_end)
     try:
-        with open_session(config) as zs, DecoderSubscription(zs, args.session, deliveries.put) as sub:
-            log.info("waiting for session %r", args.session)
-            sub.request_setup_soon()
-            receive(args, decoder, outputs, sub, deliveries, stop, started)
-            for item in decoder.flush():
-                if isinstance(item, RenderedFrame):
-                    outputs.show(item)
+        again, zs = True, open_session(config)
+        log.info("waiting for session %r", args.session)
+        while again:
+            with zs, DecoderSubscription(zs, args.session, deliveries.put) as sub:
+                watch.attach(zs, sub)
+                sub.request_setup_soon()
+                again = receive(args, decoder, outputs, sub, deliveries, stop, started, watch)
+            zs = reopen(config) if again else None
+        for item in decoder.flush():
+            if isinstance(item, RenderedFrame):
+                outputs.show(item)
     finally:
         decoder.close()
         outputs.sink.close()
     result = decoder.report.as_dict(decoder.frames_lost, decoder.receiver.buffer.late)
+    result.update(watch.summary())
+    result["intra_period"] = decoder.info.intra_period if decoder.info is not None else None
     if outputs.sink.error:
         sys.stderr.write(f"{PROG}: warning: video output stopped: {outputs.sink.error}\n")
     if args.report:

@@ -23,8 +23,8 @@ import numpy as np
 from common.projection import FaceShape
 from common.renderer import Renderer
 from decoder.animator import FaceAnimator
-from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, Receiver, SetupNeeded,  # noqa: F401
-                              TextureArrived)
+from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, FramesMissing, IntraNeeded,  # noqa: F401
+                              Receiver, SetupNeeded, TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage
@@ -55,7 +55,8 @@ class RenderedFrame:
 
 class Decoder:
     """Message bytes in (`decode`, or `deliver` for what a Zenoh subscription hands over), RenderedFrames and
-    events (SetupNeeded, EpochStarted, TextureArrived, EncoderLeft) out, in the order they happen.
+    events (SetupNeeded, EpochStarted, TextureArrived, EncoderLeft, FramesMissing, IntraNeeded) out, in the
+    order they happen.
 
     `render=False` decodes the parameters without drawing (rgb and mask are None). Rendering belongs to the
     thread that made the Decoder: call it from one thread."""

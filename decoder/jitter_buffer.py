@@ -69,6 +69,15 @@ class ReorderBuffer:
             out += self._skip_gap()
         return out
 
+    def missing(self) -> list[tuple[int, int]]:
+        """The gaps the buffer waits on, (first sequence number, frames) each, in order."""
+        out, at = [], 0
+        for off in sorted(self._pending):
+            if off > at:
+                out.append(((self.expected + at) % self.modulus, off - at))
+            at = max(at, off + self._pending[off][2])
+        return out
+
     def poll(self, now: float) -> list[Released]:
         """Frames whose wait for a missing predecessor has run out (call this regularly)."""
         out = []

@@ -23,6 +23,8 @@ from protocol.texture import decode_texture
 log = logging.getLogger("decoder")
 
 EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its info arrives
+INTRA_RETRY_S = 0.25     # while frames stay undecodable, an intra frame is asked for again this often
+ASKED_MEMORY = 256       # sequence numbers whose resend was asked for, remembered (the reorder window is 8)
 
 
 # ---- events: what the caller acts on, in order with the frames ------------------------------------------
@@ -52,7 +54,24 @@ class EncoderLeft:
     """The encoder's liveliness token went away (it closed, was killed, or the link went down)."""
 
 
-Event = SetupNeeded | EpochStarted | TextureArrived | EncoderLeft
+@dataclass(frozen=True)
+class FramesMissing:
+    """Frames seq .. seq + count - 1 are missing behind newer ones (the reorder buffer waits for them): ask
+    the encoder to send them again (protocol.feedback RESEND)."""
+
+    seq: int
+    count: int
+
+
+@dataclass(frozen=True)
+class IntraNeeded:
+    """Frame seq (and those after it) cannot be decoded - a gap given up, a damaged message: ask the encoder
+    for an intra frame (protocol.feedback INTRA); repeated every INTRA_RETRY_S while it lasts."""
+
+    seq: int
+
+
+Event = SetupNeeded | EpochStarted | TextureArrived | EncoderLeft | FramesMissing | IntraNeeded
 
 
 @dataclass
@@ -107,12 +126,16 @@ class Receiver:
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
         self._early: list = []            # frames messages that came before any info
+        self._asked: dict[int, None] = {}  # frames whose resend was asked for (insertion order: oldest first)
+        self._intra_asked: float | None = None   # when an intra frame was last asked for (None: decoding)
+        self._now = 0.0
         self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_texture, FramesMessage: self._on_frames,
                           StatsMessage: self._on_stats}
 
     # ---------------------------------------------------------------------------------------- intake
     def handle(self, d: Delivery | Presence) -> list:
         self._out = []
+        self._now = d.recv_time
         if isinstance(d, Presence):
             self.encoder_present = d.alive
             if d.alive and self.epoch is None:
@@ -138,6 +161,7 @@ class Receiver:
 
     def poll(self, now: float) -> list:
         self._out = []
+        self._now = now
         self._decode(self.buffer.poll(now))
         return self._out
 
@@ -171,6 +195,7 @@ class Receiver:
         self.lost_before += self.buffer.lost
         self.buffer.lost = 0
         self.buffer.reset()
+        self._asked.clear()                             # the new epoch numbers its frames from 0
         self.epoch = Epoch(info)
         self.stats = []
         self.report.epochs += 1
@@ -237,6 +262,34 @@ class Receiver:
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
         self.report.message(msg.count, len(msg.coded), len(d.data), transport_ms)
         self._decode(self.buffer.push(seq, (msg, d), d.recv_time, msg.count))
+        self._ask_missing()
+
+    @property
+    def setup_missing(self) -> bool:
+        """Whether the session's setup is still to come although an encoder is there: no info while its token
+        or its frames are seen, or no texture yet for the epoch followed."""
+        if self.epoch is None:
+            return self.encoder_present or bool(self._early)
+        return self.epoch.texture is None and self.epoch.info.texture_size != (0, 0)
+
+    def _ask_missing(self) -> None:
+        """A FramesMissing for the frames of each gap the reorder buffer waits on not asked for yet (once: the
+        buffer waits only a round trip or two)."""
+        for seq, count in self.buffer.missing():
+            new = [(seq + k) & 0xFFFFFFFF for k in range(count) if (seq + k) & 0xFFFFFFFF not in self._asked]
+            if not new:
+                continue
+            for s in new:
+                self._asked[s] = None
+            while len(self._asked) > ASKED_MEMORY:
+                del self._asked[next(iter(self._asked))]
+            self._out.append(FramesMissing(new[0], ((new[-1] - new[0]) & 0xFFFFFFFF) + 1))
+
+    def _ask_intra(self, seq: int) -> None:
+        """An IntraNeeded for undecodable frame `seq`, unless one was asked for less than INTRA_RETRY_S ago."""
+        if self._intra_asked is None or self._now - self._intra_asked >= INTRA_RETRY_S:
+            self._intra_asked = self._now
+            self._out.append(IntraNeeded(seq))
 
     def _hold_early(self, msg: FramesMessage, d: Delivery) -> None:
         """Keep a frames message no followed epoch claims until the next info (bounded: the oldest goes,
@@ -264,8 +317,11 @@ class Receiver:
                 frozen = params is None
                 if params is not None:
                     ep.last_params = params
+                    self._intra_asked = None
                 else:
                     params = ep.last_params
+                    if entry is None or entry.kind is None:      # not the face lost: undecodable
+                        self._ask_intra(seq)
                 lost = entry is not None and entry.kind is FrameKind.LOST
                 if lost:
                     self.report.frames_face_lost += 1

@@ -5,6 +5,9 @@ The whole of Fig. 1 (Sec. II) on one machine. With no INPUT it runs the embedded
 head (Sec. VIII) made from scikit-image's astronaut photo: DIR/video.avi + DIR/truth.npz, 10 s at 25 fps.
 Writes DIR/report.json (ARCHITECTURE.md's keys and extras), DIR/side_by_side.mp4 (source | decoded |
 residual), DIR/parameters.png (Fig. 12 style), latency.png, bits.png, psnr.png; prints a summary table.
+`--link udp` runs the pair over Zenoh's UDP link, `--impair SPEC` has the relay between them impair it (delay,
+jitter, loss ...: demo.link_relay); the report then says how the sent frames fared (rendered with their own
+parameters, frozen, never rendered, the frozen stretches against the intra period).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from common.cli import ArgumentParser, InputError, run, stop_on_signals
+from demo.link_relay import KINDS, parse_impairment
 from encoder.codec import EncoderConfig
 from protocol.messages import MAX_BUNDLE
 
@@ -51,6 +55,12 @@ def build_parser() -> ArgumentParser:
                    help="let the encoder refresh the texture when its analysis-by-synthesis asks (lighting)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help="the encoder sends K frames per message (K - 1 frame periods of added latency)")
+    p.add_argument("--link", choices=KINDS, default="tcp",
+                   help="Zenoh's link between encoder and decoder (default tcp; udp: frames best-effort, lost ones "
+                        "asked for again on the back channel)")
+    p.add_argument("--impair", metavar="SPEC", default=None,
+                   help="impair that link in the relay, e.g. delay=20ms,jitter=5ms,loss=1%%,spare=30,seed=1 "
+                        "(loss, dup, reorder: UDP only; spike=2s/300ms: delay spikes; see python -m demo relay -h)")
     p.add_argument("--hysteresis", type=float, default=DEFAULT_HYSTERESIS, metavar="STEPS",
                    help=f"the encoder's quantiser noise gate in steps (default {DEFAULT_HYSTERESIS:g}; 0: plain rounding)")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video")
@@ -159,7 +169,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              auto_init: bool = False, texture_refresh: bool = False, video: bool = True, plots: bool = True,
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
              stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
-             record_source: bool | None = None, pin: bool = True, bundle: int = 1) -> LoopbackResult:
+             record_source: bool | None = None, pin: bool = True, bundle: int = 1, link: str = "tcp",
+             impair: str | None = None) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
@@ -172,6 +183,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         raise InputError("--hysteresis must be >= 0 and --timeout > 0")
     if not 1 <= bundle <= MAX_BUNDLE:
         raise InputError(f"--bundle must be in 1..{MAX_BUNDLE}")
+    impairment = parse_impairment(impair)          # LinkSpecError (an InputError) before anything is made
+    impairment.check_link(link)
     out_dir = prepare_out(out)
     if input is None:
         input, truth = embedded_default(out_dir, seconds or DEFAULT_SECONDS)
@@ -202,7 +215,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
                        texture_refresh=texture_refresh, timeout=timeout,
                        save_source=camera if record_source is None else bool(record_source),
                        extra_encoder_args=("--hysteresis", f"{hysteresis:g}")
-                       + (("--bundle", str(bundle)) if bundle > 1 else ()), pin=pin)
+                       + (("--bundle", str(bundle)) if bundle > 1 else ()), pin=pin, link=link,
+                       impairment=impairment)
     expected = send_frames if send_frames is not None else count          # every source frame is sent
     stop = stop or threading.Event()
     timer = None
@@ -278,6 +292,7 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
     ex = list(opts.extra_encoder_args)
     report["bundle"] = int(ex[ex.index("--bundle") + 1]) if "--bundle" in ex else 1
     report["cpus"] = files.cpus                  # None: placed by the scheduler
+    report["link"] = {"kind": opts.link, "impairment": opts.impairment.spec() if opts.impairment else ""}
     if plots:
         paths.update({f"plot_{k}": v for k, v in write_plots(series, report, str(out_dir), TARGETS).items()})
     paths["report"] = str(report_path or out_dir / "report.json")
@@ -298,7 +313,8 @@ def main(argv=None) -> int:
     try:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
-                          not args.quiet, stop, args.hysteresis, pin=not args.no_pin, bundle=args.bundle)
+                          not args.quiet, stop, args.hysteresis, pin=not args.no_pin, bundle=args.bundle,
+                          link=args.link, impair=args.impair)
     except Interrupted as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 130

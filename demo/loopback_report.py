@@ -31,6 +31,7 @@ TARGETS = {"latency_p50_ms": 8.0,             # 6, one frame per message
            "coded_stream_bps": 2500.0,        # 15, parameters + appearance, the setup amortised over 60 s
            "psnr_db": 31.0, "ssim": 0.90,     # 15, over the model's filled outline
            "encoder_ms_per_frame": 5.0}       # 15, analysis-by-synthesis included
+OWN_FRACTION = 0.90       # 17, an impaired link: sent frames rendered with their own parameters
 AMORTISE_S = 60.0          # one-time bytes (info, texture) spread over a 60 s call
 FIDELITY_DB = 0.1          # decoder PSNR = encoder prediction within this (same renderer, parameters, texture)
 
@@ -217,8 +218,13 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "image_size": [w, h],
         "rejected": dict(drep.get("rejected", {})),
     }
+    report["delivery"] = delivery_figures(seq, sent["params"], dseq, dparams, dec["frozen"], drep.get("intra_period"))
+    report["back_channel"] = {k: drep.get(k) for k in ("feedback", "sessions_reopened", "reopened_because")}
     if getattr(files, "link", None) is not None and files.link.exists():
-        report.update(socket_figures(json.loads(files.link.read_text()), sent, report["startup_ms"], duration))
+        counts = json.loads(files.link.read_text())
+        report.update(socket_figures(counts, sent, report["startup_ms"], duration))
+        report["link_units"] = {d: {k: counts[d][k] for k in ("units", "dropped", "duplicated", "reordered")}
+                                for d in ("up", "down")}
     truth_rows = None
     truth_names: list = []
     if truth is not None:
@@ -236,6 +242,38 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                     threshold["psnr_db"] if threshold else None,
                     sent["refresh_seq"].astype(np.int64))
     return report, series
+
+
+def delivery_figures(sent_seq, sent_params, dec_seq, dec_params, dec_frozen, intra_period: int | None) -> dict:
+    """How the sent frames fared at the decoder (issue 17): rendered with their own parameters (a row not frozen
+    and equal to the sent row bit for bit), rendered frozen (the last good face), never rendered; a row not
+    frozen that differs from the sent one is `garbage`. The frozen stretches are the runs of consecutive sent
+    frames not rendered with their own parameters, in frames, against the intra period."""
+    sent = {int(q): np.asarray(p, float) for q, p in zip(sent_seq, sent_params)}
+    own, frozen, garbage = set(), set(), 0
+    for q, row, fr in zip(np.asarray(dec_seq).tolist(), dec_params, np.asarray(dec_frozen, bool).tolist()):
+        if q not in sent:
+            continue
+        if fr:
+            frozen.add(q)
+        elif np.array_equal(np.asarray(row, float), sent[q], equal_nan=True):
+            own.add(q)
+        else:
+            garbage += 1
+    stretches, run = [], 0
+    for q in sorted(sent):
+        if q in own:
+            stretches += [run] if run else []
+            run = 0
+        else:
+            run += 1
+    stretches += [run] if run else []
+    n = len(sent)
+    return {"frames_sent": n, "rendered_own": len(own), "rendered_frozen": len(frozen - own),
+            "never_rendered": n - len(own | frozen), "garbage": garbage,
+            "own_fraction": len(own) / n if n else 0.0,
+            "frozen_stretches": {"count": len(stretches), "longest_frames": max(stretches, default=0),
+                                 "intra_period_frames": intra_period}}
 
 
 STEADY_AFTER_S = 1.0       # the steady state starts this long after the first frame was drawn
@@ -317,6 +355,13 @@ def target_checks(report: dict) -> dict:
     if single:
         rows["latency p50 (ms)"] = (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"])
         rows["latency p99 (ms)"] = (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"])
+    if (report.get("link") or {}).get("impairment") and "delivery" in report:
+        d = report["delivery"]
+        period = d["frozen_stretches"]["intra_period_frames"] or 0
+        rows["own parameters (%)"] = (100 * d["own_fraction"], f">= {100 * OWN_FRACTION:g}",
+                                      d["own_fraction"] >= OWN_FRACTION)
+        rows["longest frozen (frames)"] = (d["frozen_stretches"]["longest_frames"], f"< {period}",
+                                           d["frozen_stretches"]["longest_frames"] < period)
     return rows
 
 
@@ -352,6 +397,24 @@ def summary_table(report: dict, title: str = "") -> str:
         ("re-initialisations / face lost", f"{r['reinitialisations']} / {r['frames_face_lost']} frames"),
         ("initialisation", r["initialisation"]),
     ]
+    if r.get("link"):
+        units = r.get("link_units") or {}
+        dropped = "; dropped " + " / ".join(f"{units[d]['dropped']} of {units[d]['units']} {d}" for d in units) \
+            if units else ""
+        rows.append(("link (relay)", f"{r['link']['kind']}, {r['link']['impairment'] or 'not impaired'}{dropped}"))
+    if "delivery" in r:
+        d, st = r["delivery"], r["delivery"]["frozen_stretches"]
+        rows.append(("sent frames: own / frozen / never", f"{d['rendered_own']} / {d['rendered_frozen']} / "
+                     f"{d['never_rendered']} of {d['frames_sent']} ({100 * d['own_fraction']:.1f} % own, "
+                     f"{d['garbage']} garbage)"))
+        rows.append(("frozen stretches", f"{st['count']}, longest {st['longest_frames']} frames (intra period "
+                                         f"{st['intra_period_frames']})"))
+    bc = r.get("back_channel") or {}
+    if bc.get("feedback") and any(bc["feedback"]["sent"].values()):
+        sent = bc["feedback"]["sent"]
+        rows.append(("back channel (decoder -> encoder)", f"{sent['resend']} resend, {sent['intra']} intra, "
+                     f"{sent['setup']} setup requests, {bc['feedback']['bytes']} bytes; "
+                     f"{bc.get('sessions_reopened') or 0} sessions reopened"))
     if "cpus" in r:
         c = r["cpus"]
         rows.append(("CPUs", "left to the scheduler (--no-pin)" if not c else

@@ -1,7 +1,8 @@
 """The loopback pair: a decoder process and an encoder process over Zenoh on 127.0.0.1, watched by a stats
 monitor for the progress bar (the whole of Fig. 1 on one machine: encoder, channel, decoder).
 
-The decoder listens on a free port and the encoder connects to it; the monitor (this process) listens on a
+The decoder listens on a free port and the encoder connects to it through a counting LinkRelay (Zenoh's TCP link,
+or its UDP link; impaired when asked: `PairOptions.link`, `.impairment`); the monitor (this process) listens on a
 second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
 their own session and get SIGTERM if this process dies; `run_pair` ends whatever still runs when it returns.
 
@@ -24,7 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.cli import InputError
-from demo.link_relay import LinkRelay
+from demo.link_relay import Impairment, LinkRelay, free_port
 from protocol.keys import SessionKeys
 from protocol.messages import ProtocolError, StatsMessage, decode_message
 from protocol.session import build_config, free_tcp_endpoint, open_session
@@ -169,6 +170,8 @@ class PairOptions:
     timeout: float | None = None            # seconds for the whole run (None: no limit, e.g. a camera)
     extra_encoder_args: tuple = ()
     pin: bool = True                        # the encoder's frame loop on a CPU of its own (cpu_plan)
+    link: str = "tcp"                       # Zenoh's link between encoder and decoder: tcp or udp
+    impairment: Impairment | None = None    # what the relay does to it (demo.link_relay.parse_impairment)
 
 
 def cpu_plan(pin: bool = True) -> dict[str, list[int]] | None:
@@ -188,11 +191,12 @@ def run_pair(opts: PairOptions, work: Path, progress=None, stop: threading.Event
     Raises InputError with the child's own line when a child fails; children never outlive this call."""
     files = PairFiles(Path(work))
     session = f"loopback-{os.getpid()}-{int(time.time() * 1000) % 100000}"
-    dec_ep, mon_ep = free_tcp_endpoint(), free_tcp_endpoint()
+    dec_port, mon_ep = free_port(opts.link), free_tcp_endpoint()
+    dec_ep = f"{opts.link}/127.0.0.1:{dec_port}"
     stop = stop or threading.Event()
     children: list[Child] = []
     monitor = None
-    relay = LinkRelay("tcp", int(dec_ep.rsplit(":", 1)[1]))     # counts every byte between encoder and decoder
+    relay = LinkRelay(opts.link, dec_port, opts.impairment)   # counts (and impairs) every byte between the two
     files.cpus = cpu_plan(opts.pin)
     plan = files.cpus or {}
     own_cpus = os.sched_getaffinity(0) if plan else None

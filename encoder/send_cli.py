@@ -4,7 +4,8 @@ Zenoh at the source frame rate (the encoder half of Fig. 1, Sec. II, as a progra
 INPUT is a video file, an image folder or `camera:N` (tracked live, Sec. IV-VII), or a parameter file `.npz`
 (replayed; `--video` gives its frames). `--params FILE` replays FILE against INPUT's frames. The session's info
 and texture go out once the model is ready, then one frame message per frame, each followed by its
-analysis-by-synthesis stats once it is out (encoder.codec).
+analysis-by-synthesis stats once it is out (encoder.codec). Decoders' reports on the back channel
+(protocol.feedback) are answered: missed frames sent again, an intra frame, the setup re-published.
 """
 from __future__ import annotations
 
@@ -21,8 +22,9 @@ from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit
+from protocol.feedback import FeedbackResponder
 from protocol.messages import MAX_BUNDLE
-from protocol.session import EncoderPublisher, config_for, open_session
+from protocol.session import EncoderPublisher, config_for, datagram_link, open_session
 
 PROG = "python -m encoder send"
 STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
@@ -210,6 +212,14 @@ def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, st
     return totals
 
 
+def answer_feedback(zsession, session: str, encoder: Encoder, pub: EncoderPublisher) -> FeedbackResponder:
+    """The encoder's end of the back channel: missed frames from the publisher's history, intra frames from
+    the encoder, the setup from the publisher."""
+    pub.pace["declarations"].wait()
+    return FeedbackResponder(zsession, session, lambda: encoder.info.epoch if encoder.info is not None else None,
+                             pub.history, pub.resend_frame, encoder.request_intra, pub.republish_setup)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     check_args(args)
@@ -223,7 +233,9 @@ def main(argv=None) -> int:
         live = source is not None and source.live
         saver = SourceRecorder(args.save_source, encoder.frame_size) if args.save_source else None
         record = SendRecord() if args.record else None
-        with encoder, open_session(config) as zs, EncoderPublisher(zs, args.session, args.zenoh_timestamps) as pub:
+        with encoder, open_session(config) as zs, \
+                EncoderPublisher(zs, args.session, args.zenoh_timestamps, datagram_link(config)) as pub:
+            feedback = answer_feedback(zs, args.session, encoder, pub)
             if args.frame_cpu is not None:
                 try:
                     os.sched_setaffinity(0, {args.frame_cpu})     # this thread only: Zenoh's run elsewhere
@@ -231,6 +243,7 @@ def main(argv=None) -> int:
                     raise InputError(f"--frame-cpu {args.frame_cpu}: {e.strerror}") from None
             totals = stream(args, encoder, frames_of(source, replay), pub, live, stop, record, saver)
             pub.close(linger=args.linger)
+            feedback.close()
     finally:
         if source is not None:
             source.close()
@@ -242,6 +255,11 @@ def main(argv=None) -> int:
             return 0
         raise InputError("no face found: nothing was sent")
     print(f"{PROG}: {totals.summary(encoder)}", file=sys.stderr, flush=True)
+    fb = feedback.summary()
+    if any(fb["received"].values()):
+        say(args, f"back channel: {fb['resent_messages']} frames messages sent again ({fb['resent_bytes']} bytes), "
+                  f"{fb['intra_requests_honoured']} intra requests honoured, setup re-published "
+                  f"{fb['setup_republished']} times ({sum(fb['received'].values())} reports, {fb['rejected']} rejected)")
     if record is not None:
         record.save(args.record, encoder)
     return 0

@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a videophone session, `mbvp/<session>/info|texture|frames|stats|alive`.
+"""Zenoh key expressions of a videophone session, `mbvp/<session>/info|texture|frames|stats|alive|feedback`.
 
 The addressing of the wire protocol (protocol/README.md "Key expressions"); no paper section.
 """
@@ -30,7 +30,8 @@ class SessionNameError(InputError):
 @dataclass(frozen=True)
 class SessionKeys:
     """The key expressions of one session: `info`, `texture`, `frames`, `stats` carry messages; `alive` is
-    the encoder's liveliness token; `all` matches every key of the session (for a catch-all subscriber)."""
+    the encoder's liveliness token; `feedback` the decoders' back channel; `all` matches every key of the
+    session (for a catch-all subscriber)."""
 
     name: str
     info: str
@@ -46,6 +47,11 @@ class SessionKeys:
                                    "(no / * $ ? # or spaces)")
         base = f"{PREFIX}/{name}"
         return cls(name, f"{base}/info", f"{base}/texture", f"{base}/frames", f"{base}/stats", f"{base}/alive")
+
+    @property
+    def feedback(self) -> str:
+        """The back channel, decoders -> encoder (protocol.feedback): no message channel of MessageKind."""
+        return f"{PREFIX}/{self.name}/feedback"
 
     @property
     def all(self) -> str:

@@ -8,12 +8,21 @@ priority other than the default, `express`, a wildcard subscription, a timestamp
            asked for). A frame is worth nothing once the next one exists, so a full transmission queue drops
            instead of stalling the encoder (the decoder sees a gap, freezes the face until the next intra frame).
            Zenoh sends a lone message at once whether express or not (measured: the same latency).
+           Best-effort instead on a datagram link (`datagram_link`: a UDP endpoint), see below.
   stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
   info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a texture
            again on a refresh), ahead of any frame queued behind them, and a decoder cannot render without them,
            so they wait for room rather than vanish; also served by a queryable (late joiners fetch them).
   alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
            to learn that an encoder is present and when it leaves (session closed, process killed, link lost).
+On UDP (measured with demo.link_relay, issue 17) Zenoh 1.10 retransmits nothing (a reliable message takes the
+UDP link all the same), sends each declaration once, and drops a datagram that arrives after a later one of its
+sequence-number channel (one per priority and reliability): jitter turns into loss. So on a datagram link the
+frames are best-effort, alone on their channel (reliable frames beside the stats were lost to jitter alone), a
+lost one is asked for again on the back channel (protocol.feedback); the encoder's puts and declarations on one
+channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 1.5 s (not 10 s) and a peer
+whose Close was lost is given up after a 3 s lease. What a lost declaration breaks, the decoder repairs with a
+new session (decoder.link_watch).
 The decoder subscribes to each message key by name, not to `mbvp/<session>/**`: a wildcard subscription makes
 every put carry its key's suffix. Shared memory is off (on one host Zenoh passes messages of 3 KB or more
 through it, which would hide them from a byte count on the socket, and it is of no use between two machines).
@@ -33,6 +42,7 @@ import zenoh
 
 from common.cli import ZENOH_MODES, ZenohOptions
 from common.errors import InputError
+from protocol.feedback import FrameHistory
 from protocol.keys import MessageKind, SessionKeys
 from protocol.messages import Packet
 
@@ -52,6 +62,15 @@ FRAME_QUEUE = 16
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 SETUP_RETRY = 0.5        # a decoder asks the queryables for info and texture at most once per this many seconds
+
+# On UDP a peer's Close may be lost: the other side notices it gone only when the lease runs out (Zenoh's
+# default 10 s), and until then does not connect again: 3 s (a keep-alive every 0.75 s on an idle link). A lost
+# handshake datagram stalls the handshake for its timeout (default 10 s): 1.5 s.
+UDP_LEASE_MS = 3000
+UDP_HANDSHAKE_TIMEOUT_MS = 1500
+# On a datagram link one channel's datagrams leave at least this far apart: twice the +-5 ms jitter of the
+# impaired links measured (issue 17), so that a later one cannot overtake an earlier one (which Zenoh drops).
+DATAGRAM_SPACING_S = 0.012
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -124,9 +143,46 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         c.insert_json5("transport/link/tx/queue/size/data", json.dumps(FRAME_QUEUE))
         c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
+        if any(str(e).startswith("udp/") for e in [*connect, *listen]):
+            c.insert_json5("transport/link/tx/lease", json.dumps(UDP_LEASE_MS))
+            c.insert_json5("transport/unicast/open_timeout", json.dumps(UDP_HANDSHAKE_TIMEOUT_MS))
+            c.insert_json5("transport/unicast/accept_timeout", json.dumps(UDP_HANDSHAKE_TIMEOUT_MS))
     except Exception as e:
         raise SessionError(f"bad Zenoh endpoint in {list(connect) + list(listen)}: {_first_line(e)}") from None
     return c
+
+
+def endpoints_of(config: zenoh.Config) -> list[str]:
+    """The connect and listen endpoints a Zenoh config names (a list, or one list per mode)."""
+    out = []
+    for key in ("connect/endpoints", "listen/endpoints"):
+        named = json.loads(config.get_json(key))
+        for group in (named.values() if isinstance(named, dict) else [named or []]):
+            out += [str(e) for e in group]
+    return out
+
+
+def datagram_link(config: zenoh.Config) -> bool:
+    """Whether a session of this config may run over a datagram link (a UDP endpoint): see the module's notes."""
+    return any(e.startswith("udp/") for e in endpoints_of(config))
+
+
+class Pacer:
+    """Spaces the puts of one channel by `spacing` seconds (0: no wait); thread-safe, the caller waits."""
+
+    def __init__(self, spacing: float = 0.0):
+        self.spacing = float(spacing)
+        self._next = 0.0
+        self._lock = threading.Lock()
+
+    def wait(self) -> None:
+        if not self.spacing:
+            return
+        with self._lock:
+            now = time.monotonic()
+            if now < self._next:
+                time.sleep(self._next - now)
+            self._next = max(now, self._next) + self.spacing
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
@@ -156,21 +212,30 @@ def ntp_seconds(ts) -> float | None:
 class EncoderPublisher:
     """The encoder's side of a session: publishes info/texture (and serves them to late joiners), frames and
     stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
-    `on_setup_query`, when set, is called after each info query it answered (a decoder joining)."""
+    `on_setup_query`, when set, is called after each info query it answered (a decoder joining).
+    `datagram`: the link may be UDP (`datagram_link(config)`; the module's notes): best-effort frames, puts and
+    declarations of a channel paced. The frames messages sent last stay in `history`, to be sent again
+    (`resend_frame`) when a decoder missed them (protocol.feedback)."""
 
-    def __init__(self, zsession: zenoh.Session, name: str, timestamps: bool = False):
+    def __init__(self, zsession: zenoh.Session, name: str, timestamps: bool = False, datagram: bool = False):
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self.timestamps = bool(timestamps)   # a Zenoh timestamp on every frames put (~26 bytes more each)
         self._lock = threading.Lock()
         self._setup = {}          # MessageKind -> bytes, the latest info / texture, served by the queryables
         self.bytes_sent = {kind: 0 for kind in MessageKind}
-        self._frames = zsession.declare_publisher(self.keys.frames, **FRAMES_QOS)
+        self.history = FrameHistory()
+        spacing = DATAGRAM_SPACING_S if datagram else 0.0
+        self.pace = {channel: Pacer(spacing) for channel in ("frames", "setup", "declarations")}
+        frames_qos = dict(FRAMES_QOS, reliability=zenoh.Reliability.BEST_EFFORT) if datagram else FRAMES_QOS
+        self._frames = zsession.declare_publisher(self.keys.frames, **frames_qos)
         self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
         self._info = zsession.declare_publisher(self.keys.info, **SETUP_QOS)
         self._texture = zsession.declare_publisher(self.keys.texture, **SETUP_QOS)
-        self._queryables = [zsession.declare_queryable(self.keys.key(kind), self._serve(kind), complete=True)
-                            for kind in (MessageKind.INFO, MessageKind.TEXTURE)]
+        self._queryables = []
+        for kind in (MessageKind.INFO, MessageKind.TEXTURE):
+            self.pace["declarations"].wait()
+            self._queryables.append(zsession.declare_queryable(self.keys.key(kind), self._serve(kind), complete=True))
         self._token = None
         self._closed = False
         self.on_setup_query = None    # called (on a Zenoh thread) after a late joiner fetched the info
@@ -205,11 +270,16 @@ class EncoderPublisher:
         if texture is not None:
             self.publish_texture(texture)
         if self._token is None:
+            self.pace["declarations"].wait()
             self._token = self.zsession.liveliness().declare_token(self.keys.alive)
 
     def publish_info(self, data: bytes) -> None:
+        """The session description (a new epoch: the frame history starts afresh)."""
         with self._lock:
+            if self._setup.get(MessageKind.INFO) != bytes(data):
+                self.history.reset()
             self._setup[MessageKind.INFO] = bytes(data)
+        self.pace["setup"].wait()
         self._info.put(data)
         self.bytes_sent[MessageKind.INFO] += len(data)
 
@@ -217,15 +287,33 @@ class EncoderPublisher:
         """The one-time texture (or a refresh): published and served to whoever asks later."""
         with self._lock:
             self._setup[MessageKind.TEXTURE] = bytes(data)
+        self.pace["setup"].wait()
         self._texture.put(data)
         self.bytes_sent[MessageKind.TEXTURE] += len(data)
 
     def send_frame(self, data: bytes) -> None:
+        self.pace["frames"].wait()
         if self.timestamps:
             self._frames.put(data, timestamp=self.zsession.new_timestamp())
         else:
             self._frames.put(data)
-        self.bytes_sent[MessageKind.FRAMES] += len(data)
+        self.history.add(data)
+        with self._lock:
+            self.bytes_sent[MessageKind.FRAMES] += len(data)
+
+    def resend_frame(self, data: bytes) -> None:
+        """A frames message from `history` once more (a decoder missed it; from any thread)."""
+        self.pace["frames"].wait()
+        self._frames.put(data)
+
+    def republish_setup(self) -> None:
+        """Put info and texture once more (a decoder lacks them and its queries do not get through)."""
+        with self._lock:
+            setup = dict(self._setup)
+        for kind, publisher in ((MessageKind.INFO, self._info), (MessageKind.TEXTURE, self._texture)):
+            if kind in setup:
+                self.pace["setup"].wait()
+                publisher.put(setup[kind])
 
     def send_stats(self, data: bytes) -> None:
         self._stats.put(data)
@@ -294,6 +382,7 @@ class DecoderSubscription:
         self._setup_lock = threading.Lock()
         self._setup_running = self._setup_again = False
         self._setup_last = -SETUP_RETRY
+        self._worker = None
         self._subs = [zsession.declare_subscriber(self.keys.key(kind), self._on_sample) for kind in MessageKind]
         self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
 
@@ -333,7 +422,8 @@ class DecoderSubscription:
             if not urgent and time.monotonic() - self._setup_last < SETUP_RETRY:
                 return
             self._setup_running = True
-        threading.Thread(target=self._setup_worker, name="setup-query", daemon=True).start()
+        self._worker = threading.Thread(target=self._setup_worker, name="setup-query", daemon=True)
+        self._worker.start()
 
     def _setup_worker(self) -> None:
         while True:
@@ -353,6 +443,11 @@ class DecoderSubscription:
         return any(r.ok is not None for r in self.zsession.liveliness().get(self.keys.alive, timeout=timeout))
 
     def close(self) -> None:
+        """Undeclare, after a setup query still running (closing the session under it fails)."""
+        with self._setup_lock:
+            self._setup_again = False
+        if self._worker is not None:
+            self._worker.join(3.0)
         self._alive.undeclare()
         for sub in self._subs:
             sub.undeclare()
