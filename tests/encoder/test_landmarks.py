@@ -1,5 +1,7 @@
 """dlib face detection and 68 landmarks (encoder/landmarks.py) with the Candide fit on real and rendered faces."""
 import os
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -8,8 +10,9 @@ from skimage import data
 
 from common.landmark_fit import candide_points, fit_landmarks, normalised_mean_error
 from common.params import FaceParams
-from encoder.landmarks import LandmarkDetector, box_from_points
+from encoder.landmarks import MODEL_FILE, LandmarkDetector, box_from_points, predictor_path
 
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRANCK = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "franck.mp4")
 
 
@@ -93,3 +96,38 @@ def test_fit_on_a_frame_of_franck(detector):
     assert faces
     fit = fit_landmarks(faces[0].points, frame.shape[1], frame.shape[0])
     assert fit.residual_px < 4.0
+
+
+def test_the_model_is_found_without_importing_face_recognition_models():
+    """face_recognition_models' __init__ imports pkg_resources (absent from Python 3.12+ venvs): a fresh
+    interpreter loads the detector and predictor with neither module ever imported."""
+    code = ("import sys; from encoder.landmarks import LandmarkDetector, predictor_path; LandmarkDetector(); "
+            "print(predictor_path()); print(sorted({'face_recognition_models', 'pkg_resources'} & set(sys.modules)))")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    path, imported = done.stdout.strip().splitlines()
+    assert imported == "[]"
+    assert os.path.basename(path) == MODEL_FILE and os.path.getsize(path) > 90e6 and path == predictor_path()
+
+
+@pytest.mark.parametrize("model", ["absent", "corrupt"])
+def test_a_missing_or_broken_model_is_one_clear_line(tmp_path, model):
+    """A face_recognition_models package earlier on sys.path without the model file (or with a damaged one):
+    the automatic initialisation of `encoder track` stops with one line naming the file, exit 2."""
+    package = tmp_path / "shadow" / "face_recognition_models"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text("raise ImportError('must never be imported')\n")
+    if model == "corrupt":
+        (package / "models").mkdir()
+        (package / "models" / MODEL_FILE).write_bytes(b"not a shape predictor")
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "000.png"), cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR))
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "shadow")}
+    done = subprocess.run([sys.executable, "-m", "encoder", "track", str(frames), "--out", str(tmp_path / "p.npz"),
+                           "--quiet"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in done.stderr, done.stderr
+    assert MODEL_FILE in lines[0]
+    assert ("is missing" in lines[0]) == (model == "absent") and ("cannot load" in lines[0]) == (model == "corrupt")
