@@ -34,7 +34,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--session", required=True, help="session name: keys mbvp/NAME/...")
     add_zenoh_arguments(p)
     p.add_argument("--out", metavar="VIDEO", help="write the rendered frames to a video "
-                   "(.mp4/.mov/.m4v: mp4v, .avi: MJPG, .mkv: H.264 via PyAV)")
+                   "(.mp4/.m4v/.mov: H.264, browser-playable; .avi/.mkv: lossless FFV1)")
     p.add_argument("--frames-dir", metavar="DIR", help="also write every rendered frame as a PNG into DIR")
     p.add_argument("--frames-raw", metavar="FILE", help="also append every rendered frame's RGB bytes (H x W x 3, "
                    "uint8, rendering order = --record's rows) to FILE: lossless, cheaper than PNG")

@@ -1,72 +1,116 @@
 """Where decoded frames go: a video file (the path's extension picks the codec) and/or a folder of PNGs,
 written on a background thread so the receive-decode-render path never waits for the disk (no paper section).
 
-`.mp4/.m4v/.mov` -> OpenCV VideoWriter, mp4v; `.avi` -> OpenCV, MJPG; `.mkv` -> PyAV, libx264 (yuv420p).
-Frames in are RGB uint8 (H, W, 3); the conversion to OpenCV's BGR happens here, at the output edge.
+Videos are written with PyAV:
+- `.mp4`, `.m4v`, `.mov` -> H.264 (libx264, yuv420p, CRF 20; an odd width or height is padded to even by
+  repeating the last column/row; `+faststart`, the index before the data): plays in browsers and players.
+- `.avi`, `.mkv` -> FFV1 (pix_fmt bgr0, FFV1's RGB mode): lossless, every frame reads back bit-exact.
+PNG frames (`frames_dir`) are lossless RGB through OpenCV, as is the raw file. Frames in are RGB uint8 (H, W, 3).
 """
 from __future__ import annotations
 
 import os
 import queue
 import threading
+from dataclasses import dataclass
+from fractions import Fraction
 
 import cv2
 import numpy as np
 
-from common.cli import InputError
+from common.errors import InputError
 
-OPENCV_CODECS = {".mp4": "mp4v", ".m4v": "mp4v", ".mov": "mp4v", ".avi": "MJPG"}
-PYAV_CODECS = {".mkv": "libx264"}
-VIDEO_EXTENSIONS = tuple(OPENCV_CODECS) + tuple(PYAV_CODECS)
+
+class SinkError(InputError):
+    """A decoded-frame output (video, PNG folder, raw file) that cannot be written."""
+
+
+@dataclass(frozen=True)
+class VideoCodec:
+    """How PyAV encodes one kind of video file: the encoder, its pixel format, the encoder's and the
+    container's options, and whether the picture must have even dimensions (4:2:0 chroma)."""
+
+    encoder: str
+    pix_fmt: str
+    options: dict
+    container_options: dict
+    even: bool
+    label: str
+
+
+H264 = VideoCodec("libx264", "yuv420p", {"crf": "20", "preset": "veryfast"}, {"movflags": "+faststart"}, True,
+                  "H.264")
+FFV1 = VideoCodec("ffv1", "bgr0", {}, {}, False, "lossless FFV1")
+VIDEO_CODECS = {".mp4": H264, ".m4v": H264, ".mov": H264, ".avi": FFV1, ".mkv": FFV1}
+VIDEO_EXTENSIONS = tuple(VIDEO_CODECS)
+
+
+def codec_for(path: str) -> VideoCodec:
+    """The codec the path's extension selects; SinkError for any other extension."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in VIDEO_CODECS:
+        kinds = "; ".join(f"{', '.join(e for e in VIDEO_EXTENSIONS if VIDEO_CODECS[e] is c)} ({c.label})"
+                          for c in (H264, FFV1))
+        raise SinkError(f"cannot write video {path}: the extension must be one of {kinds}")
+    return VIDEO_CODECS[ext]
 
 
 def check_video_path(path: str) -> None:
-    """Raise InputError now (before any network work) if `path` cannot become a video."""
-    ext = os.path.splitext(path)[1].lower()
-    if ext not in VIDEO_EXTENSIONS:
-        raise InputError(f"cannot write video {path}: the extension must be one of {', '.join(VIDEO_EXTENSIONS)}")
+    """Raise SinkError now (before any network work) if `path` cannot become a video."""
+    codec_for(path)
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK):
-        raise InputError(f"cannot write video {path}: {folder} is not a writable folder")
+        raise SinkError(f"cannot write video {path}: {folder} is not a writable folder")
 
 
-class _OpenCvVideo:
-    def __init__(self, path, fps, size, fourcc):
-        self._w = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*fourcc), float(fps), tuple(size))
-        if not self._w.isOpened():
-            raise InputError(f"cannot write video {path} with OpenCV ({fourcc})")
+class VideoFile:
+    """RGB uint8 frames (H, W, 3) into one video file through PyAV, the codec chosen by the extension
+    (VIDEO_CODECS). The file is created here; the first frame sets the picture size, later frames must
+    match it. `close()` flushes the encoder and finalises the file."""
 
-    def write(self, rgb):
-        self._w.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-
-    def close(self):
-        self._w.release()
-
-
-class _PyAvVideo:
-    def __init__(self, path, fps, size, codec):
+    def __init__(self, path: str, fps: float):
         import av
-        from fractions import Fraction
-        try:
-            self._c = av.open(path, "w")
-        except Exception as e:
-            raise InputError(f"cannot write video {path}: {e}") from None
-        self._s = self._c.add_stream(codec, rate=Fraction(round(fps * 1000), 1000))
-        self._s.width, self._s.height = (size[0] + 1) // 2 * 2, (size[1] + 1) // 2 * 2
-        self._s.pix_fmt = "yuv420p"
+        self.path, self.codec = str(path), codec_for(str(path))
+        self.frames = 0
         self._av = av
+        try:
+            self._container = av.open(self.path, "w", container_options=self.codec.container_options)
+        except Exception as e:
+            raise SinkError(f"cannot write video {path}: {e}") from None
+        try:
+            self._stream = self._container.add_stream(self.codec.encoder, rate=Fraction(round(fps * 1000), 1000))
+        except Exception as e:                  # a PyAV build without the encoder
+            self._container.close()
+            raise SinkError(f"cannot write video {path}: no {self.codec.encoder} encoder in PyAV ({e})") from None
+        self._stream.pix_fmt = self.codec.pix_fmt
+        self._stream.options = dict(self.codec.options)
+        self._size: tuple[int, int] | None = None      # (width, height) of the stream
 
-    def write(self, rgb):
-        h, w = self._s.height, self._s.width
+    def write(self, rgb: np.ndarray) -> None:
+        h, w = rgb.shape[:2]
+        if self._size is None:
+            if self.codec.even:
+                w, h = (w + 1) // 2 * 2, (h + 1) // 2 * 2
+            self._size = (w, h)
+            self._stream.width, self._stream.height = self._size
+        w, h = self._size
         if rgb.shape[:2] != (h, w):
+            if rgb.shape[0] > h or rgb.shape[1] > w:
+                raise SinkError(f"cannot write a {rgb.shape[1]}x{rgb.shape[0]} frame to the {w}x{h} video {self.path}")
             rgb = np.pad(rgb, ((0, h - rgb.shape[0]), (0, w - rgb.shape[1]), (0, 0)), mode="edge")
-        for packet in self._s.encode(self._av.VideoFrame.from_ndarray(rgb, format="rgb24")):
-            self._c.mux(packet)
+        frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb, np.uint8), format="rgb24")
+        for packet in self._stream.encode(frame):
+            self._container.mux(packet)
+        self.frames += 1
 
-    def close(self):
-        for packet in self._s.encode():
-            self._c.mux(packet)
-        self._c.close()
+    def close(self) -> None:
+        if self._container is None:
+            return
+        if self._size is not None:
+            for packet in self._stream.encode():
+                self._container.mux(packet)
+        self._container.close()
+        self._container = None
 
 
 class FrameSink:
@@ -83,17 +127,17 @@ class FrameSink:
             try:
                 os.makedirs(frames_dir, exist_ok=True)
             except OSError as e:
-                raise InputError(f"cannot create frames folder {frames_dir}: {e.strerror}") from None
+                raise SinkError(f"cannot create frames folder {frames_dir}: {e.strerror}") from None
         self.video, self.frames_dir, self.fps = video, frames_dir, float(fps)
         self.raw = None
         if raw:
             try:
                 self.raw = open(raw, "wb")
             except OSError as e:
-                raise InputError(f"cannot write raw frames to {raw}: {e.strerror}") from None
+                raise SinkError(f"cannot write raw frames to {raw}: {e.strerror}") from None
         self.written = 0
         self.error: str | None = None
-        self._writer = None
+        self._writer: VideoFile | None = None
         self._q: queue.Queue = queue.Queue(maxsize=256)
         self._thread = threading.Thread(target=self._run, name="frame-sink", daemon=True)
         self._thread.start()
@@ -106,13 +150,6 @@ class FrameSink:
         if self.active and self.error is None:
             self._q.put(frame)
 
-    def _open(self, frame):
-        ext = os.path.splitext(self.video)[1].lower()
-        size = (frame.shape[1], frame.shape[0])
-        if ext in PYAV_CODECS:
-            return _PyAvVideo(self.video, self.fps, size, PYAV_CODECS[ext])
-        return _OpenCvVideo(self.video, self.fps, size, OPENCV_CODECS[ext])
-
     def _run(self):
         while True:
             frame = self._q.get()
@@ -121,14 +158,14 @@ class FrameSink:
             try:
                 if self.video:
                     if self._writer is None:
-                        self._writer = self._open(frame)
+                        self._writer = VideoFile(self.video, self.fps)
                     self._writer.write(frame)
                 if self.raw is not None:
                     self.raw.write(np.ascontiguousarray(frame, np.uint8).data)
                 if self.frames_dir:
                     path = os.path.join(self.frames_dir, f"frame_{self.written:06d}.png")
                     if not cv2.imwrite(path, cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
-                        raise InputError(f"cannot write {path}")
+                        raise SinkError(f"cannot write {path}")
                 self.written += 1
             except Exception as e:   # keep decoding; report once at close
                 self.error = str(e)

@@ -7,12 +7,11 @@ the mask's outline in grey.
 from __future__ import annotations
 
 import math
-from fractions import Fraction
 
 import cv2
 import numpy as np
 
-from common.cli import InputError
+from decoder.sink import VideoFile
 
 RESIDUAL_GAIN = 8
 GLOBALS = ("rx", "ry", "rz", "scale", "tx", "ty")
@@ -34,42 +33,21 @@ def _label(panel: np.ndarray, text: str) -> None:
 
 
 class SideBySide:
-    """Writes source | decoded | residual frames to an H.264 .mp4 (PyAV, yuv420p: plays everywhere)."""
+    """Writes source | decoded | residual frames to a video; an .mp4 is H.264 (decoder.sink.VideoFile:
+    yuv420p, faststart), which plays everywhere."""
 
     def __init__(self, path: str, fps: float):
-        import av
         self.path = str(path)
-        self._av = av
-        try:
-            self._c = av.open(self.path, "w")
-        except Exception as e:
-            raise InputError(f"cannot write video {path}: {e}") from None
-        self._s = self._c.add_stream("libx264", rate=Fraction(round(fps * 1000), 1000))
-        self._s.pix_fmt = "yuv420p"
-        self._s.options = {"crf": "20", "preset": "veryfast"}
-        self._size = None
-        self.frames = 0
+        self._video = VideoFile(self.path, fps)
 
     def write(self, source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> None:
         panels = [source.copy(), decoded.copy(), residual_image(source, decoded, mask)]
         for p, text in zip(panels, ("source", "decoded", f"residual x{RESIDUAL_GAIN}")):
             _label(p, text)
-        frame = np.ascontiguousarray(np.concatenate(panels, axis=1))
-        if self._size is None:
-            self._size = ((frame.shape[1] + 1) // 2 * 2, (frame.shape[0] + 1) // 2 * 2)
-            self._s.width, self._s.height = self._size
-        w, h = self._size
-        if frame.shape[:2] != (h, w):
-            frame = np.pad(frame, ((0, h - frame.shape[0]), (0, w - frame.shape[1]), (0, 0)), mode="edge")
-        for packet in self._s.encode(self._av.VideoFrame.from_ndarray(frame, format="rgb24")):
-            self._c.mux(packet)
-        self.frames += 1
+        self._video.write(np.concatenate(panels, axis=1))
 
     def close(self) -> None:
-        if self._size is not None:
-            for packet in self._s.encode():
-                self._c.mux(packet)
-        self._c.close()
+        self._video.close()
 
 
 # ------------------------------------------------------------------------------------------------ plots
