@@ -1,14 +1,16 @@
-"""`python -m demo bench [--out DIR] [--quick] [--only S,...]`: every measurement of the project in one go,
-written to DIR/bench.json and DIR/bench.md beside the paper's figures (Tables I-II, Sec. VII-VIII).
+"""`python -m demo bench [--out DIR] [--quick] [--only S,...] [--quiet]`: every measurement of the project in
+one go, written to DIR/bench.json and DIR/bench.md beside the paper's figures (Tables I-II, Sec. VII-VIII).
 
 Each section is a module demo/benchmarks/<name>.py with `run(quick) -> dict` and `markdown(result) -> str`;
 a module that does not exist yet is reported "not built", one that raises has its error recorded, and the
-other sections still run.
+other sections still run. A section whose run takes `progress` gets one (demo.benchmarks.progress:
+progress(done, total) after each of its steps), which moves its bar on stderr, with an ETA; --quiet: no bars.
 """
 from __future__ import annotations
 
 import datetime
 import importlib
+import inspect
 import json
 import math
 import os
@@ -177,9 +179,43 @@ def _codec_inputs(results: dict) -> dict:
     return {"ours": ours} if ours else {}
 
 
-def run_section(name: str, quick: bool, results: dict, package: str = PACKAGE) -> dict:
+def takes_progress(run) -> bool:
+    """Whether a section's `run` accepts a `progress` argument (by name, or through **kwargs)."""
+    try:
+        parameters = inspect.signature(run).parameters.values()
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == "progress" or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
+
+
+class SectionBar:
+    """One section's tqdm bar on stderr, `label` in front, moved by the section's progress(done, total);
+    the ETA is the remaining steps at the section's mean rate so far. A section that reports no steps keeps
+    a bar without a total until it is done."""
+
+    def __init__(self, label: str):
+        from tqdm import tqdm
+        tqdm.monitor_interval = 0      # no monitor thread
+        self.t = tqdm(total=None, desc=label, unit="step", file=sys.stderr, dynamic_ncols=True, leave=False,
+                      smoothing=0)
+
+    def __call__(self, done: int, total: int) -> None:
+        if (total or None) != self.t.total:
+            self.t.total = total or None
+        if done <= self.t.n or done >= (total or 0):    # nothing new, or the last step: drawn whatever the interval
+            self.t.n = done
+            self.t.refresh()
+        else:
+            self.t.update(done - self.t.n)
+
+    def close(self) -> None:
+        self.t.close()
+
+
+def run_section(name: str, quick: bool, results: dict, package: str = PACKAGE, progress=None) -> dict:
     """Run one section; its bench.json entry: status ok / not built / error, wall time, result or error.
-    A successful result is also put in `results` (later sections read earlier ones: codecs the loopback)."""
+    A successful result is also put in `results` (later sections read earlier ones: codecs the loopback).
+    `progress(done, total)` goes to the section's run when it takes one (takes_progress)."""
     t0 = time.perf_counter()
     entry: dict = {}
     try:
@@ -188,6 +224,8 @@ def run_section(name: str, quick: bool, results: dict, package: str = PACKAGE) -
             entry = {"status": "not built", "reason": f"{package}.{name} does not exist yet"}
         else:
             kwargs = _codec_inputs(results) if name == "codecs" else {}
+            if progress is not None and takes_progress(module.run):
+                kwargs["progress"] = progress
             result = module.run(quick, **kwargs)
             if not isinstance(result, dict):
                 raise TypeError(f"{name}.run returned {type(result).__name__}, not a dict")
@@ -266,6 +304,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--only", metavar="SECTION[,SECTION]",
                    help=f"run only these sections, of: {', '.join(SECTIONS)}")
     p.add_argument("--strict", action="store_true", help="exit status 1 when a section raised an error")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or per-section lines on stderr")
     return p
 
 
@@ -286,9 +325,13 @@ def main(argv=None) -> int:
     results: dict = {}
     t0 = time.perf_counter()
     for k, name in enumerate(sections, 1):
-        sys.stderr.write(f"bench [{k}/{len(sections)}] {name} ...\n")
-        sys.stderr.flush()
-        entry = run_section(name, args.quick, results)
+        label = f"bench [{k}/{len(sections)}] {name}"
+        bar = None if args.quiet else SectionBar(label)
+        try:
+            entry = run_section(name, args.quick, results, progress=bar)
+        finally:
+            if bar is not None:
+                bar.close()
         nonfinite: list = []
         entry = clean(entry, name, nonfinite)
         if nonfinite:
@@ -297,7 +340,8 @@ def main(argv=None) -> int:
         doc["wall_s"] = time.perf_counter() - t0
         doc["speed_reference_ms"]["end"] = speed_reference_ms() if k == len(sections) else None
         detail = {"ok": "done", "not built": "not built"}.get(entry["status"], f"error: {entry.get('error')}")
-        sys.stderr.write(f"bench [{k}/{len(sections)}] {name}: {detail} ({entry['wall_s']:.1f} s)\n")
+        if not args.quiet:
+            sys.stderr.write(f"{label}: {detail} ({entry['wall_s']:.1f} s)\n")
         write_outputs(args.out, doc)          # after every section: an interrupted run keeps what it had
     errors = [n for n, e in doc["sections"].items() if e["status"] == "error"]
     sys.stderr.write(f"bench: {len(sections)} sections in {doc['wall_s']:.0f} s"

@@ -7,6 +7,7 @@ Baselines, on every frame: dlib HOG detection + the 68-point predictor, then the
 - "dlib + landmark fit": common.landmark_fit.fit_landmarks (Eq. 3, pose + the paper's six AUs, the person's
   sigma), which is our weak-perspective model itself.
 The AAM tracker is initialised from frame 0 of the truth (the paper's Table II protocol).
+`run(quick, progress)`: progress (demo.benchmarks.progress) steps per face and tracker.
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ import statistics
 import time
 
 import numpy as np
+
+from demo.benchmarks.progress import Steps
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRANCK = os.path.join(ROOT, "..", "shared", "data", "franck.mp4")
@@ -197,7 +200,7 @@ def track_aam(frames, truth, quick: bool, motion_estimation: bool = True) -> dic
             "training_s": float(tracker.training_seconds), "frames_timed": len(after)}
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, progress=None) -> dict:
     from demo.synthetic import FaceNotFound, make_sequence
     from encoder.landmarks import LandmarkDetector
     n = 40 if quick else 120
@@ -209,20 +212,27 @@ def run(quick: bool = False) -> dict:
         aam_error = None
     except Exception as exc:
         aam_error = f"encoder.tracker not importable: {type(exc).__name__}: {exc}"
-    for name, photo in faces(quick):
+    people = faces(quick)
+    per_face = 2 if quick else 3         # the sequence and dlib on it, the AAM (and the AAM without ME)
+    steps = Steps(progress, per_face * len(people))
+    for name, photo in people:
         try:
             seq = make_sequence(photo, frames=n, size=SIZE, seed=0, motion="gentle", detector=detector)
         except FaceNotFound:
             result["skipped"][name] = "no face found in the photo"
+            steps.step(per_face)
             continue
         frames = list(seq.frames)
         seq.close()
         entry = track_by_detection(frames, seq.truth, detector)
+        steps.step()
         if aam_error is None:
             try:
                 entry["aam"] = track_aam(frames, seq.truth, quick, True)
+                steps.step()
                 if not quick:
                     entry["aam_no_me"] = track_aam(frames, seq.truth, quick, False)
+                    steps.step()
             except Exception as exc:          # the tracker is still being finished: report it, go on
                 entry["aam_error"] = f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"
         else:

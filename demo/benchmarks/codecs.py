@@ -12,7 +12,8 @@ real protocol coder (protocol.parameter_coder) plus the texture message (protoco
 60 s, and the face-region quality of the model-based decoder's picture (common.renderer with the
 dequantised parameters and the decoded texture). For the synthetic clip that uses the truth parameters
 (tracking error excluded: an upper bound); for franck, per-frame dlib landmark fits (common.landmark_fit).
-`run(quick, ours=..., targets=...)` accepts the loopback's figures instead.
+`run(quick, ours=..., targets=...)` accepts the loopback's figures instead; `progress`
+(demo.benchmarks.progress) steps per clip made and per codec measured on it.
 
 Each rate point is also measured at the socket (demo.benchmarks.codec_transport): the codec's packets, one
 Zenoh put per frame with our frames key's QoS, through the byte-counting relay; "bits at equal face quality"
@@ -31,6 +32,7 @@ from fractions import Fraction
 import numpy as np
 
 from demo.benchmarks import codec_transport
+from demo.benchmarks.progress import Steps
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FRANCK = os.path.join(ROOT, "..", "shared", "data", "franck.mp4")
@@ -323,7 +325,7 @@ def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
 
 
 # ---- the benchmark ------------------------------------------------------------------------------
-def run(quick: bool = False, ours: dict | None = None, targets: dict | None = None) -> dict:
+def run(quick: bool = False, ours: dict | None = None, targets: dict | None = None, progress=None) -> dict:
     """`ours` {clip name: {"bitrate_bps", "psnr_db", "ssim", "source"[, "socket_bitrate_bps"]}} replaces our
     figures measured here (e.g. the loopback's; its socket_bitrate_bps, when given, is ours at the socket);
     `targets` {clip name: {"psnr_db", "ssim"}} adds targets besides the default."""
@@ -337,8 +339,11 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
     bitrates = QUICK_BITRATES_KBPS if quick else BITRATES_KBPS
     result: dict = {"seconds": seconds, "bitrates_kbps": list(bitrates), "amortise_s": AMORTISE_S,
                     "default_target": dict(DEFAULT_TARGET), "clips": {}}
+    steps = Steps(progress, 2 + len(CODECS) * (1 + int(os.path.exists(FRANCK))))   # the clips, each codec on each
     clips = [synthetic_clip(seconds)]
+    steps.step()
     franck = franck_clip(seconds)
+    steps.step()
     if franck is None:
         result["franck"] = f"{FRANCK} not found"
     else:
@@ -363,6 +368,7 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
                                                                clip.our_payloads["texture"], duration, AMORTISE_S))
         for name in CODECS:
             entry["codecs"][name] = codec = measure_codec(clip, name, bitrates)
+            steps.step()
             if not codec["available"]:
                 continue
             codec["needed"], codec["needed_socket"] = {}, {}

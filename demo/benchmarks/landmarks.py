@@ -1,7 +1,8 @@
 """Benchmark of the automatic initialisation (the paper fitted by hand, Sec. VIII): dlib face detection and
 68 landmarks, the least-squares Candide fit (Eq. 3) - its speed and its landmark residual on real faces.
 
-`run(quick)` returns medians of several timed runs after a warm-up; `markdown(result)` formats them.
+`run(quick, progress)` returns medians of several timed runs after a warm-up (progress:
+demo.benchmarks.progress); `markdown(result)` formats them.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 
 from common.landmark_fit import fit_landmarks, fit_sequence
 from encoder.landmarks import LandmarkDetector
+from demo.benchmarks.progress import Steps
 from demo.benchmarks.timing import median_ms
 
 FRANCK = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", "shared", "data", "franck.mp4")
@@ -34,10 +36,12 @@ def _franck_frames(step: int, limit: int):
     return frames
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, progress=None) -> dict:
     from skimage import data
 
     runs = 3 if quick else 7
+    every, limit = (100, 12) if quick else (40, 120)      # franck.mp4: every n-th frame, up to `limit`
+    steps = Steps(progress, 1 + (limit + 1 if os.path.exists(FRANCK) else 0))   # the astronaut, franck's frames
     detector = LandmarkDetector()
     astronaut = data.astronaut()
     result: dict = {"runs": runs}
@@ -50,10 +54,14 @@ def run(quick: bool = False) -> dict:
                            "fit_ms": median_ms(lambda: fit_landmarks(face.points, w, h), 10, runs),
                            "fit_fixed_sigma_ms": median_ms(
                                lambda: fit_landmarks(face.points, w, h, sigma=fit.sigma, init=fit.params), 10, runs)}
-    frames = _franck_frames(100 if quick else 40, 12 if quick else 120)
+    steps.step()
+    frames = _franck_frames(every, limit)
     if frames:
         fh, fw = frames[0].shape[:2]
-        points = [f.points for f in (detector.detect(fr)[:1] for fr in frames) for f in f]
+        points = []
+        for frame in frames:
+            points += [f.points for f in detector.detect(frame)[:1]]
+            steps.step()
         residuals = [fit_landmarks(p, fw, fh).residual_px for p in points]
         joint = fit_sequence(points[:10], fw, fh)
         result["franck"] = {"frames": len(frames), "faces": len(points),
@@ -62,6 +70,7 @@ def run(quick: bool = False) -> dict:
                             "shared_sigma_residual_px_median": float(np.median([f.residual_px for f in joint])),
                             "detect_ms": median_ms(lambda: detector.detect(frames[0]), 3, runs),
                             "fit_sequence_10_ms": median_ms(lambda: fit_sequence(points[:10], fw, fh), 1, runs)}
+        steps.step()
     return result
 
 

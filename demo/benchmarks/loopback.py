@@ -6,7 +6,7 @@ Full: five 10 s runs of the default (medians quoted: the machine's own noise mov
 time by a millisecond or more; the tracker starts from frame 0 of the truth, the paper's manual first-frame
 adaptation; the encoder's frame loop on a CPU of its own, demo.loopback_run.cpu_plan), one run with the CPUs left to the
 scheduler (--no-pin), one with the automatic (dlib) start, 10 s of franck.mp4 when ../shared/data has it.
-Quick: one 4 s run of the default.
+Quick: one 4 s run of the default. `run(quick, progress)`: progress (demo.benchmarks.progress) steps once per run.
 """
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from demo.benchmarks.progress import Steps
 from demo.loopback_report import FIDELITY_DB, TARGETS
 
 REPO = Path(__file__).resolve().parents[2]
@@ -78,25 +79,34 @@ def checks(r: dict) -> dict:
     }
 
 
-def run(quick: bool) -> dict:
+def run(quick: bool, progress=None) -> dict:
     from demo.loopback_cli import embedded_default, loopback
     seconds = 4.0 if quick else 10.0
     runs = 1 if quick else 5
+    # the default material, each run of it; the full run: unpinned, automatic start, franck.mp4
+    steps = Steps(progress, 1 + runs + (0 if quick else 2 + int(FRANCK.exists())))
     common = dict(video=False, plots=False, progress=False)
     with tempfile.TemporaryDirectory(prefix="mbvp-loopback-") as tmp:
         video, _ = embedded_default(Path(tmp), seconds)
-        reports = [loopback(video, os.path.join(tmp, f"run{k}"), **common).report for k in range(runs)]
+        steps.step()
+        reports = []
+        for k in range(runs):
+            reports.append(loopback(video, os.path.join(tmp, f"run{k}"), **common).report)
+            steps.step()
         result = {"fps": 25.0, "seconds": seconds, "runs": runs, "synthetic": median_report(reports),
                   "synthetic_runs": [_compact(r) for r in reports]}
         if not quick:
             unpinned = loopback(video, os.path.join(tmp, "unpinned"), pin=False, **common).report
             result["synthetic_unpinned"] = _compact(unpinned)
+            steps.step()
             auto = loopback(video, os.path.join(tmp, "auto"), auto_init=True, **common).report
             result["synthetic_automatic_start"] = _compact(auto)
+            steps.step()
             if FRANCK.exists():
                 franck = loopback(str(FRANCK), os.path.join(tmp, "franck"), seconds=10.0, **common).report
                 franck.pop("outputs", None)
                 result["franck"] = franck
+                steps.step()
     result["targets"] = checks(result["synthetic"])
     result["all_targets_met"] = all(c["met"] for c in result["targets"].values())
     return result

@@ -2,7 +2,8 @@
 quantisation loss (vertices in pixels and rendered PSNR), and the texture message's size and PSNR.
 
 Measures paper Sec. II's claim that model-based coding needs only a few hundred bit/s for the parameters.
-`measure_track(track)` codes any ParamTrack (demo synth truth, encoder track output); `run(quick, paths)`.
+`measure_track(track)` codes any ParamTrack (demo synth truth, encoder track output); `run(quick, paths, progress)`
+(progress: demo.benchmarks.progress).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ import numpy as np
 from common.param_file import ParamTrack, load_track
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
+from demo.benchmarks.progress import Steps
 from protocol.messages import InfoMessage, decode_message, encode_message
 from protocol.parameter_coder import ParameterDecoder, ParameterEncoder
 
@@ -197,10 +199,11 @@ def _quiet(main, argv) -> int:
         return main(argv)
 
 
-def real_tracks(n: int, workdir: str, notes: list) -> dict:
+def real_tracks(n: int, workdir: str, notes: list, step=lambda: None) -> dict:
     """Tracker output where the tracker exists: `demo synth` (gentle, n frames, default face) tracked with
     `encoder track --init-from` frame 0 of its truth (returns truth too), and franck.mp4 tracked from its
-    automatic initialisation (n frames at full size, when ../shared/data is there)."""
+    automatic initialisation (n frames at full size, when ../shared/data is there). `step()` after each
+    of the two, done or skipped."""
     out = {}
     try:
         from demo.synth_cli import main as synth_main
@@ -208,6 +211,8 @@ def real_tracks(n: int, workdir: str, notes: list) -> dict:
         from encoder.track_cli import main as track_main
     except ImportError as e:
         notes.append(f"no tracker ({e}); tracked tracks skipped")
+        step()
+        step()
         return out
     try:
         import cv2
@@ -221,6 +226,7 @@ def real_tracks(n: int, workdir: str, notes: list) -> dict:
                                             load_track(os.path.join(synth, "truth.npz")))
     except Exception as e:
         notes.append(f"synthetic video not tracked ({type(e).__name__}: {e})")
+    step()
     if os.path.exists(FRANCK):
         try:
             path = os.path.join(workdir, "franck.npz")
@@ -230,33 +236,41 @@ def real_tracks(n: int, workdir: str, notes: list) -> dict:
             notes.append(f"franck.mp4 not tracked ({type(e).__name__}: {e})")
     else:
         notes.append("../shared/data/franck.mp4 absent: no real-video track")
+    step()
     return out
 
 
-def run(quick: bool = False, paths=()) -> dict:
+def run(quick: bool = False, paths=(), progress=None) -> dict:
     """Bitrate of the demo-synth gentle and fast truth tracks, the tracker's output on the synthetic video
     and on franck.mp4 (where the tracker and the video exist), the gentle truth with white jitter, and any
     parameter files in `paths`, each at 25 fps with the default 2 s intra period (also with the encoder's
     dead zone and with halved steps); the rendered quantisation loss; the texture message."""
     n = 250 if quick else 1500
     out = {"frames": n, "tracks": {}, "notes": []}
+    # the face, the synthetic tracks, the two tracked videos, then each track's coding, the rendered loss
+    # of each coding and the texture
+    steps = Steps(progress, 4 + len(CODINGS) + 1)
     try:
         face = _face()
         shape = FaceShape(au_names=PAPER_AUS, su_names=face.fit.su_names, sigma=face.fit.sigma)
     except Exception as e:   # no dlib model or no face: the mean face and no texture
         face, shape = None, FaceShape(au_names=PAPER_AUS)
         out["notes"].append(f"default face not fitted ({type(e).__name__}: {e}); mean face used")
+    steps.step()
     tracks = {"synth gentle (truth)": synthetic_track(n, motion="gentle", shape=shape),
               "synth fast (truth)": synthetic_track(n, motion="fast", shape=shape)}
+    steps.step()
     with tempfile.TemporaryDirectory() as tmp:
-        real = real_tracks(n, tmp, out["notes"])
+        real = real_tracks(n, tmp, out["notes"], steps.step)
     for name, (track, _) in real.items():
         tracks[name] = track
     tracks["synth gentle + white jitter (stand-in)"] = synthetic_track(n, motion="gentle", jitter=True, shape=shape)
     for path in paths:
         tracks[str(path)] = load_track(path)
+    steps.add(len(tracks))
     for name, track in tracks.items():
         out["tracks"][name] = {mode: measure_track(track, fps=25.0, **kw) for mode, kw in CODINGS.items()}
+        steps.step()
     if face is not None:
         try:
             if "synth gentle, tracked" in real:
@@ -264,11 +278,14 @@ def run(quick: bool = False, paths=()) -> dict:
             else:
                 estimate, truth = None, tracks["synth gentle (truth)"]
             frames = 50 if quick else 150
-            out["render_loss"] = {mode: render_loss(truth, face.texture, frames, estimate=estimate, **kw)
-                                  for mode, kw in CODINGS.items()}
+            out["render_loss"] = {}
+            for mode, kw in CODINGS.items():
+                out["render_loss"][mode] = render_loss(truth, face.texture, frames, estimate=estimate, **kw)
+                steps.step()
         except Exception as e:   # no EGL
             out["render_loss_error"] = f"{type(e).__name__}: {e}"
         out["texture"] = texture_report(face.texture, face.texture_mask)
+        steps.step()
     return out
 
 

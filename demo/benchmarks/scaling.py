@@ -3,6 +3,7 @@ the decoder's render rate against output size (common.renderer), and the encoder
 
 Sessions: N `python -m encoder track` processes on the same synthetic video at once, on this machine's
 cores; CPU from os.wait4 (the child's rusage), per-frame time from the parameter file's `ms` column.
+`run(quick, progress)`: progress (demo.benchmarks.progress) steps per tracking run, render size and batch.
 """
 from __future__ import annotations
 
@@ -14,6 +15,8 @@ import tempfile
 import time
 
 import numpy as np
+
+from demo.benchmarks.progress import Steps
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 SIZES = ((40, 42), (80, 84), (160, 168))
@@ -66,26 +69,37 @@ def _frames_for(quick: bool):
     return _sequence(25 if quick else 100, 25.0)
 
 
-def tracker_scaling(quick: bool, configs=None) -> dict:
-    """Sizes at 10 modes and modes at 40x42 (quick), or the full grid; the median of `runs` runs."""
+def tracker_configs(quick: bool) -> list[tuple[tuple[int, int], int]]:
+    """(size, modes): sizes at 10 modes and modes at 40x42 (quick), or the full grid."""
+    return ([(s, 10) for s in SIZES] + [(SIZES[0], m) for m in MODES if m != 10] if quick
+            else [(s, m) for s in SIZES for m in MODES])
+
+
+def tracker_runs(quick: bool, size) -> int:
+    """Runs per configuration: one at 160x168 in the full grid too (its U training alone takes about 40 s)."""
+    return 1 if quick or size == SIZES[-1] else 3
+
+
+def tracker_scaling(quick: bool, configs=None, step=lambda: None) -> dict:
+    """`configs` (default tracker_configs(quick)), each the median of tracker_runs runs; `step()` after each."""
     frames, truth = _frames_for(quick)
-    if configs is None:
-        configs = ([(s, 10) for s in SIZES] + [(SIZES[0], m) for m in MODES if m != 10] if quick
-                   else [(s, m) for s in SIZES for m in MODES])
     out = {}
-    for size, modes in configs:
-        # one run at 160x168 in the full grid too: its U training alone takes about 40 s
-        runs = 1 if quick or size == SIZES[-1] else 3
-        trials = [tracker_cost(frames, truth, size, modes, quick) for _ in range(runs)]
+    for size, modes in configs or tracker_configs(quick):
+        runs = tracker_runs(quick, size)
+        trials = []
+        for _ in range(runs):
+            trials.append(tracker_cost(frames, truth, size, modes, quick))
+            step()
         entry = {k: statistics.median(t[k] for t in trials) for k in trials[0]}
         entry["runs"] = runs
         out[f"{_label(size)} {modes} modes"] = entry
     return out
 
 
-def tracker_single_thread(quick: bool) -> dict:
+def tracker_single_thread(quick: bool, step=lambda: None) -> dict:
     """The sizes at 10 modes again in a child process with one BLAS thread (OPENBLAS_NUM_THREADS=1): numpy's
-    multi-threaded BLAS can cost more than it saves on the search's mid-size matrix products."""
+    multi-threaded BLAS can cost more than it saves on the search's mid-size matrix products. `step()` once
+    per size when the child is done."""
     import json
     cmd = [sys.executable, "-m", "demo.benchmarks.scaling", "--tracker-child"] + (["--quick"] if quick else [])
     env = {**os.environ, **SINGLE_THREAD_ENV}
@@ -93,13 +107,15 @@ def tracker_single_thread(quick: bool) -> dict:
     if done.returncode != 0:
         tail = done.stderr.strip().splitlines()
         raise RuntimeError(f"single-thread child exited {done.returncode}: {tail[-1] if tail else ''}")
+    for _ in SIZES:
+        step()
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
 # ---- decoder rendering --------------------------------------------------------------------------
-def render_scaling(quick: bool) -> dict:
+def render_scaling(quick: bool, step=lambda: None) -> dict:
     """Frames/s of the decoder's drawing step (project the parameters, render, read back) per output size:
-    the median of several runs over a gentle parameter track."""
+    the median of several runs over a gentle parameter track; `step()` after each size."""
     from common.projection import FaceShape
     from common.renderer import Renderer, RendererError
     from demo.synthetic import default_face
@@ -126,6 +142,7 @@ def render_scaling(quick: bool) -> dict:
                     times.append((time.perf_counter() - t0) / n)
                 ms = statistics.median(times) * 1e3
                 out[f"{side}x{side}"] = {"ms": ms, "fps": 1e3 / ms, "frames": n, "runs": runs}
+                step()
     except RendererError as exc:
         return {"error": str(exc)}
     return out
@@ -207,37 +224,47 @@ def _session_batch(n: int, video: str, truth: str, tmp: str, env: dict, enrol: i
     return entry
 
 
-def sessions(quick: bool) -> dict:
+def session_environments(quick: bool) -> dict:
+    """{label: environment} for the session batches: the inherited one, and (full run) one BLAS thread."""
+    envs = {"inherited": dict(os.environ)}
+    if not quick:                 # the quick run keeps to the environment users get
+        envs["one BLAS thread"] = {**os.environ, **SINGLE_THREAD_ENV}
+    return envs
+
+
+def sessions(quick: bool, step=lambda: None) -> dict:
     """N simultaneous `python -m encoder track` processes on one synthetic video (initialised from its
     truth, so no detector start-up), with the inherited environment and with one BLAS thread per process:
     per process CPU seconds (user + sys, os.wait4), wall seconds, CPU per frame (start-up and enrolment
     included), and the median wall ms per frame after the enrolment window from the file's `ms` column
-    (the steady-state cost under that contention)."""
+    (the steady-state cost under that contention). `step()` after the clip and after each batch."""
     # quick: a 5 fps clip, so the one-second enrolment window is 5 frames
     fps, frames = (5.0, 15) if quick else (25.0, 125)
     deadline = 60.0 if quick else 600.0
     enrol = int(round(fps))
     out = {"clip": {"frames": frames, "fps": fps, "size": 512, "enrolment_frames": enrol},
            "cores": os.cpu_count(), "deadline_s": deadline, "environments": {}}
-    envs = {"inherited": dict(os.environ)}
-    if not quick:                 # the quick run keeps to the environment users get
-        envs["one BLAS thread"] = {**os.environ, **SINGLE_THREAD_ENV}
     with tempfile.TemporaryDirectory(prefix="bench-sessions-") as tmp:
         video, truth = _write_clip(tmp, frames, fps)
-        for label, env in envs.items():
-            out["environments"][label] = {str(n): _session_batch(n, video, truth, tmp, env, enrol, deadline)
-                                          for n in SESSIONS}
+        step()
+        for label, env in session_environments(quick).items():
+            batches = out["environments"][label] = {}
+            for n in SESSIONS:
+                batches[str(n)] = _session_batch(n, video, truth, tmp, env, enrol, deadline)
+                step()
     return out
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, progress=None) -> dict:
     """Each part on its own: one that fails records {"error": ...} and the others still run."""
     result = {"quick": bool(quick), "blas_threads_env": {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}}
     t0 = time.perf_counter()
+    steps = Steps(progress, sum(tracker_runs(quick, size) for size, _ in tracker_configs(quick)) + len(SIZES)
+                  + len(RENDER_SIDES) + 1 + len(session_environments(quick)) * len(SESSIONS))
     for key, part in (("tracker", tracker_scaling), ("tracker_single_thread", tracker_single_thread),
                       ("render", render_scaling), ("sessions", sessions)):
         try:
-            result[key] = part(quick)
+            result[key] = part(quick, step=steps.step)
         except Exception as exc:
             result[key] = {"error": f"{type(exc).__name__}: {' '.join(str(exc).split())[:300]}"}
     result["seconds"] = time.perf_counter() - t0

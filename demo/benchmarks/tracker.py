@@ -2,7 +2,8 @@
 Table I iterations with and without motion estimation and the every-third-frame test (Sec. VII), speed
 (Sec. VI), U training time (App. A) and the real video ../shared/data/franck.mp4 against dlib's landmarks.
 
-`run(quick)` returns JSON-serialisable figures; `markdown(result)` prints them beside the paper's numbers.
+`run(quick, progress)` returns JSON-serialisable figures (progress: demo.benchmarks.progress, a step per
+tracked sequence); `markdown(result)` prints them beside the paper's numbers.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import time
 import numpy as np
 
 from common.params import FaceParams
+from demo.benchmarks.progress import Steps
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -92,14 +94,18 @@ def _after_enrolment(results, tracker):
 
 
 # ---- the measurements ---------------------------------------------------------------------------
-def accuracy_and_iterations(quick: bool) -> dict:
+def accuracy_and_iterations(quick: bool, steps: Steps | None = None) -> dict:
     """Table II protocol (gentle synthetic 512x512 sequences) from frame 0 of the truth and from automatic
     initialisation; Table I iterations with and without motion estimation; the every-third-frame test on
-    fast motion."""
+    fast motion. `steps` gets a step per tracked sequence."""
     from demo.synthetic import make_sequence
+    steps = steps or Steps(None, 0)
     n = 60 if quick else 120
     out = {"frames": n, "faces": {}, "fast": {}}
-    for name, photo in faces():
+    people = faces()
+    gentle, fast = people[:2] if quick else people, people[:(1 if quick else 3)]
+    steps.add(3 * len(gentle) + 2 * len(fast))
+    for name, photo in gentle:
         seq = make_sequence(photo, frames=n, size=512, seed=0, motion="gentle")
         frames = list(seq.frames)
         seq.close()
@@ -114,10 +120,9 @@ def accuracy_and_iterations(quick: bool) -> dict:
                             "iterations": float(np.mean([r.iterations for r in after])) if after else 0.0,
                             "ms_per_frame_median": float(np.median([r.ms for r in after])) if after else 0.0,
                             "training_s": float(tracker.training_seconds)}
+            steps.step()
         out["faces"][name] = entry
-        if quick and len(out["faces"]) >= 2:
-            break
-    for name, photo in faces()[: (1 if quick else 3)]:
+    for name, photo in fast:
         seq = make_sequence(photo, frames=n * 3 // 2, size=512, seed=1, motion="fast")
         frames = list(seq.frames)
         seq.close()
@@ -131,6 +136,7 @@ def accuracy_and_iterations(quick: bool) -> dict:
                             "off_track": off_track(est, truth.params[::3], 512),
                             "errors": pose_errors(est, truth.params[::3], 512, True),
                             "iterations": float(np.mean([r.iterations for r in results[1:]]))}
+            steps.step()
         out["fast"][name] = entry
     return out
 
@@ -210,12 +216,14 @@ def training(quick: bool) -> dict:
     return out
 
 
-def franck(quick: bool) -> dict:
+def franck(quick: bool, step=lambda: None) -> dict:
     """The real video: automatic initialisation, every frame tracked, with and without motion estimation;
     lost frames, ms per frame (decoding excluded), iterations, mean residual, and the normalised mean error
     of the tracked Candide points against dlib's 68 landmarks on every 10th frame (inter-ocular distance,
-    common.landmark_fit.normalised_mean_error)."""
+    common.landmark_fit.normalised_mean_error). `step()` after each of the two runs (or both skipped)."""
     if not os.path.exists(FRANCK):
+        step()
+        step()
         return {"skipped": f"{FRANCK} not found"}
     import itertools
     from common.landmark_fit import candide_points, normalised_mean_error
@@ -247,13 +255,19 @@ def franck(quick: bool) -> dict:
                       "mean_residual": float(np.mean(errors)), "threshold": float(tracker.threshold),
                       "nme_mean": float(np.mean(nme)), "nme_median": float(np.median(nme)),
                       "nme_p95": float(np.percentile(nme, 95)), "enrolment_s": float(tracker.training_seconds)}
+        step()
     return out
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, progress=None) -> dict:
     t0 = time.perf_counter()
-    result = {"quick": bool(quick), "synthetic": accuracy_and_iterations(quick), "speed": speed(quick),
-              "training": training(quick), "franck": franck(quick)}
+    steps = Steps(progress, 4)          # speed, training, franck with and without ME; the synthetic ones add theirs
+    result = {"quick": bool(quick), "synthetic": accuracy_and_iterations(quick, steps)}
+    result["speed"] = speed(quick)
+    steps.step()
+    result["training"] = training(quick)
+    steps.step()
+    result["franck"] = franck(quick, steps.step)
     result["seconds"] = time.perf_counter() - t0
     return result
 

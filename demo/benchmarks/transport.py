@@ -5,6 +5,7 @@ Two measurements, each with the real `python -m encoder send` replaying a synthe
 time: (1) a probe subscriber that only timestamps samples (the transport alone, several runs, medians
 quoted), (2) the real decoder (`--report`), whose transport time includes waiting for its own busy thread
 and whose capture -> rendered latency is the whole chain. Targets: transport p99 <= 2 ms, no frame lost.
+`run(quick, progress)`: progress (demo.benchmarks.progress) steps once per run.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ import numpy as np
 from common.param_file import ParamTrack
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
+from demo.benchmarks.progress import Steps
 
 FPS = 25.0
 TARGET_P99_MS = 2.0
@@ -103,14 +105,19 @@ def pair_run(track: str, n: int, seconds: float, workdir: str) -> dict:
             "bitrate_bps": float(r.get("bitrate_bps", 0.0)), "exit_codes": codes}
 
 
-def run(quick: bool) -> dict:
+def run(quick: bool, progress=None) -> dict:
     seconds = 5.0 if quick else 60.0      # quick: CI checks completeness, the full run measures
     runs = 1 if quick else 3
+    steps = Steps(progress, runs + 1)     # each probe run, the decoder's run (the track costs little)
     with tempfile.TemporaryDirectory(prefix="mbvp-transport-") as tmp:
         track = os.path.join(tmp, "track.npz")
         n = _track(track, seconds)
-        probes = [probe_run(track, n, seconds, tmp) for _ in range(runs)]
+        probes = []
+        for _ in range(runs):
+            probes.append(probe_run(track, n, seconds, tmp))
+            steps.step()
         pair = pair_run(track, n, seconds, tmp)
+        steps.step()
     med = lambda key: float(np.median([p["transport_ms"][key] for p in probes]))
     transport = {k: med(k) for k in ("p50", "p95", "p99", "max")}
     lost = int(sum(p["frames_lost"] for p in probes)) + pair["frames_lost"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 
@@ -135,6 +136,53 @@ def test_bench_records_missing_raising_and_nonfinite_sections(tmp_path, monkeypa
     assert cleaned["result"] == {"x": None, "n": 3, "a": [0, 1, 2], "q": True}
     json.dumps(cleaned, allow_nan=False)
     assert "n = 3" in section_markdown("odd", {**cleaned, "nonfinite": nonfinite}, package="benchpkg_for_test")
+
+
+def test_bench_gives_progress_to_the_sections_that_take_it(tmp_path, monkeypatch):
+    """A section with `progress` (or **kwargs) reports its steps through demo.benchmarks.progress.Steps; one
+    written without it still runs."""
+    pkg = tmp_path / "benchpkg_progress"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "stepped.py").write_text("from demo.benchmarks.progress import Steps\n"
+                                    "def run(quick, progress=None):\n    steps = Steps(progress, 3)\n"
+                                    "    for _ in range(3):\n        steps.step()\n    return {'n': 3}\n")
+    (pkg / "grows.py").write_text("from demo.benchmarks.progress import Steps\n"
+                                  "def run(quick, **kwargs):\n    steps = Steps(kwargs.get('progress'), 1)\n"
+                                  "    steps.add(1)\n    steps.step(3)\n    return {'n': 1}\n")
+    (pkg / "plain.py").write_text("def run(quick):\n    return {'n': 0}\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for name, expected in (("stepped", [(0, 3), (1, 3), (2, 3), (3, 3)]),
+                           ("grows", [(0, 1), (0, 2), (3, 3)]),       # more steps than announced: the total follows
+                           ("plain", [])):
+        calls = []
+        entry = run_section(name, True, {}, package="benchpkg_progress", progress=lambda d, t: calls.append((d, t)))
+        assert entry["status"] == "ok", entry
+        assert calls == expected, name
+    assert run_section("stepped", True, {}, package="benchpkg_progress")["status"] == "ok"   # no progress given
+
+
+def test_every_bench_section_reports_progress():
+    import importlib
+    for name in SECTIONS:
+        assert bench_cli.takes_progress(importlib.import_module(f"demo.benchmarks.{name}").run), name
+
+
+def test_bench_shows_a_bar_per_section_on_stderr_and_quiet_silences_it(tmp_path):
+    """The foundation section's 10 steps on a tqdm bar with an ETA ([elapsed<remaining]), all on stderr;
+    --quiet leaves only the closing line."""
+    done = subprocess.run([sys.executable, "-m", "demo", "bench", "--quick", "--only", "foundation", "--out",
+                           str(tmp_path / "a")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout == ""
+    assert "bench [1/1] foundation" in done.stderr
+    assert re.search(r"\| 10/10 \[\d\d:\d\d<\d\d:\d\d", done.stderr), done.stderr[-2000:]
+    assert re.search(r" [1-9]/10 \[\d\d:\d\d<\d\d:\d\d", done.stderr)            # an ETA while it runs
+    quiet = subprocess.run([sys.executable, "-m", "demo", "bench", "--quick", "--quiet", "--only", "foundation",
+                            "--out", str(tmp_path / "b")], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0, quiet.stderr[-2000:]
+    assert quiet.stdout == "" and len(quiet.stderr.strip().splitlines()) == 1
+    assert quiet.stderr.startswith("bench: 1 sections") and "\r" not in quiet.stderr
 
 
 def test_bench_codecs_read_the_loopback_report():
