@@ -82,8 +82,9 @@ class VideoFile:
         except Exception as e:                  # a PyAV build without the encoder
             self._container.close()
             raise SinkError(f"cannot write video {path}: no {self.codec.encoder} encoder in PyAV ({e})") from None
-        self._stream.pix_fmt = self.codec.pix_fmt
-        self._stream.options = dict(self.codec.options)
+        self._context = self._stream.codec_context      # (VideoStream.pix_fmt etc. are deprecated in PyAV 19)
+        self._context.pix_fmt = self.codec.pix_fmt
+        self._context.options = dict(self.codec.options)
         self._size: tuple[int, int] | None = None      # (width, height) of the stream
 
     def write(self, rgb: np.ndarray) -> None:
@@ -92,7 +93,7 @@ class VideoFile:
             if self.codec.even:
                 w, h = (w + 1) // 2 * 2, (h + 1) // 2 * 2
             self._size = (w, h)
-            self._stream.width, self._stream.height = self._size
+            self._context.width, self._context.height = self._size
         w, h = self._size
         if rgb.shape[:2] != (h, w):
             if rgb.shape[0] > h or rgb.shape[1] > w:
