@@ -5,7 +5,7 @@ Videos are written with PyAV:
 - `.mp4`, `.m4v`, `.mov` -> H.264 (libx264, yuv420p, CRF 20; an odd width or height is padded to even by
   repeating the last column/row; `+faststart`, the index before the data): plays in browsers and players.
 - `.avi`, `.mkv` -> FFV1 (pix_fmt bgr0, FFV1's RGB mode): lossless, every frame reads back bit-exact.
-PNG frames (`frames_dir`) are lossless RGB through OpenCV, as is the raw file. Frames in are RGB uint8 (H, W, 3).
+PNG frames (`frames_dir`, through OpenCV) and the raw file are lossless too. Frames in are RGB uint8 (H, W, 3).
 """
 from __future__ import annotations
 
@@ -65,13 +65,13 @@ def check_video_path(path: str) -> None:
 
 class VideoFile:
     """RGB uint8 frames (H, W, 3) into one video file through PyAV, the codec chosen by the extension
-    (VIDEO_CODECS). The file is created here; the first frame sets the picture size, later frames must
-    match it. `close()` flushes the encoder and finalises the file."""
+    (VIDEO_CODECS). The file is created here; the first frame sets the picture size (rounded up to even where
+    the codec needs it, the last row/column repeated), and no later frame may be larger. `close()` flushes the
+    encoder and finalises the file."""
 
     def __init__(self, path: str, fps: float):
         import av
         self.path, self.codec = str(path), codec_for(str(path))
-        self.frames = 0
         self._av = av
         try:
             self._container = av.open(self.path, "w", container_options=self.codec.container_options)
@@ -102,7 +102,6 @@ class VideoFile:
         frame = self._av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb, np.uint8), format="rgb24")
         for packet in self._stream.encode(frame):
             self._container.mux(packet)
-        self.frames += 1
 
     def close(self) -> None:
         if self._container is None:
