@@ -8,7 +8,8 @@ time by a millisecond or more; the tracker starts from frame 0 of the truth, the
 adaptation; the encoder's frame loop on a CPU of its own, demo.loopback_run.cpu_plan), one with --bundle 4, one
 with the CPUs left to the scheduler (--no-pin), one with the automatic (dlib) start, and 30 s of franck.mp4
 (automatic start) with one frame per message and with --bundle 4 when ../shared/data has it. Quick: one 4 s
-run of the default and one with --bundle 4.
+run of the default and one with --bundle 4. `run(quick, progress)`: progress (demo.benchmarks.progress) steps once
+per run.
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from demo.benchmarks.progress import Steps
 from demo.loopback_cli import embedded_default, loopback
 from demo.loopback_report import target_checks
 
@@ -74,28 +76,38 @@ def checks(r: dict) -> dict:
             for name, (value, limit, met) in target_checks(r).items()}
 
 
-def run(quick: bool) -> dict:
+def run(quick: bool, progress=None) -> dict:
     seconds = 4.0 if quick else 10.0
     runs = 1 if quick else 5
+    # the default material, each run of it, --bundle 4; the full run: unpinned, automatic start, franck.mp4 twice
+    steps = Steps(progress, 2 + runs + (0 if quick else 2 + 2 * int(FRANCK.exists())))
     common = dict(video=False, plots=False, progress=False)
     with tempfile.TemporaryDirectory(prefix="mbvp-loopback-") as tmp:
         video, _ = embedded_default(Path(tmp), seconds)
-        reports = [loopback(video, os.path.join(tmp, f"run{k}"), **common).report for k in range(runs)]
+        steps.step()
+        reports = []
+        for k in range(runs):
+            reports.append(loopback(video, os.path.join(tmp, f"run{k}"), **common).report)
+            steps.step()
         result = {"fps": 25.0, "seconds": seconds, "runs": runs, "synthetic": median_report(reports),
                   "synthetic_runs": [_compact(r) for r in reports]}
         bundled = loopback(video, os.path.join(tmp, "bundle4"), bundle=4, **common).report
         bundled.pop("outputs", None)
         result["synthetic_bundle4"] = bundled
+        steps.step()
         if not quick:
             unpinned = loopback(video, os.path.join(tmp, "unpinned"), pin=False, **common).report
             result["synthetic_unpinned"] = _compact(unpinned)
+            steps.step()
             auto = loopback(video, os.path.join(tmp, "auto"), auto_init=True, **common).report
             result["synthetic_automatic_start"] = _compact(auto)
+            steps.step()
             if FRANCK.exists():
                 for name, bundle in (("franck", 1), ("franck_bundle4", 4)):
                     r = loopback(str(FRANCK), os.path.join(tmp, name), seconds=30.0, bundle=bundle, **common).report
                     r.pop("outputs", None)
                     result[name] = r
+                    steps.step()
     result["targets"] = {key: checks(result[key]) for key in ("synthetic", "synthetic_bundle4", "franck",
                                                                "franck_bundle4") if key in result}
     result["all_targets_met"] = all(c["met"] for t in result["targets"].values() for c in t.values())

@@ -126,7 +126,7 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     assert len(text.splitlines()) < 30                                       # one screen
     checks = target_checks(report)
     assert checks["latency p50 (ms)"][2] and checks["latency p99 (ms)"][2]
-    assert not checks["bit rate (bit/s)"][2] and not checks["face PSNR (dB)"][2]     # 1320 bit/s, 28.1 dB
+    assert not checks["socket steady (bit/s)"][2] and not checks["face PSNR (dB)"][2]   # 60 kbit/s, 28.1 dB
     other = json.loads(json.dumps(report))
     other["latency_ms"]["p50"] = 10.5
     third = json.loads(json.dumps(report))
@@ -134,9 +134,10 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     med = median_report([report, other, third])
     assert med["latency_ms"]["p50"] == pytest.approx(6.5) and med["runs"] == 3
     from demo.benchmarks.loopback import checks as bench_checks
-    result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": bench_checks(med)}
+    result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": {"synthetic": bench_checks(med)}}
     md = markdown(result)
-    assert "| latency capture->rendered p50 (ms) | 6.500 | <= 8 | met |" in md
+    assert "| latency p50 (ms) | 6.50 met | <= 8 |" in md
+    assert "| face PSNR (dB) | 28.13 **not met** | >= 31 |" in md
 
 
 def test_socket_figures_split_the_steady_state_per_frame():

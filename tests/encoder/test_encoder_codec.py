@@ -103,7 +103,8 @@ def test_a_replayed_track_codes_its_quantised_rows_and_a_lost_face_freezes_the_p
     track = truth.__class__(truth.names, truth.params.copy(), truth.shape_names, truth.shape, truth.vertices,
                             truth.image_size, truth.fps, {"lost": np.zeros(FRAMES, bool)})
     track.tracker["lost"][10] = True
-    with Encoder((SIZE, SIZE), truth.fps, replay=track) as enc, Decoder() as dec:
+    plain = EncoderConfig(hysteresis=0.0)             # plain rounding: the decoder gets round(x / step) * step
+    with Encoder((SIZE, SIZE), truth.fps, plain, replay=track) as enc, Decoder() as dec:
         reports, rendered, _, _ = run_pair(frames, enc, dec)
     q = enc.info.quantiser
     assert len(rendered) == FRAMES                    # a replay is ready at once: every frame is sent

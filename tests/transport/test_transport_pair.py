@@ -14,6 +14,8 @@ from common.param_file import ParamTrack
 from common.params import GLOBAL_NAMES, PAPER_AUS
 from common.projection import FaceShape
 from child_process import PY, REPO, ChildProcess
+from encoder.codec import EncoderConfig
+from protocol.quantiser import Quantiser
 from protocol.session import free_tcp_endpoint
 
 W, H = 160, 120
@@ -99,7 +101,9 @@ def test_decoder_started_first_gets_every_frame_and_exact_parameters(tmp_path):
         s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
         assert d["seq"].tolist() == s["seq"].tolist() == list(range(n))
         truth = np.load(tmp_path / "truth.npz")["params"]
-        assert np.abs(d["params"] - truth).max() < 0.01            # within the quantiser steps
+        # the encoder's noise gate keeps a value until the input moves more than `hysteresis` steps from it
+        steps = Quantiser.default(PAPER_AUS, (W, H)).steps
+        assert np.all(np.abs(d["params"] - truth) <= (EncoderConfig.hysteresis + 1e-9) * steps + 1e-12)
         assert len(list((tmp_path / "png").glob("*.png"))) == n
         cap = cv2.VideoCapture(str(tmp_path / "out.mp4"))
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
