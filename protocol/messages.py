@@ -331,7 +331,7 @@ class StatsMessage:
         """Aggregate per-frame figures: `reports` is a non-empty sequence of (seq, psnr_db or None, ssim,
         encoder_ms, iterations, lost, reinitialised); PSNR is clipped to [0, 200] (identical images: inf)."""
         rows = list(reports)
-        measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and math.isfinite(p) and p > 0]
+        measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and not math.isnan(p) and p > 0]
         ms = sorted(r[3] for r in rows)
         tracked = [r[4] for r in rows if not r[5]]
         psnr = [min(p, PSNR_MAX) for p, _ in measured]
@@ -511,6 +511,9 @@ def _decode_compact(data: bytes):
         _need(head == COMPACT | COMPACT_STATS, f"reserved bits set in the stats head 0x{head:02x}")
         f = _STATS.unpack_from(data)
         (check,) = _STATS_CHECK.unpack_from(data, _STATS.size)
+        # values the fields would clamp are refused, so a decoded report encodes to the bytes it came from
+        _need(max(f[7], f[8]) <= PSNR_MAX * 100, f"stats PSNR {f[7]}, {f[8]} (0.01 dB) past {PSNR_MAX} dB")
+        _need(f[9] >= -32767, f"stats SSIM {f[9]} (1/32767) below -1")
         return StatsMessage(f[1], f[2], f[3], f[4], f[5], f[6], f[7] * 0.01, f[8] * 0.01, f[9] / 32767,
                             f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check)
     seq_low = head & (SEQ_MOD - 1)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.entropy import CodingError, RangeDecoder, RangeEncoder, unzigzag, zigzag
+from protocol.entropy import MAX_EG_PREFIX, CodingError, RangeDecoder, RangeEncoder, unzigzag, zigzag
 from protocol.messages import MAX_BUNDLE, SEQ_MOD, FramesMessage, InfoMessage, ProtocolError
 
 MASK32 = 0xFFFFFFFF
@@ -40,6 +40,7 @@ RESTATE = 32                                      # ... it does when the number 
 TIME_ORDER = 2                                    # Exp-Golomb order of |deviation| - 1 (ms)
 TIME_TOLERANCE_MS = 2                             # the encoder sends no deviation within this: the decoder's
 #                                                   capture times are within 2 ms (0.5 ms past it)
+MAX_DEVIATION_MS = (1 << (MAX_EG_PREFIX + TIME_ORDER + 1)) - (1 << TIME_ORDER)   # the most a decoder accepts
 MS = 1_000_000                                    # ns
 
 
@@ -247,7 +248,7 @@ class ParameterEncoder(_SessionCoding):
         return self._count >= self.bundle
 
     def next_is_intra(self) -> bool:
-        if self._model is None:
+        if self._model is None or self._pos >= self.info.intra_period:   # (the latter: a bundle > the period)
             return True
         return self._count == 0 and (self._requested or self._pos + self.bundle > self.info.intra_period)
 
@@ -256,14 +257,23 @@ class ParameterEncoder(_SessionCoding):
         the face is lost) captured at `capture_ns` (Unix ns) into the open message."""
         if self._count >= MAX_BUNDLE:
             raise ValueError(f"a frames message holds at most {MAX_BUNDLE} frames: flush first")
-        if self._enc is None:
-            self._enc, self._ctx, self._first = RangeEncoder(), _MessageContexts(), self.seq
-        enc, ctx, seq = self._enc, self._ctx, self.seq
+        seq = self.seq
         if q is None:
             kind = FrameKind.LOST
         else:
             q = self._check(q)
             kind = FrameKind.INTRA if self.next_is_intra() else FrameKind.PREDICTED
+        absolute = kind is FrameKind.INTRA or seq == 0      # else: relative to the previous frame's time
+        nominal = self.nominal_ns(seq) if absolute else self._last_ns + self.period_ns
+        deviation = int(round((int(capture_ns) - nominal) / MS))
+        if abs(int(capture_ns) - nominal) <= TIME_TOLERANCE_MS * MS:
+            deviation = 0                                   # on time, as far as a decoder needs to know
+        if abs(deviation) > MAX_DEVIATION_MS:
+            raise ValueError(f"capture time {capture_ns} ns is {deviation} ms from frame {seq}'s nominal time "
+                             f"(at most {MAX_DEVIATION_MS}; is info.first_capture_ns set?)")
+        if self._enc is None:
+            self._enc, self._ctx, self._first = RangeEncoder(), _MessageContexts(), seq
+        enc, ctx = self._enc, self._ctx
         enc.encode_bit(ctx.lost, 0, kind is FrameKind.LOST)
         if kind is not FrameKind.LOST:
             enc.encode_bit(ctx.intra, 0, kind is FrameKind.INTRA)
@@ -276,11 +286,6 @@ class ParameterEncoder(_SessionCoding):
                 enc.encode_direct(seq, 32)                  # a decoder can find its place here
                 self._stated = seq
         self._last_lost = kind is FrameKind.LOST
-        absolute = kind is FrameKind.INTRA or seq == 0      # else: relative to the previous frame's time
-        nominal = self.nominal_ns(seq) if absolute else self._last_ns + self.period_ns
-        deviation = int(round((int(capture_ns) - nominal) / MS))
-        if abs(int(capture_ns) - nominal) <= TIME_TOLERANCE_MS * MS:
-            deviation = 0                                   # on time, as far as a decoder needs to know
         _encode_time(enc, ctx, deviation)
         self._last_ns = nominal + deviation * MS
         if kind is FrameKind.INTRA:
