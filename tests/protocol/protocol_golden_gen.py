@@ -1,7 +1,8 @@
-"""Regenerate tests/protocol/golden_vectors.json: `python tests/protocol/protocol_golden_gen.py`.
+"""Regenerate tests/protocol/golden_vectors.json (protocol version 2): `python tests/protocol/protocol_golden_gen.py`.
 
-Only do this deliberately, for a new protocol version: the file is the interoperability reference that
-another implementation is checked against (test_protocol_golden.py verifies it both ways).
+Only do this deliberately, for a new protocol version: the file is the interoperability reference that another
+implementation is checked against (test_protocol_golden.py verifies it both ways). Two coded sequences: one frame
+per message (25 fps) and bundles of 4 (24 fps); `SINGLE` and `BUNDLED` list what each frame is there to cover.
 """
 import json
 import os
@@ -10,15 +11,72 @@ import sys
 import cv2
 import numpy as np
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."))
+sys.path[:0] = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", ".."),
+                os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")]
 
 from common.params import PAPER_AUS  # noqa: E402
 from protocol.messages import (CODEC_JPEG, VERSION, InfoMessage, StatsMessage, TextureMessage,  # noqa: E402
                                encode_message)
-from protocol.parameter_coder import ParameterDecoder, ParameterEncoder  # noqa: E402
+from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder  # noqa: E402
+from protocol_material import nominal_ns  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
-T0 = 1_700_000_000_000_000_000
+T0 = 1_700_000_000_000_000_000           # info's first capture time (Unix ns) of the single-frame sequence
+T1 = 1_700_000_100_000_000_000           # ... of the bundled one
+MS = 1_000_000
+
+# A protocol version 1 message (the v1 README's worked `stats` example): a v2 decoder must refuse it.
+V1_STATS_HEX = "4d42565001041b000000290000003d2c1b0a00000a420000783f00509a440000504006000245e62b26"
+
+# One frame per message, 25 fps, intra period 12. Per frame: (what it covers, face lost, capture offset in ms
+# from the nominal T0 + 40 ms k, request an intra frame before it, a large residual on jaw_drop). The encoder codes
+# a deviation only past 2 ms (TIME_TOLERANCE_MS) from the frame's nominal time.
+SINGLE = [
+    ("intra, the session's first frame (states its number); 0.2 ms late: on time", False, 0.2),
+    ("predicted, 1.5 ms late: within the tolerance, on time", False, 1.5),
+    ("predicted, 4.6 ms late: a deviation of +5 ms", False, 4.6),
+    ("predicted, 3.6 ms early (-4 ms); jaw_drop jumps 150 steps (the residual's Exp-Golomb escape)", False, 1.4,
+     "escape"),
+    ("predicted, on time", False, 1.0),
+    ("face lost right after a face: its message states its number (the 'stated' bit 1)", True, 1.0),
+    ("face lost again: not stated (the 'stated' bit 0); 1.5 ms late: on time", True, 2.5),
+    ("intra, the face found again; 3 ms late against its absolute nominal time", False, 3.2),
+    ("predicted, a multi-second stall: captured 3500 ms after its nominal time", False, 3503.2),
+    ("predicted, on time after the stall", False, 3503.2),
+    ("predicted, 3 ms late", False, 3506.0),
+    ("predicted, 3 ms early", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted", False, 3503.0),
+    ("predicted, the 11th after the intra frame: the last the intra period allows", False, 3503.0),
+    ("intra, periodic (intra period 12); the stall shows in its absolute deviation, +3503 ms", False, 3503.0),
+    ("predicted", False, 3503.0),
+]
+
+# Bundles of 4, 24 fps, intra period 12. Per message: its frames as (what it covers, face lost, capture offset in
+# ms from the nominal T1 + k / 24 s, request an intra frame before it).
+BUNDLED = [
+    [("intra, first (states its number)", False, 0.0), ("predicted, 3 ms late", False, 3.0),
+     ("predicted, on time", False, 3.0), ("predicted, 4 ms early", False, -1.0)],
+    [("predicted", False, -1.0), ("predicted", False, -1.0),
+     ("predicted: an intra frame was requested before it, deferred to the next message", False, -1.0, "request"),
+     ("predicted", False, -1.0)],
+    [("intra, the requested one, opening its message", False, 0.0), ("predicted", False, 0.0),
+     ("face lost in mid-bundle (no 'stated' bit: not a message's first frame)", True, 0.0),
+     ("intra in mid-bundle, the face found again", False, 0.0)],
+    [("predicted", False, 0.0), ("predicted, 1.8 ms late: within the tolerance, on time", False, 1.8),
+     ("predicted", False, 0.0), ("predicted", False, 0.0)],
+    [("predicted", False, 0.0)] * 3 + [("predicted, 8 frames after the intra frame", False, 0.0)],
+    [("intra, periodic: 9 + 4 frames would pass the intra period 12", False, 0.0), ("predicted", False, 0.0),
+     ("predicted", False, 0.0), ("predicted, 5 ms late", False, 5.0)],
+    [("face lost, first in its message, after a face: states its number", True, 5.0),
+     ("face lost", True, 5.0), ("intra, the face found again; 5 ms late against its absolute nominal time", False, 5.0),
+     ("predicted", False, 5.0)],
+    [("predicted", False, 5.0), ("predicted; the last message, flushed with 2 frames", False, 5.0)],
+]
 
 
 def info_fields(m: InfoMessage) -> dict:
@@ -28,50 +86,78 @@ def info_fields(m: InfoMessage) -> dict:
             "quantiser": [{"step": e.step, "step_hex": float(e.step).hex(), "limit": e.limit,
                            "predictor": e.predictor, "intra_order": e.intra_order} for e in m.quantiser.entries],
             "image_size": list(m.image_size), "fps": m.fps, "intra_period": m.intra_period,
-            "texture_size": list(m.texture_size)}
+            "texture_size": list(m.texture_size), "first_capture_ns": m.first_capture_ns}
+
+
+def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
+    """Code `messages` (lists of frame rows as in SINGLE/BUNDLED) and decode them back; the vectors of each."""
+    rng = np.random.default_rng(seed)
+    q = info.quantiser.quantise([0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1])
+    enc, dec = ParameterEncoder(info, bundle), ParameterDecoder(info)
+    out, frames, k = [], [], 0
+    for rows in messages:
+        first = len(frames)
+        for note, lost, offset_ms, *extra in rows:
+            q = np.clip(q + rng.integers(-3, 4, q.shape), -info.quantiser.limits, info.quantiser.limits)
+            if "escape" in extra:
+                q[6] += 150
+            if "request" in extra:
+                enc.request_intra()
+            capture_in = t0 + int(round(k * info.frame_ns)) + int(round(offset_ms * MS))
+            coded = enc.add(None if lost else q.copy(), capture_in)
+            nominal = nominal_ns(info, coded.seq, coded.kind, frames[-1]["capture_ns"] if k else None)
+            frames.append({"note": note, "seq": coded.seq, "kind": coded.kind.value,
+                           "deviation_ms": (coded.capture_ns - nominal) // MS,
+                           "request_intra_before": "request" in extra,
+                           "q": None if lost else [int(x) for x in q],
+                           "params": None if lost else [float(x) for x in info.quantiser.dequantise(q)],
+                           "capture_ns_in": capture_in, "capture_ns": coded.capture_ns})
+            k += 1
+        msg = enc.flush()
+        seq = dec.resolve(msg)
+        entries = dec.decode(msg, seq)
+        for f, e in zip(frames[first:], entries):
+            assert e.kind.value == f["kind"] and e.capture_ns == f["capture_ns"]
+            assert (e.q is None) == (f["q"] is None) and (e.q is None or e.q.tolist() == f["q"])
+        out.append({"hex": encode_message(msg).hex(), "seq": seq, "count": msg.count, "seq_low": msg.seq_low,
+                    "check": msg.check, "coded_hex": msg.coded.hex(), "states_seq": dec.states_seq(msg),
+                    "frames": frames[first:]})
+    assert dec.frames_missing == dec.frames_skipped == 0
+    return {"bundle": bundle, "messages": out}
 
 
 def main():
     info = InfoMessage.create(PAPER_AUS, (512, 384), 25.0, ("head_height", "mouth_width"), (0.0625, -0.125),
-                              intra_period=4, epoch=0x0A1B2C3D)
+                              intra_period=12, epoch=0x0A1B2C3D, first_capture_ns=T0)
+    info24 = InfoMessage.create(PAPER_AUS, (640, 480), 24.0, intra_period=12, texture_size=(0, 0),
+                                epoch=0x5EED0002, first_capture_ns=T1)
     tiny = np.zeros((8, 8, 3), np.uint8)
     tiny[2:6, 2:6] = (255, 128, 0)
     jpeg = cv2.imencode(".jpg", tiny, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg)
-    stats = StatsMessage(41, info.epoch, 34.5, 0.96875, 1234.5, 3.25, 6, 0x02)
-
-    # a short coded sequence: I P P P | I P lost | I P P, one large residual (escape) at frame 2
-    rng = np.random.default_rng(2024)
-    q = info.quantiser.quantise([0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1])
-    frames, enc, dec = [], ParameterEncoder(info), ParameterDecoder(info)
-    for k in range(10):
-        q = q + rng.integers(-3, 4, q.shape)
-        if k == 2:
-            q[6] += 200
-        lost = k == 6
-        force = k == 7
-        msg = enc.encode(None if lost else q, force_intra=force, capture_ns=T0 + 40_000_000 * k, face_lost=lost)
-        out = dec.decode_q(msg)
-        assert (out is None) == lost and (lost or np.array_equal(out, q))
-        frames.append({"hex": encode_message(msg).hex(), "seq": msg.seq, "epoch": msg.epoch,
-                       "capture_ns": msg.capture_ns, "flags": msg.flags, "intra_pos": msg.intra_pos,
-                       "coded_hex": msg.coded.hex(), "face_lost": lost, "force_intra": force,
-                       "q": None if lost else [int(x) for x in q],
-                       "params": None if lost else [float(x) for x in info.quantiser.dequantise(q)]})
+    stats = StatsMessage(seq=24, frames=25, measured=23, lost=2, reinitialised=1, refreshed=0, psnr_mean_db=34.56,
+                         psnr_min_db=29.1, ssim_mean=0.9375, encoder_ms_p50=3.25, encoder_ms_max=12.5,
+                         iterations_mean=4.2).signed(info.epoch)
+    stats_fields = {name: getattr(stats, name) for name in
+                    ("seq", "frames", "measured", "lost", "reinitialised", "refreshed", "psnr_mean_db", "psnr_min_db",
+                     "ssim_mean", "encoder_ms_p50", "encoder_ms_max", "iterations_mean", "check")}
+    single = coded_sequence(info, 1, [[row] for row in SINGLE], T0, 2024)
+    bundled = coded_sequence(info24, 4, BUNDLED, T1, 2025)
     doc = {
-        "about": "mbvp wire protocol golden vectors (protocol/README.md); regenerate only deliberately with "
-                 "python tests/protocol/protocol_golden_gen.py",
+        "about": "mbvp wire protocol version 2 golden vectors (protocol/README.md); regenerate only deliberately "
+                 "with python tests/protocol/protocol_golden_gen.py",
         "protocol_version": VERSION,
         "info": {"hex": encode_message(info).hex(), "fields": info_fields(info)},
+        "info_24fps": {"hex": encode_message(info24).hex(), "fields": info_fields(info24)},
         "texture": {"hex": encode_message(texture).hex(),
                     "fields": {"epoch": texture.epoch, "convention": texture.convention, "codec": texture.codec,
                                "width": texture.width, "height": texture.height, "data_hex": texture.data.hex()}},
-        "stats": {"hex": encode_message(stats).hex(),
-                  "fields": {"seq": stats.seq, "epoch": stats.epoch, "psnr_db": stats.psnr_db, "ssim": stats.ssim,
-                             "residual_energy": stats.residual_energy, "encoder_ms": stats.encoder_ms,
-                             "iterations": stats.iterations, "flags": stats.flags}},
-        "frame_sequence": {"info": "the info above", "frames": frames},
+        "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
+        "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
+        "frame_sequence": dict(info="info", **single),
+        "bundle_sequence": dict(info="info_24fps", **bundled),
     }
+    assert [f["kind"] for m in single["messages"] for f in m["frames"]].count(FrameKind.INTRA.value) == 3
     with open(OUT, "w") as fh:
         json.dump(doc, fh, indent=1)
         fh.write("\n")

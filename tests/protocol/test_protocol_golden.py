@@ -1,17 +1,20 @@
-"""The golden test vectors (golden_vectors.json, made by protocol_golden_gen.py) hold both ways: the hex
-decodes to the listed values, and the values encode to the very same bytes."""
+"""The protocol version 2 golden vectors (golden_vectors.json, made by protocol_golden_gen.py) hold both ways: the
+hex decodes to the listed values, and the values encode to the very same bytes; decoding each coded sequence
+gives the listed quantised values, capture times and the deviations the README's nominal-time rule implies."""
 import json
 import os
 
 import numpy as np
 import pytest
 
-from protocol import (FrameMessage, InfoMessage, ParameterDecoder, ParameterEncoder, StatsMessage, TextureMessage,
-                      check_info, decode_message, encode_message)
+from protocol import (VERSION, FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder,
+                      ProtocolError, StatsMessage, TextureMessage, check_info, decode_message, encode_message)
 from protocol.quantiser import Quantiser, QuantiserEntry
 from protocol.texture import decode_texture, image_dimensions
+from protocol_material import nominal_ns
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
+SEQUENCES = ("frame_sequence", "bundle_sequence")
 
 
 @pytest.fixture(scope="module")
@@ -26,11 +29,16 @@ def info_from_fields(f) -> InfoMessage:
                    for e in f["quantiser"]])
     return InfoMessage(f["epoch"], f["model_id"], f["model_checksum"], tuple(f["au_names"]), tuple(f["shape_names"]),
                        tuple(float.fromhex(h) for h in f["shape_hex"]), q, tuple(f["image_size"]), f["fps"],
-                       f["intra_period"], tuple(f["texture_size"]), f["protocol_version"])
+                       f["intra_period"], tuple(f["texture_size"]), f["first_capture_ns"], f["protocol_version"])
 
 
-def test_info_both_ways(golden):
-    g = golden["info"]
+def test_version(golden):
+    assert golden["protocol_version"] == VERSION == 2
+
+
+@pytest.mark.parametrize("name", ["info", "info_24fps"])
+def test_info_both_ways(golden, name):
+    g = golden[name]
     info = info_from_fields(g["fields"])
     assert encode_message(info).hex() == g["hex"]
     assert decode_message(bytes.fromhex(g["hex"])) == info
@@ -48,27 +56,69 @@ def test_texture_both_ways(golden):
 
 def test_stats_both_ways(golden):
     g, f = golden["stats"], golden["stats"]["fields"]
-    msg = StatsMessage(f["seq"], f["epoch"], f["psnr_db"], f["ssim"], f["residual_energy"], f["encoder_ms"],
-                       f["iterations"], f["flags"])
-    assert encode_message(msg).hex() == g["hex"]
-    assert decode_message(bytes.fromhex(g["hex"])) == msg
+    msg = StatsMessage(**{k: v for k, v in f.items() if k != "check"})
+    assert msg.signed(g["epoch"]).check == f["check"]
+    assert encode_message(msg.signed(g["epoch"])).hex() == g["hex"]
+    back = decode_message(bytes.fromhex(g["hex"]))
+    assert back == msg.signed(g["epoch"]) and back.matches(g["epoch"]) and not back.matches(g["epoch"] + 1)
 
 
-def test_frame_sequence_both_ways(golden):
-    info = decode_message(bytes.fromhex(golden["info"]["hex"]))
-    frames = golden["frame_sequence"]["frames"]
-    assert [f["flags"] & 3 for f in frames] == [1, 0, 0, 0, 1, 0, 2, 1, 0, 0]   # I P P P I P lost I P P
-    enc, dec = ParameterEncoder(info), ParameterDecoder(info)
-    for f in frames:
-        msg = decode_message(bytes.fromhex(f["hex"]))
-        assert msg == FrameMessage(f["seq"], f["epoch"], f["capture_ns"], f["flags"], f["intra_pos"],
-                                   bytes.fromhex(f["coded_hex"]))
-        q = dec.decode_q(msg)
-        if f["face_lost"]:
-            assert q is None
-            mine = enc.encode(None, capture_ns=f["capture_ns"], face_lost=True)
-        else:
-            assert q.tolist() == f["q"]
-            assert info.quantiser.dequantise(q).tolist() == f["params"]     # bit-identical float64
-            mine = enc.encode(np.array(f["q"], np.int64), force_intra=f["force_intra"], capture_ns=f["capture_ns"])
-        assert encode_message(mine).hex() == f["hex"]
+def test_v1_message_is_refused(golden):
+    with pytest.raises(ProtocolError, match=golden["v1_refused"]["reason"]):
+        decode_message(bytes.fromhex(golden["v1_refused"]["hex"]))
+
+
+def test_sequences_cover_what_the_readme_promises(golden):
+    single = [f for m in golden["frame_sequence"]["messages"] for f in m["frames"]]
+    assert "".join(f["kind"][0] for f in single) == "ipppplli" + "p" * 11 + "ip"   # periodic intra at 19
+    assert [m["states_seq"] for m in golden["frame_sequence"]["messages"][4:8]] == [False, True, False, True]
+    deviations = [f["deviation_ms"] for f in single]
+    assert min(deviations) < -2 and 2 < max(deviations[1:8]) and max(deviations) > 3000     # early, late, a stall
+    assert any(0 < f["capture_ns_in"] - f["capture_ns"] <= 2_000_000 for f in single)     # within the tolerance
+    bundles = golden["bundle_sequence"]["messages"]
+    assert [m["count"] for m in bundles] == [4] * 7 + [2]
+    assert [f["kind"][0] for f in bundles[2]["frames"]] == ["i", "p", "l", "i"]     # lost, then intra mid-bundle
+    assert bundles[1]["frames"][2]["request_intra_before"] and bundles[1]["frames"][2]["kind"] == "predicted"
+
+
+@pytest.mark.parametrize("name", SEQUENCES)
+def test_coded_sequence_decodes_to_the_listed_values(golden, name):
+    seq_doc = golden[name]
+    info = decode_message(bytes.fromhex(golden[seq_doc["info"]]["hex"]))
+    dec, previous = ParameterDecoder(info), None
+    for m in seq_doc["messages"]:
+        msg = decode_message(bytes.fromhex(m["hex"]))
+        assert msg == FramesMessage(m["seq_low"], m["count"], m["check"], bytes.fromhex(m["coded_hex"]))
+        assert msg == FramesMessage.make(info.epoch, m["seq"], m["count"], bytes.fromhex(m["coded_hex"]))
+        assert dec.states_seq(msg) == m["states_seq"]
+        seq = dec.resolve(msg)
+        assert seq == m["seq"]
+        entries = dec.decode(msg, seq)
+        assert len(entries) == m["count"]
+        for e, f in zip(entries, m["frames"]):
+            assert e.seq == f["seq"] and e.kind is FrameKind(f["kind"]) and e.capture_ns == f["capture_ns"]
+            nominal = nominal_ns(info, e.seq, e.kind, previous)                 # README 'Capture time'
+            assert e.capture_ns - nominal == f["deviation_ms"] * 1_000_000
+            error = abs(f["capture_ns_in"] - e.capture_ns)
+            assert error <= 2_000_000 and (f["deviation_ms"] == 0 or error <= 500_000)
+            previous = e.capture_ns
+            if f["q"] is None:
+                assert e.q is None and e.kind is FrameKind.LOST
+            else:
+                assert e.q.tolist() == f["q"]
+                assert dec.dequantise(e).tolist() == f["params"]          # bit-identical float64
+    assert dec.frames_missing == dec.frames_skipped == dec.frames_stale == 0
+
+
+@pytest.mark.parametrize("name", SEQUENCES)
+def test_listed_values_encode_to_the_same_bytes(golden, name):
+    seq_doc = golden[name]
+    info = info_from_fields(golden[seq_doc["info"]]["fields"])
+    enc = ParameterEncoder(info, seq_doc["bundle"])
+    for m in seq_doc["messages"]:
+        for f in m["frames"]:
+            if f["request_intra_before"]:
+                enc.request_intra()
+            coded = enc.add(None if f["q"] is None else np.array(f["q"], np.int64), f["capture_ns_in"])
+            assert (coded.seq, coded.kind.value, coded.capture_ns) == (f["seq"], f["kind"], f["capture_ns"])
+        assert encode_message(enc.flush()).hex() == m["hex"]
