@@ -128,6 +128,7 @@ AU_BOUNDS: dict[str, tuple[float, float]] = {
     "lip_corner_depressor": (-0.6, 0.8),
     "brow_lowerer": (-0.1, 0.45),
     "outer_brow_raiser": (-0.2, 0.8),
+    "eyes_closed": (-0.3, 1.0),          # 1: the upper lids meet the lower ones (EYELID_PAIRS)
 }
 DEFAULT_AU_BOUND = (-0.5, 0.5)
 # About 70 % of each shape unit's own fold-free range (measured one unit at a time), leaving room for
@@ -181,14 +182,16 @@ LAMBDA_ROTATION = 0.02
 # The mouth is a hole in the mesh, so lips pushed through each other overlap instead of flipping a
 # triangle: the inner-lip pairs (upper, lower) that coincide while the mouth is closed are checked apart.
 INNER_LIP_PAIRS = ((87, 40), (81, 83), (82, 84))
+# The eyes are holes too: (upper lid, lower lid) vertex pairs that meet when the eyes close (eyes_closed = 1).
+EYELID_PAIRS = ((98, 100), (106, 108), (97, 99), (105, 107))
 
 
 def fold_free(points, model: Candide | None = None) -> bool:
     """True when the shape `points` (113, 2|3, model units, frontal) neither folds a triangle nor pushes
-    the lower inner lip above the upper one."""
+    a lower inner lip above the upper one or a lower lid above the upper one."""
     p = np.asarray(points, float)
-    lips_ok = all(p[lower, 1] <= p[upper, 1] + 1e-9 for upper, lower in INNER_LIP_PAIRS)
-    return lips_ok and len(folded_triangles(p, model)) == 0
+    holes_ok = all(p[lower, 1] <= p[upper, 1] + 1e-9 for upper, lower in INNER_LIP_PAIRS + EYELID_PAIRS)
+    return holes_ok and len(folded_triangles(p, model)) == 0
 
 def _correspondence_matrix():
     c = np.zeros((68, 113))
@@ -284,9 +287,9 @@ def _similarity(src, dst, w):
     return c, theta, md - c * rot @ ms
 
 
-def _bounds(au_names, su_names=()):
-    """Box bounds of [pose, alpha, sigma]: rotations within +-1.2 rad (+-pi in-plane), AUs and SUs in
-    their fold-free ranges."""
+def parameter_bounds(au_names, su_names=()) -> tuple[np.ndarray, np.ndarray]:
+    """Box bounds (lo, hi) of [pose, alpha, sigma]: rotations within +-1.2 rad (+-pi in-plane), AUs and SUs
+    in their fold-free ranges (the fits here and the AAM search, encoder.aam)."""
     lo = [-1.2, -1.2, -np.pi, -0.95, -np.inf, -np.inf]
     hi = [1.2, 1.2, np.pi, 10.0, np.inf, np.inf]
     for names, table, default in ((au_names, AU_BOUNDS, DEFAULT_AU_BOUND), (su_names, SU_BOUNDS, DEFAULT_SU_BOUND)):
@@ -395,7 +398,7 @@ def fit_landmarks(points68, width, height, au_names=PAPER_AUS, su_names=FIT_SHAP
         return np.concatenate(rows), jac
 
     theta0 = np.concatenate([pose0, alpha0] + ([np.zeros(ns)] if fit_sigma else []))
-    lo, hi = _bounds(au_names, su_names if fit_sigma else ())
+    lo, hi = parameter_bounds(au_names, su_names if fit_sigma else ())
     theta, iterations = _levenberg_marquardt(residual_fn, theta0, lo, hi)
     params = FaceParams(theta[:6 + na], au_names)
     sig = theta[6 + na:] if fit_sigma else sigma_fixed
@@ -441,8 +444,8 @@ def fit_sequence(points_list, width, height, au_names=PAPER_AUS, su_names=FIT_SH
         return res, jac
 
     theta0 = np.concatenate([f.params.vector() for f in singles] + [np.mean([f.sigma for f in singles], 0)])
-    lo1, hi1 = _bounds(au_names)
-    lo_s, hi_s = _bounds((), su_names)
+    lo1, hi1 = parameter_bounds(au_names)
+    lo_s, hi_s = parameter_bounds((), su_names)
     lo = np.concatenate([np.tile(lo1, n), lo_s[6:]])
     hi = np.concatenate([np.tile(hi1, n), hi_s[6:]])
     theta, iterations = _levenberg_marquardt(residual_fn, theta0, lo, hi)

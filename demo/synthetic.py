@@ -32,6 +32,12 @@ SYLLABLE_HZ = (3.0, 5.0)       # syllable rate during an utterance
 UTTERANCE_S = (1.0, 3.0)
 PAUSE_S = (0.2, 0.8)
 JAW_PEAK = (0.2, 0.6)          # jaw_drop at a syllable's peak
+# Blinks (eyes_closed): about 18 a minute (people blink more while they talk), each a raised-cosine closure of 0.15-0.35 s to 0.8-1.0 (1: the
+# lids meet). Drawn from their own random stream, so the other AUs of a seed do not change with them.
+BLINK_HZ = 0.3
+BLINK_S = (0.15, 0.35)
+BLINK_PEAK = (0.8, 1.0)
+BLINK_STREAM = 1
 
 
 class FaceNotFound(ValueError):
@@ -168,10 +174,16 @@ def speech_aus(rng, t) -> dict[str, np.ndarray]:
     return {k: np.clip(v, *AU_BOUNDS[k]) for k, v in aus.items()}
 
 
+def blinks(rng, t) -> np.ndarray:
+    """eyes_closed over times t (seconds): Poisson blinks at BLINK_HZ, each closing the lids (nearly) fully."""
+    return np.clip(_bumps(rng, t, BLINK_HZ, BLINK_S, BLINK_PEAK), *AU_BOUNDS["eyes_closed"])
+
+
 def make_motion(frames: int, size: int, fps: float, seed: int, motion: str, shape: FaceShape) -> np.ndarray:
-    """The truth parameter rows (frames, 6 + 6) over GLOBAL_NAMES + PAPER_AUS: seeded semi-random pose
-    around the centre of the image (face about half the image height) and speech-like AUs. Every row is
-    fold-free for `shape` (AUs are shrunk towards 0 on a frame that would fold)."""
+    """The truth parameter rows (frames, 6 + n) over GLOBAL_NAMES + shape.au_names (PAPER_AUS for `demo
+    synth`; "eyes_closed" blinks): seeded semi-random pose around the centre of the image (face about half the image height),
+    speech-like AUs and blinks (an AU with no generator stays 0). Every row is fold-free for `shape` (AUs
+    are shrunk towards 0 on a frame that would fold)."""
     if motion not in MOTIONS:
         raise ValueError(f"motion must be one of {MOTIONS}, got {motion!r}")
     rng = np.random.default_rng(seed)
@@ -179,7 +191,7 @@ def make_motion(frames: int, size: int, fps: float, seed: int, motion: str, shap
     amp, freq = AMPLITUDE[motion], FREQUENCY_HZ[motion]
     used = shape.standard[shape.model.used_vertices()]
     centre = 0.5 * (used[:, :2].min(0) + used[:, :2].max(0))   # the face's bounding-box centre
-    p = np.zeros((frames, 6 + len(PAPER_AUS)))
+    p = np.zeros((frames, 6 + len(shape.au_names)))
     for k, name in enumerate(GLOBAL_NAMES[:4]):
         p[:, k] = _sinusoids(rng, t, amp[name], freq)
     if motion == "gentle":
@@ -190,7 +202,9 @@ def make_motion(frames: int, size: int, fps: float, seed: int, motion: str, shap
         p[:, 4:6] = _jumps(rng, frames, step, (amp["tx"], amp["ty"]))
     p[:, 4:6] -= centre * (1.0 + p[:, 3:4])                  # centred in the image
     aus = speech_aus(rng, t)
-    p[:, 6:] = np.stack([aus[n] for n in PAPER_AUS], 1)
+    aus["eyes_closed"] = blinks(np.random.default_rng((seed, BLINK_STREAM)), t)
+    for k, name in enumerate(shape.au_names):
+        p[:, 6 + k] = aus.get(name, 0.0)
     for i in range(frames):
         while not fold_free(shape.model_points(p[i, 6:])):
             p[i, 6:] *= 0.8
@@ -254,17 +268,17 @@ class SyntheticSequence:
 
 
 def make_sequence(face_rgb=None, frames: int = 120, size: int = 512, fps: float = 25.0, seed: int = 0,
-                  motion: str = "gentle", detector=None) -> SyntheticSequence:
-    """Fit the photo (default: `default_face()`), extract its texture and animate it (Sec. VIII).
-    Raises FaceNotFound when the photo has no face, ValueError for bad arguments."""
+                  motion: str = "gentle", detector=None, au_names=PAPER_AUS) -> SyntheticSequence:
+    """Fit the photo (default: `default_face()`), extract its texture and animate `au_names` (Sec. VIII; add
+    "eyes_closed" for blinks). Raises FaceNotFound when the photo has no face, ValueError for bad arguments."""
     if frames < 1 or size < 16 or fps <= 0:
         raise ValueError(f"need frames >= 1, size >= 16 and fps > 0, got {frames}, {size}, {fps}")
     source = fit_face(default_face() if face_rgb is None else face_rgb, detector)
     fit = source.fit
-    shape = FaceShape(None, PAPER_AUS, fit.su_names, fit.sigma)
+    shape = FaceShape(None, au_names, fit.su_names, fit.sigma)
     params = make_motion(frames, size, fps, seed, motion, shape)
     vertices = np.stack([shape.project(row, size, size) for row in params])
-    truth = ParamTrack(list(GLOBAL_NAMES + PAPER_AUS), params, list(fit.su_names), fit.sigma.copy(), vertices,
+    truth = ParamTrack(list(GLOBAL_NAMES + shape.au_names), params, list(fit.su_names), fit.sigma.copy(), vertices,
                        (size, size), float(fps))
     return SyntheticSequence(RenderedFrames(shape, params, source.texture, size), truth, source.texture,
                              source, motion, seed)
