@@ -178,8 +178,11 @@ class AamSearch:
     of ever smaller gains then costs neither its iterations nor the three failing evaluations."""
 
     def __init__(self, projection: ModelProjection, normaliser, texture, update: np.ndarray,
-                 max_iterations: int = DEFAULT_MAX_ITERATIONS, tolerance: float = 0.0):
+                 max_iterations: int = DEFAULT_MAX_ITERATIONS, tolerance: float = 0.0, bounds=None):
         self.tolerance = float(tolerance)
+        # (lo, hi) over p': each step of Eq. (13) is projected into the box (common.landmark_fit's fold-free
+        # AU ranges: lips and lids never cross, no triangle folds - Sec. IX's eyebrow complaint); None: none
+        self.bounds = None if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
         self.projection = projection
         self.normaliser = normaliser
         self.texture = texture
@@ -207,6 +210,8 @@ class AamSearch:
             res.iterations += 1
             for frac in STEP_FRACTIONS:                      # Eq. (13), k = 1, 2, 3
                 pk = p + frac * dp
+                if self.bounds is not None:
+                    pk = np.clip(pk, *self.bounds)
                 ek, dpk = self.evaluate(work, pk)
                 res.evaluations += 1
                 if ek < e:                                   # Eq. (14)-(15)

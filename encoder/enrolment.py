@@ -12,7 +12,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from common.landmark_fit import FIT_SHAPE_UNITS, LandmarkFit, fit_landmarks, fit_sequence
+from common.landmark_fit import FIT_SHAPE_UNITS, LandmarkFit, fit_landmarks, fit_sequence, parameter_bounds
 from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
 from common.warp import Normaliser
@@ -100,7 +100,7 @@ def learn(shape: FaceShape, frame_size, frames, params, config: TrackerConfig, n
         texture_model = TextureModel.train(textures, config.n_modes, mirror)
         update_matrix = UpdateMatrix.train(projection, normaliser, texture_model, works, params, config.h, config.K)
         search = AamSearch(projection, normaliser, texture_model, update_matrix.U, config.max_iterations,
-                           config.tolerance)
+                           config.tolerance, parameter_bounds(shape.au_names) if config.bounded else None)
         if round_ < refine:
             params = [search.run(wk, p).params for wk, p in zip(works, params)]
     model = PersonModel(shape, projection, texture_model, update_matrix, search, factor, config.colour)
@@ -211,6 +211,20 @@ class Enrolment:
 
     def add_tracked(self, index: int, frame: np.ndarray, params: np.ndarray) -> None:
         self.window.append(WindowFrame(index, frame.copy(), None, np.asarray(params, float)))
+
+    def anchor(self, landmark_fits: dict) -> None:
+        """Automatic start: the tracked fits follow the window's first fit, so they share its error; shift
+        them all by the mean difference, over the frames that have one, between their landmark fits
+        (`landmark_fits`: frame number -> p') and their tracked fits, in the rotations rx, ry and the AUs
+        (what one frame's landmarks leave noisy; translation, scale and rz are well fixed by the AAM), kept
+        in the fold-free box."""
+        pairs = [(landmark_fits[wf.index], wf.params) for wf in self.window if wf.index in landmark_fits]
+        if not pairs:
+            return
+        offset = np.mean([lm - tr for lm, tr in pairs], 0)
+        offset[2:6] = 0.0
+        lo, hi = parameter_bounds(self.config.au_names)
+        self.window = [wf._replace(params=np.clip(wf.params + offset, lo, hi)) for wf in self.window]
 
     def bootstrap(self, shape: FaceShape, frame: np.ndarray, p0: np.ndarray) -> PersonModel:
         """A first model from one frame at a given fit (the paper's manual first-frame adaptation)."""

@@ -27,7 +27,6 @@ from encoder.texture_model import mirror_permutation
 from encoder.tracker_config import InitialFit, TrackerConfig, load_initial_fit  # noqa: F401 (the tracker's API)
 
 
-
 @dataclass
 class FrameResult:
     """The tracker's answer for one frame."""
@@ -65,12 +64,12 @@ BETWEEN_EYES = CORRESPONDENCE[[36, 39, 42, 45]].mean(0)
 class AamTracker:
     """Tracks one face: `track(frame_rgb) -> FrameResult`, one call per frame.
 
-    Without `init`, the first `enrol_seconds` of frames with a face are landmarked and fitted one by one
-    (results flagged `enrolling`). Over the first `shape_seconds` of them one joint fit measures sigma (the
-    person's shape, Eq. 5); until then their results are `pending` (fitted alone), and once it is measured
-    their fits under it are handed over by `take_resolved`; later frames are fitted with that sigma. At the
-    end of the window encoder.enrolment refines the fits with a first AAM and learns the final person model;
-    their final results appear in `enrolment_results`. With `init` (frame 0's p' and sigma, e.g.
+    Without `init`, the frames with a face are landmarked and fitted (flagged `enrolling`) until, after
+    `shape_seconds`, one joint fit measures sigma (the person's shape, Eq. 5); until then results are `pending`.
+    With `config.bootstrap` a first model learnt at the first fit then tracks those frames (handed over by
+    `take_resolved`) and the rest of the `enrol_seconds` window, as with `init` below; else the window's frames
+    are fitted with that sigma and encoder.enrolment learns the model there. The window's final results are
+    `enrolment_results`. With `init` (frame 0's p' and sigma, e.g.
     `--init-from`), a first model is learnt on frame 0 alone, the rest of the window is tracked with it
     (bootstrapping), and the model is then learnt again on the window at the tracker's own fits.
     """
@@ -99,6 +98,8 @@ class AamTracker:
         self._matcher: BlockMatcher | None = None
         self._used = None
         self._resolved: list[tuple[int, FrameResult]] = []
+        self._window_start = 0                  # frame number of the enrolment window's first frame
+        self._landmark_fits: dict = {}          # automatic bootstrap: frame number -> its landmark fit
 
     # ---- public -----------------------------------------------------------------------------------
     @property
@@ -165,14 +166,12 @@ class AamTracker:
 
     @property
     def detector(self):
-        if self._detector is None:
-            self._detector = LandmarkDetector()
+        self._detector = self._detector or LandmarkDetector()
         return self._detector
 
     def reinitialise(self) -> None:
-        """Ask for a re-initialisation from the detector on the next frame (e.g. when the encoder's
-        analysis-by-synthesis sees a poor match): that frame's search from the previous fit and a search
-        from a fresh landmark fit compete, the better acceptable one is kept."""
+        """Ask for a re-initialisation from the detector on the next frame (e.g. the encoder's analysis-by-
+        synthesis sees a poor match): its search and one from a fresh landmark fit compete, the better wins."""
         if self.final:
             self._reinitialise_requested = True
 
@@ -180,7 +179,7 @@ class AamTracker:
         """End of input: if the enrolment window never filled (a short video), enrol on what it holds."""
         if self.final or self._enrolment is None or not self._enrolment.window:
             return
-        if self.init is None:
+        if self.model is None:
             self._start_tracking(self._enrolment.from_landmarks())
         else:
             self._start_tracking(self._enrolment.from_tracked(self.model.shape, self.model.threshold_info))
@@ -201,11 +200,11 @@ class AamTracker:
         if self.model is None and self.init is None:
             result = self._collect(frame)
         elif self.model is None:
-            result = self._bootstrap(frame)
+            result = self._bootstrap_window(frame, self._bootstrap(frame))
         else:
             result = self._step(frame)
-        if self._enrolment is not None and self.init is not None:
-            result = self._bootstrap_window(frame, result)
+            if self._enrolment is not None:
+                result = self._bootstrap_window(frame, result)
         result.ms = (time.perf_counter() - t0) * 1e3
         return result
 
@@ -315,6 +314,8 @@ class AamTracker:
                              pending=enrolment.shape is None)
         if enrolment.shape_due:
             fits = enrolment.measure_shape()
+            if self.config.bootstrap:
+                return self._bootstrap_landmarked()
             resolved = [(wf.index, FrameResult(FaceParams(p, self.au_names), enrolment.shape.project(p, w, h),
                                                float("nan"), 0, False, 0.0, enrolling=True))
                         for wf, p in zip(enrolment.window, fits)]
@@ -324,6 +325,28 @@ class AamTracker:
             self._start_tracking(enrolment.from_landmarks())
             result = self.enrolment_results[-1]
         return result
+
+    def _bootstrap_landmarked(self) -> FrameResult:
+        """Automatic start, shape just measured: as with a given start, a first model is learnt on the window's
+        first frame at its landmark fit and tracks the frames so far (handed over by `take_resolved`) and the
+        rest of the window, where the model is learnt again at the tracked fits: modes learnt from textures
+        the AAM registered consistently, not from independent landmark fits whose jitter they would absorb."""
+        enrolment = self._enrolment
+        window, enrolment.window = enrolment.window, []
+        self._window_start, first = window[0].index, window[0]
+        self._landmark_fits = {wf.index: wf.params for wf in window} if self.config.anchor else {}
+        self._set_model(enrolment.bootstrap(enrolment.shape, first.frame, first.params))
+        self._matcher = BlockMatcher.for_face(self.model.face_height(first.params), base=self.model.factor)
+        e, results = self.model.search.error(self.model.work(first.frame, first.params), first.params), []
+        for wf in window:
+            r = self._step(wf.frame) if results else self._accept(wf.frame, SearchResult(wf.params, e, 0, [], [], 1))
+            if not r.lost:
+                enrolment.add_tracked(wf.index, wf.frame, r.params.vector())
+            results.append((wf.index, r))
+        self._resolved = results[:-1]
+        if len(enrolment.window) >= enrolment.n_frames:
+            return self._bootstrap_window(window[-1].frame, results[-1][1], add=False)
+        return results[-1][1]
 
     def _bootstrap(self, frame) -> FrameResult:
         """`init` given: a first model learnt on frame 0 at the given fit, which is accepted as it is."""
@@ -335,16 +358,17 @@ class AamTracker:
         res = SearchResult(p0, self.model.search.error(self.model.work(frame, p0), p0), 0, [], [], 1)
         return self._accept(frame, res)
 
-    def _bootstrap_window(self, frame, result: FrameResult) -> FrameResult:
-        """`init` given: the window's tracked fits are kept; at its end the model is learnt again on them,
-        and this frame's result becomes its final fit."""
-        if not result.lost:
+    def _bootstrap_window(self, frame, result: FrameResult, add: bool = True) -> FrameResult:
+        """A first model tracks the window (given start, or the automatic one's bootstrap): the fits are kept;
+        at its end the model is learnt again on them, and this frame's result becomes its final fit."""
+        if add and not result.lost:
             self._enrolment.add_tracked(self._frame_index, frame, result.params.vector())
-        if self._frame_index + 1 < self._enrolment.n_frames:
+        if self._frame_index + 1 - self._window_start < self._enrolment.n_frames:
             return result
         if not self._enrolment.window:           # nothing tracked in the window: the frame-0 model stays
             self._enrolment = None
             return result
+        self._enrolment.anchor(self._landmark_fits)
         self._start_tracking(self._enrolment.from_tracked(self.model.shape, self.model.threshold_info))
         if self.enrolment_indices and self.enrolment_indices[-1] == self._frame_index:
             final = self.enrolment_results[-1]

@@ -39,6 +39,10 @@ class TrackerConfig:
     suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
     suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
     min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
+    bootstrap: bool = True                   # automatic start: the model of the window's first fit tracks the
+                                             # window, then is learnt again there (False: at the landmark fits)
+    anchor: bool = True                      # ... and its tracked fits are shifted to the landmark fits' mean
+    bounded: bool = True                     # the search stays in the fold-free AU box (False: the paper's)
 
     def __post_init__(self):
         self.au_names = tuple(self.au_names)

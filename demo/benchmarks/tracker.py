@@ -1,6 +1,7 @@
-"""Benchmark of the AAM tracker against the paper: Table II accuracy on synthetic sequences (Sec. VIII),
-Table I iterations with and without motion estimation and the every-third-frame test (Sec. VII), speed
-(Sec. VI), U training time (App. A) and the real video ../shared/data/franck.mp4 against dlib's landmarks.
+"""Benchmark of the AAM tracker against the paper: Table II accuracy on synthetic sequences (Sec. VIII) and the
+AUs' accuracy against the truth (issue 15), Table I iterations with and without motion estimation and the
+every-third-frame test (Sec. VII), speed (Sec. VI), U training time (App. A) and the real video
+../shared/data/franck.mp4 against dlib's landmarks.
 
 `run(quick)` returns JSON-serialisable figures; `markdown(result)` prints them beside the paper's numbers.
 """
@@ -135,6 +136,97 @@ def accuracy_and_iterations(quick: bool) -> dict:
     return out
 
 
+# Issue 15's targets for the automatic start on the synthetic protocol
+AU_TARGETS = {"corr_min": 0.8, "corr_mean": 0.9, "mae": 0.05, "rotation_rad": 0.03}
+AU_SEED = 2                # a gentle sequence whose first 10 s move every AU (brows and blinks included)
+EYES_CLOSED = "eyes_closed"
+
+
+def au_errors(est: np.ndarray, est_names, truth: np.ndarray, truth_names, skip_first: bool) -> dict:
+    """Per tracked AU: correlation with the truth (None where the truth hardly moves: std < 0.01), mean
+    absolute error and the truth's std; and the mean absolute rotation errors (rad)."""
+    first = 1 if skip_first else 0
+    truth_names = list(truth_names)
+    out = {"aus": {}}
+    for i, name in enumerate(est_names[6:]):
+        if name not in truth_names:
+            continue
+        e, t = est[first:, 6 + i], truth[first:, truth_names.index(name)]
+        moves = float(np.std(t)) >= 0.01 and float(np.std(e)) > 1e-9
+        out["aus"][name] = {"corr": float(np.corrcoef(e, t)[0, 1]) if moves else None,
+                            "mae": float(np.mean(np.abs(e - t))), "truth_std": float(np.std(t))}
+    for k, name in enumerate(("rx", "ry", "rz")):
+        out[name] = float(np.mean(np.abs(est[first:, k] - truth[first:, k])))
+    corrs = [a["corr"] for a in out["aus"].values() if a["corr"] is not None]
+    out["corr_mean"] = float(np.mean(corrs)) if corrs else None
+    out["corr_min"] = float(np.min(corrs)) if corrs else None
+    out["mae_max"] = float(max(a["mae"] for a in out["aus"].values())) if out["aus"] else None
+    return out
+
+
+def au_accuracy(quick: bool) -> dict:
+    """Issue 15's evaluation: the tracked AUs and the pose against the truth, automatic start and truth start
+    (frame 0), on gentle synthetic 512x512 sequences of the three faces (seed AU_SEED, with blinks; quick: two
+    faces, 10 s; full: 20 s). Runs: the default tracker; the previous automatic enrolment (the model learnt
+    at the window's landmark fits, unbounded search); and the default set plus eyes_closed."""
+    from common.params import PAPER_AUS
+    from demo.synthetic import make_sequence
+    n = 250 if quick else 500
+    runs = (("auto", False, {}), ("truth", True, {}),
+            ("auto, landmark-fit enrolment", False, {"bootstrap": False, "bounded": False}),
+            ("auto + eyes_closed", False, {"au_names": PAPER_AUS + (EYES_CLOSED,)}),
+            ("truth + eyes_closed", True, {"au_names": PAPER_AUS + (EYES_CLOSED,)}))
+    out = {"frames": n, "seed": AU_SEED, "faces": {}}
+    for name, photo in faces()[: (2 if quick else 3)]:
+        seq = make_sequence(photo, frames=n, size=512, seed=AU_SEED, motion="gentle",
+                            au_names=PAPER_AUS + (EYES_CLOSED,))
+        frames = list(seq.frames)
+        seq.close()
+        truth = seq.truth
+        entry = {}
+        for label, from_truth, config in runs:
+            est, results, tracker = track_sequence(frames, (512, 512), truth.fps,
+                                                   _initial(truth) if from_truth else None, **config)
+            after = _after_enrolment(results, tracker)
+            entry[label] = au_errors(est, tracker.names, truth.params, truth.names, from_truth)
+            entry[label].update(lost=int(sum(r.lost for r in results)),
+                                ms_per_frame_median=float(np.median([r.ms for r in after])) if after else 0.0)
+        out["faces"][name] = entry
+    return out
+
+
+def au_markdown(acc: dict) -> list[str]:
+    """The AU evaluation's table (au_accuracy)."""
+    aus = []
+    for entry in acc["faces"].values():
+        for run in entry.values():
+            aus += [a for a in run["aus"] if a not in aus]
+    t = AU_TARGETS
+    lines = ["", f"AU accuracy (issue 15): correlation / mean absolute error of each tracked AU against the truth, "
+             f"and rotation errors (rad), gentle synthetic 512x512 sequences of {acc['frames']} frames (seed "
+             f"{acc['seed']}, with blinks). Targets for the automatic start: each correlation >= {t['corr_min']}, "
+             f"their mean >= {t['corr_mean']}, MAE <= {t['mae']}, rx, ry <= {t['rotation_rad']}.", "",
+             "| face | run | " + " | ".join(aus) + " | mean corr | rx | ry | rz | lost | ms/frame |",
+             "|---|---|" + "---|" * (len(aus) + 6)]
+    for face, entry in acc["faces"].items():
+        for label, run in entry.items():
+            cells = []
+            for a in aus:
+                if a not in run["aus"]:
+                    cells.append("")
+                    continue
+                c = run["aus"][a]["corr"]
+                cells.append(f"{'n/a' if c is None else f'{c:.2f}'} / {run['aus'][a]['mae']:.3f}")
+            mean = run["corr_mean"]
+            lines.append(f"| {face} | {label} | " + " | ".join(cells) + f" | {'' if mean is None else f'{mean:.3f}'} "
+                         f"| {run['rx']:.3f} | {run['ry']:.3f} | {run['rz']:.3f} | {run['lost']} | "
+                         f"{run['ms_per_frame_median']:.2f} |")
+    lines.append("")
+    lines.append("n/a: the truth hardly moves (std < 0.01). `auto, landmark-fit enrolment` is the automatic start "
+                 "before issue 15 (model learnt at the window's landmark fits, unbounded search).")
+    return lines
+
+
 def speed(quick: bool) -> dict:
     """`measure_speed` in a child process with single-threaded BLAS, as `encoder track` runs the tracker
     (its matrices are small; on a shared machine spinning BLAS threads distort the figures)."""
@@ -252,8 +344,8 @@ def franck(quick: bool) -> dict:
 
 def run(quick: bool = False) -> dict:
     t0 = time.perf_counter()
-    result = {"quick": bool(quick), "synthetic": accuracy_and_iterations(quick), "speed": speed(quick),
-              "training": training(quick), "franck": franck(quick)}
+    result = {"quick": bool(quick), "synthetic": accuracy_and_iterations(quick), "au_accuracy": au_accuracy(quick),
+              "speed": speed(quick), "training": training(quick), "franck": franck(quick)}
     result["seconds"] = time.perf_counter() - t0
     return result
 
@@ -281,6 +373,8 @@ def markdown(result: dict) -> str:
     lines.append(f"| target | | | <= {TARGETS['rotation_rad']} | <= {TARGETS['rotation_rad']} | "
                  f"<= {TARGETS['rotation_rad']} | <= {TARGETS['scale']} | <= {TARGETS['translation_px']} | "
                  f"<= {TARGETS['translation_px']} | | |")
+    if "au_accuracy" in result:
+        lines += au_markdown(result["au_accuracy"])
     lines += ["", "Table I: iterations per frame (after enrolment) without and with motion estimation:", "",
               "| sequence | without ME | with ME | improvement |", "|---|---|---|---|"]
     for face, entry in syn["faces"].items():
