@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import signal
 import sys
 import threading
@@ -78,6 +79,17 @@ class ZenohOptions:
     mode: str = "peer"
     scout: bool = False
     config_file: str | None = None
+
+
+def pin_this_thread(cpu: int | None, option: str = "--frame-cpu") -> None:
+    """Run the calling thread (and the threads it starts later) on CPU `cpu` alone; None: leave it. A CPU this
+    process may not use is an InputError naming `option`."""
+    if cpu is None:
+        return
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+    except OSError as e:
+        raise InputError(f"{option} {cpu}: {e.strerror}") from None
 
 
 def add_zenoh_arguments(parser) -> None:

@@ -16,6 +16,7 @@ regularly so a frame waiting for a lost predecessor is released in time.
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +30,8 @@ from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage
 from protocol.session import Delivery, Presence
+
+TEXTURE_WAIT_S = 1.0     # longest a decoded frame waits for its epoch's declared texture before it is drawn without
 
 
 @dataclass
@@ -58,7 +61,11 @@ class Decoder:
     events (SetupNeeded, EpochStarted, TextureArrived, EncoderLeft) out, in the order they happen.
 
     `render=False` decodes the parameters without drawing (rgb and mask are None). Rendering belongs to the
-    thread that made the Decoder: call it from one thread."""
+    thread that made the Decoder: call it from one thread.
+
+    A frame decoded before the texture its epoch's info declares (it travels on another key and may come later,
+    or by query) is held, up to TEXTURE_WAIT_S, and drawn textured when the texture comes: the picture the
+    encoder's analysis-by-synthesis measured, not an untextured face."""
 
     def __init__(self, reorder_frames: int = 8, reorder_ms: float = 100.0, render: bool = True, model=None,
                  report: DecoderReport | None = None):
@@ -67,6 +74,7 @@ class Decoder:
         self.render = bool(render)
         self.model = self.receiver.model
         self.animator: FaceAnimator | None = None
+        self._held: deque = deque()     # (DecodedFrame, held since) waiting for the epoch's texture
         if self.render:
             with Renderer(64, 64, self.model) as r:      # the GL context and the face program, made now
                 r.render_params(FaceShape(self.model), np.zeros(12))
@@ -92,11 +100,18 @@ class Decoder:
 
     def poll(self, now: float | None = None) -> list:
         """Frames whose wait for a missing predecessor has run out."""
-        return self._show(self.receiver.poll(time.time() if now is None else now))
+        now = time.time() if now is None else now
+        out = self._show(self.receiver.poll(now))
+        if self._held and now - self._held[0][1] > TEXTURE_WAIT_S:
+            self.report.frames_drawn_before_texture += len(self._held)
+            out += self._release_held()              # the texture is late: show the face moving without it
+        return out
 
     def flush(self) -> list:
-        """Everything the reorder buffer still holds (end of session)."""
-        return self._show(self.receiver.flush())
+        """Everything the reorder buffer still holds (end of session), and any frame still held for the texture."""
+        out = self._show(self.receiver.flush())
+        self.report.frames_drawn_before_texture += len(self._held)
+        return out + self._release_held()
 
     def close(self) -> None:
         if self.animator is not None:
@@ -109,26 +124,46 @@ class Decoder:
     def __exit__(self, *exc):
         self.close()
 
+    def _waiting_for_texture(self) -> bool:
+        a = self.animator
+        return a is not None and not a.textured and tuple(a.info.texture_size) != (0, 0)
+
+    def _release_held(self) -> list:
+        out = []
+        while self._held:
+            shown = self._draw(self._held.popleft()[0])
+            if shown is not None:
+                out.append(shown)
+        return out
+
     def _show(self, items) -> list:
         out = []
         for item in items:
             if isinstance(item, DecodedFrame):
+                if self._waiting_for_texture():
+                    self._held.append((item, time.time()))
+                    continue
                 shown = self._draw(item)
                 if shown is not None:
                     out.append(shown)
                 continue
             if isinstance(item, EpochStarted) and self.render:
+                self.report.frames_drawn_before_texture += len(self._held)
+                out += self._release_held()              # the old epoch's frames, with the old epoch's face
                 if self.animator is not None:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
             elif isinstance(item, TextureArrived) and self.animator is not None:
                 self.animator.set_texture(item.texture)
+                out.append(item)
+                out += self._release_held()              # drawn now, textured, in their order
+                continue
             out.append(item)
         return out
 
     def _draw(self, f: DecodedFrame) -> RenderedFrame | None:
-        info = self.info
+        info = self.animator.info if self.animator is not None else self.info
         if info is None or f.epoch != info.epoch:
             return None          # not this epoch's (cannot happen in the Receiver's order; defensive)
         if f.params is None and not f.face_lost:     # before the first decodable (intra) frame of this epoch

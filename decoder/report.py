@@ -35,6 +35,7 @@ class DecoderReport:
         self.frames_frozen = 0            # rendered with the last good face (gap before an intra, face lost)
         self.frames_face_lost = 0
         self.frames_waiting_intra = 0     # received before the first decodable frame of an epoch (late join)
+        self.frames_drawn_before_texture = 0   # held TEXTURE_WAIT_S for the epoch's texture, then drawn without it
         self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
         self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
         self.setup_bytes = 0              # info + texture messages accepted
@@ -107,6 +108,7 @@ class DecoderReport:
             "frames_frozen": self.frames_frozen,
             "frames_face_lost": self.frames_face_lost,
             "frames_waiting_intra": self.frames_waiting_intra,
+            "frames_drawn_before_texture": self.frames_drawn_before_texture,
             "fps": finite(fps),
             "bitrate_bps": finite(8.0 * self.coded_bytes / duration) if duration > 0 else 0.0,
             "wire_bitrate_bps": finite(8.0 * self.wire_bytes / duration) if duration > 0 else 0.0,

@@ -14,7 +14,8 @@ import sys
 import threading
 import time
 
-from common.cli import ArgumentParser, InputError, add_zenoh_arguments, run, stop_on_signals, zenoh_options
+from common.cli import (ArgumentParser, InputError, add_zenoh_arguments, pin_this_thread, run, stop_on_signals,
+                        zenoh_options)
 from common.param_file import load_track
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
@@ -224,11 +225,7 @@ def main(argv=None) -> int:
         saver = SourceRecorder(args.save_source, encoder.frame_size) if args.save_source else None
         record = SendRecord() if args.record else None
         with encoder, open_session(config) as zs, EncoderPublisher(zs, args.session, args.zenoh_timestamps) as pub:
-            if args.frame_cpu is not None:
-                try:
-                    os.sched_setaffinity(0, {args.frame_cpu})     # this thread only: Zenoh's run elsewhere
-                except OSError as e:
-                    raise InputError(f"--frame-cpu {args.frame_cpu}: {e.strerror}") from None
+            pin_this_thread(args.frame_cpu)        # the frame loop only: Zenoh's threads, started first, run elsewhere
             totals = stream(args, encoder, frames_of(source, replay), pub, live, stop, record, saver)
             pub.close(linger=args.linger)
     finally:

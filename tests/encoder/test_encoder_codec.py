@@ -2,6 +2,7 @@
 through both draws exactly the encoder's prediction; replays, face-lost frames, intra requests, the texture
 refresh after a lighting change, bad bytes at the decoder."""
 import math
+import time
 
 import numpy as np
 import pytest
@@ -221,3 +222,31 @@ def test_a_camera_drops_the_frames_before_the_face_and_a_short_input_is_flushed(
         end = enc.flush()
         assert end.session_started and [r.source_index for r in end.frames] == list(range(3, 9))
         assert enc.feed.dropped == 3 and all(r.params is not None for r in end.frames)
+
+
+def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_encoder_measured(tracked):
+    """The texture travels on its own key and may come after the first frames (a loaded machine, a query):
+    those frames are held and drawn textured when it arrives, so the decoder still shows what the encoder's
+    analysis-by-synthesis measured; without a texture they are drawn after TEXTURE_WAIT_S."""
+    from decoder.codec import TEXTURE_WAIT_S
+    frames, _, enc, _, (reports, _, _, packets) = tracked
+    texture = next(p for p in packets if p.kind is MessageKind.TEXTURE)
+    late = [p for p in packets if p.kind is not MessageKind.TEXTURE]
+    with Decoder() as dec:
+        early = [item for p in late[:6] for item in dec.decode(p.data, p.kind)]
+        assert not any(isinstance(i, RenderedFrame) for i in early)          # held, not drawn untextured
+        out = dec.decode(texture.data, texture.kind)
+        shown = [i for i in out if isinstance(i, RenderedFrame)]
+        assert isinstance(out[0], TextureArrived) and [s.frame.seq for s in shown] == list(range(len(shown)))
+        assert len(shown) >= 4
+        for s in shown:
+            sent = reports[s.frame.seq]
+            r = face_residual(frames[sent.source_index], s.rgb, outline(enc, s))
+            assert r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
+        assert dec.report.frames_drawn_before_texture == 0
+    with Decoder() as dec:                                                    # the texture never comes
+        held = [item for p in late[:6] for item in dec.decode(p.data, p.kind, recv_time=100.0)]
+        assert not any(isinstance(i, RenderedFrame) for i in held)
+        waited = [i for i in dec.poll(now=time.time() + TEXTURE_WAIT_S + 0.5) if isinstance(i, RenderedFrame)]
+        assert len(waited) >= 4 and dec.report.frames_drawn_before_texture == len(waited)
+        assert all(w.rgb.any() for w in waited)          # the face is drawn (untextured) rather than not at all
