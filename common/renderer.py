@@ -1,5 +1,6 @@
 """The one off-screen renderer of the textured Candide model (moderngl over EGL): synthesis (Sec. VIII),
-the encoder's analysis-by-synthesis and the decoder all draw faces with it (paper Sec. II / Fig. 1).
+the encoder's analysis-by-synthesis and the decoder all draw faces with it (paper Sec. II / Fig. 1), in front of
+the scene around the face when one is set (common.scene, Sec. VI.C), with a feathered edge.
 
 Texture coordinates are `common.warp.texture_coords`, so rendering texture T at p and normalising the
 render at the same projected vertices (Eq. 7) gives T back. Pixel convention as in `common.warp`: vertex
@@ -16,6 +17,7 @@ import numpy as np
 
 from common.candide import Candide, default_model
 from common.projection import FaceShape, vertex_bounds
+from common.scene import FEATHER_SIZE, feather_map
 from common.warp import texture_coords
 
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
@@ -54,12 +56,38 @@ void main() {
 _FACE_FS = """
 #version 330
 uniform sampler2D face_texture;
+uniform sampler2D feather;
+uniform bool feathered;
 in vec2 v_uv;
 out vec4 colour;
 void main() {
-    colour = vec4(texture(face_texture, v_uv).rgb, 1.0);    // alpha 1 = face: the mask is the alpha channel
+    // alpha > 0 = face: the mask is the alpha channel. In front of a scene the face's edge fades into it
+    // (blending by alpha); the least alpha, 1/255, keeps the edge in the mask
+    float a = feathered ? max(texture(feather, v_uv).r, 1.0 / 255.0) : 1.0;
+    colour = vec4(texture(face_texture, v_uv).rgb, a);
 }
 """
+_SCENE_VS = """
+#version 330
+uniform vec2 size;
+in vec2 in_pos;      // pixels, v down
+in vec2 in_uv;
+out vec2 v_uv;
+void main() {
+    gl_Position = vec4(2.0 * in_pos.x / size.x - 1.0, 2.0 * in_pos.y / size.y - 1.0, 0.0, 1.0);
+    v_uv = in_uv;
+}
+"""
+_SCENE_FS = """
+#version 330
+uniform sampler2D scene;
+in vec2 v_uv;
+out vec4 colour;
+void main() {
+    colour = vec4(texture(scene, v_uv).rgb, 0.0);     // alpha 0: not face
+}
+"""
+
 _BACKGROUND_VS = """
 #version 330
 in vec2 in_corner;
@@ -97,7 +125,8 @@ def context():
 def _program(name: str):
     ctx = context()
     if name not in ctx.extra:
-        vs, fs = {"face": (_FACE_VS, _FACE_FS), "background": (_BACKGROUND_VS, _BACKGROUND_FS)}[name]
+        vs, fs = {"face": (_FACE_VS, _FACE_FS), "background": (_BACKGROUND_VS, _BACKGROUND_FS),
+                  "scene": (_SCENE_VS, _SCENE_FS)}[name]
         ctx.extra[name] = ctx.program(vertex_shader=vs, fragment_shader=fs)
     return ctx.extra[name]
 
@@ -156,6 +185,10 @@ class Renderer:
         self._texture_size = None
         self._background_tex = None
         self._background_vao = None
+        self._scene = None                   # (mesh, texture, position buffer, uv buffer, index buffer, vao) or None
+        self._feather = ctx.texture((FEATHER_SIZE, FEATHER_SIZE), 1, feather_map(self.model).tobytes(), dtype="f4")
+        self._feather.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self._feather.repeat_x = self._feather.repeat_y = False
         self._gl = moderngl                  # the module, for its constants in the per-frame calls
         self._linear = moderngl.LINEAR
         self._released = False
@@ -188,6 +221,38 @@ class Renderer:
         else:
             self._texture.write(texture, alignment=1)
 
+    def set_scene(self, image: np.ndarray | None, mesh=None) -> None:
+        """The scene around the face (common.scene.SceneMesh `mesh`, textured with RGB uint8 `image`, any size),
+        drawn behind the face in every render from now on, the face's edge fading into it; None: black again."""
+        self._check()
+        self._release_scene()
+        if image is None:
+            return
+        image = np.ascontiguousarray(image, dtype=np.uint8)
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"scene must be RGB (h, w, 3), got {image.shape}")
+        if tuple(mesh.frame_size) != (self.width, self.height):
+            raise ValueError(f"scene mesh for {mesh.frame_size}, renderer is {self.width}x{self.height}")
+        tex = self.ctx.texture((image.shape[1], image.shape[0]), 3, image, alignment=1)
+        tex.filter = (self._linear, self._linear)
+        tex.repeat_x = tex.repeat_y = False
+        pos = self.ctx.buffer(reserve=mesh.n_vertices * 8, dynamic=True)
+        uv = self.ctx.buffer(np.ascontiguousarray(mesh.texcoords, np.float32).tobytes())
+        ibo = self.ctx.buffer(np.ascontiguousarray(mesh.triangles, np.int32).tobytes())
+        vao = self.ctx.vertex_array(_program("scene"), [(pos, "2f", "in_pos"), (uv, "2f", "in_uv")],
+                                    index_buffer=ibo, index_element_size=4)
+        self._scene = (mesh, tex, pos, uv, ibo, vao)
+
+    @property
+    def has_scene(self) -> bool:
+        return self._scene is not None
+
+    def _release_scene(self) -> None:
+        if self._scene is not None:
+            for obj in self._scene[1:]:
+                obj.release()
+            self._scene = None
+
     def _set_background(self, background: np.ndarray) -> None:
         bg = np.ascontiguousarray(background, dtype=np.uint8)
         if bg.shape != (self.height, self.width, 3):
@@ -212,14 +277,33 @@ class Renderer:
         self._positions[:, 2] = depth
         self._vbo.write(self._positions)
 
+    def _draw_scene(self, vertices) -> None:
+        """The scene's mesh placed by the face at `vertices` (113, 2), behind everything (no depth test)."""
+        mesh, tex, pos, _, _, vao = self._scene
+        pos.write(np.ascontiguousarray(mesh.vertices(vertices), np.float32))
+        self.ctx.disable(self._gl.DEPTH_TEST)
+        program = _program("scene")
+        program["size"].value = (float(self.width), float(self.height))
+        program["scene"].value = 3
+        tex.use(location=3)
+        vao.render(self._gl.TRIANGLES)
+
     def _draw_face(self) -> None:
-        self.ctx.enable(self._gl.DEPTH_TEST)
+        gl = self._gl
+        self.ctx.enable(gl.DEPTH_TEST)
         program = self._face_program          # shared by every Renderer: set this one's uniforms each frame
         program["size"].value = (float(self.width), float(self.height))
         program["depth_scale"].value = DEPTH_SCALE
         program["face_texture"].value = 0
+        program["feather"].value = 2
+        program["feathered"].value = self._scene is not None
         self._texture.use(location=0)
-        self._vao.render(self._gl.TRIANGLES)
+        self._feather.use(location=2)
+        if self._scene is not None:           # colour: face over scene by alpha; alpha: the face's coverage
+            self.ctx.enable(gl.BLEND)
+            self.ctx.blend_func = gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA, gl.ONE, gl.ONE_MINUS_SRC_ALPHA
+        self._vao.render(gl.TRIANGLES)
+        self.ctx.disable(gl.BLEND)
 
     def render(self, vertices, depth, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Draw the face at projected `vertices` (113, 2) pixels with `depth` (113,) model-unit z towards the
@@ -235,6 +319,8 @@ class Renderer:
             self.ctx.disable(self._gl.DEPTH_TEST)
             self._background_tex.use(location=1)
             self._background_vao.render(self._gl.TRIANGLE_STRIP)
+        if self._scene is not None:
+            self._draw_scene(vertices)
         self._draw_face()
         self.fbo.read_into(self._rgba, components=4, alignment=1)
         return _split(self._rgba)
@@ -250,9 +336,9 @@ class Renderer:
                          margin, align)
 
     def render_region(self, vertices, depth, margin: int = 0, align: int = 1):
-        """`render` on black, restricted to `face_box(vertices, margin, align)`: only that box is cleared, drawn
-        and read back, and its pixels are those of the full render (the scissor clips fragments, it does
-        not move them). Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
+        """`render` (on black or the scene), restricted to `face_box(vertices, margin, align)`: only that box is
+        cleared, drawn and read back, and its pixels are those of the full render (the scissor clips fragments, it
+        does not move them). Returns (frame crop RGB uint8, mask crop bool, (rows, cols) slices), or None when
         the box misses the frame. A 512x512 read-back costs more than the drawing, and the face covers a
         fraction of the frame."""
         region = self.render_region_rgba(vertices, depth, margin, align)
@@ -276,6 +362,8 @@ class Renderer:
         self.fbo.use()
         self.fbo.scissor = viewport
         self.fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=viewport)
+        if self._scene is not None:
+            self._draw_scene(vertices)
         self._draw_face()
         self.fbo.scissor = None
         h, w = viewport[3], viewport[2]
@@ -294,8 +382,9 @@ class Renderer:
         if self._released:
             return
         self._released = True
-        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._depth_rb,
-                    self._texture, self._background_tex, self._background_vao,
+        self._release_scene()
+        for obj in (self._feather, self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb,
+                    self._depth_rb, self._texture, self._background_tex, self._background_vao,
                     getattr(self, "_background_vbo", None)):
             if obj is not None:
                 obj.release()

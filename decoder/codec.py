@@ -24,14 +24,15 @@ import numpy as np
 from common.projection import FaceShape
 from common.renderer import Renderer
 from decoder.animator import FaceAnimator
-from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, Receiver, SetupNeeded,  # noqa: F401
-                              TextureArrived)
+from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, Receiver, SceneArrived,  # noqa: F401
+                              SetupNeeded, TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage
 from protocol.session import Delivery, Presence
 
-TEXTURE_WAIT_S = 1.0     # longest a decoded frame waits for its epoch's declared texture before it is drawn without
+TEXTURE_WAIT_S = 1.0     # longest a decoded frame waits for its epoch's declared texture (and scene) before it is
+#                          drawn without
 
 
 @dataclass
@@ -58,14 +59,14 @@ class RenderedFrame:
 
 class Decoder:
     """Message bytes in (`decode`, or `deliver` for what a Zenoh subscription hands over), RenderedFrames and
-    events (SetupNeeded, EpochStarted, TextureArrived, EncoderLeft) out, in the order they happen.
+    events (SetupNeeded, EpochStarted, TextureArrived, SceneArrived, EncoderLeft) out, in the order they happen.
 
     `render=False` decodes the parameters without drawing (rgb and mask are None). Rendering belongs to the
     thread that made the Decoder: call it from one thread.
 
-    A frame decoded before the texture its epoch's info declares (it travels on another key and may come later,
-    or by query) is held, up to TEXTURE_WAIT_S, and drawn textured when the texture comes: the picture the
-    encoder's analysis-by-synthesis measured, not an untextured face."""
+    A frame decoded before the texture or scene its epoch's info declares (they travel on other keys and may
+    come later, or by query) is held, up to TEXTURE_WAIT_S, and drawn when they have come: the picture the
+    encoder's analysis-by-synthesis measured, not an untextured face on black."""
 
     def __init__(self, reorder_frames: int = 8, reorder_ms: float = 100.0, render: bool = True, model=None,
                  report: DecoderReport | None = None):
@@ -124,9 +125,10 @@ class Decoder:
     def __exit__(self, *exc):
         self.close()
 
-    def _waiting_for_texture(self) -> bool:
+    def _waiting_for_setup(self) -> bool:
         a = self.animator
-        return a is not None and not a.textured and tuple(a.info.texture_size) != (0, 0)
+        return a is not None and ((not a.textured and tuple(a.info.texture_size) != (0, 0))
+                                  or (not a.has_scene and tuple(a.info.scene_size) != (0, 0)))
 
     def _release_held(self) -> list:
         out = []
@@ -140,7 +142,7 @@ class Decoder:
         out = []
         for item in items:
             if isinstance(item, DecodedFrame):
-                if self._waiting_for_texture():
+                if self._waiting_for_setup():
                     self._held.append((item, time.time()))
                     continue
                 shown = self._draw(item)
@@ -154,10 +156,14 @@ class Decoder:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
-            elif isinstance(item, TextureArrived) and self.animator is not None:
-                self.animator.set_texture(item.texture)
+            elif isinstance(item, (TextureArrived, SceneArrived)) and self.animator is not None:
+                if isinstance(item, TextureArrived):
+                    self.animator.set_texture(item.texture)
+                else:
+                    self.animator.set_scene(item.image, item.params, item.number)
                 out.append(item)
-                out += self._release_held()              # drawn now, textured, in their order
+                if not self._waiting_for_setup():
+                    out += self._release_held()          # drawn now, as the encoder predicted, in their order
                 continue
             out.append(item)
         return out

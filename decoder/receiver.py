@@ -1,4 +1,4 @@
-"""The decoder's receiving state machine: session setup (info, texture), encoder epochs, the reorder buffer and
+"""The decoder's receiving state machine: session setup (info, scene, texture), encoder epochs, the reorder buffer and
 the parameter decoder, turning samples from Zenoh into decoded frames in order (the decoder half of Fig. 1).
 
 Every sample is checked: a message that does not parse, that arrived on the wrong key, that belongs to a
@@ -14,8 +14,8 @@ import numpy as np
 
 from common.candide import default_model
 from decoder.jitter_buffer import ReorderBuffer
-from protocol.messages import (FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
-                               decode_message)
+from protocol.messages import (FramesMessage, InfoMessage, ProtocolError, SceneMessage, StatsMessage, TextureMessage,
+                               check_info, decode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder
 from protocol.session import Delivery, Presence
 from protocol.texture import decode_texture
@@ -28,7 +28,7 @@ EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its in
 # ---- events: what the caller acts on, in order with the frames ------------------------------------------
 @dataclass(frozen=True)
 class SetupNeeded:
-    """Ask the encoder's queryables for info and texture (`urgent`: no session is followed yet)."""
+    """Ask the encoder's queryables for the setup: info, scene, texture (`urgent`: no session is followed yet)."""
 
     urgent: bool
 
@@ -48,11 +48,21 @@ class TextureArrived:
 
 
 @dataclass(frozen=True)
+class SceneArrived:
+    """The current epoch's scene around the face (RGB uint8, decoded) and the parameters p the face had in it
+    (common.scene places the scene's mesh from them); `number`: the epoch's scene count (0 first)."""
+
+    image: np.ndarray
+    params: np.ndarray
+    number: int
+
+
+@dataclass(frozen=True)
 class EncoderLeft:
     """The encoder's liveliness token went away (it closed, was killed, or the link went down)."""
 
 
-Event = SetupNeeded | EpochStarted | TextureArrived | EncoderLeft
+Event = SetupNeeded | EpochStarted | TextureArrived | SceneArrived | EncoderLeft
 
 
 @dataclass
@@ -79,6 +89,7 @@ class Epoch:
         self.id = info.epoch
         self.coder = ParameterDecoder(info)
         self.texture = None            # RGB image, once the texture message came
+        self.scene = None              # the latest SceneArrived
         self.last_params = None
         self.last_time = (0, info.first_capture_ns)    # (seq, capture ns) of the last frame whose time is known
 
@@ -105,10 +116,10 @@ class Receiver:
         self._out: list = []
         self.lost_before = 0              # gaps counted in epochs already left
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
-        self._pending_textures = {}       # epoch id -> TextureMessage that came before its info
+        self._pending = {}                # epoch id -> {message type: (message, Delivery)} that came before its info
         self._early: list = []            # frames messages that came before any info
-        self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_texture, FramesMessage: self._on_frames,
-                          StatsMessage: self._on_stats}
+        self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_picture, SceneMessage: self._on_picture,
+                          FramesMessage: self._on_frames, StatsMessage: self._on_stats}
 
     # ---------------------------------------------------------------------------------------- intake
     def handle(self, d: Delivery | Presence) -> list:
@@ -178,31 +189,45 @@ class Receiver:
         self._out.append(EpochStarted(info))
         log.info("following encoder epoch %08x: %dx%d at %g fps, %d parameters, intra every %d frames",
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
-        tex = self._pending_textures.pop(info.epoch, None)
-        self._pending_textures.clear()
-        if tex is not None:
-            self._set_texture(*tex)
-        elif info.texture_size != (0, 0):
-            self._out.append(SetupNeeded(urgent=False))   # make sure the texture comes, by query if need be
+        pending = self._pending.pop(info.epoch, {})
+        self._pending.clear()
+        for msg, fd in (pending.get(t) for t in (SceneMessage, TextureMessage) if t in pending):
+            self._set_picture(msg, fd)
+        if ((info.texture_size != (0, 0) and TextureMessage not in pending)
+                or (info.scene_size != (0, 0) and SceneMessage not in pending)):
+            self._out.append(SetupNeeded(urgent=False))   # make sure they come, by query if need be
         early, self._early = self._early, []
         for msg, fd in early:
             self._on_frames(msg, fd)
 
-    def _on_texture(self, msg, d: Delivery) -> None:
+    def _on_picture(self, msg, d: Delivery) -> None:
+        """A texture or scene: kept for its epoch's info when that has not come yet (newest of each kind)."""
         if self.epoch is None or msg.epoch != self.epoch.id:
-            self._pending_textures[msg.epoch] = (msg, d)   # its info may still be on the way
-            if len(self._pending_textures) > 4:
-                self._pending_textures.pop(next(iter(self._pending_textures)))
+            self._pending.setdefault(msg.epoch, {})[type(msg)] = (msg, d)   # its info may still be on the way
+            if len(self._pending) > 4:
+                self._pending.pop(next(iter(self._pending)))
             return
-        self._set_texture(msg, d)
+        self._set_picture(msg, d)
 
-    def _set_texture(self, msg, d: Delivery) -> None:
+    def _set_picture(self, msg, d: Delivery) -> None:
+        info = self.epoch.info
+        if isinstance(msg, SceneMessage):
+            if len(msg.params) != info.n_params:
+                return self._reject(d, f"a scene with {len(msg.params)} parameters for a session of {info.n_params}")
+            if self.epoch.scene is not None and ((msg.number - self.epoch.scene.number) & 0xFFFF) >= 0x8000:
+                return self._reject(d, f"scene {msg.number} is older than scene {self.epoch.scene.number}")
         try:
-            self.epoch.texture = decode_texture(msg)
+            image = decode_texture(msg)
         except ProtocolError as e:
             return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
-        self._out.append(TextureArrived(self.epoch.texture))
+        if isinstance(msg, SceneMessage):
+            self.epoch.scene = SceneArrived(image, np.asarray(msg.params, np.float64), msg.number)
+            self.report.scenes += 1
+            self._out.append(self.epoch.scene)
+        else:
+            self.epoch.texture = image
+            self._out.append(TextureArrived(image))
 
     def _on_stats(self, msg: StatsMessage, d: Delivery) -> None:
         if self.epoch is None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import outline_mask
+from common.quality import outline_mask, psnr, ssim
 from decoder.report import percentiles
 from encoder.analysis_by_synthesis import face_residual
 
@@ -30,8 +30,11 @@ TARGETS = {"latency_p50_ms": 8.0,             # 6, one frame per message
            "socket_bundle4_bps": 2000.0,      # 14, --bundle 4
            "coded_stream_bps": 2500.0,        # 15, parameters + appearance, the setup amortised over 60 s
            "psnr_db": 31.0, "ssim": 0.90,     # 15, over the model's filled outline
-           "encoder_ms_per_frame": 5.0}       # 15, analysis-by-synthesis included
-AMORTISE_S = 60.0          # one-time bytes (info, texture) spread over a 60 s call
+           "encoder_ms_per_frame": 5.0,       # 15, analysis-by-synthesis included
+           "frame_psnr_db": 32.0, "frame_ssim": 0.90,   # 16, the whole picture
+           "socket_amortised_bps": 6000.0,    # 16, steady state + the setup (scene included) over 60 s
+           "socket_amortised_bundle4_bps": 4000.0}
+AMORTISE_S = 60.0          # one-time bytes (info, texture, scene) spread over a 60 s call
 FIDELITY_DB = 0.1          # decoder PSNR = encoder prediction within this (same renderer, parameters, texture)
 
 
@@ -120,6 +123,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                       sigma=np.asarray(sent["shape"], float))
     decoder_psnr = np.full(n_sent, np.nan)
     decoder_ssim = np.full(n_sent, np.nan)
+    frame_psnr = np.full(n_sent, np.nan)      # the whole picture (issue 16), every decoded frame
+    frame_ssim = np.full(n_sent, np.nan)
     decoded_params = np.full((n_sent, len(names)), np.nan)
     order = sorted(range(len(dseq)), key=lambda k: src_of.get(int(dseq[k]), -1))
     outline = shape.model.used_vertices()
@@ -138,6 +143,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         if image is None:
             break
         decoded = np.asarray(rendered[k])
+        frame_psnr[row_of[s]] = min(psnr(image, decoded), 200.0)
+        frame_ssim[row_of[s]] = ssim(image, decoded)
         if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
             if on_frame is not None:
                 on_frame(image, decoded, np.zeros((h, w), bool))
@@ -167,6 +174,9 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     duration = n_sent / rate if rate > 0 else 0.0
     per_s = (lambda b: 8.0 * b / duration) if duration > 0 else (lambda b: 0.0)
     refresh_bytes = int(sent["refresh_bytes"])
+    scene_bytes = int(sent["scene_bytes"]) if "scene_bytes" in sent.files else 0
+    scene_refresh_bytes = int(sent["scene_refresh_bytes"]) if "scene_refresh_bytes" in sent.files else 0
+    setup_bytes = int(sent["info_bytes"]) + int(sent["texture_bytes"]) + scene_bytes
     tracked = ~sent["lost"].astype(bool)
     loop = json.loads(str(sent["quality_loop"])) if "quality_loop" in sent.files else None
     flags = sent["flags"].astype(np.int64)
@@ -179,10 +189,13 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "bitrate_bps": per_s(coded_bytes),
         "wire_bitrate_bps": per_s(wire_bytes),
         "texture_bytes": int(sent["texture_bytes"]),
-        "setup_bytes": int(sent["info_bytes"]) + int(sent["texture_bytes"]),
+        "setup_bytes": setup_bytes,
+        "scene_bytes": scene_bytes,
         "latency_ms": dict(drep["latency_ms"]),
         "startup_ms": float(drep.get("startup_ms", 0.0)),
         "psnr_db": _stat(decoder_psnr),
+        "frame_psnr_db": _stat(frame_psnr),
+        "frame_ssim": float(np.nanmean(frame_ssim)) if np.isfinite(frame_ssim).any() else 0.0,
         "encoder_residual_psnr_db": _stat(enc_psnr),
         "encoder_ms_per_frame": _p50_p99(sent["total_ms"]),
         "decoder_ms_per_frame": dict(drep["decoder_ms_per_frame"]),
@@ -208,9 +221,10 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "transport_ms": dict(drep.get("transport_ms", {})),
         "texture_refreshes": int(sent["refresh_seq"].size),
         "texture_refresh_bytes": refresh_bytes,
-        "total_bitrate_bps": per_s(coded_bytes + refresh_bytes),
-        "coded_stream_bps": per_s(coded_bytes + refresh_bytes) + 8.0 * (int(sent["info_bytes"])
-                                                                       + int(sent["texture_bytes"])) / AMORTISE_S,
+        "scene_refreshes": int(sent["scene_refresh_seq"].size) if "scene_refresh_seq" in sent.files else 0,
+        "scene_refresh_bytes": scene_refresh_bytes,
+        "total_bitrate_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes),
+        "coded_stream_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes) + 8.0 * setup_bytes / AMORTISE_S,
         "reinitialisations": int(np.count_nonzero(flags & 0x02)),
         "quality_loop": loop,
         "initialisation": initialisation,
@@ -219,6 +233,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     }
     if getattr(files, "link", None) is not None and files.link.exists():
         report.update(socket_figures(json.loads(files.link.read_text()), sent, report["startup_ms"], duration))
+        # the steady state with the one-time setup (info, texture, scene) spread over AMORTISE_S (issue 16)
+        report["socket_bitrate_amortised_bps"] = report["socket_bitrate_steady_bps"] + 8.0 * setup_bytes / AMORTISE_S
     truth_rows = None
     truth_names: list = []
     if truth is not None:
@@ -266,10 +282,11 @@ def socket_figures(link: dict, sent, startup_ms: float, duration: float) -> dict
     coded = float(sent["coded_bytes"][k0:k1].sum())
     headers = float(sent["wire_bytes"][k0:k1].sum()) - coded
     stats = float(sent["stats_bytes"][k0:k1].sum()) if "stats_bytes" in sent.files else 0.0
+    refreshes = float(sent["refreshes_after_bytes"][k0:k1].sum()) if "refreshes_after_bytes" in sent.files else 0.0
     out.update({"socket_bitrate_steady_bps": 8.0 * socket_bytes / (t1 - t0), "socket_steady_window_s": t1 - t0,
                 "socket_bytes_per_frame": {"coded_parameters": coded / n, "our_headers": headers / n,
-                                           "stats": stats / n,
-                                           "zenoh": (socket_bytes - coded - headers - stats) / n,
+                                           "stats": stats / n, "refreshes": refreshes / n,
+                                           "zenoh": (socket_bytes - coded - headers - stats - refreshes) / n,
                                            "total": socket_bytes / n, "frames": n}})
     return out
 
@@ -314,6 +331,14 @@ def target_checks(report: dict) -> dict:
         "decoder = encoder PSNR (dB)": (report["psnr_fidelity_db"]["max_abs_diff"], f"<= {FIDELITY_DB:g}",
                                         report["psnr_fidelity_db"]["max_abs_diff"] <= FIDELITY_DB),
     }
+    if "frame_psnr_db" in report:
+        amortised_limit = TARGETS["socket_amortised_bps"] if single else TARGETS["socket_amortised_bundle4_bps"]
+        amortised = report.get("socket_bitrate_amortised_bps", math.nan)
+        rows["whole frame PSNR (dB)"] = (report["frame_psnr_db"]["mean"], f">= {TARGETS['frame_psnr_db']:g}",
+                                         report["frame_psnr_db"]["mean"] >= TARGETS["frame_psnr_db"])
+        rows["whole frame SSIM"] = (report["frame_ssim"], f">= {TARGETS['frame_ssim']:g}",
+                                    report["frame_ssim"] >= TARGETS["frame_ssim"])
+        rows["socket + setup/60 s (bit/s)"] = (amortised, f"<= {amortised_limit:g}", amortised <= amortised_limit)
     if single:
         rows["latency p50 (ms)"] = (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"])
         rows["latency p99 (ms)"] = (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"])
@@ -329,27 +354,29 @@ def summary_table(report: dict, title: str = "") -> str:
         ("frames sent / received / lost", f"{r['frames_sent']} / {r['frames_received']} / {r['frames_lost']}"),
         ("frame rate (fps)", f"{r['fps']:.2f} received, {r['nominal_fps']:g} nominal"),
         ("bit rate, coded parameters", f"{r['bitrate_bps']:.0f} bit/s ({r['coded_bytes']} bytes in "
-                                        f"{r['duration_s']:.2f} s)"),
-        ("bit rate on the wire (headers)", f"{r['wire_bitrate_bps']:.0f} bit/s"),
+                                        f"{r['duration_s']:.2f} s; {r['wire_bitrate_bps']:.0f} with our headers)"),
         ("bit rate on the socket", f"{r.get('socket_bitrate_steady_bps', 0):.0f} bit/s steady ("
                                    f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included)"),
-        ("texture / setup bytes", f"{r['texture_bytes']} / {r['setup_bytes']}"),
-        ("texture refreshes", f"{r['texture_refreshes']} ({r['texture_refresh_bytes']} bytes; params + "
-                              f"refreshes {r['total_bitrate_bps']:.0f} bit/s)"),
+        ("texture / scene / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / {r['setup_bytes']}"),
+        ("texture / scene refreshes", f"{r['texture_refreshes']} / {r.get('scene_refreshes', 0)} ("
+                                      f"{r['texture_refresh_bytes'] + r.get('scene_refresh_bytes', 0)} bytes; "
+                                      f"params + refreshes {r['total_bitrate_bps']:.0f} bit/s)"),
         ("start-up: first frame's latency (ms)", f"{r['startup_ms']:.1f} (frame {r['first_source_index']} of the "
                                                 f"source; {r['frames_startup']} frames held for the start)"),
         ("latency capture->rendered (ms)", f"p50 {lat['p50']:.2f}  p95 {lat['p95']:.2f}  p99 {lat['p99']:.2f}  "
                                           f"max {lat['max']:.2f} (steady state)"),
         ("face PSNR, decoder (dB)", f"mean {r['psnr_db']['mean']:.2f}  min {r['psnr_db']['min']:.2f}  "
                                     f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
+        ("whole frame PSNR, decoder (dB)", f"mean {r['frame_psnr_db']['mean']:.2f}  min "
+                                           f"{r['frame_psnr_db']['min']:.2f}  (SSIM {r['frame_ssim']:.3f})"),
         ("face PSNR, encoder predicted (dB)", f"mean {r['encoder_residual_psnr_db']['mean']:.2f}  "
-                                              f"min {r['encoder_residual_psnr_db']['min']:.2f}"),
-        ("decoder vs prediction (dB)", f"max |diff| {fid['max_abs_diff']:.4f} over {fid['frames']} frames"),
+                                              f"min {r['encoder_residual_psnr_db']['min']:.2f}; decoder - prediction "
+                                              f"max |diff| {fid['max_abs_diff']:.4f} over {fid['frames']} frames"),
         ("encoder ms/frame (track+code+A-b-S)", f"p50 {enc['p50']:.2f}  p99 {enc['p99']:.2f}  (analysis "
                                                 f"p50 {r['encoder_analysis_ms_per_frame']['p50']:.2f})"),
         ("decoder ms/frame (in->rendered)", f"p50 {dec['p50']:.2f}  p99 {dec['p99']:.2f}"),
-        ("AAM iterations per frame", f"{r['iterations_per_frame']:.2f}"),
-        ("re-initialisations / face lost", f"{r['reinitialisations']} / {r['frames_face_lost']} frames"),
+        ("AAM iterations; re-inits / face lost", f"{r['iterations_per_frame']:.2f} per frame; "
+                                                 f"{r['reinitialisations']} / {r['frames_face_lost']} frames"),
         ("initialisation", r["initialisation"]),
     ]
     if "cpus" in r:
@@ -364,7 +391,7 @@ def summary_table(report: dict, title: str = "") -> str:
     width = max(len(k) for k, _ in rows)
     lines = [title] if title else []
     lines += [f"  {k:<{width}}  {v}" for k, v in rows]
-    lines.append(f"  targets (issues 6, 14, 15; {'one frame' if r.get('bundle', 1) == 1 else str(r['bundle']) + ' frames'}"
+    lines.append(f"  targets (issues 6, 14, 15, 16; {'one frame' if r.get('bundle', 1) == 1 else str(r['bundle']) + ' frames'}"
                  " per message):")
     for name, (value, limit, met) in target_checks(r).items():
         lines.append(f"    {name:<28} {value:10.3f}   {limit:<8} {_check(met)}")

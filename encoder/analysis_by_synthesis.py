@@ -1,9 +1,10 @@
 """Analysis-by-synthesis (paper Sec. II.A, Fig. 1): the encoder's copy of the decoder, and what it acts on.
 
 Renders exactly what the decoder will show - dequantised parameters, the texture after its compression,
-the common Renderer - and compares it with the source frame over the face region a viewer sees (the filled
-outline of the model, mouth opening and eyes included: common.quality.outline_mask): PSNR, SSIM, residual
-energy.
+the scene around the face (encoder.scene_capture), the common Renderer - and compares it with the source frame
+over the face region a viewer sees (the filled outline of the model, mouth opening and eyes included:
+common.quality.outline_mask): PSNR, SSIM, residual energy; and now and then over the whole frame
+(`compare_frame`, the scene's check).
 The QualityLoop turns that residual into actions: re-initialise the tracker, or refresh the texture.
 
 How the loop decides (per frame, after the frame is published):
@@ -33,7 +34,7 @@ import numpy as np
 
 from common.projection import FaceShape
 from common.fused_quality import box_figures, prepare as prepare_figures
-from common.quality import SSIM_RADIUS, outline_mask, psnr_from_mse, ssim_scale
+from common.quality import SSIM_RADIUS, outline_mask, psnr, psnr_from_mse, ssim_scale
 from common.renderer import Renderer, grown_box
 
 
@@ -118,10 +119,16 @@ class AnalysisBySynthesis:
         self.renderer = Renderer(self.width, self.height, shape.model)
         self.renderer.set_texture(decoded_texture)
         self.outline = shape.model.used_vertices()      # the vertices whose outline is the face region
+        self.scene_mesh = None
 
     def set_texture(self, decoded_texture: np.ndarray) -> None:
         """A texture refresh: the decoder will use this texture from now on."""
         self.renderer.set_texture(decoded_texture)
+
+    def set_scene(self, decoded_scene: np.ndarray, mesh) -> None:
+        """The scene the decoder draws behind the face from now on (its decoded image and its mesh)."""
+        self.renderer.set_scene(decoded_scene, mesh)
+        self.scene_mesh = mesh
 
     def synthesise(self, params) -> tuple[np.ndarray, np.ndarray]:
         """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, the face
@@ -145,8 +152,29 @@ class AnalysisBySynthesis:
         mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
         return _residual(source_rgb, box, rgba, mask, self.min_face_pixels, f)
 
+    def compare_frame(self, source_rgb: np.ndarray, params) -> FrameResidual:
+        """The whole frame the decoder draws for `params` against `source_rgb`: PSNR over the frame and outside
+        the face's outline (the scene's part), and how many of the scene mesh's triangles the face's motion has
+        folded over."""
+        vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
+        frame, _ = self.renderer.render(vertices, depth)
+        face = outline_mask(vertices, self.outline, (self.height, self.width))
+        folded = self.scene_mesh.folded(vertices) if self.scene_mesh is not None else 0
+        return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face)
+
     def close(self) -> None:
         self.renderer.release()
+
+
+@dataclass(frozen=True)
+class FrameResidual:
+    """The whole decoded frame against the source: PSNR over the frame, outside the face, folded scene triangles,
+    and the face's region (its filled outline) in it."""
+
+    psnr_db: float
+    background_psnr_db: float
+    folded: int
+    face: np.ndarray
 
 
 # --------------------------------------------------------------------------------------- acting on it

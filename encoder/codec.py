@@ -1,8 +1,9 @@
 """The encoder half of Fig. 1 as a codec object: frames in, the protocol's messages out (paper Sec. II).
 
 `Encoder` owns the parameter feed (the AAM tracker of Sec. IV-VII, or a recorded track), the quantiser and
-the parameter coder, the one-time texture, the analysis-by-synthesis (Sec. II.A: it renders what the
-decoder will show) and the QualityLoop, and acts on the loop's verdicts itself. No Zenoh, no files.
+the parameter coder, the one-time texture and scene (Sec. VI.C), the analysis-by-synthesis (Sec. II.A: it
+renders what the decoder will show), the QualityLoop and the SceneWatch, and acts on their verdicts itself. No
+Zenoh, no files.
 
     encoder = Encoder(frame_size, fps)
     for frame in frames:                      # RGB uint8 (H, W, 3)
@@ -17,7 +18,6 @@ not measured).
 from __future__ import annotations
 
 import enum
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -26,8 +26,10 @@ import numpy as np
 from common.errors import InputError
 from common.param_file import ParamTrack
 from common.projection import FaceShape
-from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, SynthesisResidual, Verdict
+from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
+from encoder.frame_report import EncoderOutput, FrameReport
+from encoder.scene_capture import CapturedScene, SceneWatch, capture_scene
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage, encode_packet
@@ -57,6 +59,8 @@ class EncoderConfig:
     texture: bool = True                 # send the one-time texture (False: decoders draw a grey face)
     analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
+    scene: bool = True                   # send the scene around the face (with the texture; False: black)
+    scene_refresh: bool = True           # a new scene when the picture outside the face stays wrong
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
@@ -70,74 +74,13 @@ class EncoderConfig:
             raise EncoderError(f"hysteresis {self.hysteresis} must be >= 0")
 
 
-@dataclass
-class FrameReport:
-    """One coded frame: what was sent, what the tracker said, the analysis-by-synthesis residual, timings."""
-
-    seq: int
-    source_index: int
-    capture_ns: int
-    params: np.ndarray | None            # dequantised p' sent (what the decoder draws); None: face lost
-    intra: bool
-    coded_bytes: int                     # entropy-coded stream of the frames message this frame closed (else 0)
-    wire_bytes: int                      # ... the whole frames message
-    lost: bool
-    reinitialised: bool                  # the tracker re-initialised from the detector on this frame
-    iterations: int
-    error: float                         # the tracker's residual e (Eq. 11)
-    coded_ms: float                      # encode() called -> the frame message ready (tracking and coding)
-    published_ms: float = 0.0            # encode() called -> analyse() called (the caller published in between)
-    residual: SynthesisResidual | None = None   # the analysis-by-synthesis (None: not measured)
-    analysis_ms: float = 0.0
-    total_ms: float = 0.0                # encode() called -> analyse() done
-    verdict: Verdict = Verdict.OK
-    refreshed: bool = False              # a texture refresh went out after this frame
-    stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
-    image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
-    _t0: float = field(default=0.0, repr=False)
-
-    @property
-    def psnr_db(self) -> float:
-        return self.residual.psnr_db if self.residual is not None else 0.0
-
-    @property
-    def ssim(self) -> float:
-        return self.residual.ssim if self.residual is not None else 0.0
-
-    @property
-    def energy(self) -> float:
-        """The residual energy of the analysis, or the tracker's e standing in for it when not measured."""
-        if self.residual is not None:
-            return self.residual.energy
-        return max(0.0, self.error) if math.isfinite(self.error) else 0.0
-
-
-@dataclass
-class EncoderOutput:
-    """What one call gives, to publish in this order: the session's setup (info, texture) when this call
-    started the session, then the other packets (frames, stats, texture refreshes); and the reports of the
-    frames coded."""
-
-    setup: list[Packet] = field(default_factory=list)
-    packets: list[Packet] = field(default_factory=list)
-    frames: list[FrameReport] = field(default_factory=list)
-
-    @property
-    def session_started(self) -> bool:
-        return bool(self.setup)
-
-    @property
-    def all_packets(self) -> list[Packet]:
-        return self.setup + self.packets
-
-
 class Encoder:
     """Frames in, protocol messages out. `frame_size` (W, H) and `fps` describe the source. Tracking by
     default (automatic start, or `init`: a given first-frame fit); `replay`: a recorded parameter track,
     frame i of which goes with the i-th frame given (frames may then be None: no texture, no analysis).
 
     The session starts when the person's shape is known (a fraction of a second after the first face, at
-    once with `init` or a replay): that call's setup holds `info` and `texture`, followed by every frame held
+    once with `init` or a replay): that call's setup holds `info`, `scene` and `texture`, followed by every frame held
     until then (for a file, from frame 0; `config.live`: from the first face), so every frame is sent.
     Single-threaded: call from one thread (the renderer of the analysis belongs to it), except
     `request_intra`, which any thread may call."""
@@ -159,11 +102,16 @@ class Encoder:
             self.feed = TrackedFeed(tracker, hold_before_face=not self.config.live, max_held=int(10 * self.fps) + 1)
         self.info: InfoMessage | None = None
         self.texture: CapturedTexture | None = None      # the texture the decoder has now
+        self.scene: CapturedScene | None = None          # the scene the decoder has now
         self.analysis: AnalysisBySynthesis | None = None
         self.quality_loop: QualityLoop | None = None
-        self.setup_bytes = {"info": 0, "texture": 0}     # the session's one-time messages
+        self.scene_watch: SceneWatch | None = None
+        self.setup_bytes = {"info": 0, "texture": 0, "scene": 0}     # the session's one-time messages
         self.refreshes: list[int] = []       # seq of the frames after which a texture refresh went out
         self.refresh_bytes = 0
+        self.scene_refreshes: list[int] = []     # seq of the frames after which a new scene went out
+        self.scene_refresh_bytes = 0
+        self._scene_seq = 0                  # the frame the current scene went out with
         self.frames_in = 0
         self._coder: ParameterEncoder | None = None
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
@@ -242,6 +190,9 @@ class Encoder:
                 self.feed.reinitialise()
             elif report.verdict is Verdict.REFRESH:
                 out.packets += self._refresh_texture(report.image, report)
+            if (self.scene_watch is not None and report.residual is not None and not report.lost
+                    and self.scene_watch.due(report.seq)):
+                out.packets += self._check_scene(image, report)
             self._stats_rows.append((report.seq, report.psnr_db if report.residual is not None else None,
                                      report.ssim, report.published_ms, report.iterations, report.lost,
                                      report.reinitialised, report.refreshed))
@@ -295,7 +246,8 @@ class Encoder:
         try:
             info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
                                       intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0),
-                                      first_capture_ns=self._captured[first[0].index][0])
+                                      first_capture_ns=self._captured[first[0].index][0],
+                                      scene_size=self.frame_size if faces and cfg.scene else (0, 0))
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
         shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
@@ -305,6 +257,11 @@ class Encoder:
         self.setup_bytes["info"] = len(packets[0].data)
         if faces:
             best = min(faces, key=lambda f: abs(f.params[0]) + abs(f.params[1]) + abs(f.params[2]))
+            if cfg.scene:              # before the texture: a decoder draws once it has both
+                self.scene = capture_scene(best.image, best.params, shape, info.epoch, 0)
+                self._scene_seq = 0
+                packets.append(self.scene.packet)
+                self.setup_bytes["scene"] = len(self.scene.packet.data)
             texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
                                                      info.epoch)
             packets.append(texture.packet)
@@ -315,6 +272,9 @@ class Encoder:
                 self.analysis = AnalysisBySynthesis(*info.image_size, shape, texture.decoded)
                 self.quality_loop = QualityLoop.for_session(self.fps, None, feed.threshold_info, cfg.texture_refresh,
                                                             can_reinitialise=feed.can_reinitialise)
+                if self.scene is not None:
+                    self.analysis.set_scene(self.scene.decoded, self.scene.mesh)
+                    self.scene_watch = SceneWatch.for_session(self.fps) if cfg.scene_refresh else None
         return packets
 
     def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> FrameReport:
@@ -360,4 +320,22 @@ class Encoder:
         self.refresh_bytes += len(texture.packet.data)
         self.refreshes.append(report.seq)
         report.refreshed = True
+        report.refresh_bytes += len(texture.packet.data)
         return [texture.packet]
+
+    def _check_scene(self, image, report: FrameReport) -> list[Packet]:
+        """The whole frame's analysis-by-synthesis; a new scene cut from `image` at the parameters just sent when
+        the SceneWatch says the picture outside the face has stayed wrong."""
+        frame = self.analysis.compare_frame(image, report.params)
+        report.frame_psnr_db = frame.psnr_db
+        if not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
+            return []
+        number = (self.scene.message.number + 1) & 0xFFFF
+        scene = self.scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number)
+        self.analysis.set_scene(scene.decoded, scene.mesh)
+        self._scene_seq = report.seq
+        self.scene_refresh_bytes += len(scene.packet.data)
+        self.scene_refreshes.append(report.seq)
+        report.scene_refreshed = True
+        report.refresh_bytes += len(scene.packet.data)
+        return [scene.packet]

@@ -16,7 +16,8 @@ from encoder.codec import Encoder, FrameReport
 COLUMNS = {"source_index": np.int64, "capture_ns": np.int64, "coded_bytes": np.int64, "wire_bytes": np.int64,
            "psnr_db": float, "ssim": float, "energy": float, "analysis_ms": float, "total_ms": float,
            "iterations": np.int64, "error": float, "flags": np.int64, "intra": bool, "verdict": str,
-           "encode_ms": float, "stats_bytes": np.int64}
+           "encode_ms": float, "stats_bytes": np.int64, "frame_psnr_db": float,
+           "refreshes_after_bytes": np.int64}
 
 
 class SendRecord:
@@ -37,8 +38,10 @@ class SendRecord:
                      ("coded_bytes", report.coded_bytes), ("wire_bytes", report.wire_bytes),
                      ("psnr_db", report.psnr_db), ("ssim", report.ssim), ("energy", report.energy),
                      ("analysis_ms", report.analysis_ms), ("total_ms", report.total_ms),
-                     ("iterations", report.iterations), ("error", report.error), ("flags", report.lost | report.reinitialised << 1 | report.refreshed << 2),
-                     ("intra", report.intra), ("verdict", report.verdict.value), ("encode_ms", report.published_ms), ("stats_bytes", report.stats_bytes)):
+                     ("iterations", report.iterations), ("error", report.error), ("flags", report.lost | report.reinitialised << 1 | report.refreshed << 2
+                                                     | report.scene_refreshed << 3),
+                     ("intra", report.intra), ("verdict", report.verdict.value), ("encode_ms", report.published_ms), ("stats_bytes", report.stats_bytes),
+                     ("frame_psnr_db", report.frame_psnr_db), ("refreshes_after_bytes", report.refresh_bytes)):
             self.rows[k].append(v)
 
     def save(self, path, encoder: Encoder) -> None:
@@ -55,10 +58,15 @@ class SendRecord:
         extra["info_bytes"] = np.int64(encoder.setup_bytes["info"])
         extra["texture_bytes"] = np.int64(encoder.setup_bytes["texture"])
         extra["refresh_bytes"] = np.int64(encoder.refresh_bytes)
+        extra["scene_bytes"] = np.int64(encoder.setup_bytes["scene"])
+        extra["scene_refresh_seq"] = np.array(encoder.scene_refreshes, np.int64)
+        extra["scene_refresh_bytes"] = np.int64(encoder.scene_refresh_bytes)
         extra["epoch"] = np.int64(info.epoch)
         extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # the calling (loop's) thread
         if encoder.quality_loop is not None:
             extra["quality_loop"] = np.array(json.dumps(encoder.quality_loop.as_dict()))
+        if encoder.scene_watch is not None:
+            extra["scene_watch"] = np.array(json.dumps(encoder.scene_watch.as_dict()))
         track = ParamTrack(list(info.names), params, list(info.shape_names), np.asarray(info.shape, float), verts,
                            (w, h), info.fps, extra)
         track.save(path)
@@ -90,6 +98,9 @@ class SentTotals:
         if encoder.refreshes:
             text += (f", {len(encoder.refreshes)} texture refreshes ({encoder.refresh_bytes} bytes, "
                      f"{rate(encoder.refresh_bytes):.0f} bit/s)")
+        if encoder.scene_refreshes:
+            text += (f", {len(encoder.scene_refreshes)} new scenes ({encoder.scene_refresh_bytes} bytes, "
+                     f"{rate(encoder.scene_refresh_bytes):.0f} bit/s)")
         loop = encoder.quality_loop
         if loop is not None and loop.reinitialisations:
             text += f", {loop.reinitialisations} re-initialisations asked by the analysis"

@@ -57,6 +57,8 @@ def build_parser() -> ArgumentParser:
                    help="put a Zenoh timestamp on every frames message (about 26 bytes each), so a decoder can "
                         "measure the transport alone")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
+    p.add_argument("--scene", choices=("refresh", "once", "off"), default="refresh", help="the picture around the "
+                   "face: sent once, and again when it changes lastingly (default), only once, or not (black)")
     p.add_argument("--no-analysis", action="store_true", help="skip the analysis-by-synthesis (nothing measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
@@ -115,8 +117,8 @@ def make_encoder(args, source, replay) -> Encoder:
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
-                           args.texture_refresh, live=source is not None and source.live, bundle=args.bundle,
-                           stats=StatsEvery(args.stats))
+                           args.texture_refresh, args.scene != "off", args.scene == "refresh",
+                           live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats))
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
@@ -138,10 +140,10 @@ def start_session(args, encoder: Encoder, pub: EncoderPublisher, setup, stop: th
     pub.on_setup_query = encoder.request_intra        # a late joiner gets an intra frame at once
     if args.wait_for_decoder > 0:
         time.sleep(0.05)          # the subscriber is there; let the setup reach it before the frames
-    info = encoder.info
-    tex = f"{len(encoder.texture.message.data)} bytes" if encoder.texture is not None else "none"
+    info, b = encoder.info, encoder.setup_bytes
     say(args, f"session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x{info.image_size[1]} at "
-              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture {tex}")
+              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture "
+              f"{b['texture']} bytes, scene {b['scene']} bytes")
 
 
 def publish(args, encoder: Encoder, pub: EncoderPublisher, out, stop: threading.Event) -> bool:

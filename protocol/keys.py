@@ -1,4 +1,4 @@
-"""Zenoh key expressions of a videophone session, `mbvp/<session>/info|texture|frames|stats|alive`.
+"""Zenoh key expressions of a videophone session, `mbvp/<session>/info|texture|scene|frames|stats|alive`.
 
 The addressing of the wire protocol (protocol/README.md "Key expressions"); no paper section.
 """
@@ -19,6 +19,7 @@ class MessageKind(enum.Enum):
 
     INFO = "info"
     TEXTURE = "texture"
+    SCENE = "scene"
     FRAMES = "frames"
     STATS = "stats"
 
@@ -29,12 +30,13 @@ class SessionNameError(InputError):
 
 @dataclass(frozen=True)
 class SessionKeys:
-    """The key expressions of one session: `info`, `texture`, `frames`, `stats` carry messages; `alive` is
+    """The key expressions of one session: `info`, `texture`, `scene`, `frames`, `stats` carry messages; `alive` is
     the encoder's liveliness token; `all` matches every key of the session (for a catch-all subscriber)."""
 
     name: str
     info: str
     texture: str
+    scene: str
     frames: str
     stats: str
     alive: str
@@ -45,7 +47,8 @@ class SessionKeys:
             raise SessionNameError(f"bad session name {name!r}: 1-64 letters, digits, '-', '_' or '.' "
                                    "(no / * $ ? # or spaces)")
         base = f"{PREFIX}/{name}"
-        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/frames", f"{base}/stats", f"{base}/alive")
+        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/scene", f"{base}/frames", f"{base}/stats",
+                   f"{base}/alive")
 
     @property
     def all(self) -> str:

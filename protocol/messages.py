@@ -1,6 +1,7 @@
-"""The four wire messages (`info`, `texture`, `frames`, `stats`) of protocol version 2 and their strict codec.
+"""The wire messages (`info`, `texture`, `scene`, `frames`, `stats`) of protocol version 2 and their strict codec.
 
-What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description and texture in a
+What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description, texture and scene
+image (the room around the face, Sec. VI.C) in a
 robust envelope (magic, version, type, length, CRC-32), then per frame (or per bundle of frames) a compact
 message of a few bytes around the entropy-coded parameters, and once a second the encoder's report, both
 checked by a short CRC keyed by the session's epoch. Byte layouts: protocol/README.md.
@@ -30,7 +31,8 @@ VERSION = 2
 
 TYPE_INFO = 1
 TYPE_TEXTURE = 2
-TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture"}
+TYPE_SCENE = 3
+TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_SCENE: "scene"}
 
 # compact messages (frames, stats): the first byte has bit 7 set (an envelope starts with "M", 0x4D)
 COMPACT = 0x80
@@ -52,6 +54,7 @@ MAX_TEXTURE_SIDE = 4096
 MAX_TEXTURE_PIXELS = 2048 * 2048      # declared width * height, checked before any image decoding
 MAX_IMAGE_SIDE = 16384
 MAX_NAME = 64
+MAX_SCENE_PARAM = 1e6                 # |p| of a scene's capture parameters (the quantiser's limits are far below)
 MAX_AUS = 65
 MAX_SHAPE_UNITS = 64
 MAX_FPS = 1000.0
@@ -123,6 +126,16 @@ def _names(names, what: str, cap: int) -> tuple[str, ...]:
     return names
 
 
+def _picture_size(size, what: str, none_allowed: bool) -> tuple[int, int]:
+    """A (w, h) picture size within MAX_TEXTURE_SIDE and MAX_TEXTURE_PIXELS; (0, 0) too when `none_allowed`."""
+    _need(len(size) == 2, f"{what} {size} is not (w, h)")
+    w, h = (_u(x, 16, what) for x in size)
+    _need(((w, h) == (0, 0) and none_allowed) or (1 <= w <= MAX_TEXTURE_SIDE and 1 <= h <= MAX_TEXTURE_SIDE),
+          f"{what} {w}x{h} outside 1..{MAX_TEXTURE_SIDE}")
+    _need(w * h <= MAX_TEXTURE_PIXELS, f"{what} {w}x{h} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
+    return w, h
+
+
 # ---- messages -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class InfoMessage:
@@ -142,6 +155,7 @@ class InfoMessage:
     texture_size: tuple = (0, 0)      # (w, h) of the texture that will be sent; (0, 0) = none
     first_capture_ns: int = 0         # capture time of frame 0 (Unix ns): the reference of the frames' times
     protocol_version: int = VERSION
+    scene_size: tuple = (0, 0)        # (w, h) of the scene image that will be sent; (0, 0) = none
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
@@ -172,13 +186,9 @@ class InfoMessage:
         _need(self.fps > 0, "fps is not positive")
         _set_u(self, "intra_period", 16, "intra period")
         _need(self.intra_period >= 1, "intra period is 0")
-        _need(len(self.texture_size) == 2, f"texture size {self.texture_size} is not (w, h)")
-        tw, th = (_u(x, 16, "texture side") for x in self.texture_size)
-        _need((tw, th) == (0, 0) or (1 <= tw <= MAX_TEXTURE_SIDE and 1 <= th <= MAX_TEXTURE_SIDE),
-              f"texture size {tw}x{th} outside 1..{MAX_TEXTURE_SIDE}")
-        _need(tw * th <= MAX_TEXTURE_PIXELS, f"texture size {tw}x{th} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
-        object.__setattr__(self, "texture_size", (tw, th))
+        object.__setattr__(self, "texture_size", _picture_size(self.texture_size, "texture size", True))
         _set_u(self, "first_capture_ns", 64, "first capture time")
+        object.__setattr__(self, "scene_size", _picture_size(self.scene_size, "scene size", True))
 
     @property
     def frame_ns(self) -> float:
@@ -196,7 +206,7 @@ class InfoMessage:
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
                texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
-               step_scale=1.0, first_capture_ns=0) -> "InfoMessage":
+               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0)) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
         `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
         model = model or default_model()
@@ -206,7 +216,7 @@ class InfoMessage:
         quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
-                   int(intra_period), tuple(texture_size), int(first_capture_ns))
+                   int(intra_period), tuple(texture_size), int(first_capture_ns), scene_size=tuple(scene_size))
 
 
 @dataclass(frozen=True)
@@ -235,6 +245,41 @@ class TextureMessage:
         _need(isinstance(self.data, (bytes, bytearray)), "texture data must be bytes")
         object.__setattr__(self, "data", bytes(self.data))
         _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"texture of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+
+    @property
+    def codec_name(self) -> str:
+        return CODEC_NAMES[self.codec]
+
+
+@dataclass(frozen=True)
+class SceneMessage:
+    """The scene around the face (`mbvp/<session>/scene`, paper Sec. VI.C): a compressed RGB image of a whole
+    source frame (any size; drawn over the frame) and the parameters p the face had in it, from which both
+    sides place the scene's mesh (common.scene). `number` counts the epoch's scenes (0 first, then each
+    refresh): a decoder keeps the newest."""
+
+    kind: ClassVar[MessageKind] = MessageKind.SCENE
+    epoch: int
+    number: int
+    codec: int
+    width: int
+    height: int
+    params: tuple                     # float32 values, one per parameter of the session (GLOBAL_NAMES + AUs)
+    data: bytes
+
+    def __post_init__(self):
+        _set_u(self, "epoch", 32, "epoch")
+        _set_u(self, "number", 16, "scene number")
+        _need(self.codec in CODEC_NAMES, f"unknown scene codec {self.codec}")
+        w, h = _picture_size((self.width, self.height), "scene size", False)
+        object.__setattr__(self, "width", w)
+        object.__setattr__(self, "height", h)
+        values = tuple(_finite(v, "scene parameter", -MAX_SCENE_PARAM, MAX_SCENE_PARAM) for v in self.params)
+        _need(1 <= len(values) <= 6 + MAX_AUS, f"{len(values)} scene parameters outside 1..{6 + MAX_AUS}")
+        object.__setattr__(self, "params", tuple(float(np.float32(v)) for v in values))
+        _need(isinstance(self.data, (bytes, bytearray)), "scene data must be bytes")
+        object.__setattr__(self, "data", bytes(self.data))
+        _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"scene of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
 
     @property
     def codec_name(self) -> str:
@@ -348,7 +393,7 @@ _STATS_FIXED = (("psnr_mean_db", 0.01, 0.0, PSNR_MAX), ("psnr_min_db", 0.01, 0.0
                 ("encoder_ms_max", 0.01, 0.0, 655.35), ("iterations_mean", 0.01, 0.0, 655.35))
 
 
-Message = InfoMessage | TextureMessage | FramesMessage | StatsMessage
+Message = InfoMessage | TextureMessage | SceneMessage | FramesMessage | StatsMessage
 
 
 @dataclass(frozen=True)
@@ -402,8 +447,9 @@ def _str8(s: str) -> bytes:
 
 
 def _encode_info(m: InfoMessage) -> bytes:
-    out = [struct.pack("<BIHHdHHHQ", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
-                       m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns),
+    out = [struct.pack("<BIHHdHHHQHH", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+                       m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns, m.scene_size[0],
+                       m.scene_size[1]),
            _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
     out += [_str8(n) for n in m.au_names]
     out.append(struct.pack("<B", len(m.shape_names)))
@@ -416,7 +462,7 @@ def _encode_info(m: InfoMessage) -> bytes:
 
 def _decode_info(payload: bytes) -> InfoMessage:
     r = _Reader(payload, "info")
-    version, epoch, w, h, fps, period, tw, th, first = r.unpack("BIHHdHHHQ")
+    version, epoch, w, h, fps, period, tw, th, first, sw, sh = r.unpack("BIHHdHHHQHH")
     _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
     model_id = r.string("model id")
     checksum = r.take(32).hex()
@@ -432,7 +478,7 @@ def _decode_info(payload: bytes) -> InfoMessage:
     entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus)]
     r.done()
     return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
-                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version)
+                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh))
 
 
 _TEXTURE_HEAD = struct.Struct("<IBBHH")
@@ -448,9 +494,25 @@ def _decode_texture(payload: bytes) -> TextureMessage:
     return TextureMessage(epoch, codec, w, h, r.rest(), convention)
 
 
+_SCENE_HEAD = struct.Struct("<IHBHHB")     # epoch, number, codec, width, height, parameter count
+
+
+def _encode_scene(m: SceneMessage) -> bytes:
+    return (_SCENE_HEAD.pack(m.epoch, m.number, m.codec, m.width, m.height, len(m.params))
+            + np.asarray(m.params, "<f4").tobytes() + m.data)
+
+
+def _decode_scene(payload: bytes) -> SceneMessage:
+    r = _Reader(payload, "scene")
+    epoch, number, codec, w, h, n = r.unpack("IHBHHB")
+    params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
+    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest())
+
+
 _CODECS = {
     TYPE_INFO: (InfoMessage, _encode_info, _decode_info, MAX_INFO_PAYLOAD),
     TYPE_TEXTURE: (TextureMessage, _encode_texture, _decode_texture, _TEXTURE_HEAD.size + MAX_TEXTURE_BYTES),
+    TYPE_SCENE: (SceneMessage, _encode_scene, _decode_scene, _SCENE_HEAD.size + 4 * (6 + MAX_AUS) + MAX_TEXTURE_BYTES),
 }
 _TYPE_OF = {cls: t for t, (cls, _, _, _) in _CODECS.items()}
 

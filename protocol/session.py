@@ -9,9 +9,10 @@ priority other than the default, `express`, a wildcard subscription, a timestamp
            instead of stalling the encoder (the decoder sees a gap, freezes the face until the next intra frame).
            Zenoh sends a lone message at once whether express or not (measured: the same latency).
   stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
-  info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a texture
-           again on a refresh), ahead of any frame queued behind them, and a decoder cannot render without them,
-           so they wait for room rather than vanish; also served by a queryable (late joiners fetch them).
+  info, texture, scene  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a
+           texture or scene again on a refresh), ahead of any frame queued behind them, and a decoder cannot render
+           without them, so they wait for room rather than vanish; also served by a queryable (late joiners fetch
+           them).
   alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
            to learn that an encoder is present and when it leaves (session closed, process killed, link lost).
 The decoder subscribes to each message key by name, not to `mbvp/<session>/**`: a wildcard subscription makes
@@ -51,7 +52,8 @@ FRAME_QUEUE = 16
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
-SETUP_RETRY = 0.5        # a decoder asks the queryables for info and texture at most once per this many seconds
+SETUP_RETRY = 0.5        # a decoder asks the queryables for its setup at most once per this many seconds
+SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE)   # the setup, in the order it is sent
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -154,7 +156,7 @@ def ntp_seconds(ts) -> float | None:
 # ---------------------------------------------------------------------------------------------------- encoder
 
 class EncoderPublisher:
-    """The encoder's side of a session: publishes info/texture (and serves them to late joiners), frames and
+    """The encoder's side of a session: publishes info/scene/texture (and serves them to late joiners), frames and
     stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
     `on_setup_query`, when set, is called after each info query it answered (a decoder joining)."""
 
@@ -163,14 +165,14 @@ class EncoderPublisher:
         self.keys = SessionKeys.of(name)
         self.timestamps = bool(timestamps)   # a Zenoh timestamp on every frames put (~26 bytes more each)
         self._lock = threading.Lock()
-        self._setup = {}          # MessageKind -> bytes, the latest info / texture, served by the queryables
+        self._setup = {}          # MessageKind -> bytes, the latest info / scene / texture, served by the queryables
         self.bytes_sent = {kind: 0 for kind in MessageKind}
         self._frames = zsession.declare_publisher(self.keys.frames, **FRAMES_QOS)
         self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
-        self._info = zsession.declare_publisher(self.keys.info, **SETUP_QOS)
-        self._texture = zsession.declare_publisher(self.keys.texture, **SETUP_QOS)
+        self._setup_publishers = {kind: zsession.declare_publisher(self.keys.key(kind), **SETUP_QOS)
+                                  for kind in SETUP_KINDS}
         self._queryables = [zsession.declare_queryable(self.keys.key(kind), self._serve(kind), complete=True)
-                            for kind in (MessageKind.INFO, MessageKind.TEXTURE)]
+                            for kind in SETUP_KINDS]
         self._token = None
         self._closed = False
         self.on_setup_query = None    # called (on a Zenoh thread) after a late joiner fetched the info
@@ -187,15 +189,14 @@ class EncoderPublisher:
         return reply
 
     def publish(self, packet: Packet) -> None:
-        """Put one encoded message on its channel; info and texture are also kept for the queryables."""
+        """Put one encoded message on its channel; the setup (info, scene, texture) is also kept for the
+        queryables."""
         if packet.kind is MessageKind.FRAMES:
             self.send_frame(packet.data)
         elif packet.kind is MessageKind.STATS:
             self.send_stats(packet.data)
-        elif packet.kind is MessageKind.INFO:
-            self.publish_info(packet.data)
         else:
-            self.publish_texture(packet.data)
+            self.publish_setup(packet.kind, packet.data)
 
     def announce(self, info: bytes | None = None, texture: bytes | None = None) -> None:
         """Publish info (and texture) when given, keep them for the queryables, then declare the liveliness
@@ -207,18 +208,18 @@ class EncoderPublisher:
         if self._token is None:
             self._token = self.zsession.liveliness().declare_token(self.keys.alive)
 
-    def publish_info(self, data: bytes) -> None:
+    def publish_setup(self, kind: MessageKind, data: bytes) -> None:
+        """Info, scene or texture (the one-time setup, or a refresh): published and served to whoever asks later."""
         with self._lock:
-            self._setup[MessageKind.INFO] = bytes(data)
-        self._info.put(data)
-        self.bytes_sent[MessageKind.INFO] += len(data)
+            self._setup[kind] = bytes(data)
+        self._setup_publishers[kind].put(data)
+        self.bytes_sent[kind] += len(data)
+
+    def publish_info(self, data: bytes) -> None:
+        self.publish_setup(MessageKind.INFO, data)
 
     def publish_texture(self, data: bytes) -> None:
-        """The one-time texture (or a refresh): published and served to whoever asks later."""
-        with self._lock:
-            self._setup[MessageKind.TEXTURE] = bytes(data)
-        self._texture.put(data)
-        self.bytes_sent[MessageKind.TEXTURE] += len(data)
+        self.publish_setup(MessageKind.TEXTURE, data)
 
     def send_frame(self, data: bytes) -> None:
         if self.timestamps:
@@ -246,7 +247,7 @@ class EncoderPublisher:
             self._token.undeclare()
         for q in self._queryables:
             q.undeclare()
-        for p in (self._frames, self._stats, self._info, self._texture):
+        for p in (self._frames, self._stats, *self._setup_publishers.values()):
             p.undeclare()
 
     def __enter__(self):
@@ -309,10 +310,10 @@ class DecoderSubscription:
         self._deliver(Presence(sample.kind == zenoh.SampleKind.PUT, time.time(), str(sample.key_expr)))
 
     def request_setup(self, timeout: float = 2.0) -> int:
-        """Ask the encoder's queryables for info and texture (a late joiner); replies are delivered like
-        samples with via_query=True. Returns how many replies came back."""
+        """Ask the encoder's queryables for its setup (info, scene, texture: a late joiner); replies are delivered
+        like samples with via_query=True. Returns how many replies came back."""
         n = 0
-        for kind in (MessageKind.INFO, MessageKind.TEXTURE):
+        for kind in SETUP_KINDS:
             for reply in self.zsession.get(self.keys.key(kind), timeout=timeout,
                                            priority=SETUP_QOS["priority"],
                                            congestion_control=SETUP_QOS["congestion_control"]):

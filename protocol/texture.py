@@ -1,7 +1,8 @@
-"""The texture message's image: WebP/JPEG compression of the normalised face texture with an automatic
-quality choice, and a bomb-proof decoder (declared size checked before decoding, decoded size verified).
+"""The texture and scene messages' images: WebP/JPEG compression with an automatic quality choice, and a
+bomb-proof decoder (declared size checked before decoding, decoded size verified).
 
-The one-time texture of a model-based coder (paper Sec. II, Fig. 1; texture space of Sec. VI.A).
+The one-time texture of a model-based coder (paper Sec. II, Fig. 1; texture space of Sec. VI.A) and the scene
+image around the face (Sec. VI.C).
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import numpy as np
 from common.quality import psnr
 from common.warp import normaliser
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
-                               ProtocolError, TextureMessage)
+                               ProtocolError, SceneMessage, TextureMessage)
 
 TARGET_PSNR_DB = 38.0      # the texture's own PSNR (decoded vs original, over the mask)
 MAX_BYTES = 20_000         # size budget of the compressed texture
@@ -96,25 +97,41 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
     return TextureChoice(codec, q, len(data), quality_db, data, quality_db >= target_psnr and len(data) <= max_bytes)
 
 
+def compress_picture(rgb: np.ndarray, codec: str = "webp", quality: int | None = None, mask: np.ndarray | None = None,
+                     target_psnr: float = TARGET_PSNR_DB, max_bytes: int = MAX_BYTES, what: str = "texture"):
+    """(codec id, bytes) of an RGB uint8 image: at `quality`, or (None) the quality `choose_quality` picks over
+    `mask` (None: the whole image)."""
+    rgb = np.ascontiguousarray(rgb)
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"{what} must be RGB uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    codec = codec.lower()
+    if codec not in _CODEC_IDS:
+        raise ValueError(f"unknown {what} codec {codec!r} (webp or jpeg)")
+    if quality is None:
+        return _CODEC_IDS[codec], choose_quality(rgb, mask, codec, target_psnr, max_bytes).data
+    return _CODEC_IDS[codec], _compress(rgb, "jpeg" if codec == "jpg" else codec, quality)
+
+
 def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,
                    mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
                    max_bytes: int = MAX_BYTES) -> TextureMessage:
     """A TextureMessage of an RGB uint8 texture in standard texture space (common.warp.extract_texture).
     With `quality` None the quality is chosen by `choose_quality` over `mask` (default: the texture mask)."""
-    rgb = np.ascontiguousarray(rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"texture must be RGB uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    h, w = rgb.shape[:2]
-    codec = codec.lower()
-    if codec not in _CODEC_IDS:
-        raise ValueError(f"unknown texture codec {codec!r} (webp or jpeg)")
-    if quality is None:
-        if mask is None:
-            mask = texture_mask(w, h)
-        data = choose_quality(rgb, mask, codec, target_psnr, max_bytes).data
-    else:
-        data = _compress(rgb, "jpeg" if codec == "jpg" else codec, quality)
-    return TextureMessage(int(epoch), _CODEC_IDS[codec], w, h, data)
+    h, w = np.shape(rgb)[:2]
+    if quality is None and mask is None:
+        mask = texture_mask(w, h)
+    codec_id, data = compress_picture(rgb, codec, quality, mask, target_psnr, max_bytes)
+    return TextureMessage(int(epoch), codec_id, w, h, data)
+
+
+def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str = "webp", quality: int | None = None,
+                 mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
+                 max_bytes: int = MAX_BYTES) -> SceneMessage:
+    """A SceneMessage of a whole frame `rgb` in which the face had parameters `params`; the quality is chosen
+    over `mask` (the part of the frame the decoder shows from it) unless `quality` is given."""
+    h, w = np.shape(rgb)[:2]
+    codec_id, data = compress_picture(rgb, codec, quality, mask, target_psnr, max_bytes, "scene")
+    return SceneMessage(int(epoch), int(number), codec_id, w, h, tuple(float(x) for x in params), data)
 
 
 # ---- bomb-proof decoding ------------------------------------------------------------------------
@@ -185,19 +202,23 @@ def _jpeg_dimensions(d: bytes) -> tuple[int, int]:
     raise ProtocolError("JPEG stream without a frame header (SOF) before its scan")
 
 
-def decode_texture(msg: TextureMessage) -> np.ndarray:
-    """The texture as RGB uint8 (height, width, 3). The declared size is capped (TextureMessage), the
-    stream's own header must declare the same size before anything is decoded, and the decoded image
-    must have it: no decompression bombs. Raises only ProtocolError."""
+def decode_texture(msg: TextureMessage | SceneMessage) -> np.ndarray:
+    """The texture's (or scene's) image as RGB uint8 (height, width, 3). The declared size is capped (the
+    message checks it), the stream's own header must declare the same size before anything is decoded, and the
+    decoded image must have it: no decompression bombs. Raises only ProtocolError."""
+    what = "scene" if isinstance(msg, SceneMessage) else "texture"
     if msg.width * msg.height > MAX_TEXTURE_PIXELS or len(msg.data) > MAX_TEXTURE_BYTES:
-        raise ProtocolError(f"texture {msg.width}x{msg.height} passes the caps")
+        raise ProtocolError(f"{what} {msg.width}x{msg.height} passes the caps")
     w, h = image_dimensions(msg.codec, msg.data)
     if (w, h) != (msg.width, msg.height):
         raise ProtocolError(f"{CODEC_NAMES[msg.codec]} stream is {w}x{h}, the message declares "
                             f"{msg.width}x{msg.height}")
     rgb = _decompress(msg.data)
     if rgb is None:
-        raise ProtocolError(f"undecodable {CODEC_NAMES[msg.codec]} texture")
+        raise ProtocolError(f"undecodable {CODEC_NAMES[msg.codec]} {what}")
     if rgb.shape != (msg.height, msg.width, 3):
-        raise ProtocolError(f"decoded texture is {rgb.shape[1]}x{rgb.shape[0]}, declared {msg.width}x{msg.height}")
+        raise ProtocolError(f"decoded {what} is {rgb.shape[1]}x{rgb.shape[0]}, declared {msg.width}x{msg.height}")
     return rgb
+
+
+decode_scene = decode_texture     # the same bomb-proof path

@@ -2,14 +2,16 @@
 frozen until the next intra frame, epochs, early frames, rejections - no network needed."""
 import numpy as np
 
-from decoder.receiver import DecodedFrame, EncoderLeft, EpochStarted, Receiver, SetupNeeded, TextureArrived
+from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Receiver, SceneArrived, SetupNeeded,
+                              TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage, encode_message
 from protocol.parameter_coder import ParameterEncoder
 from protocol.session import Delivery, Presence
 
-EVENT_NAMES = {SetupNeeded: "setup", EpochStarted: "epoch", TextureArrived: "texture", EncoderLeft: "gone"}
+EVENT_NAMES = {SetupNeeded: "setup", EpochStarted: "epoch", TextureArrived: "texture", SceneArrived: "scene",
+               EncoderLeft: "gone"}
 
 AUS = ("jaw_drop", "lip_stretcher")
 
@@ -151,3 +153,26 @@ def test_liveliness_events():
     assert kinds(feed_all(rx, [d("alive", b"")])) == ["setup"] and rx.encoder_present
     assert kinds(feed_all(rx, [d("gone", b"")])) == ["gone"]
     assert not rx.encoder_present and rx.report.encoder_left == 1
+
+
+def test_scenes_are_checked_kept_for_their_info_and_only_newer_ones_replace_them():
+    from common.quality import psnr
+    from protocol.texture import encode_scene
+    info, info_b, frames = session()
+    image = np.zeros((48, 64, 3), np.uint8)
+    image[10:30, 20:40] = (200, 40, 90)
+
+    def scene(number, n_params=info.n_params, epoch=info.epoch):
+        return encode_message(encode_scene(image, epoch, number, np.linspace(-0.1, 0.1, n_params), quality=90))
+
+    rx = Receiver(DecoderReport())
+    out = feed_all(rx, [d("scene", scene(0)), d("info", info_b)])      # before its info: kept, applied after it
+    assert kinds(out) == ["epoch", "scene"] and out[1].number == 0
+    assert psnr(out[1].image, image) > 30 and out[1].params.shape == (info.n_params,)
+    assert np.allclose(out[1].params, np.linspace(-0.1, 0.1, info.n_params), atol=1e-7)     # float32 on the wire
+    assert kinds(feed_all(rx, [d("scene", scene(3))])) == ["scene"] and rx.epoch.scene.number == 3
+    assert feed_all(rx, [d("scene", scene(2)), d("scene", scene(1, n_params=3)), d("scene", scene(4, epoch=99))]) == []
+    assert rx.epoch.scene.number == 3 and rx.report.scenes == 2
+    reasons = " ".join(rx.report.rejected)
+    assert "scene 2 is older than scene 3" in reasons and "a scene with 3 parameters for a session of 8" in reasons
+    assert kinds(feed_all(rx, [d("scene", scene(0xFFFF)), d("scene", scene(1))])) == []   # wraps: 65535 is older

@@ -86,6 +86,8 @@ def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_fac
     expected = 20 * math.log10(255 / 10)
     assert report["psnr_db"]["mean"] == pytest.approx(expected) and report["psnr_db"]["min"] == pytest.approx(expected)
     assert report["frames_compared"] == 4 and len(seen) == 4 and min(seen) > 100
+    # the whole picture: the source is the render plus 10 grey levels everywhere, background included
+    assert report["frame_psnr_db"]["mean"] == pytest.approx(expected) and 0 < report["frame_ssim"] < 1
     assert np.isnan(series.decoder_psnr[2]) and np.isnan(series.decoded_params[2]).all()    # seq 2 never drawn
     assert report["psnr_fidelity_db"]["max_abs_diff"] == pytest.approx(0.0, abs=1e-9)
     assert report["duration_s"] == pytest.approx(5 / FPS)

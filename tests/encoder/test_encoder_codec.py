@@ -11,7 +11,7 @@ from common.params import FaceParams
 from common.projection import FaceShape
 from common.quality import outline_mask
 from decoder import Decoder, RenderedFrame
-from decoder.codec import EncoderLeft, EpochStarted, SetupNeeded, TextureArrived
+from decoder.codec import EncoderLeft, EpochStarted, SceneArrived, SetupNeeded, TextureArrived
 from encoder import Encoder, EncoderConfig
 from encoder.codec import StatsEvery
 from encoder.analysis_by_synthesis import Verdict, face_residual
@@ -63,10 +63,12 @@ def tracked():
 
 def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
     frames, truth, enc, dec, (reports, rendered, events, packets) = tracked
-    assert [p.kind for p in packets[:2]] == [MessageKind.INFO, MessageKind.TEXTURE]
+    assert [p.kind for p in packets[:3]] == [MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE]
     session = [e for e in events if not isinstance(e, SetupNeeded)]   # (the decoder asks for what is missing)
-    assert isinstance(session[0], EpochStarted) and isinstance(session[1], TextureArrived)
-    assert session[0].info == enc.info and np.array_equal(session[1].texture, enc.texture.decoded)
+    assert [type(e) for e in session[:3]] == [EpochStarted, SceneArrived, TextureArrived]
+    assert session[0].info == enc.info and np.array_equal(session[2].texture, enc.texture.decoded)
+    assert np.array_equal(session[1].image, enc.scene.decoded) and session[1].number == 0
+    assert np.array_equal(session[1].params, enc.scene.params) and enc.info.scene_size == (SIZE, SIZE)
     # every frame is sent, from the first, in order, none frozen
     assert [reports[r.frame.seq].source_index for r in rendered] == list(range(FRAMES))
     assert [r.frame.seq for r in rendered] == list(range(FRAMES)) and not any(r.frame.frozen for r in rendered)
@@ -77,7 +79,9 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
         assert sent.residual is not None and r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
         assert r.ssim == pytest.approx(sent.ssim, abs=1e-9)
         assert sent.verdict is Verdict.OK and sent.published_ms >= sent.coded_ms > 0
-    assert np.mean([r.psnr_db for r in reports.values()]) > 25.0        # over the outline, mouth opening included
+    # over the outline, mouth opening included (drawn on black, the synthetic source's opening is black; the
+    # scene fills the decoder's with the scene frame's face)
+    assert np.mean([r.psnr_db for r in reports.values()]) > 22.0
     # the stats carry the same residual, one report per second of frames; the decoder counts every frame
     stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
     assert all(s.matches(enc.info.epoch) and not s.matches(enc.info.epoch ^ 1) for s in stats)
@@ -95,7 +99,7 @@ def test_the_codec_objects_count_what_they_sent_and_received(tracked):
     assert sum(r.wire_bytes for r in reports.values()) == sum(map(len, frame_bytes))
     assert sum(r.coded_bytes for r in reports.values()) == sum(len(decode_message(b).coded) for b in frame_bytes)
     assert dec.report.coded_bytes == sum(r.coded_bytes for r in reports.values())
-    assert enc.setup_bytes["info"] == len(packets[0].data) and enc.setup_bytes["texture"] == len(packets[1].data)
+    assert [enc.setup_bytes[k] for k in ("info", "scene", "texture")] == [len(p.data) for p in packets[:3]]
     assert reports[0].intra and sum(r.intra for r in reports.values()) == 1 + (len(reports) - 1) // enc.info.intra_period
 
 
@@ -229,7 +233,7 @@ def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_en
     those frames are held and drawn textured when it arrives, so the decoder still shows what the encoder's
     analysis-by-synthesis measured; without a texture they are drawn after TEXTURE_WAIT_S."""
     from decoder.codec import TEXTURE_WAIT_S
-    frames, _, enc, _, (reports, _, _, packets) = tracked
+    frames, _, enc, _, (reports, rendered, _, packets) = tracked
     texture = next(p for p in packets if p.kind is MessageKind.TEXTURE)
     late = [p for p in packets if p.kind is not MessageKind.TEXTURE]
     with Decoder() as dec:
@@ -244,9 +248,67 @@ def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_en
             r = face_residual(frames[sent.source_index], s.rgb, outline(enc, s))
             assert r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
         assert dec.report.frames_drawn_before_texture == 0
+    scene = next(p for p in packets if p.kind is MessageKind.SCENE)
+    with Decoder() as dec:                                                    # the scene comes last
+        early = [item for p in packets[:8] if p.kind is not MessageKind.SCENE for item in dec.decode(p.data, p.kind)]
+        assert not any(isinstance(i, RenderedFrame) for i in early)
+        shown = [i for i in dec.decode(scene.data, scene.kind) if isinstance(i, RenderedFrame)]
+        first = {r.frame.seq: r.rgb for r in rendered}             # as drawn with everything there in time
+        assert len(shown) >= 4 and all(np.array_equal(s.rgb, first[s.frame.seq]) for s in shown)
     with Decoder() as dec:                                                    # the texture never comes
         held = [item for p in late[:6] for item in dec.decode(p.data, p.kind, recv_time=100.0)]
         assert not any(isinstance(i, RenderedFrame) for i in held)
         waited = [i for i in dec.poll(now=time.time() + TEXTURE_WAIT_S + 0.5) if isinstance(i, RenderedFrame)]
         assert len(waited) >= 4 and dec.report.frames_drawn_before_texture == len(waited)
         assert all(w.rgb.any() for w in waited)          # the face is drawn (untextured) rather than not at all
+
+
+def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_draws():
+    """A lamp comes on in the corner at frame 30 and stays: once the change has lasted and settled (and the
+    scenes' minimum interval has passed) the encoder sends a new scene; the decoder draws it and the picture
+    outside the face matches the source again."""
+    frames, truth = synthetic_sequence(150, SIZE, 3)
+    lit = [f.copy() for f in frames]
+    for f in lit[30:]:
+        f[8:60, 8:90] = (250, 230, 160)
+    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(), init=truth_start(truth)) as enc, Decoder() as dec:
+        reports, rendered, events, _ = run_pair(lit, enc, dec)
+        watch = enc.scene_watch
+    assert len(enc.scene_refreshes) == 1 and enc.scene_refreshes[0] >= watch.min_interval
+    scenes = [e for e in events if isinstance(e, SceneArrived)]
+    assert [s.number for s in scenes] == [0, 1] and np.array_equal(scenes[1].image, enc.scene.decoded)
+    corner = (slice(8, 60), slice(8, 90))
+    before = [r for r in rendered if 40 <= r.frame.seq < enc.scene_refreshes[0]]
+    after = [r for r in rendered if r.frame.seq > enc.scene_refreshes[0]]
+    assert before and after
+    assert all(np.abs(r.rgb[corner].astype(int) - (250, 230, 160)).mean() > 100 for r in before)   # not there yet
+    # drawn (the corner lies where the scene stretches a little as the face moves)
+    assert all(np.abs(r.rgb[corner].astype(int) - (250, 230, 160)).mean() < 20 for r in after)
+    old = [reports[r.frame.seq].frame_psnr_db for r in before if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
+    new = [reports[r.frame.seq].frame_psnr_db for r in after if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
+    assert old and new and min(new) > max(old) + 3          # the encoder's own check of the whole frame
+
+
+def test_the_scene_watch_waits_for_a_change_to_last_and_settle():
+    from encoder.analysis_by_synthesis import FrameResidual
+    from encoder.scene_capture import SceneWatch
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 255, (64, 64, 3)).astype(np.uint8)
+    face = np.zeros((64, 64), bool)
+    face[20:40, 20:40] = True
+    w = SceneWatch(every=1, lasting=3, min_interval=10)
+    frame = 0
+
+    def check(psnr_db, source, folded=0):
+        nonlocal frame
+        frame += 1
+        return w.observe(FrameResidual(psnr_db + 5, psnr_db, folded, face), source, frame)
+
+    assert not any(check(40.0, base) for _ in range(3)) and w.reference_db == 40.0
+    moving = [np.roll(base, k, axis=1) for k in range(8)]                 # a hand waving: never settles
+    assert not any(check(30.0, m) for m in moving) and w.unsettled > 0
+    assert not any(check(30.0, base) for _ in range(3))                   # still now, but not for long enough
+    assert check(30.0, base) and w.refreshes == 1 and w.reference_db is None    # lasted, settled: a new scene
+    assert not any(check(40.0, base) for _ in range(6))
+    frame = 0                                                             # a fold counts as a mismatch too,
+    assert not any(check(40.0, base, folded=2) for _ in range(3))        # but not within the minimum interval

@@ -15,8 +15,8 @@ sys.path[:0] = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "
                 os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")]
 
 from common.params import PAPER_AUS  # noqa: E402
-from protocol.messages import (CODEC_JPEG, VERSION, InfoMessage, StatsMessage, TextureMessage,  # noqa: E402
-                               encode_message)
+from protocol.messages import (CODEC_JPEG, VERSION, InfoMessage, SceneMessage, StatsMessage,  # noqa: E402
+                               TextureMessage, encode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder  # noqa: E402
 from protocol_material import nominal_ns  # noqa: E402
 
@@ -86,7 +86,8 @@ def info_fields(m: InfoMessage) -> dict:
             "quantiser": [{"step": e.step, "step_hex": float(e.step).hex(), "limit": e.limit,
                            "predictor": e.predictor, "intra_order": e.intra_order} for e in m.quantiser.entries],
             "image_size": list(m.image_size), "fps": m.fps, "intra_period": m.intra_period,
-            "texture_size": list(m.texture_size), "first_capture_ns": m.first_capture_ns}
+            "texture_size": list(m.texture_size), "first_capture_ns": m.first_capture_ns,
+            "scene_size": list(m.scene_size)}
 
 
 def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
@@ -128,13 +129,14 @@ def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int)
 
 def main():
     info = InfoMessage.create(PAPER_AUS, (512, 384), 25.0, ("head_height", "mouth_width"), (0.0625, -0.125),
-                              intra_period=12, epoch=0x0A1B2C3D, first_capture_ns=T0)
+                              intra_period=12, epoch=0x0A1B2C3D, first_capture_ns=T0, scene_size=(8, 8))
     info24 = InfoMessage.create(PAPER_AUS, (640, 480), 24.0, intra_period=12, texture_size=(0, 0),
                                 epoch=0x5EED0002, first_capture_ns=T1)
     tiny = np.zeros((8, 8, 3), np.uint8)
     tiny[2:6, 2:6] = (255, 128, 0)
     jpeg = cv2.imencode(".jpg", tiny, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg)
+    scene = SceneMessage(info.epoch, 1, CODEC_JPEG, 8, 8, (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6, jpeg)
     stats = StatsMessage(seq=24, frames=25, measured=23, lost=2, reinitialised=1, refreshed=0, psnr_mean_db=34.56,
                          psnr_min_db=29.1, ssim_mean=0.9375, encoder_ms_p50=3.25, encoder_ms_max=12.5,
                          iterations_mean=4.2).signed(info.epoch)
@@ -152,6 +154,9 @@ def main():
         "texture": {"hex": encode_message(texture).hex(),
                     "fields": {"epoch": texture.epoch, "convention": texture.convention, "codec": texture.codec,
                                "width": texture.width, "height": texture.height, "data_hex": texture.data.hex()}},
+        "scene": {"hex": encode_message(scene).hex(),
+                  "fields": {"epoch": scene.epoch, "number": scene.number, "codec": scene.codec, "width": scene.width,
+                             "height": scene.height, "params": list(scene.params), "data_hex": scene.data.hex()}},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from common.params import PAPER_AUS
 from protocol import (FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage, decode_message,
                       encode_message)
-from protocol.texture import decode_texture, encode_texture
+from protocol.texture import decode_texture, encode_scene, encode_texture
 from protocol_material import code, make_info, reseal, walk
 
 N_MESSAGES = 60_000        # decode_message on mutated messages of every kind
@@ -101,14 +101,16 @@ class Walker:
 
 
 def valid_messages(info, streams):
-    """The two textures, and valid messages of every kind: two infos, the textures, frames, a stats report."""
+    """The two textures, and valid messages of every kind: two infos, the textures, a scene, frames, a stats
+    report."""
     tex = np.zeros((32, 32, 3), np.uint8)
     tex[8:24, 8:24] = (200, 120, 90)
     textures = [encode_texture(tex, 77, quality=80), encode_texture(tex, 77, codec="jpeg", quality=80)]
     frames = [m for stream in streams for m in stream.messages[:40]]
     report = StatsMessage.of([(k, 30.0 + k, 0.9, 3.0, 5, k == 3, False) for k in range(25)]).signed(77)
     other = make_info(aus=(), shape_names=("head_height",), shape=(0.25,))
-    return textures, [info, other] + textures + frames + [report]
+    scene = encode_scene(tex, 77, 2, np.linspace(-0.5, 0.5, info.n_params), quality=60)
+    return textures, [info, other] + textures + [scene] + frames + [report]
 
 
 def check_entries(info, msg, seq, entries):

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from protocol import (VERSION, FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder,
-                      ProtocolError, StatsMessage, TextureMessage, check_info, decode_message, encode_message)
+                      ProtocolError, SceneMessage, StatsMessage, TextureMessage, check_info, decode_message,
+                      encode_message)
 from protocol.quantiser import Quantiser, QuantiserEntry
-from protocol.texture import decode_texture, image_dimensions
+from protocol.texture import decode_scene, decode_texture, image_dimensions
 from protocol_material import nominal_ns
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
@@ -29,7 +30,8 @@ def info_from_fields(f) -> InfoMessage:
                    for e in f["quantiser"]])
     return InfoMessage(f["epoch"], f["model_id"], f["model_checksum"], tuple(f["au_names"]), tuple(f["shape_names"]),
                        tuple(float.fromhex(h) for h in f["shape_hex"]), q, tuple(f["image_size"]), f["fps"],
-                       f["intra_period"], tuple(f["texture_size"]), f["first_capture_ns"], f["protocol_version"])
+                       f["intra_period"], tuple(f["texture_size"]), f["first_capture_ns"], f["protocol_version"],
+                       tuple(f["scene_size"]))
 
 
 def test_version(golden):
@@ -52,6 +54,15 @@ def test_texture_both_ways(golden):
     back = decode_message(bytes.fromhex(g["hex"]))
     assert back == msg and image_dimensions(back.codec, back.data) == (8, 8)
     assert decode_texture(back).shape == (8, 8, 3)
+
+
+def test_scene_both_ways(golden):
+    g, f = golden["scene"], golden["scene"]["fields"]
+    msg = SceneMessage(f["epoch"], f["number"], f["codec"], f["width"], f["height"], tuple(f["params"]),
+                       bytes.fromhex(f["data_hex"]))
+    assert encode_message(msg).hex() == g["hex"]
+    back = decode_message(bytes.fromhex(g["hex"]))
+    assert back == msg and decode_scene(back).shape == (f["height"], f["width"], 3)
 
 
 def test_stats_both_ways(golden):

@@ -81,9 +81,10 @@ def test_info_payload_layout():
     info = make_info()
     data = encode_message(info)
     p = data[HEADER.size:-4]
-    assert struct.unpack_from("<BIHHdHHHQ", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256, info.first_capture_ns)
-    assert p[31] == len(info.model_id) and p[32:32 + p[31]] == info.model_id.encode()
-    assert p[32 + p[31]:64 + p[31]].hex() == info.model_checksum
+    assert struct.unpack_from("<BIHHdHHHQHH", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256, info.first_capture_ns,
+                                                     0, 0)
+    assert p[35] == len(info.model_id) and p[36:36 + p[35]] == info.model_id.encode()
+    assert p[36 + p[35]:68 + p[35]].hex() == info.model_checksum
     assert data[:10] == b"MBVP\x02\x01" + struct.pack("<I", len(p)) and len(data) == OVERHEAD + len(p)
 
 
@@ -101,7 +102,7 @@ V1_FRAME = bytes.fromhex("4d425650010319000000010000003d2c1b0a005a8c38fe9c971700
     (lambda d: b"MBVQ" + d[4:], "bad magic"),
     (lambda d: d[:4] + b"\x01" + d[5:], "unknown protocol version 1"),
     (lambda d: d[:4] + b"\x03" + d[5:], "unknown protocol version 3"),
-    (lambda d: d[:5] + b"\x03" + d[6:], "unknown message type 3"),      # v1's frame type is no envelope type
+    (lambda d: d[:5] + b"\x04" + d[6:], "unknown message type 4"),      # v1's stats type is no envelope type
     (lambda d: d[:5] + b"\x09" + d[6:], "unknown message type 9"),
     (lambda d: d + b"\x00", "1 trailing bytes after the texture"),
     (lambda d: d[:-5] + bytes([d[-5] ^ 1]) + d[-4:], "CRC mismatch in texture"),
@@ -160,7 +161,7 @@ def test_info_out_of_range_values(offset, raw, reason):
 def test_info_absurd_counts_and_names():
     info = make_info(shape_names=(), shape=())
     data = encode_message(info)
-    n_off = HEADER.size + 31 + 1 + len(info.model_id) + 32     # the AU count byte
+    n_off = HEADER.size + 35 + 1 + len(info.model_id) + 32     # the AU count byte
     assert data[n_off] == 6
     with pytest.raises(ProtocolError, match="200 AUs"):
         decode_message(reseal(data[:n_off] + b"\xc8" + data[n_off + 1:]))
@@ -333,11 +334,11 @@ def test_check_info_against_the_model():
 
 def test_key_expressions():
     k = session_keys("room-1.a_b")
-    assert (k.info, k.texture, k.frames, k.stats, k.alive) == (
-        "mbvp/room-1.a_b/info", "mbvp/room-1.a_b/texture", "mbvp/room-1.a_b/frames", "mbvp/room-1.a_b/stats",
-        "mbvp/room-1.a_b/alive")
+    assert (k.info, k.texture, k.scene, k.frames, k.stats, k.alive) == (
+        "mbvp/room-1.a_b/info", "mbvp/room-1.a_b/texture", "mbvp/room-1.a_b/scene", "mbvp/room-1.a_b/frames",
+        "mbvp/room-1.a_b/stats", "mbvp/room-1.a_b/alive")
     assert k.all == "mbvp/room-1.a_b/**" and k.kind_of("mbvp/room-1.a_b/frames") is MessageKind.FRAMES
-    assert [k.key(kind) for kind in MessageKind] == [k.info, k.texture, k.frames, k.stats]
+    assert [k.key(kind) for kind in MessageKind] == [k.info, k.texture, k.scene, k.frames, k.stats]
     assert k.kind_of("mbvp/other/frames") is None
     for bad in ("", "a/b", "a*", "a b", "$x", "x?", "#", "..", "x" * 65):
         with pytest.raises(SessionNameError):
@@ -352,3 +353,25 @@ def test_message_sizes():
     assert encode_message(make_info())[5] == TYPE_INFO and OVERHEAD == 14
     assert encode_message(TextureMessage(1, CODEC_JPEG, 8, 8, b"x"))[5] == TYPE_TEXTURE
     assert np.frombuffer(encode_message(TextureMessage(1, CODEC_JPEG, 8, 8, b"xy"))[6:10], "<u4")[0] == 12
+
+
+def test_scene_round_trip_layout_and_refusals():
+    from protocol.messages import SceneMessage, CODEC_WEBP
+    m = SceneMessage(5, 7, CODEC_WEBP, 320, 240, (0.1, -0.25, 3.0), b"RIFF....")
+    data = encode_message(m)
+    assert data[5] == 3 and decode_message(data) == SceneMessage(5, 7, CODEC_WEBP, 320, 240,
+                                                                 tuple(float(np.float32(x)) for x in m.params),
+                                                                 b"RIFF....")
+    p = data[HEADER.size:-4]
+    assert struct.unpack_from("<IHBHHB", p) == (5, 7, CODEC_WEBP, 320, 240, 3)
+    assert np.frombuffer(p[12:24], "<f4").tolist() == [np.float32(0.1), -0.25, 3.0] and p[24:] == b"RIFF...."
+    for kwargs, reason in ((dict(codec=9), "unknown scene codec 9"), (dict(params=()), "0 scene parameters"),
+                           (dict(params=(math.nan,)), "scene parameter is not finite"),
+                           (dict(width=0), "scene size 0x240 outside"), (dict(number=70000), "scene number"),
+                           (dict(data=b""), "scene of 0 bytes")):
+        args = dict(epoch=5, number=7, codec=CODEC_WEBP, width=320, height=240, params=(0.0,), data=b"x")
+        args.update(kwargs)
+        with pytest.raises(ProtocolError, match=reason):
+            SceneMessage(**args)
+    with pytest.raises(ProtocolError, match="truncated scene payload"):
+        decode_message(reseal(data[:HEADER.size + 14] + data[-4:]))

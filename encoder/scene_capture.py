@@ -1,0 +1,140 @@
+"""The scene around the face (paper Sec. VI.C: a complete model-based coder also needs the background and the rest
+of the head): a whole source frame cut into the scene message with the face's parameters in it, decoded again -
+what the decoder will draw behind the face - and SceneWatch, which asks for a new one when the picture outside the
+face stays wrong (someone walked in, the camera moved, the head went where the scene's mesh cannot follow).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from common.projection import FaceShape
+from common.quality import outline_mask
+from common.scene import SceneMesh
+from protocol.messages import Packet, SceneMessage, encode_packet
+from protocol.texture import decode_scene, encode_scene
+
+SCENE_TARGET_PSNR_DB = 36.0   # the scene image's own PSNR over what the decoder shows of it
+SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB at the target, 512 x 512 ~6-10 KB)
+SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
+
+
+@dataclass(frozen=True)
+class CapturedScene:
+    """A scene ready to send: the message, its packet, the decoded image (the decoder's copy), the mesh both
+    ends place it with."""
+
+    message: SceneMessage
+    packet: Packet
+    decoded: np.ndarray
+    mesh: SceneMesh
+
+    @property
+    def params(self) -> np.ndarray:
+        return np.asarray(self.message.params, np.float64)
+
+
+def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int) -> CapturedScene:
+    """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
+    `number` of encoder `epoch`. Its quality is chosen over the part of the frame the decoder shows from it
+    (everything but the inside of the face's outline)."""
+    h, w = frame.shape[:2]
+    vertices = shape.project(np.asarray(params, np.float64), w, h)
+    inside = outline_mask(vertices, shape.model.used_vertices(), (h, w)).astype(np.uint8)
+    k = 2 * SCENE_HIDDEN_MARGIN + 1
+    hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
+    message = encode_scene(frame, epoch, number, params, mask=~hidden, target_psnr=SCENE_TARGET_PSNR_DB,
+                           max_bytes=SCENE_MAX_BYTES)
+    decoded = decode_scene(message)
+    # both ends place the mesh from the message's own (float32) parameters
+    return CapturedScene(message, encode_packet(message), decoded,
+                         SceneMesh.for_params(shape, message.params, (w, h)))
+
+
+@dataclass
+class SceneWatch:
+    """Whether the scene needs a new capture, from the analysis-by-synthesis of the whole frame every `every`-th
+    analysed frame. The reference is the PSNR outside the face over the first `learn` checks after a capture
+    (what a fresh scene gives: camera noise, the warp's own error). A new scene goes out when the change is
+    lasting and has settled: for `lasting` checks in a row the picture outside the face is `drop_db` below the
+    reference (or the face's motion has folded the scene's mesh), and the source itself has been still there
+    over the last `lasting` checks (its picture outside the face as close to the one `lasting` checks before as
+    a fresh scene is to the source) - a passing hand or a gesture does not freeze into the scene; someone who sat
+    down, a moved camera, a switched light do. At most once per `min_interval` frames."""
+
+    every: int
+    lasting: int
+    min_interval: int
+    drop_db: float = 3.0
+    learn: int = 3
+    checks: int = 0
+    refreshes: int = 0
+    unsettled: int = 0                # checks that found a lasting mismatch while the source still moved
+    reference_db: float | None = None
+    _learning: list = field(default_factory=list)
+    _run: int = 0
+    _past: list = field(default_factory=list)     # (small grey source, small face mask) of the last checks
+
+    @classmethod
+    def for_session(cls, fps: float) -> "SceneWatch":
+        """Five checks a second (every 5th frame at 25 fps), a lasting change 1 s long, 4 s between scenes."""
+        every = max(1, int(round(fps / 5.0)))
+        return cls(every, max(2, int(round(fps / every))), max(1, int(round(4.0 * fps))))
+
+    def due(self, seq: int) -> bool:
+        """Whether frame `seq` is one to check."""
+        return seq % self.every == 0
+
+    def observe(self, residual, source_rgb: np.ndarray, frames_since_scene: int) -> bool:
+        """One check (`residual`: AnalysisBySynthesis.compare_frame of `source_rgb`): True when a new scene should
+        go out now."""
+        self.checks += 1
+        background = residual.background_psnr_db if math.isfinite(residual.background_psnr_db) else 200.0
+        small = _small(source_rgb), _small(residual.face.astype(np.uint8) * 255) > 0
+        self._past = (self._past + [small])[-(self.lasting + 1):]
+        if self.reference_db is None:
+            self._learning.append(background)
+            if len(self._learning) >= self.learn:
+                self.reference_db = float(np.median(self._learning))
+            return False
+        wrong = background < self.reference_db - self.drop_db or residual.folded > 0
+        self._run = self._run + 1 if wrong else 0
+        if self._run < self.lasting or frames_since_scene < self.min_interval:
+            return False
+        if not self._settled():
+            self.unsettled += 1
+            return False
+        self.refreshes += 1
+        self.restart()
+        return True
+
+    def _settled(self) -> bool:
+        if len(self._past) <= self.lasting:
+            return False
+        (old, old_face), (new, new_face) = self._past[0], self._past[-1]
+        keep = ~(old_face | new_face)
+        if not keep.any():
+            return False
+        mse = float(np.mean((old[keep] - new[keep]) ** 2))
+        still_db = 200.0 if mse == 0 else 10.0 * math.log10(255.0 ** 2 / mse)
+        return still_db >= self.reference_db
+
+    def restart(self) -> None:
+        """A new scene went out: learn its reference afresh."""
+        self.reference_db, self._learning, self._run = None, [], 0
+
+    def as_dict(self) -> dict:
+        return {"every": self.every, "lasting": self.lasting, "min_interval": self.min_interval,
+                "drop_db": self.drop_db, "checks": self.checks, "refreshes": self.refreshes,
+                "unsettled": self.unsettled, "reference_db": self.reference_db}
+
+
+def _small(image: np.ndarray) -> np.ndarray:
+    """A quarter-size float32 copy (grey for colour): enough to tell a still picture from a moving one."""
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    return cv2.resize(image, (max(1, image.shape[1] // 4), max(1, image.shape[0] // 4)),
+                      interpolation=cv2.INTER_AREA).astype(np.float32)
