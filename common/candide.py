@@ -1,7 +1,8 @@
 """The Candide-3 wireframe face model: `.wfm` loader and the shape of Eq. (2) and (5).
 
 Paper Sec. IV and IV.A-B (Ahlberg 2001, Candide-3). The model file shipped in `common/data/` is the
-official Candide-3.1.6 by J. Ahlberg, Image Coding Group, Linkoping University.
+official Candide-3.1.6 by J. Ahlberg, Image Coding Group, Linkoping University, unchanged; the one thing this
+project adds to its mesh, the triangles that close the mouth opening (`MOUTH_TRIANGLES`), is defined here.
 """
 from __future__ import annotations
 
@@ -16,6 +17,24 @@ import numpy as np
 MODEL_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "candide3.wfm")
 
 FAPU_TAGS = ("MNS", "MW", "ENS", "ES", "IRISD")
+# The eyeballs: the corners of the two pupil squares, 67/68/71/72 in the face's left eye (model x > 0) and
+# 69/70/73/74 in its right; every triangle that uses one of them lies inside an eye opening (file faces
+# 156-183: the squares and the ring from them to the lid contour).
+EYEBALL_VERTICES = tuple(range(67, 75))
+# The inner lip contour, image left to right: upper 89-82-87-81-88 and lower 89-84-40-83-88 (the corners 89
+# and 88 shared). Each upper vertex coincides with the lower one below it (82/84, 87/40, 81/83) while the
+# mouth is closed: two of the 11 coinciding vertex pairs of the model, kept apart so the mouth can open.
+INNER_LIP_UPPER = (89, 82, 87, 81, 88)
+INNER_LIP_LOWER = (89, 84, 40, 83, 88)
+# Candide-3 leaves a hole between the inner lip contours, so a drawn face shows the background (black) where
+# the mouth opens, and the tracker never sees the pixels between the lips (paper Sec. IX). These six triangles
+# (an addition of this project, not part of J. Ahlberg's file) span that hole: each holds one upper/lower
+# pair above (82/84, 87/40, 81/83) and a neighbour on the contour, so all six have zero area while the mouth
+# is closed and none turns over while each lower inner-lip vertex stays below its upper partner (a fold-free
+# mouth, `common.landmark_fit.fold_free`). Wound like most of the file's faces (clockwise in x right, y up).
+MOUTH_TRIANGLES = ((89, 82, 84), (82, 87, 84), (84, 87, 40), (40, 87, 83), (87, 81, 83), (81, 88, 83))
+N_CANDIDE3_VERTICES = 113           # the vertex numbering the constants above belong to
+
 _SECTION = re.compile(r"#\s*(VERTEX LIST|FACE LIST|ANIMATION UNITS LIST|SHAPE UNITS LIST|GLOBAL MOTION)")
 
 
@@ -46,30 +65,46 @@ class Unit:
 
 @dataclass(frozen=True, eq=False)
 class Candide:
-    """The Candide-3 model: standard shape s-bar, triangles, animation modes A and shape modes S (Eq. 2)."""
+    """The Candide-3 model: standard shape s-bar, triangles, animation modes A and shape modes S (Eq. 2).
+
+    `triangles` is the mesh as the project draws and warps it: the file's 184 faces (`file_triangles`) and
+    then `MOUTH_TRIANGLES`. `interior` flags the triangles inside the head's openings (the eyeballs' and the
+    mouth's), which the standard texture space layers behind the skin (common.texture_space)."""
 
     vertices: np.ndarray              # (113, 3) standard shape s-bar in model units
-    triangles: np.ndarray             # (184, 3) vertex indices
+    triangles: np.ndarray             # (190, 3) vertex indices: the file's 184, then the mouth's 6
     animation_units: tuple[Unit, ...]  # the 65 columns of A: 11 AUVs then 54 MPEG-4 FAP units
     shape_units: tuple[Unit, ...]      # the 14 columns of S
     global_motion: np.ndarray         # (3, 3) rotation, scale, translation rows of the file
     checksum: str                     # sha256 of the file bytes, the model id sent in `info`
     version: str = "Candide-3.1.6"
+    file_triangle_count: int | None = None   # leading rows of `triangles` that are the file's (None: all)
+    interior: np.ndarray = field(default=None, init=False, repr=False)   # (T,) bool, set from `triangles`
     _au_index: dict = field(default=None, repr=False)
     _su_index: dict = field(default=None, repr=False)
 
     def __post_init__(self):
+        if self.file_triangle_count is None:
+            object.__setattr__(self, "file_triangle_count", len(self.triangles))
+        tri = np.asarray(self.triangles)
+        interior = np.isin(tri, EYEBALL_VERTICES).any(1) | np.isin(tri, INNER_LIP_UPPER + INNER_LIP_LOWER).all(1)
+        object.__setattr__(self, "interior", interior)
         object.__setattr__(self, "_au_index", {u.name: i for i, u in enumerate(self.animation_units)})
         object.__setattr__(self, "_su_index", {u.name: i for i, u in enumerate(self.shape_units)})
         object.__setattr__(self, "_au_modes", np.stack([u.displacement for u in self.animation_units]))
         object.__setattr__(self, "_su_modes", np.stack([u.displacement for u in self.shape_units]))
-        for a in (self.vertices, self.triangles, self._au_modes, self._su_modes):
+        for a in (self.vertices, self.triangles, self.interior, self._au_modes, self._su_modes):
             a.setflags(write=False)
 
     # ---- names -------------------------------------------------------------------------------------
     @property
     def n_vertices(self) -> int:
         return len(self.vertices)
+
+    @property
+    def file_triangles(self) -> np.ndarray:
+        """The `.wfm` file's own faces (184 for Candide-3.1.6), without the project's mouth triangles."""
+        return self.triangles[:self.file_triangle_count]
 
     @property
     def au_names(self) -> list[str]:
@@ -203,7 +238,7 @@ def load_candide(path: str | os.PathLike | None = None) -> Candide:
             return [lines[j + 1 + k].split() for k in range(n)]
 
         vertices = np.array(block("VERTEX LIST"), float)
-        triangles = np.array(block("FACE LIST"), np.int32)
+        faces = np.array(block("FACE LIST"), np.int32).reshape(-1, 3)
         aus = _parse_units(lines, sections["ANIMATION UNITS LIST"], len(vertices), "animation units")
         sus = _parse_units(lines, sections["SHAPE UNITS LIST"], len(vertices), "shape units")
         if "GLOBAL MOTION" in sections:
@@ -215,7 +250,12 @@ def load_candide(path: str | os.PathLike | None = None) -> Candide:
     except (ValueError, IndexError) as e:
         raise ModelError(f"{path}: malformed .wfm ({e})") from None
     version = next((ln.lstrip("#").strip() for ln in lines[:3] if "Candide" in ln), "Candide-3")
-    return Candide(vertices, triangles, aus, sus, global_motion, hashlib.sha256(raw).hexdigest(), version)
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise ModelError(f"{path}: a face names a vertex outside 0..{len(vertices) - 1}")
+    # the mouth triangles belong to Candide-3's vertex numbering: added to a file that has it
+    added = np.array(MOUTH_TRIANGLES, np.int32) if len(vertices) == N_CANDIDE3_VERTICES else np.zeros((0, 3), np.int32)
+    return Candide(vertices, np.vstack([faces, added]), aus, sus, global_motion, hashlib.sha256(raw).hexdigest(),
+                   version, len(faces))
 
 
 @functools.lru_cache(maxsize=4)

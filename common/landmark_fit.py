@@ -9,9 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.candide import Candide, default_model
+from common.candide import EYEBALL_VERTICES, Candide, default_model
 from common.params import PAPER_AUS, FaceParams
 from common.projection import FaceShape, to_model_plane, weak_perspective_jacobian
+from common.texture_space import texture_space
 
 # ---------------------------------------------------------------------------------------------------
 # The correspondence. dlib's 68 points (iBUG 300-W order) are given in IMAGE terms: "left" is image left,
@@ -149,15 +150,17 @@ SU_BOUNDS: dict[str, tuple[float, float]] = {
 }
 DEFAULT_SU_BOUND = (-1.5, 1.5)
 
-# Vertices 67-74 are the eyeballs' (pupil) vertices: the triangles that use them are slivers inside the
-# eye opening that no AU or SU moves consistently, so they flip at the slightest eye shape change - that is
-# the published model, not a fold, and `folded_triangles` ignores them.
-EYEBALL_VERTICES = tuple(range(67, 75))
+# Vertices 67-74 are the eyeballs' (pupil) vertices (common.candide.EYEBALL_VERTICES): the triangles that
+# use them are slivers inside the eye opening that no AU or SU moves consistently, so they flip at the
+# slightest eye shape change - that is the published model, not a fold, and `folded_triangles` ignores them
+# (they lie in the interior layer, behind the lids: common.texture_space).
 
 
 def folded_triangles(points, model: Candide | None = None) -> np.ndarray:
-    """Indices of the triangles whose frontal (x, y) orientation in `points` (113, 2|3 model units) is
-    flipped against the standard shape's: the mesh folds there. Eyeball slivers are not counted."""
+    """Indices (rows of `model.triangles`) of the triangles whose frontal (x, y) orientation in `points` (113,
+    2|3 model units) is flipped against the texture space's reference shape (s-bar with the mouth open, where
+    the mouth triangles have area too): the mesh folds there. Eyeball slivers are not counted; a triangle
+    with (almost) no area, such as the mouth's while the mouth is closed, is not folded."""
     model = model or default_model()
     tri = model.triangles
     keep = ~np.isin(tri, EYEBALL_VERTICES).any(1)
@@ -166,7 +169,7 @@ def folded_triangles(points, model: Candide | None = None) -> np.ndarray:
         a, b, c = p[tri[:, 0], :2], p[tri[:, 1], :2], p[tri[:, 2], :2]
         return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
 
-    ref, now = signed(model.vertices), signed(np.asarray(points, float))
+    ref, now = signed(texture_space(model).reference), signed(np.asarray(points, float))
     return np.flatnonzero(keep & (np.sign(now) != np.sign(ref)) & (np.abs(now) > 1e-7))
 
 
@@ -179,8 +182,9 @@ LAMBDA_ALPHA = 0.01
 LAMBDA_ROTATION = 0.02
 
 
-# The mouth is a hole in the mesh, so lips pushed through each other overlap instead of flipping a
-# triangle: the inner-lip pairs (upper, lower) that coincide while the mouth is closed are checked apart.
+# The inner-lip pairs (upper, lower) that coincide while the mouth is closed. Lips pushed through each other
+# turn the mouth triangles over (common.candide.MOUTH_TRIANGLES: each holds one pair, so `folded_triangles`
+# sees it); `fold_free` also compares the pairs directly, which needs no area threshold.
 INNER_LIP_PAIRS = ((87, 40), (81, 83), (82, 84))
 # The eyes are holes too: (upper lid, lower lid) vertex pairs that meet when the eyes close (eyes_closed = 1).
 EYELID_PAIRS = ((98, 100), (106, 108), (97, 99), (105, 107))

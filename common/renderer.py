@@ -1,9 +1,10 @@
 """The one off-screen renderer of the textured Candide model (moderngl over EGL): synthesis (Sec. VIII),
 the encoder's analysis-by-synthesis and the decoder all draw faces with it (paper Sec. II / Fig. 1).
 
-Texture coordinates are `common.warp.texture_coords`, so rendering texture T at p and normalising the
-render at the same projected vertices (Eq. 7) gives T back. Pixel convention as in `common.warp`: vertex
-(u, v) in pixels, pixel (c, r) centred at (c + 0.5, r + 0.5), row 0 = top of the returned image.
+Texture coordinates, triangles and depth layers are those of the texture's convention
+(`common.texture_space`, the same the Normaliser uses), so rendering texture T at p and normalising the render
+at the same projected vertices (Eq. 7) gives T back. Pixel convention as in `common.warp`: vertex (u, v) in
+pixels, pixel (c, r) centred at (c + 0.5, r + 0.5), row 0 = top of the returned image.
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from common.candide import Candide, default_model
 from common.projection import FaceShape, vertex_bounds
-from common.warp import texture_coords
+from common.texture_space import CURRENT_CONVENTION, texture_space
 
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
 DEPTH_SCALE = 1.0 / 64.0   # model-unit depth -> clip z; faces within +-64 units of the image plane are drawn
@@ -40,6 +41,7 @@ _FACE_VS = """
 #version 330
 uniform vec2 size;
 uniform float depth_scale;
+uniform float depth_offset;   // model units this draw's triangles lie behind the surface (the interior layer)
 in vec2 in_pos;      // pixels, v down
 in float in_depth;   // model units towards the camera
 in vec2 in_uv;
@@ -47,7 +49,7 @@ out vec2 v_uv;
 void main() {
     // v down maps to window y up from the bottom row, so the read-back's first row is the image's top row
     gl_Position = vec4(2.0 * in_pos.x / size.x - 1.0, 2.0 * in_pos.y / size.y - 1.0,
-                       -in_depth * depth_scale, 1.0);
+                       (depth_offset - in_depth) * depth_scale, 1.0);
     v_uv = in_uv;
 }
 """
@@ -124,9 +126,11 @@ def _split(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class Renderer:
     """Draws the textured Candide triangles with a depth test into a W x H off-screen framebuffer.
 
-    Buffers, vertex arrays and the framebuffer are made once; per frame only the 113 vertex positions and
-    depths are uploaded and the frame is read back into a fresh array. Deterministic: same inputs, same bytes.
-    A Renderer belongs to the thread that made it (its GL context is current there only).
+    Buffers, vertex arrays and the framebuffer are made once (per texture convention); per frame only the 113
+    vertex positions and depths are uploaded and the frame is read back into a fresh array. The texture's
+    convention (`set_texture`) says which triangles are drawn with which texture coordinates: in the current
+    one the skin first, then the interior layer (eyeballs, mouth) pushed INTERIOR_DEPTH back. Deterministic:
+    same inputs, same bytes. A Renderer belongs to the thread that made it (its GL context is current there).
     """
 
     def __init__(self, width: int, height: int, model: Candide | None = None):
@@ -142,12 +146,9 @@ class Renderer:
         self._drawn = self.model.used_vertices()                 # the vertices some triangle uses
         self._positions = np.zeros((n, 3), np.float32)          # u, v, depth per vertex
         self._vbo = ctx.buffer(reserve=self._positions.nbytes, dynamic=True)
-        self._uvbo = ctx.buffer(texture_coords(self.model).astype(np.float32).tobytes())
-        self._ibo = ctx.buffer(np.ascontiguousarray(self.model.triangles, np.int32).tobytes())
         self._face_program = _program("face")
-        self._vao = ctx.vertex_array(self._face_program,
-                                     [(self._vbo, "2f 1f", "in_pos", "in_depth"), (self._uvbo, "2f", "in_uv")],
-                                     index_buffer=self._ibo, index_element_size=4)
+        self._meshes = {}                # convention -> (texture space, uv buffer, index buffer, vertex array)
+        self._mesh = None
         self._colour_rb = ctx.renderbuffer((self.width, self.height), 4)    # RGB + alpha = face coverage
         self._depth_rb = ctx.depth_renderbuffer((self.width, self.height))
         self.fbo = ctx.framebuffer(color_attachments=[self._colour_rb], depth_attachment=self._depth_rb)
@@ -161,6 +162,18 @@ class Renderer:
         self._released = False
         self.set_texture(np.full((1, 1, 3), 128, np.uint8))     # mid grey until a face texture is set
 
+    def _use_convention(self, convention) -> None:
+        """Draw with the texture space of `convention` from now on (its buffers made on first use)."""
+        space = texture_space(self.model, convention)
+        if space.convention not in self._meshes:
+            uvbo = self.ctx.buffer(np.ascontiguousarray(space.uv, np.float32).tobytes())
+            ibo = self.ctx.buffer(np.ascontiguousarray(space.triangles, np.int32).tobytes())
+            vao = self.ctx.vertex_array(self._face_program,
+                                        [(self._vbo, "2f 1f", "in_pos", "in_depth"), (uvbo, "2f", "in_uv")],
+                                        index_buffer=ibo, index_element_size=4)
+            self._meshes[space.convention] = (space, uvbo, ibo, vao)
+        self._mesh = self._meshes[space.convention]
+
     def _check(self) -> None:
         if self._released:
             raise RendererError("this Renderer has been released")
@@ -169,9 +182,11 @@ class Renderer:
                                 "is current there); create one Renderer per rendering thread")
 
     # ---- inputs ------------------------------------------------------------------------------------
-    def set_texture(self, texture: np.ndarray) -> None:
-        """The face texture: RGB uint8 (h, w, 3) in standard texture space (row 0 = v 0 = top), any size."""
+    def set_texture(self, texture: np.ndarray, convention=CURRENT_CONVENTION) -> None:
+        """The face texture: RGB uint8 (h, w, 3) in standard texture space (row 0 = v 0 = top), any size, laid
+        out in texture-coordinate `convention` (common.texture_space; the texture message's convention)."""
         self._check()
+        self._use_convention(convention)
         texture = np.ascontiguousarray(texture, dtype=np.uint8)
         if texture.ndim == 2:
             texture = np.ascontiguousarray(np.repeat(texture[:, :, None], 3, axis=2))
@@ -219,7 +234,13 @@ class Renderer:
         program["depth_scale"].value = DEPTH_SCALE
         program["face_texture"].value = 0
         self._texture.use(location=0)
-        self._vao.render(self._gl.TRIANGLES)
+        space, _, _, vao = self._mesh
+        front, total = 3 * space.n_front, 3 * len(space.triangles)
+        program["depth_offset"].value = 0.0
+        vao.render(self._gl.TRIANGLES, vertices=front)               # the skin
+        if total > front:                                            # the interior layer, behind it
+            program["depth_offset"].value = space.interior_depth
+            vao.render(self._gl.TRIANGLES, vertices=total - front, first=front)
 
     def render(self, vertices, depth, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Draw the face at projected `vertices` (113, 2) pixels with `depth` (113,) model-unit z towards the
@@ -294,7 +315,8 @@ class Renderer:
         if self._released:
             return
         self._released = True
-        for obj in (self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb, self._depth_rb,
+        meshes = [obj for _, *buffers in self._meshes.values() for obj in reversed(buffers)]
+        for obj in (*meshes, self._vbo, self.fbo, self._colour_rb, self._depth_rb,
                     self._texture, self._background_tex, self._background_vao,
                     getattr(self, "_background_vbo", None)):
             if obj is not None:

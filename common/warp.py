@@ -1,10 +1,12 @@
 """Geometric normalisation j(i, p), Eq. (7) of Sec. V.C / VI.A: the image mapped onto the model at p and
 reshaped to the standard shape s-bar, by a piecewise-affine warp with precomputed barycentric coordinates.
 
-Standard texture space: a frontal orthographic view of the neutral s-bar (x to image right, y up -> rows
-down) filling [0, 1]^2 with a small margin, so a texture coordinate (u, v) names the same face point at every
-destination size W x H (u = 0..1 left to right, v = 0..1 top to bottom; a destination pixel (c, r) has its
-centre at ((c + 0.5) / W, (r + 0.5) / H), the OpenGL texel convention the renderer uses).
+Standard texture space (common.texture_space): a frontal orthographic view of the reference shape of a
+texture-coordinate convention (by default 2: s-bar with the mouth open by a fixed amount, the mouth triangles
+included), x to image right, y up -> rows down, filling [0, 1]^2 with a small margin, so a texture coordinate
+(u, v) names the same face point at every destination size W x H (u = 0..1 left to right, v = 0..1 top to
+bottom; a destination pixel (c, r) has its centre at ((c + 0.5) / W, (r + 0.5) / H), the OpenGL texel
+convention the renderer uses).
 
 Pixel convention for `vertices` (everyone's (113, 2) projections): continuous coordinates with pixel (c, r)
 covering [c, c+1) x [r, r+1), its centre at (c + 0.5, r + 0.5) - the OpenGL window convention, so the
@@ -21,8 +23,8 @@ import scipy.sparse
 from numba import njit
 
 from common.candide import Candide, default_model
+from common.texture_space import CURRENT_CONVENTION, MARGIN, texture_space  # noqa: F401 (MARGIN: warp's API)
 
-MARGIN = 0.02          # empty border of the standard texture space on each side, in texture units
 DEFAULT_SIZE = (40, 42)  # the paper's 40 x 42 normalised image (Sec. VIII.A); also 80x84, 160x168
 _DENSE_LIMIT = 2500    # below this many pixels a dense (n, 113) weight matrix is faster than a sparse one
 _LUMA = np.array([0.299, 0.587, 0.114], np.float32)   # ITU-R BT.601 Y, as cv2.COLOR_RGB2GRAY
@@ -87,33 +89,28 @@ def _bilinear_samples_batch(image, corners, bary, vertex_sets, out) -> bool:
     return True
 
 
-def texture_coords(model: Candide | None = None) -> np.ndarray:
-    """Per-vertex texture coordinates (113, 2) in [0, 1]: (u right, v down) of the frontal s-bar.
+def texture_coords(model: Candide | None = None, convention=CURRENT_CONVENTION) -> np.ndarray:
+    """Per-vertex texture coordinates (113, 2) in [0, 1]: (u right, v down) of the frontal reference shape of
+    `convention` (common.texture_space; 1: the neutral s-bar, 2: s-bar with the mouth open).
 
     The bounds are those of the vertices that belong to a triangle; the unused vertices (4, 35-39, 41-43
     lie on the mid-line inside those bounds) get coordinates too, so every row is finite."""
-    model = model or default_model()
-    v = np.asarray(model.vertices, float)
-    used = v[model.used_vertices()]
-    lo, hi = used[:, :2].min(0), used[:, :2].max(0)
-    span = 1.0 - 2.0 * MARGIN
-    uv = np.empty((len(v), 2))
-    uv[:, 0] = MARGIN + span * (v[:, 0] - lo[0]) / (hi[0] - lo[0])
-    uv[:, 1] = MARGIN + span * (hi[1] - v[:, 1]) / (hi[1] - lo[1])
-    return uv
+    return texture_space(model, convention).uv.copy()
 
 
 class Normaliser:
     """j(i, p) of Eq. (7) at a fixed destination size: `vector(image, vertices)` is the tracker's hot path.
 
-    In __init__ each destination pixel centre is assigned once to the front-most triangle of the frontal
-    s-bar that contains it (largest interpolated z, as a depth-tested render of s-bar shows: the eyeball
-    triangles lie behind the eye triangles) with its barycentric coordinates b. Per call only the 113
-    projected vertices V change: source position = sum_k b_k V[tri_k] and its bilinear sample, in one
-    compiled loop over the pixels (numba; exact sub-pixel weights).
+    In __init__ each destination pixel centre is assigned once to the front-most triangle of the texture
+    space's frontal reference shape that contains it (largest interpolated z less the triangle's depth
+    offset, as a depth-tested render of the reference shape shows: the eyeball triangles lie behind the eye
+    triangles) with its barycentric coordinates b. Per call only the 113 projected vertices V change: source
+    position = sum_k b_k V[tri_k] and its bilinear sample, in one compiled loop over the pixels (numba;
+    exact sub-pixel weights). `convention`: the texture space (common.texture_space), default the current.
     """
 
-    def __init__(self, size=DEFAULT_SIZE, colour: bool = True, model: Candide | None = None):
+    def __init__(self, size=DEFAULT_SIZE, colour: bool = True, model: Candide | None = None,
+                 convention=CURRENT_CONVENTION):
         self.size = (int(size[0]), int(size[1]))
         self.colour = bool(colour)
         self.channels = 3 if self.colour else 1
@@ -121,15 +118,18 @@ class Normaliser:
         width, height = self.size
         if width < 2 or height < 2:
             raise ValueError(f"normalised image size must be at least 2x2, got {size}")
-        self.uv = texture_coords(self.model)
+        self.space = texture_space(self.model, convention)
+        self.convention = self.space.convention
+        self.triangles = self.space.triangles                  # (T, 3) the texture space's triangles
+        self.uv = self.space.uv
         tri_id, bary = self._rasterise_standard_shape()
         self.mask = tri_id >= 0
         self.rows, self.cols = np.nonzero(self.mask)          # mask order: row-major
         self.n_pixels = int(len(self.rows))
         self.vector_length = self.n_pixels * self.channels
-        self.triangle = tri_id[self.rows, self.cols]           # (n,) front-most triangle of each pixel
+        self.triangle = tri_id[self.rows, self.cols]           # (n,) front-most row of `triangles` at each pixel
         self.barycentric = bary[self.rows, self.cols]          # (n, 3) its barycentric coordinates
-        corners = self.model.triangles[self.triangle]          # (n, 3) vertex indices
+        corners = self.triangles[self.triangle]                # (n, 3) vertex indices
         n = self.n_pixels
         weights = scipy.sparse.csr_matrix(
             (self.barycentric.ravel(), (np.repeat(np.arange(n), 3), corners.ravel())),
@@ -138,22 +138,23 @@ class Normaliser:
         self._corners = np.ascontiguousarray(corners, np.int32)            # the compiled sampler's inputs
         self._bary = np.ascontiguousarray(self.barycentric, np.float64)
         self.mask.setflags(write=False)
-        for a in (self.rows, self.cols, self.triangle, self.barycentric, self.uv):
+        for a in (self.rows, self.cols, self.triangle, self.barycentric):
             a.setflags(write=False)
 
     # ---- precomputation ----------------------------------------------------------------------------
     def _rasterise_standard_shape(self) -> tuple[np.ndarray, np.ndarray]:
-        """Z-buffered rasterisation of s-bar in texture space at pixel centres: (H, W) triangle index
-        (-1 = not covered) and (H, W, 3) barycentric coordinates. A loop over the 184 triangles, each
+        """Z-buffered rasterisation of the reference shape in texture space at pixel centres: (H, W) triangle
+        index (-1 = not covered) and (H, W, 3) barycentric coordinates. A loop over the triangles, each
         vectorised over its bounding box; zero-area triangles are skipped (they cover no pixel centre)."""
         width, height = self.size
         pts = self.uv * (width, height)             # vertex positions in destination pixel units
-        depth = np.asarray(self.model.vertices[:, 2], float)
+        depth = np.asarray(self.space.reference[:, 2], float)
+        offset = self.space.depth_offset
         zbuf = np.full((height, width), -np.inf)
         tri_id = np.full((height, width), -1, np.int32)
         bary = np.zeros((height, width, 3))
         eps = 1e-9
-        for t, (ia, ib, ic) in enumerate(self.model.triangles):
+        for t, (ia, ib, ic) in enumerate(self.triangles):
             a, b, c = pts[ia], pts[ib], pts[ic]
             det = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
             if abs(det) < 1e-12:
@@ -169,7 +170,7 @@ class Normaliser:
             l1 = ((x - a[0]) * (c[1] - a[1]) - (y - a[1]) * (c[0] - a[0])) / det
             l2 = ((b[0] - a[0]) * (y - a[1]) - (b[1] - a[1]) * (x - a[0])) / det
             l0 = 1.0 - l1 - l2
-            z = l0 * depth[ia] + l1 * depth[ib] + l2 * depth[ic]
+            z = l0 * depth[ia] + l1 * depth[ib] + l2 * depth[ic] - offset[t]
             region = (slice(r0, r1 + 1), slice(c0, c1 + 1))
             take = (l0 >= -eps) & (l1 >= -eps) & (l2 >= -eps) & (z > zbuf[region])
             if not take.any():
@@ -246,32 +247,34 @@ class Normaliser:
         return np.asarray(self._sample(None, vertices, coords_only=True), np.float64)
 
     def destination_coords(self) -> np.ndarray:
-        """The vertices of s-bar in this destination's pixel coordinates, (113, 2): `texture_coords * (W, H)`.
-        Normalising an image whose face lies at exactly these vertices is the identity inside the mask."""
+        """The reference shape's vertices in this destination's pixel coordinates, (113, 2): `texture_coords *
+        (W, H)`. Normalising an image whose face lies at exactly these vertices is the identity inside the mask."""
         return self.uv * self.size
 
     def __repr__(self) -> str:
-        return f"Normaliser(size={self.size}, colour={self.colour}, n_pixels={self.n_pixels})"
+        return (f"Normaliser(size={self.size}, colour={self.colour}, convention={int(self.convention)}, "
+                f"n_pixels={self.n_pixels})")
 
 
 @functools.lru_cache(maxsize=None)
-def _cached(size: tuple[int, int], colour: bool) -> Normaliser:
-    return Normaliser(size, colour)
+def _cached(size: tuple[int, int], colour: bool, convention: int) -> Normaliser:
+    return Normaliser(size, colour, convention=convention)
 
 
-def normaliser(size=DEFAULT_SIZE, colour: bool = True) -> Normaliser:
-    """The shared Normaliser of the default model for (size, colour), built once per process."""
-    return _cached((int(size[0]), int(size[1])), bool(colour))
+def normaliser(size=DEFAULT_SIZE, colour: bool = True, convention=CURRENT_CONVENTION) -> Normaliser:
+    """The shared Normaliser of the default model for (size, colour, texture convention), built once per process."""
+    return _cached((int(size[0]), int(size[1])), bool(colour), int(convention))
 
 
-def extract_texture(image: np.ndarray, vertices, size=(256, 256)) -> tuple[np.ndarray, np.ndarray]:
-    """The one-time face texture in standard texture space (Sec. VI.A machinery at high resolution):
-    (texture RGB uint8 (H, W, 3), mask (H, W) bool). Pixels outside the mask take the colour of the nearest
-    masked pixel, so bilinear texture sampling at the triangle borders never pulls in black."""
+def extract_texture(image: np.ndarray, vertices, size=(256, 256),
+                    convention=CURRENT_CONVENTION) -> tuple[np.ndarray, np.ndarray]:
+    """The one-time face texture in standard texture space (Sec. VI.A machinery at high resolution) of
+    `convention`: (texture RGB uint8 (H, W, 3), mask (H, W) bool). Pixels outside the mask take the colour of
+    the nearest masked pixel, so bilinear texture sampling at the triangle borders never pulls in black."""
     image = np.asarray(image)
     if image.ndim == 2:
         image = np.repeat(image[:, :, None], 3, axis=2)
-    warp = normaliser(size, colour=True)
+    warp = normaliser(size, colour=True, convention=convention)
     values = np.clip(np.rint(warp.vector(image, vertices)), 0, 255).astype(np.uint8).reshape(-1, 3)
     width, height = warp.size
     texture = np.empty((height, width, 3), np.uint8)

@@ -2,14 +2,17 @@
 import numpy as np
 import pytest
 
-from common.candide import ModelError, default_model, load_candide, unit_name
+from common.candide import MOUTH_TRIANGLES, ModelError, default_model, load_candide, unit_name
 from common.params import GLOBAL_NAMES, PAPER_AUS, FaceParams
 from common.projection import FaceShape, rotation_matrix, to_model_plane, to_pixels
 
 
 def test_counts_and_names():
     m = default_model()
-    assert (m.n_vertices, len(m.triangles), len(m.animation_units), len(m.shape_units)) == (113, 184, 65, 14)
+    assert (m.n_vertices, len(m.file_triangles), len(m.animation_units), len(m.shape_units)) == (113, 184, 65, 14)
+    # the mesh the project draws: the file's faces, then the six that close the mouth opening
+    assert len(m.triangles) == 190 and np.array_equal(m.triangles[184:], MOUTH_TRIANGLES)
+    assert np.array_equal(m.triangles[:184], m.file_triangles)
     assert m.au_names[:3] == ["upper_lip_raiser", "jaw_drop", "lip_stretcher"]
     assert set(PAPER_AUS) <= set(m.au_names)
     assert {"eyes_closed", "lid_tightener", "nose_wrinkler", "lip_presser", "upper_lid_raiser"} <= set(m.au_names)

@@ -4,27 +4,16 @@ import threading
 import cv2
 import numpy as np
 import pytest
-import skimage.data
 
-from common.candide import default_model
+from common.candide import INNER_LIP_LOWER, INNER_LIP_UPPER, default_model
 from common.params import FaceParams
 from common.projection import FaceShape
 from common.renderer import EGL_PACKAGES, Renderer, RendererError, context, egl_error_message
+from common.texture_space import TextureConvention
 from common.warp import Normaliser
+from face_textures import astronaut_face, smooth_pattern
 
 SIZE = 512
-
-
-def smooth_pattern(size=256):
-    """A smooth colour test texture (a few periods of sinusoids per channel)."""
-    y, x = np.mgrid[0:size, 0:size] / size
-    return np.stack([128 + 100 * np.sin(2 * np.pi * 2 * x), 128 + 100 * np.cos(2 * np.pi * 1.5 * y),
-                     128 + 80 * np.sin(2 * np.pi * (x + y))], -1).round().astype(np.uint8)
-
-
-def astronaut_face(size=256):
-    """A real face texture: the face of skimage's astronaut, cropped and resized to the texture square."""
-    return cv2.resize(skimage.data.astronaut()[30:230, 150:320], (size, size), interpolation=cv2.INTER_AREA)
 
 
 def texture_at(warp: Normaliser, texture: np.ndarray) -> np.ndarray:
@@ -37,17 +26,18 @@ def visible_pixels(warp: Normaliser, shape: FaceShape, p, frame_mask: np.ndarray
     """Destination pixels (in mask order) whose surface point the render shows, decided from geometry.
 
     A pixel's surface point is its triangle at its barycentric coordinates, moved by Eq. (3) to screen
-    position q and depth z. It is visible unless another triangle covers q in screen space nearer to the
-    camera (a numpy z-test over all triangles; this also drops self-occluded back-facing folds). Pixels next
-    to an occlusion boundary or the silhouette mix visible and hidden surface in the two bilinear lookups
+    position q and depth z (less its triangle's depth offset: the interior layer lies behind the skin). It is
+    visible unless another triangle covers q in screen space nearer to the camera (a numpy z-test over all
+    triangles; this also drops self-occluded back-facing folds and the interior of a closed mouth). Pixels
+    next to an occlusion boundary or the silhouette mix visible and hidden surface in the two bilinear lookups
     (the render's texture lookup and the normaliser's sample of the render), so the visible set is eroded
     by one destination pixel, and q must lie inside the render's face mask eroded by one pixel."""
-    model = warp.model
+    tris, offset = warp.triangles, warp.space.depth_offset
     pts = shape.transform(p)
     uv, _ = shape.project_with_depth(p, SIZE, SIZE)
     q = warp.source_coords(uv)
-    z = (warp.barycentric * pts[model.triangles[warp.triangle], 2]).sum(1)
-    a, b, c = (uv[model.triangles[:, k]][None] for k in range(3))
+    z = (warp.barycentric * pts[tris[warp.triangle], 2]).sum(1) - offset[warp.triangle]
+    a, b, c = (uv[tris[:, k]][None] for k in range(3))
     cross = lambda s, t: s[..., 0] * t[..., 1] - s[..., 1] * t[..., 0]
     det = cross(b - a, c - a)
     ok = np.abs(det) > 1e-9
@@ -56,8 +46,8 @@ def visible_pixels(warp: Normaliser, shape: FaceShape, p, frame_mask: np.ndarray
     l1, l2 = cross(qq - a, c - a) / det, cross(b - a, qq - a) / det
     l0 = 1 - l1 - l2
     inside = ok & (l0 >= 0) & (l1 >= 0) & (l2 >= 0)
-    tz = pts[model.triangles, 2]
-    zq = l0 * tz[:, 0] + l1 * tz[:, 1] + l2 * tz[:, 2]
+    tz = pts[tris, 2]
+    zq = l0 * tz[:, 0] + l1 * tz[:, 1] + l2 * tz[:, 2] - offset
     occluded = (inside & (zq > z[:, None] + 1e-3)).any(1)
     image = np.zeros(warp.mask.shape, np.uint8)
     image[warp.rows, warp.cols] = ~occluded
@@ -82,37 +72,47 @@ def renderer():
         yield r
 
 
+@pytest.mark.parametrize("convention", list(TextureConvention))
 @pytest.mark.parametrize("texture_name", ["pattern", "astronaut"])
 @pytest.mark.parametrize("pose", list(POSES))
-def test_normalising_a_render_gives_the_texture_back(renderer, pose, texture_name):
-    """THE KEY TEST: normalise(render(T, p), vertices(p)) == T inside the visible mask."""
+def test_normalising_a_render_gives_the_texture_back(renderer, pose, texture_name, convention):
+    """THE KEY TEST: normalise(render(T, p), vertices(p)) == T inside the visible mask, in each texture
+    convention (the Normaliser and the Renderer of the same convention)."""
     texture = smooth_pattern() if texture_name == "pattern" else astronaut_face()
     shape = FaceShape()
-    p = np.r_[POSES[pose], 0.4 if pose == "tilted_turned" else 0.0, 0.2, 0, 0, 0, 0]   # jaw drop too
-    renderer.set_texture(texture)
+    jaw = {"tilted_turned": 0.4, "nod_down": 0.8}.get(pose, 0.0)                     # the mouth open too
+    p = np.r_[POSES[pose], jaw, 0.2, 0, 0, 0, 0]
+    renderer.set_texture(texture, convention)
     frame, mask = renderer.render_params(shape, p)
-    warp = Normaliser((80, 84))
+    warp = Normaliser((80, 84), convention=convention)
     vertices, _ = shape.project_with_depth(p, SIZE, SIZE)
     got = warp.vector(frame, vertices).reshape(-1, 3)
     expect = texture_at(warp, texture)[warp.rows, warp.cols]
     visible = visible_pixels(warp, shape, p, mask)
-    assert visible.mean() > 0.9        # the comparison covers nearly the whole face, edges excepted
+    # the comparison covers nearly the whole face: edges, and in convention 2 a closed mouth's interior
+    # (hidden behind the lips), excepted (measured: 0.93-0.94 in convention 1, 0.90-0.94 in 2)
+    assert visible.mean() > 0.88
+    if jaw and convention == TextureConvention.OPEN_MOUTH_FRONTAL_BOX:
+        inside_mouth = np.isin(warp.space.triangles[warp.triangle], INNER_LIP_UPPER + INNER_LIP_LOWER).all(1)
+        assert visible[inside_mouth].mean() > 0.5        # the open mouth's interior is compared as well
     err = np.abs(got - expect)[visible]
     # T is resampled twice bilinearly (texture -> render -> normalised) and rounded once; the photo has
     # detail finer than the render's pixel grid at scale -0.4, the smooth pattern has not (measured
-    # here: pattern mean 0.31-0.35, p99 1.0-1.1; astronaut mean 1.1-2.6, p99 8.6-20)
+    # here, both conventions: pattern mean 0.31-0.35, p99 1.0-1.1; astronaut mean 1.1-2.6, p99 8.6-20)
     mean_tol, p99_tol = (0.6, 2.0) if texture_name == "pattern" else (3.5, 25.0)
     assert err.mean() < mean_tol and np.percentile(err, 99) < p99_tol, (err.mean(), np.percentile(err, 99))
 
 
-def test_pixel_grid_matches_the_normaliser(renderer):
-    """Rendering s-bar frontally at a Normaliser's destination coordinates, at its size, covers exactly
-    its mask (up to pixel centres lying on the silhouette) and shows T at each pixel centre."""
-    warp = Normaliser((80, 84))
+@pytest.mark.parametrize("convention", list(TextureConvention))
+def test_pixel_grid_matches_the_normaliser(renderer, convention):
+    """Rendering the texture space's reference shape frontally at a Normaliser's destination coordinates, at
+    its size, covers exactly its mask (up to pixel centres lying on the silhouette) and shows T at each pixel
+    centre: the same triangles, texture coordinates and front-most surface."""
+    warp = Normaliser((80, 84), convention=convention)
     texture = smooth_pattern()
     with Renderer(80, 84) as small:
-        small.set_texture(texture)
-        frame, mask = small.render(warp.destination_coords(), default_model().vertices[:, 2])
+        small.set_texture(texture, convention)
+        frame, mask = small.render(warp.destination_coords(), warp.space.reference[:, 2])
     assert (mask != warp.mask).sum() <= 0.002 * warp.n_pixels          # measured: 0
     both = mask & warp.mask
     assert np.abs(frame[both] - texture_at(warp, texture)[both]).max() <= 1.0   # rounding only

@@ -5,45 +5,79 @@ import cv2
 import numpy as np
 import pytest
 
-from common.candide import default_model
+from common.candide import INNER_LIP_LOWER, INNER_LIP_UPPER, MOUTH_TRIANGLES, default_model
 from common.projection import FaceShape
+from common.texture_space import TEXTURE_JAW_DROP, TextureConvention, texture_space
 from common.warp import MARGIN, Normaliser, extract_texture, normaliser, texture_coords
 
 SIZES = [(40, 42), (80, 84), (160, 168), (256, 256)]
 
 
-def brute_force_front_most(model, size):
-    """Every triangle containing each destination pixel centre, and the largest z among them (independent
-    of Normaliser's per-triangle rasterisation: all pixels x all triangles at once)."""
+def brute_force_front_most(space, size):
+    """Every triangle of the texture space containing each destination pixel centre, and its depth there
+    (interpolated z less the triangle's depth offset; independent of Normaliser's per-triangle
+    rasterisation: all pixels x all triangles at once)."""
     w, h = size
-    pts = texture_coords(model) * (w, h)
+    pts = space.uv * (w, h)
     y, x = np.mgrid[0:h, 0:w] + 0.5
     p = np.stack([x.ravel(), y.ravel()], 1)[:, None, :]           # (P, 1, 2)
-    a, b, c = (pts[model.triangles[:, k]][None] for k in range(3))  # (1, T, 2)
+    a, b, c = (pts[space.triangles[:, k]][None] for k in range(3))  # (1, T, 2)
     cross = lambda u, v: u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
     det = cross(b - a, c - a)
     ok = np.abs(det) > 1e-12
     det = np.where(ok, det, 1.0)
     l1, l2 = cross(p - a, c - a) / det, cross(b - a, p - a) / det
     inside = ok & (l1 >= -1e-9) & (l2 >= -1e-9) & (1 - l1 - l2 >= -1e-9)
-    z = model.vertices[model.triangles, 2]                           # (T, 3)
-    zp = (1 - l1 - l2) * z[:, 0] + l1 * z[:, 1] + l2 * z[:, 2]
+    z = space.reference[space.triangles, 2]                          # (T, 3)
+    zp = (1 - l1 - l2) * z[:, 0] + l1 * z[:, 1] + l2 * z[:, 2] - space.depth_offset
     zp = np.where(inside, zp, -np.inf)
     return inside.reshape(h, w, -1), zp.reshape(h, w, -1)
 
 
-def test_texture_coords_fill_unit_square():
+@pytest.mark.parametrize("convention", list(TextureConvention))
+def test_texture_coords_fill_unit_square(convention):
     m = default_model()
-    uv = texture_coords(m)
-    assert uv.shape == (113, 2) and np.isfinite(uv).all()
+    space = texture_space(m, convention)
+    uv = texture_coords(m, convention)
+    assert uv.shape == (113, 2) and np.isfinite(uv).all() and np.array_equal(uv, space.uv)
     used = uv[m.used_vertices()]
     assert used.min() >= MARGIN - 1e-12 and used.max() <= 1 - MARGIN + 1e-12
     assert np.allclose(used.min(0), MARGIN) and np.allclose(used.max(0), 1 - MARGIN)
-    # u follows model x (image right), v follows -y (rows down)
-    top, chin = np.argmax(m.vertices[:, 1]), np.argmin(m.vertices[:, 1])
+    # u follows model x (image right), v follows -y (rows down) of the convention's reference shape
+    ref = space.reference
+    top, chin = np.argmax(ref[:, 1]), np.argmin(ref[:, 1])
     assert uv[top, 1] < 0.05 and uv[chin, 1] > 0.95
-    assert np.corrcoef(uv[:, 0], m.vertices[:, 0])[0, 1] > 0.999
-    assert np.corrcoef(uv[:, 1], -m.vertices[:, 1])[0, 1] > 0.999
+    assert np.corrcoef(uv[:, 0], ref[:, 0])[0, 1] > 0.999999
+    assert np.corrcoef(uv[:, 1], -ref[:, 1])[0, 1] > 0.999999
+    # the reference: convention 1 the neutral s-bar; 2 s-bar with the jaw dropped (and nothing else)
+    jaw = m.shape(["jaw_drop"], [TEXTURE_JAW_DROP])
+    assert np.array_equal(ref, m.vertices if convention == 1 else jaw)
+
+
+def test_the_open_mouth_has_texture_area():
+    """Convention 2 gives each mouth triangle area in texture space (convention 1: none, a closed line), the
+    interior between the lips covers texels at every size, and the rest of the face keeps its layout."""
+    m = default_model()
+    closed, open_ = texture_space(m, 1), texture_space(m, 2)
+    mouth = np.array(MOUTH_TRIANGLES)
+
+    def area(uv, tri):
+        a, b, c = uv[tri[:, 0]], uv[tri[:, 1]], uv[tri[:, 2]]
+        return 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+
+    assert np.allclose(area(closed.uv, mouth), 0.0)
+    assert (area(open_.uv, mouth) > 1e-4).all()
+    assert 0.008 < area(open_.uv, mouth).sum() < 0.02          # about 1 % of the texture square
+    for size in SIZES:
+        n = Normaliser(size, convention=2)
+        in_mouth = np.isin(n.triangles[n.triangle], INNER_LIP_UPPER + INNER_LIP_LOWER).all(1)
+        assert in_mouth.sum() >= 0.005 * n.n_pixels, size
+        assert not np.isin(Normaliser(size, convention=1).triangle, np.arange(184, 190)).any()
+    # the face outside the mouth: same orientation of every triangle, u unchanged, v squeezed by < 4 %
+    file_tris = m.file_triangles
+    assert np.allclose(open_.uv[:, 0], closed.uv[:, 0])
+    assert (area(open_.uv, file_tris) > 0).all()
+    assert 0.96 < np.ptp(open_.uv[[0, 7], 1]) / np.ptp(closed.uv[[0, 7], 1]) < 1.0
 
 
 @pytest.mark.parametrize("size", SIZES)
@@ -67,23 +101,27 @@ def test_same_layout_at_every_size():
     assert (down != small).mean() < 0.03
 
 
+@pytest.mark.parametrize("convention", list(TextureConvention))
 @pytest.mark.parametrize("size", [(80, 84), (160, 168)])
-def test_pixels_take_the_front_most_triangle(size):
+def test_pixels_take_the_front_most_triangle(size, convention):
     m = default_model()
-    n = Normaliser(size)
-    inside, zp = brute_force_front_most(m, size)
+    n = Normaliser(size, convention=convention)
+    inside, zp = brute_force_front_most(n.space, size)
     assert np.array_equal(inside.any(-1), n.mask)
     chosen = zp[n.rows, n.cols, n.triangle]
     assert np.array_equal(chosen, zp[n.rows, n.cols].max(-1))
     # the eye region really overlaps: the thin eye-socket triangles lie behind the eyelids along the lid
-    # line, so some pixel centres there are covered by three triangles at different depths
+    # line, so some pixel centres there are covered by several triangles at different depths (measured:
+    # convention 1 12 and 38 pixels at 80x84 and 160x168, convention 2 0 and 14)
     overlap = inside.sum(-1)[n.rows, n.cols] > 1
-    assert overlap.sum() >= 10
+    assert overlap.sum() >= {(1, 80): 10, (1, 160): 30, (2, 80): 0, (2, 160): 10}[(int(convention), size[0])]
     depths = np.sort(zp[n.rows, n.cols][overlap], -1)
     assert (depths[:, -1] > depths[:, -2]).all()
+    if convention == 2:                        # where the interior layer overlaps the skin, the skin is shown
+        assert (n.triangle[overlap] < n.space.n_front).all()
     # inside the eye openings the eyeball (pupil) triangles are the visible surface, as in a render
     eyeball = np.flatnonzero(np.abs(m.au("yaw_l_eyeball").displacement).sum(1) > 0)
-    eyeball_tris = np.flatnonzero(np.isin(m.triangles, eyeball).all(1))
+    eyeball_tris = np.flatnonzero(np.isin(n.triangles, eyeball).all(1))
     assert len(eyeball_tris) == 2 and np.isin(n.triangle, eyeball_tris).sum() > 0.001 * n.n_pixels
 
 
@@ -176,7 +214,8 @@ def test_degenerate_triangles_are_harmless():
     degenerate = dataclasses.replace(m, triangles=tris)
     a, b = Normaliser((40, 42), model=m), Normaliser((40, 42), model=degenerate)
     assert np.array_equal(a.mask, b.mask) and np.isfinite(b.barycentric).all()
-    assert not np.isin(b.triangle, [184, 185]).any()
+    added = np.flatnonzero((b.triangles[:, None] == tris[-2:][None]).all(-1).any(1))
+    assert len(added) == 2 and not np.isin(b.triangle, added).any()
 
 
 def test_extract_texture_fills_outside_the_mask():
