@@ -21,8 +21,9 @@ class FaceAnimator:
         self.textured = False
         self._blank = np.zeros((self.height, self.width, 3), np.uint8)
 
-    def set_texture(self, texture: np.ndarray) -> None:
-        self.renderer.set_texture(texture)
+    def set_texture(self, texture: np.ndarray, convention: int) -> None:
+        """The session's texture, laid out in texture-coordinate `convention` (the texture message's)."""
+        self.renderer.set_texture(texture, convention)
         self.textured = True
 
     def draw(self, params) -> tuple[np.ndarray, np.ndarray]:

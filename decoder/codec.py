@@ -155,7 +155,7 @@ class Decoder:
                 self.animator = FaceAnimator(item.info, self.model)
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
             elif isinstance(item, TextureArrived) and self.animator is not None:
-                self.animator.set_texture(item.texture)
+                self.animator.set_texture(item.texture, item.convention)
                 out.append(item)
                 out += self._release_held()              # drawn now, textured, in their order
                 continue

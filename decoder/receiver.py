@@ -42,9 +42,11 @@ class EpochStarted:
 
 @dataclass(frozen=True)
 class TextureArrived:
-    """The current epoch's texture (RGB uint8), decoded."""
+    """The current epoch's texture (RGB uint8), decoded, and its texture-coordinate convention (the message's:
+    which texture space it is laid out in, common.texture_space)."""
 
     texture: np.ndarray
+    convention: int
 
 
 @dataclass(frozen=True)
@@ -202,7 +204,7 @@ class Receiver:
         except ProtocolError as e:
             return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
-        self._out.append(TextureArrived(self.epoch.texture))
+        self._out.append(TextureArrived(self.epoch.texture, msg.convention))
 
     def _on_stats(self, msg: StatsMessage, d: Delivery) -> None:
         if self.epoch is None:

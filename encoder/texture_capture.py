@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.texture_space import CURRENT_CONVENTION
 from common.warp import extract_texture
 from protocol.messages import Packet, TextureMessage, encode_packet
 from protocol.texture import decode_texture, encode_texture
@@ -25,6 +26,8 @@ class CapturedTexture:
 
 
 def capture_texture(frame: np.ndarray, vertices: np.ndarray, epoch: int, size=TEXTURE_SIZE) -> CapturedTexture:
-    """The face of `frame` at projected `vertices` (113, 2) as the texture message of encoder `epoch`."""
-    message = encode_texture(extract_texture(frame, vertices, size)[0], epoch)
+    """The face of `frame` at projected `vertices` (113, 2) as the texture message of encoder `epoch`, in the
+    current texture convention (common.texture_space; the analysis-by-synthesis renders with the same)."""
+    message = encode_texture(extract_texture(frame, vertices, size, CURRENT_CONVENTION)[0], epoch,
+                             convention=CURRENT_CONVENTION)
     return CapturedTexture(message, encode_packet(message), decode_texture(message))

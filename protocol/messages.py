@@ -22,6 +22,7 @@ import numpy as np
 from common.candide import default_model
 from common.errors import InputError
 from common.params import GLOBAL_NAMES
+from common.texture_space import CURRENT_CONVENTION, TextureConvention
 from protocol.keys import MessageKind
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 
@@ -64,7 +65,11 @@ PSNR_MAX = 200.0                      # the PSNR of identical images is sent as 
 CODEC_WEBP = 1
 CODEC_JPEG = 2
 CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg"}
-CONVENTION_NEUTRAL_FRONTAL_BOX = 1    # common.warp.texture_coords: frontal neutral s-bar, box + 2 % margin
+# (common.texture_space): 1 the frontal neutral s-bar, box + 2 % margin, the .wfm's faces (mouth a hole);
+# 2 (what encoders send) the frontal s-bar with the mouth open, the mouth triangles, the interior layered behind
+CONVENTION_NEUTRAL_FRONTAL_BOX = int(TextureConvention.NEUTRAL_FRONTAL_BOX)
+CONVENTION_OPEN_MOUTH_FRONTAL_BOX = int(TextureConvention.OPEN_MOUTH_FRONTAL_BOX)
+TEXTURE_CONVENTIONS = tuple(int(c) for c in TextureConvention)
 
 _NAME = re.compile(r"[a-z0-9_]{1,64}\Z")
 _MODEL_ID = re.compile(r"[ -~]{1,64}\Z")   # printable ASCII
@@ -212,7 +217,8 @@ class InfoMessage:
 @dataclass(frozen=True)
 class TextureMessage:
     """The one-time face texture (`mbvp/<session>/texture`): a compressed RGB image of the face in standard
-    texture space; `convention` 1 is common.warp.texture_coords (README "Texture coordinates")."""
+    texture space; `convention` says which (common.texture_space, README "Texture coordinates"): 2, what
+    encoders send, or 1, the closed-mouth space of earlier encoders, which decoders still draw."""
 
     kind: ClassVar[MessageKind] = MessageKind.TEXTURE
     epoch: int
@@ -220,11 +226,13 @@ class TextureMessage:
     width: int
     height: int
     data: bytes
-    convention: int = CONVENTION_NEUTRAL_FRONTAL_BOX
+    convention: int = int(CURRENT_CONVENTION)
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
-        _need(self.convention == CONVENTION_NEUTRAL_FRONTAL_BOX, f"unknown texture convention {self.convention}")
+        _set_u(self, "convention", 8, "texture convention")
+        _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention} (this "
+              f"decoder draws {' and '.join(map(str, TEXTURE_CONVENTIONS))})")
         _need(self.codec in CODEC_NAMES, f"unknown texture codec {self.codec}")
         _set_u(self, "width", 16, "texture width")
         _set_u(self, "height", 16, "texture height")

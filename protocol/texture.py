@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from common.quality import psnr
+from common.texture_space import CURRENT_CONVENTION
 from common.warp import normaliser
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
                                ProtocolError, TextureMessage)
@@ -33,9 +34,9 @@ class TextureChoice:
     meets_target: bool      # psnr >= target and size <= budget
 
 
-def texture_mask(width: int, height: int) -> np.ndarray:
+def texture_mask(width: int, height: int, convention=CURRENT_CONVENTION) -> np.ndarray:
     """The pixels of standard texture space covered by the face (common.warp's Normaliser mask)."""
-    return normaliser((width, height), colour=True).mask
+    return normaliser((width, height), colour=True, convention=convention).mask
 
 
 def _compress(rgb: np.ndarray, codec: str, quality: int) -> bytes:
@@ -98,9 +99,10 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
 
 def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,
                    mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
-                   max_bytes: int = MAX_BYTES) -> TextureMessage:
-    """A TextureMessage of an RGB uint8 texture in standard texture space (common.warp.extract_texture).
-    With `quality` None the quality is chosen by `choose_quality` over `mask` (default: the texture mask)."""
+                   max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION) -> TextureMessage:
+    """A TextureMessage of an RGB uint8 texture in the standard texture space of `convention`
+    (common.warp.extract_texture). With `quality` None the quality is chosen by `choose_quality` over `mask`
+    (default: the texture mask)."""
     rgb = np.ascontiguousarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"texture must be RGB uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
@@ -110,11 +112,11 @@ def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: in
         raise ValueError(f"unknown texture codec {codec!r} (webp or jpeg)")
     if quality is None:
         if mask is None:
-            mask = texture_mask(w, h)
+            mask = texture_mask(w, h, convention)
         data = choose_quality(rgb, mask, codec, target_psnr, max_bytes).data
     else:
         data = _compress(rgb, "jpeg" if codec == "jpg" else codec, quality)
-    return TextureMessage(int(epoch), _CODEC_IDS[codec], w, h, data)
+    return TextureMessage(int(epoch), _CODEC_IDS[codec], w, h, data, int(convention))
 
 
 # ---- bomb-proof decoding ------------------------------------------------------------------------
