@@ -186,7 +186,8 @@ LAMBDA_ROTATION = 0.02
 # turn the mouth triangles over (common.candide.MOUTH_TRIANGLES: each holds one pair, so `folded_triangles`
 # sees it); `fold_free` also compares the pairs directly, which needs no area threshold.
 INNER_LIP_PAIRS = ((87, 40), (81, 83), (82, 84))
-# The eyes are holes too: (upper lid, lower lid) vertex pairs that meet when the eyes close (eyes_closed = 1).
+# The eyes' (upper lid, lower lid) vertex pairs, which meet when the eyes close (eyes_closed = 1); the eyeball
+# triangles behind them are slivers `folded_triangles` does not count, so lids crossing are checked apart.
 EYELID_PAIRS = ((98, 100), (106, 108), (97, 99), (105, 107))
 
 

@@ -18,6 +18,7 @@ import numpy as np
 from common.landmark_fit import CORRESPONDENCE, fit_landmarks
 from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
+from common.texture_space import TextureConvention
 from common.warp import normaliser
 from encoder.aam import SearchResult
 from encoder.block_matcher import BlockMatcher
@@ -56,6 +57,10 @@ class TrackerState(enum.Enum):
     LOST = "lost"
 
 
+# The texture space of the normalised image (TrackerConfig.mouth_interior False / True): the paper's s-bar, or
+# the decoder's texture space with the mouth interior
+TRACKER_CONVENTIONS = {False: TextureConvention.NEUTRAL_FRONTAL_BOX, True: TextureConvention.OPEN_MOUTH_FRONTAL_BOX}
+
 # Weights over the 113 vertices of the point between the eyes (mean of the four eye corners, dlib 36, 39,
 # 42, 45), the centre of Sec. VII's reference block.
 BETWEEN_EYES = CORRESPONDENCE[[36, 39, 42, 45]].mean(0)
@@ -81,7 +86,7 @@ class AamTracker:
         self.fps = float(fps) if fps and fps > 0 else 25.0
         self.init = init
         self._detector = detector
-        self.normaliser = normaliser(self.config.size, self.config.colour)
+        self.normaliser = normaliser(self.config.size, self.config.colour, TRACKER_CONVENTIONS[self.config.mouth_interior])
         self._mirror = mirror_permutation(self.normaliser)
         self.state = TrackerState.WAITING
         self.model: PersonModel | None = None

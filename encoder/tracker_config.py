@@ -30,6 +30,11 @@ class TrackerConfig:
     max_iterations: int = DEFAULT_MAX_ITERATIONS
     tolerance: float = 0.05                  # relative e gain below which a step ends the search (0: paper)
     motion_estimation: bool = True           # Sec. VII
+    # the normalised image j(i, p) of Eq. (7) on the paper's s-bar (texture convention 1), which "disregards the
+    # pixel data between the lips" (Sec. IX); True: on texture convention 2, the mouth interior included. With
+    # it the search trades jaw drop for upper lip raiser (the loopback's synthetic default from the truth's
+    # frame 0: mean |error| 0.038 and 0.18 against 0.007 and 0.009), so it stays off by default.
+    mouth_interior: bool = False
     enrol_seconds: float = 1.0               # enrolment window: the first second of video
     shape_seconds: float = 0.4               # automatic start: sigma from this much of it (then fixed)
     max_enrol_frames: int = 30

@@ -81,14 +81,17 @@ def test_mouth_triangles_never_fold_over_the_legal_au_box():
 
 
 def test_eye_closure_folds_nothing_and_the_lids_cover_the_eyeballs():
-    """eyes_closed 0..1 (with the paper's AUs at the corners of their box) folds no triangle; fully closed, every
-    point of the eye interior (eyeball and ring triangles) lies under the lids' skin triangles, open not."""
+    """Closing the eyes (eyes_closed 0..1, the other bounded AUs at the corners of their box) folds no triangle
+    and crosses no lids; fully closed, every point of the eye interior (eyeball and ring triangles) lies under
+    the lids' skin triangles, open not."""
     m = default_model()
     space = texture_space(m)
-    names = ("eyes_closed",) + tuple(AU_BOUNDS)
+    others = tuple(n for n in AU_BOUNDS if n != "eyes_closed")
+    assert AU_BOUNDS.get("eyes_closed", (0.0, 1.0))[1] == 1.0            # 1: the lids meet
     for closed in np.linspace(0.0, 1.0, 11):
-        for corner in itertools.product(*AU_BOUNDS.values()):
-            assert len(folded_triangles(m.shape(names, (closed,) + corner))) == 0, (closed, corner)
+        for corner in itertools.product(*[AU_BOUNDS[n] for n in others]):
+            s = m.shape(("eyes_closed",) + others, (closed,) + corner)
+            assert fold_free(s) and len(folded_triangles(s)) == 0, (closed, corner)
     skin, interior = space.triangles[:space.n_front], space.triangles[space.n_front:]
     eyes = interior[np.isin(interior, EYEBALL_VERTICES).any(1)]
     rng = np.random.default_rng(0)

@@ -107,7 +107,7 @@ V1_FRAME = bytes.fromhex("4d425650010319000000010000003d2c1b0a005a8c38fe9c971700
     (lambda d: d[:-5] + bytes([d[-5] ^ 1]) + d[-4:], "CRC mismatch in texture"),
     (lambda d: d[:6] + struct.pack("<I", 10 ** 8) + d[10:], "past the cap"),
     (lambda d: reseal(d[:HEADER.size + 4] + d[-4:]), "truncated texture payload"),
-    (lambda d: reseal(d[:HEADER.size + 4] + b"\x02" + d[HEADER.size + 5:]), "unknown texture convention 2"),
+    (lambda d: reseal(d[:HEADER.size + 4] + b"\x03" + d[HEADER.size + 5:]), "unknown texture convention 3"),
     (lambda d: reseal(d[:HEADER.size + 5] + b"\x07" + d[HEADER.size + 6:]), "unknown texture codec 7"),
     (lambda d: reseal(d[:HEADER.size + 10] + d[-4:]), "texture of 0 bytes"),
 ])
