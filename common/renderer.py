@@ -2,9 +2,10 @@
 the encoder's analysis-by-synthesis and the decoder all draw faces with it (paper Sec. II / Fig. 1), in front of
 the scene around the face when one is set (common.scene, Sec. VI.C), with a feathered edge.
 
-Texture coordinates are `common.warp.texture_coords`, so rendering texture T at p and normalising the
-render at the same projected vertices (Eq. 7) gives T back. Pixel convention as in `common.warp`: vertex
-(u, v) in pixels, pixel (c, r) centred at (c + 0.5, r + 0.5), row 0 = top of the returned image.
+Texture coordinates, triangles and depth layers are those of the texture's convention
+(`common.texture_space`, the same the Normaliser uses), so rendering texture T at p and normalising the render
+at the same projected vertices (Eq. 7) gives T back. Pixel convention as in `common.warp`: vertex (u, v) in
+pixels, pixel (c, r) centred at (c + 0.5, r + 0.5), row 0 = top of the returned image.
 """
 from __future__ import annotations
 
@@ -18,7 +19,7 @@ import numpy as np
 from common.candide import Candide, default_model
 from common.projection import FaceShape, vertex_bounds
 from common.scene import FEATHER_SIZE, feather_map
-from common.warp import texture_coords
+from common.texture_space import CURRENT_CONVENTION, texture_space
 
 EGL_PACKAGES = ("libegl1", "libgl1", "libegl-mesa0", "libgl1-mesa-dri")
 DEPTH_SCALE = 1.0 / 64.0   # model-unit depth -> clip z; faces within +-64 units of the image plane are drawn
@@ -42,6 +43,7 @@ _FACE_VS = """
 #version 330
 uniform vec2 size;
 uniform float depth_scale;
+uniform float depth_offset;   // model units this draw's triangles lie behind the surface (the interior layer)
 in vec2 in_pos;      // pixels, v down
 in float in_depth;   // model units towards the camera
 in vec2 in_uv;
@@ -49,7 +51,7 @@ out vec2 v_uv;
 void main() {
     // v down maps to window y up from the bottom row, so the read-back's first row is the image's top row
     gl_Position = vec4(2.0 * in_pos.x / size.x - 1.0, 2.0 * in_pos.y / size.y - 1.0,
-                       -in_depth * depth_scale, 1.0);
+                       (depth_offset - in_depth) * depth_scale, 1.0);
     v_uv = in_uv;
 }
 """
@@ -153,9 +155,11 @@ def _split(rgba: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class Renderer:
     """Draws the textured Candide triangles with a depth test into a W x H off-screen framebuffer.
 
-    Buffers, vertex arrays and the framebuffer are made once; per frame only the 113 vertex positions and
-    depths are uploaded and the frame is read back into a fresh array. Deterministic: same inputs, same bytes.
-    A Renderer belongs to the thread that made it (its GL context is current there only).
+    Buffers, vertex arrays and the framebuffer are made once (per texture convention); per frame only the 113
+    vertex positions and depths are uploaded and the frame is read back into a fresh array. The texture's
+    convention (`set_texture`) says which triangles are drawn with which texture coordinates: in the current
+    one the skin first, then the interior layer (eyeballs, mouth) pushed INTERIOR_DEPTH back. Deterministic:
+    same inputs, same bytes. A Renderer belongs to the thread that made it (its GL context is current there).
     """
 
     def __init__(self, width: int, height: int, model: Candide | None = None):
@@ -171,12 +175,9 @@ class Renderer:
         self._drawn = self.model.used_vertices()                 # the vertices some triangle uses
         self._positions = np.zeros((n, 3), np.float32)          # u, v, depth per vertex
         self._vbo = ctx.buffer(reserve=self._positions.nbytes, dynamic=True)
-        self._uvbo = ctx.buffer(texture_coords(self.model).astype(np.float32).tobytes())
-        self._ibo = ctx.buffer(np.ascontiguousarray(self.model.triangles, np.int32).tobytes())
         self._face_program = _program("face")
-        self._vao = ctx.vertex_array(self._face_program,
-                                     [(self._vbo, "2f 1f", "in_pos", "in_depth"), (self._uvbo, "2f", "in_uv")],
-                                     index_buffer=self._ibo, index_element_size=4)
+        self._meshes = {}                # convention -> (texture space, uv buffer, index buffer, vertex array, feather)
+        self._mesh = None
         self._colour_rb = ctx.renderbuffer((self.width, self.height), 4)    # RGB + alpha = face coverage
         self._depth_rb = ctx.depth_renderbuffer((self.width, self.height))
         self.fbo = ctx.framebuffer(color_attachments=[self._colour_rb], depth_attachment=self._depth_rb)
@@ -186,13 +187,27 @@ class Renderer:
         self._background_tex = None
         self._background_vao = None
         self._scene = None                   # (mesh, texture, position buffer, uv buffer, index buffer, vao) or None
-        self._feather = ctx.texture((FEATHER_SIZE, FEATHER_SIZE), 1, feather_map(self.model).tobytes(), dtype="f4")
-        self._feather.filter = (moderngl.LINEAR, moderngl.LINEAR)
-        self._feather.repeat_x = self._feather.repeat_y = False
         self._gl = moderngl                  # the module, for its constants in the per-frame calls
         self._linear = moderngl.LINEAR
         self._released = False
         self.set_texture(np.full((1, 1, 3), 128, np.uint8))     # mid grey until a face texture is set
+
+    def _use_convention(self, convention) -> None:
+        """Draw with the texture space of `convention` from now on (its buffers made on first use)."""
+        space = texture_space(self.model, convention)
+        if space.convention not in self._meshes:
+            uvbo = self.ctx.buffer(np.ascontiguousarray(space.uv, np.float32).tobytes())
+            ibo = self.ctx.buffer(np.ascontiguousarray(space.triangles, np.int32).tobytes())
+            vao = self.ctx.vertex_array(self._face_program,
+                                        [(self._vbo, "2f 1f", "in_pos", "in_depth"), (uvbo, "2f", "in_uv")],
+                                        index_buffer=ibo, index_element_size=4)
+            # the face's opacity in front of a scene, in this texture space
+            feather = self.ctx.texture((FEATHER_SIZE, FEATHER_SIZE), 1,
+                                       feather_map(space.uv, space.triangles[:space.n_front]).tobytes(), dtype="f4")
+            feather.filter = (self._gl.LINEAR, self._gl.LINEAR)
+            feather.repeat_x = feather.repeat_y = False
+            self._meshes[space.convention] = (space, uvbo, ibo, vao, feather)
+        self._mesh = self._meshes[space.convention]
 
     def _check(self) -> None:
         if self._released:
@@ -202,9 +217,11 @@ class Renderer:
                                 "is current there); create one Renderer per rendering thread")
 
     # ---- inputs ------------------------------------------------------------------------------------
-    def set_texture(self, texture: np.ndarray) -> None:
-        """The face texture: RGB uint8 (h, w, 3) in standard texture space (row 0 = v 0 = top), any size."""
+    def set_texture(self, texture: np.ndarray, convention=CURRENT_CONVENTION) -> None:
+        """The face texture: RGB uint8 (h, w, 3) in standard texture space (row 0 = v 0 = top), any size, laid
+        out in texture-coordinate `convention` (common.texture_space; the texture message's convention)."""
         self._check()
+        self._use_convention(convention)
         texture = np.ascontiguousarray(texture, dtype=np.uint8)
         if texture.ndim == 2:
             texture = np.ascontiguousarray(np.repeat(texture[:, :, None], 3, axis=2))
@@ -298,11 +315,17 @@ class Renderer:
         program["feather"].value = 2
         program["feathered"].value = self._scene is not None
         self._texture.use(location=0)
-        self._feather.use(location=2)
+        space, _, _, vao, feather = self._mesh
+        feather.use(location=2)
         if self._scene is not None:           # colour: face over scene by alpha; alpha: the face's coverage
             self.ctx.enable(gl.BLEND)
             self.ctx.blend_func = gl.SRC_ALPHA, gl.ONE_MINUS_SRC_ALPHA, gl.ONE, gl.ONE_MINUS_SRC_ALPHA
-        self._vao.render(gl.TRIANGLES)
+        front, total = 3 * space.n_front, 3 * len(space.triangles)
+        program["depth_offset"].value = 0.0
+        vao.render(gl.TRIANGLES, vertices=front)                     # the skin
+        if total > front:                                            # the interior layer, behind it
+            program["depth_offset"].value = space.interior_depth
+            vao.render(gl.TRIANGLES, vertices=total - front, first=front)
         self.ctx.disable(gl.BLEND)
 
     def render(self, vertices, depth, background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -383,8 +406,9 @@ class Renderer:
             return
         self._released = True
         self._release_scene()
-        for obj in (self._feather, self._vao, self._vbo, self._uvbo, self._ibo, self.fbo, self._colour_rb,
-                    self._depth_rb, self._texture, self._background_tex, self._background_vao,
+        meshes = [obj for _, *buffers in self._meshes.values() for obj in reversed(buffers)]
+        for obj in (*meshes, self._vbo, self.fbo, self._colour_rb, self._depth_rb,
+                    self._texture, self._background_tex, self._background_vao,
                     getattr(self, "_background_vbo", None)):
             if obj is not None:
                 obj.release()

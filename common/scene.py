@@ -23,8 +23,6 @@ import cv2
 import numpy as np
 from scipy.spatial import Delaunay
 
-from common.candide import Candide, default_model
-from common.warp import texture_coords
 
 # The outline of the frontal neutral Candide-3 shape (the convex hull of its drawn vertices), in order around the
 # face: forehead top, temples, cheeks, jaw, chin.
@@ -38,15 +36,15 @@ FEATHER_SIZE = 256         # texels of the feather map, square in texture space
 FEATHER_WIDTH = 0.04       # the face's edge fades over this fraction of texture space (~4 % of the face's width)
 
 
-def feather_map(model: Candide | None = None, size: int = FEATHER_SIZE, width: float | None = None) -> np.ndarray:
-    """The face's opacity in texture space when it is drawn in front of a scene (common.renderer), (size, size) float32 in [0, 1]: 1 inside, falling linearly to 0 over
-    `width` (a fraction of texture space; None: FEATHER_WIDTH) towards the outline of the model's triangles there.
-    Holes (the mouth opening, the eyes) are filled first: only the outer edge fades."""
-    model = model or default_model()
+def feather_map(uv: np.ndarray, triangles: np.ndarray, size: int = FEATHER_SIZE,
+                width: float | None = None) -> np.ndarray:
+    """The face's opacity in texture space when it is drawn in front of a scene (common.renderer), (size, size)
+    float32 in [0, 1]: 1 inside, falling linearly to 0 over `width` (a fraction of texture space; None:
+    FEATHER_WIDTH) towards the outline of the skin `triangles` (T, 3) at texture coordinates `uv` (N, 2). Holes
+    (the mouth opening, the eyes) are filled first: only the outer edge fades."""
     width = FEATHER_WIDTH if width is None else float(width)
-    uv = texture_coords(model) * size
     cover = np.zeros((size, size), np.uint8)
-    tri = np.round(uv[np.asarray(model.triangles)] * 16).astype(np.int32)    # 4 fractional bits
+    tri = np.round(np.asarray(uv)[np.asarray(triangles)] * size * 16).astype(np.int32)    # 4 fractional bits
     cv2.fillPoly(cover, list(tri), 255, lineType=cv2.LINE_8, shift=4)
     contours, _ = cv2.findContours(cover, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     filled = np.zeros_like(cover)

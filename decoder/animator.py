@@ -25,8 +25,9 @@ class FaceAnimator:
         self.scene_number: int | None = None
         self._blank = np.zeros((self.height, self.width, 3), np.uint8)
 
-    def set_texture(self, texture: np.ndarray) -> None:
-        self.renderer.set_texture(texture)
+    def set_texture(self, texture: np.ndarray, convention: int) -> None:
+        """The session's texture, laid out in texture-coordinate `convention` (the texture message's)."""
+        self.renderer.set_texture(texture, convention)
         self.textured = True
 
     def set_scene(self, image: np.ndarray, params, number: int = 0) -> None:

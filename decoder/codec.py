@@ -158,7 +158,7 @@ class Decoder:
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
             elif isinstance(item, (TextureArrived, SceneArrived)) and self.animator is not None:
                 if isinstance(item, TextureArrived):
-                    self.animator.set_texture(item.texture)
+                    self.animator.set_texture(item.texture, item.convention)
                 else:
                     self.animator.set_scene(item.image, item.params, item.number)
                 out.append(item)

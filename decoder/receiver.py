@@ -42,9 +42,11 @@ class EpochStarted:
 
 @dataclass(frozen=True)
 class TextureArrived:
-    """The current epoch's texture (RGB uint8), decoded."""
+    """The current epoch's texture (RGB uint8), decoded, and its texture-coordinate convention (the message's:
+    which texture space it is laid out in, common.texture_space)."""
 
     texture: np.ndarray
+    convention: int
 
 
 @dataclass(frozen=True)
@@ -227,7 +229,7 @@ class Receiver:
             self._out.append(self.epoch.scene)
         else:
             self.epoch.texture = image
-            self._out.append(TextureArrived(image))
+            self._out.append(TextureArrived(image, msg.convention))
 
     def _on_stats(self, msg: StatsMessage, d: Delivery) -> None:
         if self.epoch is None:

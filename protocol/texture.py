@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from common.quality import psnr
+from common.texture_space import CURRENT_CONVENTION
 from common.warp import normaliser
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
                                ProtocolError, SceneMessage, TextureMessage)
@@ -34,9 +35,9 @@ class TextureChoice:
     meets_target: bool      # psnr >= target and size <= budget
 
 
-def texture_mask(width: int, height: int) -> np.ndarray:
+def texture_mask(width: int, height: int, convention=CURRENT_CONVENTION) -> np.ndarray:
     """The pixels of standard texture space covered by the face (common.warp's Normaliser mask)."""
-    return normaliser((width, height), colour=True).mask
+    return normaliser((width, height), colour=True, convention=convention).mask
 
 
 def _compress(rgb: np.ndarray, codec: str, quality: int) -> bytes:
@@ -114,14 +115,15 @@ def compress_picture(rgb: np.ndarray, codec: str = "webp", quality: int | None =
 
 def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,
                    mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
-                   max_bytes: int = MAX_BYTES) -> TextureMessage:
-    """A TextureMessage of an RGB uint8 texture in standard texture space (common.warp.extract_texture).
-    With `quality` None the quality is chosen by `choose_quality` over `mask` (default: the texture mask)."""
+                   max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION) -> TextureMessage:
+    """A TextureMessage of an RGB uint8 texture in the standard texture space of `convention`
+    (common.warp.extract_texture). With `quality` None the quality is chosen by `choose_quality` over `mask`
+    (default: the texture mask)."""
     h, w = np.shape(rgb)[:2]
     if quality is None and mask is None:
-        mask = texture_mask(w, h)
+        mask = texture_mask(w, h, convention)
     codec_id, data = compress_picture(rgb, codec, quality, mask, target_psnr, max_bytes)
-    return TextureMessage(int(epoch), codec_id, w, h, data)
+    return TextureMessage(int(epoch), codec_id, w, h, data, int(convention))
 
 
 def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str = "webp", quality: int | None = None,

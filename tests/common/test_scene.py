@@ -76,7 +76,9 @@ def test_the_head_ring_moves_rigidly_with_the_head_and_less_below_the_chin():
 
 def test_the_feather_fades_only_the_outer_edge():
     from scipy.ndimage import binary_fill_holes
-    f = feather_map(size=128, width=0.05)
+    from common.texture_space import texture_space
+    space = texture_space()
+    f = feather_map(space.uv, space.triangles[:space.n_front], size=128, width=0.05)
     assert f.max() == 1.0 and f.min() == 0.0
     face = f > 0
     assert np.array_equal(binary_fill_holes(face), face)       # no hole in it: the mouth opening is no edge
