@@ -25,12 +25,14 @@ from decoder.link_watch import LinkWatch, Verdict
 from decoder.record import DecodeRecord
 from decoder.report import write_report
 from decoder.sink import FrameSink, check_video_path
-from protocol.session import DecoderSubscription, SessionError, config_for, open_session
+from protocol.session import (DecoderSubscription, SessionError, closing_session, config_for, datagram_link,
+                              open_session)
 
 PROG = "python -m decoder"
 log = logging.getLogger("decoder")
 
 END_GRACE = 0.5          # seconds to wait for straggling frames after the encoder's token went away
+REORDER_MS, REORDER_MS_DATAGRAM = 100.0, 200.0   # default waits for a missing frame: TCP, UDP (a resend: 1 RTT)
 REOPEN_TRIES = 20        # a new Zenoh session: its listener may need the old one's port a moment longer
 
 
@@ -39,7 +41,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--session", required=True, help="session name: keys mbvp/NAME/...")
     add_zenoh_arguments(p)
     p.add_argument("--out", metavar="VIDEO", help="write the rendered frames to a video "
-                   "(.mp4/.mov/.m4v: mp4v, .avi: MJPG, .mkv: H.264 via PyAV)")
+                   "(.mp4/.m4v/.mov: H.264, browser-playable; .avi/.mkv: lossless FFV1)")
     p.add_argument("--frames-dir", metavar="DIR", help="also write every rendered frame as a PNG into DIR")
     p.add_argument("--frames-raw", metavar="FILE", help="also append every rendered frame's RGB bytes (H x W x 3, "
                    "uint8, rendering order = --record's rows) to FILE: lossless, cheaper than PNG")
@@ -49,8 +51,9 @@ def build_parser() -> ArgumentParser:
                    help="exit when the encoder leaves (its liveliness token goes) after sending frames")
     p.add_argument("--max-seconds", type=float, default=None, metavar="S", help="stop after S seconds")
     p.add_argument("--reorder-frames", type=int, default=8, metavar="N", help="reorder buffer depth (frames)")
-    p.add_argument("--reorder-ms", type=float, default=100.0, metavar="MS",
-                   help="longest wait for a missing frame before it is counted lost")
+    p.add_argument("--reorder-ms", type=float, default=None, metavar="MS",
+                   help=f"longest wait for a missing frame before it is counted lost (default {REORDER_MS:g}; "
+                        f"{REORDER_MS_DATAGRAM:g} on a UDP link, where a lost frame is sent again on request)")
     p.add_argument("--no-feedback", action="store_true",
                    help="never ask the encoder for missed frames, intra frames or the setup (no back channel)")
     p.add_argument("--quiet", action="store_true", help="warnings and the final line only")
@@ -143,21 +146,23 @@ def main(argv=None) -> int:
                         format=f"{PROG}: %(message)s", stream=sys.stderr)
     if args.out:
         check_video_path(args.out)
-    if args.reorder_frames < 1 or args.reorder_ms < 0:
+    if args.reorder_frames < 1 or (args.reorder_ms or 0) < 0:
         raise InputError("--reorder-frames must be >= 1 and --reorder-ms >= 0")
     config = config_for(zenoh_options(args))
-    decoder = Decoder(args.reorder_frames, args.reorder_ms)
+    datagram = datagram_link(config)
+    reorder_ms = args.reorder_ms if args.reorder_ms is not None else REORDER_MS_DATAGRAM if datagram else REORDER_MS
+    decoder = Decoder(args.reorder_frames, reorder_ms)
     outputs = Outputs(args)
     stop = threading.Event()
     stop_on_signals(stop)
     deliveries: queue.Queue = queue.Queue()
     started = time.monotonic()
-    watch = LinkWatch(decoder, args.session, not args.no_feedback, args.exit_on_end)
+    watch = LinkWatch(decoder, args.session, not args.no_feedback, args.exit_on_end, datagram)
     try:
         again, zs = True, open_session(config)
         log.info("waiting for session %r", args.session)
         while again:
-            with zs, DecoderSubscription(zs, args.session, deliveries.put) as sub:
+            with closing_session(zs), DecoderSubscription(zs, args.session, deliveries.put, datagram) as sub:
                 watch.attach(zs, sub)
                 sub.request_setup_soon()
                 again = receive(args, decoder, outputs, sub, deliveries, stop, started, watch)

@@ -5,12 +5,15 @@ broken, and the end of a session whose end never arrived.
 Zenoh 1.10 sends each declaration (key expressions, subscribers, queryables, liveliness tokens) once and never
 repairs a lost one; on UDP a datagram that arrives after a later one of its channel is dropped as well (jitter
 turns into loss). A lost key-expression declaration silently drops every later message that names it, in
-either direction: the encoder's info or texture never arrive, or this decoder's requests never reach it. Only a
-new transport declares everything again, so `LinkWatch` reopens the decoder's session (with back-off) when a
-session never got going: the setup missing although the encoder's frames or token arrive, no frame although
-an epoch is followed, or nothing at all from a connected peer. A new session costs seconds on a lossy link
-(each lost handshake datagram stalls the handshake), so one that did deliver frames is never reopened: later
-trouble degrades to freezes until the next intra frame.
+either direction: the encoder's info or texture never arrive, or this decoder's requests never reach it. So
+while a session has not got going - the setup missing although the encoder's frames or token arrive, no frame
+although an epoch is followed, or nothing at all from a connected peer - `LinkWatch` declares the decoder's
+subscriptions again (protocol.redeclare; the encoder does the same with its queryables and back-channel
+subscriber), and when that does not help within a few seconds it reopens the decoder's session (with back-off):
+a new transport declares everything again. The same when the back channel goes unheard (intra frames asked
+for again and again, none coming). A new session costs seconds on a lossy link (each lost handshake
+datagram stalls the handshake), so one that did deliver frames is never reopened: later trouble degrades to
+freezes until the next intra frame. On a link that loses nothing (TCP) only the back channel is used.
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ import enum
 import logging
 import time
 
-from decoder.codec import Decoder, EncoderLeft, EpochStarted, FramesMissing, IntraNeeded
+from decoder.codec import Decoder, EncoderLeft, EpochStarted, FramesMissing, IntraNeeded, RenderedFrame
 from protocol.feedback import Feedback, FeedbackKind, FeedbackSender
 from protocol.keys import MessageKind
 from protocol.session import Delivery, DecoderSubscription
@@ -28,8 +31,11 @@ log = logging.getLogger("decoder")
 SETUP_FEEDBACK_S = 1.0   # the setup still missing this long after it was first wanted: asked on the back channel
 SILENT_S = 5.0           # exit_on_end: nothing for this long and no encoder token to be found: the session ended
 RESTART_SETUP_S = 3.0    # frames or the encoder's token seen, the setup still missing this long: a new session
-RESTART_STALL_S = 2.0    # an epoch followed, its encoder not gone, yet no frame in this session for this long
+RESTART_STALL_S = 3.0    # an epoch followed, its encoder not gone, yet no frame in this session for this long
 RESTART_QUIET_S = 5.0    # a peer connected but nothing at all from it in this session for this long
+UNANSWERED_INTRA = (4, 1.0)   # this many intra requests over this many seconds and no decodable frame: the
+#                               back channel does not reach the encoder (its declaration lost), a new session
+REDECLARE_AFTER_S = (1.0, 2.0)   # while one of these lasts, the subscriptions are declared again this long after
 RESTART_SPACING_S = (2.0, 30.0)   # restarts at least this far apart: doubling from the first to the second
 
 
@@ -45,8 +51,10 @@ class LinkWatch:
     """Attach it to each Zenoh session (`attach`); hand it every delivery (`arrived`) and every event
     (`event`), and call `tick` regularly. `feedback`: whether to use the back channel at all."""
 
-    def __init__(self, decoder: Decoder, session: str, feedback: bool = True, exit_on_end: bool = False):
+    def __init__(self, decoder: Decoder, session: str, feedback: bool = True, exit_on_end: bool = False,
+                 datagram: bool = True):
         self.decoder, self.session, self.use_feedback, self.exit_on_end = decoder, session, feedback, exit_on_end
+        self.datagram = datagram          # a link that loses (UDP): declarations repaired, sessions reopened
         self.zsession = self.sub = self.sender = None
         self.left = False
         self.restarts: list[str] = []                # why each new session was opened
@@ -55,6 +63,7 @@ class LinkWatch:
         self._spacing = RESTART_SPACING_S[0]
         self._restart_after = 0.0
         self.last_sample = self.last_frames = self.attached = self.epoch_at = time.monotonic()
+        self.redeclarations = 0
 
     # ---- the session
     def attach(self, zsession, sub: DecoderSubscription) -> None:
@@ -62,6 +71,8 @@ class LinkWatch:
         self.zsession, self.sub = zsession, sub
         self.sender = FeedbackSender(zsession, self.session) if self.use_feedback else None
         self.attached = time.monotonic()
+        self._redeclared = 0                              # declarations made again for the symptom seen now
+        self._unanswered, self._unanswered_since = 0, None    # intra requests since the last decodable frame
         self.frames_here = self.samples_here = 0        # what this session delivered
         self._setup_wanted: float | None = None
         self._setup_asked = -SETUP_FEEDBACK_S
@@ -77,10 +88,15 @@ class LinkWatch:
     def event(self, item) -> None:
         """Act on one of the decoder's events: requests go on the back channel."""
         info = self.decoder.info
-        if isinstance(item, FramesMissing) and info is not None and not __import__("os").environ.get("MBVP_INTRA_ONLY"):
+        if isinstance(item, FramesMissing) and info is not None:
             self._send(Feedback(FeedbackKind.RESEND, item.seq, min(item.count, 255)), info.epoch)
         elif isinstance(item, IntraNeeded) and info is not None:
             self._send(Feedback(FeedbackKind.INTRA, item.seq), info.epoch)
+            self._unanswered += 1
+            if self._unanswered_since is None:
+                self._unanswered_since = time.monotonic()
+        elif isinstance(item, RenderedFrame) and not item.frame.frozen:
+            self._unanswered, self._unanswered_since = 0, None       # decoding again
         elif isinstance(item, EpochStarted):
             self.left = False
             self.epoch_at = time.monotonic()
@@ -100,7 +116,7 @@ class LinkWatch:
                 log.info("nothing for %.0f s and no encoder token: the session ended", now - self.last_sample)
                 return Verdict.ENDED
             self.last_sample = now
-        why = self._broken(now)
+        why = self._broken(now) if self.datagram else None
         if why is None:
             if self.frames_here:
                 self._spacing = RESTART_SPACING_S[0]          # it got going: the back-off starts over
@@ -114,17 +130,31 @@ class LinkWatch:
         return Verdict.RESTART
 
     def _broken(self, now: float) -> str | None:
-        """Why this session looks as if it never got going, or None."""
-        here = now - self.attached
-        if self._setup_wanted is not None and now - self._setup_wanted >= RESTART_SETUP_S:
-            return f"the session's setup missing for {now - self._setup_wanted:.1f} s"
+        """Why this session looks as if it never got going (a new session is due), or None. While a symptom
+        lasts, the subscriptions are declared again REDECLARE_AFTER_S after it began (protocol.redeclare)."""
+        symptom = self._symptom(now)
+        if symptom is None:
+            self._redeclared = 0
+            return None
+        why, since, limit = symptom
+        if self._redeclared < len(REDECLARE_AFTER_S) and now - since >= REDECLARE_AFTER_S[self._redeclared]:
+            self._redeclared += 1
+            self.redeclarations += 1
+            self.sub.declare_again()
+        return f"{why} for {now - since:.1f} s" if now - since >= limit else None
+
+    def _symptom(self, now: float):
+        """(what is wrong, since when, how long before a new session is due), or None."""
+        if self._setup_wanted is not None:
+            return "the session's setup missing", self._setup_wanted, RESTART_SETUP_S
+        if self._unanswered >= UNANSWERED_INTRA[0] and self.sender is not None:
+            return "intra frames asked for, none came", self._unanswered_since, UNANSWERED_INTRA[1]
         if self.frames_here:
             return None
-        followed = now - max(self.epoch_at, self.attached)
-        if self.decoder.info is not None and not self.left and followed >= RESTART_STALL_S:
-            return f"an epoch followed but no frame in {followed:.1f} s"
-        if not self.samples_here and here >= RESTART_QUIET_S and any(self.zsession.info.peers_zid()):
-            return f"nothing from the connected peer in {here:.1f} s"
+        if self.decoder.info is not None and not self.left:
+            return "an epoch followed but no frame", max(self.epoch_at, self.attached), RESTART_STALL_S
+        if not self.samples_here and any(self.zsession.info.peers_zid()):
+            return "nothing from the connected peer", self.attached, RESTART_QUIET_S
         return None
 
     def _setup(self, now: float) -> None:
@@ -141,5 +171,7 @@ class LinkWatch:
             self._send(Feedback(FeedbackKind.SETUP), 0)
 
     def summary(self) -> dict:
-        return {"feedback": {"sent": dict(self.sent), "bytes": self.feedback_bytes} if self.use_feedback else None,
-                "sessions_reopened": len(self.restarts), "reopened_because": list(self.restarts)}
+        fb = {"sent": dict(self.sent), "bytes": self.feedback_bytes} if self.use_feedback else None
+        return {"feedback": fb,
+                "sessions_reopened": len(self.restarts), "reopened_because": list(self.restarts),
+                "redeclarations": self.redeclarations}

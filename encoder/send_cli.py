@@ -4,8 +4,7 @@ Zenoh at the source frame rate (the encoder half of Fig. 1, Sec. II, as a progra
 INPUT is a video file, an image folder or `camera:N` (tracked live, Sec. IV-VII), or a parameter file `.npz`
 (replayed; `--video` gives its frames). `--params FILE` replays FILE against INPUT's frames. The session's info
 and texture go out once the model is ready, then one frame message per frame, each followed by its
-analysis-by-synthesis stats once it is out (encoder.codec). Decoders' reports on the back channel
-(protocol.feedback) are answered: missed frames sent again, an intra frame, the setup re-published.
+analysis-by-synthesis stats once it is out (encoder.codec), and the decoders' back channel answered (protocol.feedback).
 """
 from __future__ import annotations
 
@@ -15,16 +14,16 @@ import sys
 import threading
 import time
 
-from common.cli import ArgumentParser, InputError, add_zenoh_arguments, run, stop_on_signals, zenoh_options
+from common.cli import (ArgumentParser, InputError, add_zenoh_arguments, pin_this_thread, run, stop_on_signals,
+                        zenoh_options)
 from common.param_file import load_track
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit
-from protocol.feedback import FeedbackResponder
 from protocol.messages import MAX_BUNDLE
-from protocol.session import EncoderPublisher, config_for, datagram_link, open_session
+from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
 
 PROG = "python -m encoder send"
 STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
@@ -40,8 +39,7 @@ def build_parser() -> ArgumentParser:
                    "instead of tracking (INPUT then gives the texture, the analysis and the pacing)")
     p.add_argument("--video", metavar="FILE", help="with a .npz INPUT: its video (texture and analysis)")
     p.add_argument("--init-from", metavar="FILE", help="tracking: initialise from frame 0 of this parameter file")
-    p.add_argument("--as-fast-as-possible", action="store_true",
-                   help="do not pace files at their frame rate (cameras pace themselves)")
+    p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace files (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="send the first N source frames")
     p.add_argument("--intra-period", type=int, default=None, metavar="N",
@@ -54,10 +52,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--stats", choices=[e.value for e in StatsEvery], default=StatsEvery.SECOND.value,
                    help="how often the analysis-by-synthesis report goes out: every frame, aggregated over each "
                         "second (default), or never")
-    p.add_argument("--zenoh-timestamps", action="store_true",
-                   help="put a Zenoh timestamp on every frames message (about 26 bytes each), so a decoder can "
-                        "measure the transport alone")
+    p.add_argument("--zenoh-timestamps", action="store_true", help="put a Zenoh timestamp on every frames message "
+                   "(about 26 bytes each), so a decoder can measure the transport alone")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
+    p.add_argument("--scene", choices=("refresh", "once", "off"), default="refresh", help="the picture around the "
+                   "face: sent once, and again when it changes lastingly (default), only once, or not (black)")
     p.add_argument("--no-analysis", action="store_true", help="skip the analysis-by-synthesis (nothing measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
@@ -116,14 +115,14 @@ def make_encoder(args, source, replay) -> Encoder:
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
-                           args.texture_refresh, live=source is not None and source.live, bundle=args.bundle,
-                           stats=StatsEvery(args.stats))
+                           args.texture_refresh, args.scene != "off", args.scene == "refresh",
+                           live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats))
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
 
 def say(args, text: str) -> None:
-    if not args.quiet:
+    if not args.quiet and text:
         print(f"{PROG}: {text}", file=sys.stderr, flush=True)
 
 
@@ -139,10 +138,10 @@ def start_session(args, encoder: Encoder, pub: EncoderPublisher, setup, stop: th
     pub.on_setup_query = encoder.request_intra        # a late joiner gets an intra frame at once
     if args.wait_for_decoder > 0:
         time.sleep(0.05)          # the subscriber is there; let the setup reach it before the frames
-    info = encoder.info
-    tex = f"{len(encoder.texture.message.data)} bytes" if encoder.texture is not None else "none"
+    info, b = encoder.info, encoder.setup_bytes
     say(args, f"session {args.session!r} epoch {info.epoch:08x}: {info.image_size[0]}x{info.image_size[1]} at "
-              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture {tex}")
+              f"{info.fps:g} fps, {info.n_params} parameters, intra every {info.intra_period} frames, texture "
+              f"{b['texture']} bytes, scene {b['scene']} bytes")
 
 
 def publish(args, encoder: Encoder, pub: EncoderPublisher, out, stop: threading.Event) -> bool:
@@ -212,14 +211,6 @@ def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, st
     return totals
 
 
-def answer_feedback(zsession, session: str, encoder: Encoder, pub: EncoderPublisher) -> FeedbackResponder:
-    """The encoder's end of the back channel: missed frames from the publisher's history, intra frames from
-    the encoder, the setup from the publisher."""
-    pub.pace["declarations"].wait()
-    return FeedbackResponder(zsession, session, lambda: encoder.info.epoch if encoder.info is not None else None,
-                             pub.history, pub.resend_frame, encoder.request_intra, pub.republish_setup)
-
-
 def main(argv=None) -> int:
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
     check_args(args)
@@ -233,17 +224,11 @@ def main(argv=None) -> int:
         live = source is not None and source.live
         saver = SourceRecorder(args.save_source, encoder.frame_size) if args.save_source else None
         record = SendRecord() if args.record else None
-        with encoder, open_session(config) as zs, \
-                EncoderPublisher(zs, args.session, args.zenoh_timestamps, datagram_link(config)) as pub:
-            feedback = answer_feedback(zs, args.session, encoder, pub)
-            if args.frame_cpu is not None:
-                try:
-                    os.sched_setaffinity(0, {args.frame_cpu})     # this thread only: Zenoh's run elsewhere
-                except OSError as e:
-                    raise InputError(f"--frame-cpu {args.frame_cpu}: {e.strerror}") from None
+        with encoder, session_of(config) as zs, EncoderPublisher(
+                zs, args.session, args.zenoh_timestamps, datagram_link(config), intra=encoder.request_intra) as pub:
+            pin_this_thread(args.frame_cpu)        # the frame loop only: Zenoh's threads, started first, run elsewhere
             totals = stream(args, encoder, frames_of(source, replay), pub, live, stop, record, saver)
             pub.close(linger=args.linger)
-            feedback.close()
     finally:
         if source is not None:
             source.close()
@@ -255,11 +240,7 @@ def main(argv=None) -> int:
             return 0
         raise InputError("no face found: nothing was sent")
     print(f"{PROG}: {totals.summary(encoder)}", file=sys.stderr, flush=True)
-    fb = feedback.summary()
-    if any(fb["received"].values()):
-        say(args, f"back channel: {fb['resent_messages']} frames messages sent again ({fb['resent_bytes']} bytes), "
-                  f"{fb['intra_requests_honoured']} intra requests honoured, setup re-published "
-                  f"{fb['setup_republished']} times ({sum(fb['received'].values())} reports, {fb['rejected']} rejected)")
+    say(args, pub.feedback.describe())
     if record is not None:
         record.save(args.record, encoder)
     return 0

@@ -21,6 +21,7 @@ import zenoh
 
 from protocol.keys import SessionKeys
 from protocol.messages import FramesMessage, ProtocolError, crc8, decode_message
+from protocol.redeclare import Redeclarable
 
 log = logging.getLogger("protocol")
 
@@ -45,7 +46,7 @@ class FeedbackKind(enum.Enum):
 
     RESEND = 1          # frames seq .. seq + count - 1 never came: send their messages again
     INTRA = 2           # frames from seq on cannot be decoded (a gap given up, a damaged message): an intra frame
-    SETUP = 3           # info and texture are missing: publish them again (keyed by epoch 0: any encoder's)
+    SETUP = 3           # the setup (info, scene, texture) is missing: publish it again (keyed by epoch 0)
 
 
 @dataclass(frozen=True)
@@ -141,20 +142,39 @@ class FrameHistory:
 class FeedbackResponder:
     """The encoder's end: subscribes to the session's feedback and answers each report meant for its epoch
     (`epoch()`: None before the session started) - RESEND through `resend(data)` for each message the
-    `history` still holds, INTRA through `intra()`, SETUP through `setup()`, the last two at most once per
-    INTRA_GAP_S / SETUP_GAP_S. Counts what it heard and did."""
+    `history` still holds, INTRA through `intra()`, SETUP through `setup()` and `redeclare()` (on a thread of
+    its own), the last two at most once per INTRA_GAP_S / SETUP_GAP_S. Counts what it heard and did."""
 
-    def __init__(self, zsession: zenoh.Session, name: str, epoch, history: FrameHistory, resend, intra, setup):
+    def __init__(self, zsession: zenoh.Session, name: str, epoch, history: FrameHistory, resend, intra, setup,
+                 redeclare=None):
         self.keys = SessionKeys.of(name)
         self._epoch, self._history = epoch, history
         self._resend, self._intra, self._setup = resend, intra, setup
+        self._redeclare = redeclare
+        self._worker = None                # the thread of the last redeclare()
+        self._closed = False
         self._lock = threading.Lock()
         self._last = {FeedbackKind.INTRA: -INTRA_GAP_S, FeedbackKind.SETUP: -SETUP_GAP_S}
         self.received = {kind: 0 for kind in FeedbackKind}
         self.rejected = 0
         self.resent_messages = self.resent_bytes = 0
         self.intra_sent = self.setup_sent = 0
-        self._sub = zsession.declare_subscriber(self.keys.feedback, self._on_sample)
+        self.subscriber = Redeclarable(self.keys.feedback, zsession.declare_subscriber, self._on_sample)
+
+    @property
+    def heard(self) -> bool:
+        """Whether any report came (a decoder asked for something)."""
+        with self._lock:
+            return any(self.received.values()) or bool(self.rejected)
+
+    def describe(self) -> str:
+        """One line on what the back channel brought and what was done ("" when no report came)."""
+        if not self.heard:
+            return ""
+        s = self.summary()
+        return (f"back channel: {s['resent_messages']} frames messages sent again ({s['resent_bytes']} bytes), "
+                f"{s['intra_requests_honoured']} intra requests honoured, setup re-published {s['setup_republished']} "
+                f"times ({sum(s['received'].values())} reports, {s['rejected']} rejected)")
 
     def _on_sample(self, sample) -> None:
         data = sample.payload.to_bytes()
@@ -189,6 +209,12 @@ class FeedbackResponder:
         else:
             self._setup()
             self.setup_sent += 1
+            if self._redeclare is not None:      # its queries do not get through: the queryables' route may be lost
+                with self._lock:
+                    if self._closed or (self._worker is not None and self._worker.is_alive()):
+                        return
+                    self._worker = threading.Thread(target=self._redeclare, name="redeclare", daemon=True)
+                    self._worker.start()
 
     def summary(self) -> dict:
         with self._lock:
@@ -197,7 +223,13 @@ class FeedbackResponder:
                     "intra_requests_honoured": self.intra_sent, "setup_republished": self.setup_sent}
 
     def close(self) -> None:
-        self._sub.undeclare()
+        """Stop answering (after a redeclare() still running: a Zenoh call must not outlive the session)."""
+        with self._lock:
+            self._closed = True
+            worker = self._worker
+        if worker is not None:
+            worker.join(2.0)
+        self.subscriber.undeclare()
 
 
 # ------------------------------------------------------------------------------------------- decoder side

@@ -1,6 +1,7 @@
-"""The four wire messages (`info`, `texture`, `frames`, `stats`) of protocol version 2 and their strict codec.
+"""The wire messages (`info`, `texture`, `scene`, `frames`, `stats`) of protocol version 2 and their strict codec.
 
-What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description and texture in a
+What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description, texture and scene
+image (the room around the face, Sec. VI.C) in a
 robust envelope (magic, version, type, length, CRC-32), then per frame (or per bundle of frames) a compact
 message of a few bytes around the entropy-coded parameters, and once a second the encoder's report, both
 checked by a short CRC keyed by the session's epoch. Byte layouts: protocol/README.md.
@@ -22,6 +23,7 @@ import numpy as np
 from common.candide import default_model
 from common.errors import InputError
 from common.params import GLOBAL_NAMES
+from common.texture_space import CURRENT_CONVENTION, TextureConvention
 from protocol.keys import MessageKind
 from protocol.quantiser import MAX_LIMIT, Quantiser, QuantiserEntry
 
@@ -30,7 +32,8 @@ VERSION = 2
 
 TYPE_INFO = 1
 TYPE_TEXTURE = 2
-TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture"}
+TYPE_SCENE = 3
+TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_SCENE: "scene"}
 
 # compact messages (frames, stats): the first byte has bit 7 set (an envelope starts with "M", 0x4D)
 COMPACT = 0x80
@@ -52,6 +55,7 @@ MAX_TEXTURE_SIDE = 4096
 MAX_TEXTURE_PIXELS = 2048 * 2048      # declared width * height, checked before any image decoding
 MAX_IMAGE_SIDE = 16384
 MAX_NAME = 64
+MAX_SCENE_PARAM = 1e6                 # |p| of a scene's capture parameters (the quantiser's limits are far below)
 MAX_AUS = 65
 MAX_SHAPE_UNITS = 64
 MAX_FPS = 1000.0
@@ -64,7 +68,11 @@ PSNR_MAX = 200.0                      # the PSNR of identical images is sent as 
 CODEC_WEBP = 1
 CODEC_JPEG = 2
 CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg"}
-CONVENTION_NEUTRAL_FRONTAL_BOX = 1    # common.warp.texture_coords: frontal neutral s-bar, box + 2 % margin
+# (common.texture_space): 1 the frontal neutral s-bar, box + 2 % margin, the .wfm's faces (mouth a hole);
+# 2 (what encoders send) the frontal s-bar with the mouth open, the mouth triangles, the interior layered behind
+CONVENTION_NEUTRAL_FRONTAL_BOX = int(TextureConvention.NEUTRAL_FRONTAL_BOX)
+CONVENTION_OPEN_MOUTH_FRONTAL_BOX = int(TextureConvention.OPEN_MOUTH_FRONTAL_BOX)
+TEXTURE_CONVENTIONS = tuple(int(c) for c in TextureConvention)
 
 _NAME = re.compile(r"[a-z0-9_]{1,64}\Z")
 _MODEL_ID = re.compile(r"[ -~]{1,64}\Z")   # printable ASCII
@@ -123,6 +131,16 @@ def _names(names, what: str, cap: int) -> tuple[str, ...]:
     return names
 
 
+def _picture_size(size, what: str, none_allowed: bool) -> tuple[int, int]:
+    """A (w, h) picture size within MAX_TEXTURE_SIDE and MAX_TEXTURE_PIXELS; (0, 0) too when `none_allowed`."""
+    _need(len(size) == 2, f"{what} {size} is not (w, h)")
+    w, h = (_u(x, 16, what) for x in size)
+    _need(((w, h) == (0, 0) and none_allowed) or (1 <= w <= MAX_TEXTURE_SIDE and 1 <= h <= MAX_TEXTURE_SIDE),
+          f"{what} {w}x{h} outside 1..{MAX_TEXTURE_SIDE}")
+    _need(w * h <= MAX_TEXTURE_PIXELS, f"{what} {w}x{h} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
+    return w, h
+
+
 # ---- messages -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class InfoMessage:
@@ -142,6 +160,7 @@ class InfoMessage:
     texture_size: tuple = (0, 0)      # (w, h) of the texture that will be sent; (0, 0) = none
     first_capture_ns: int = 0         # capture time of frame 0 (Unix ns): the reference of the frames' times
     protocol_version: int = VERSION
+    scene_size: tuple = (0, 0)        # (w, h) of the scene image that will be sent; (0, 0) = none
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
@@ -172,13 +191,9 @@ class InfoMessage:
         _need(self.fps > 0, "fps is not positive")
         _set_u(self, "intra_period", 16, "intra period")
         _need(self.intra_period >= 1, "intra period is 0")
-        _need(len(self.texture_size) == 2, f"texture size {self.texture_size} is not (w, h)")
-        tw, th = (_u(x, 16, "texture side") for x in self.texture_size)
-        _need((tw, th) == (0, 0) or (1 <= tw <= MAX_TEXTURE_SIDE and 1 <= th <= MAX_TEXTURE_SIDE),
-              f"texture size {tw}x{th} outside 1..{MAX_TEXTURE_SIDE}")
-        _need(tw * th <= MAX_TEXTURE_PIXELS, f"texture size {tw}x{th} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
-        object.__setattr__(self, "texture_size", (tw, th))
+        object.__setattr__(self, "texture_size", _picture_size(self.texture_size, "texture size", True))
         _set_u(self, "first_capture_ns", 64, "first capture time")
+        object.__setattr__(self, "scene_size", _picture_size(self.scene_size, "scene size", True))
 
     @property
     def frame_ns(self) -> float:
@@ -196,7 +211,7 @@ class InfoMessage:
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
                texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
-               step_scale=1.0, first_capture_ns=0) -> "InfoMessage":
+               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0)) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
         `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
         model = model or default_model()
@@ -206,13 +221,14 @@ class InfoMessage:
         quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
-                   int(intra_period), tuple(texture_size), int(first_capture_ns))
+                   int(intra_period), tuple(texture_size), int(first_capture_ns), scene_size=tuple(scene_size))
 
 
 @dataclass(frozen=True)
 class TextureMessage:
     """The one-time face texture (`mbvp/<session>/texture`): a compressed RGB image of the face in standard
-    texture space; `convention` 1 is common.warp.texture_coords (README "Texture coordinates")."""
+    texture space; `convention` says which (common.texture_space, README "Texture coordinates"): 2, what
+    encoders send, or 1, the closed-mouth space of earlier encoders, which decoders still draw."""
 
     kind: ClassVar[MessageKind] = MessageKind.TEXTURE
     epoch: int
@@ -220,11 +236,13 @@ class TextureMessage:
     width: int
     height: int
     data: bytes
-    convention: int = CONVENTION_NEUTRAL_FRONTAL_BOX
+    convention: int = int(CURRENT_CONVENTION)
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
-        _need(self.convention == CONVENTION_NEUTRAL_FRONTAL_BOX, f"unknown texture convention {self.convention}")
+        _set_u(self, "convention", 8, "texture convention")
+        _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention} (this "
+              f"decoder draws {' and '.join(map(str, TEXTURE_CONVENTIONS))})")
         _need(self.codec in CODEC_NAMES, f"unknown texture codec {self.codec}")
         _set_u(self, "width", 16, "texture width")
         _set_u(self, "height", 16, "texture height")
@@ -235,6 +253,41 @@ class TextureMessage:
         _need(isinstance(self.data, (bytes, bytearray)), "texture data must be bytes")
         object.__setattr__(self, "data", bytes(self.data))
         _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"texture of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+
+    @property
+    def codec_name(self) -> str:
+        return CODEC_NAMES[self.codec]
+
+
+@dataclass(frozen=True)
+class SceneMessage:
+    """The scene around the face (`mbvp/<session>/scene`, paper Sec. VI.C): a compressed RGB image of a whole
+    source frame (any size; drawn over the frame) and the parameters p the face had in it, from which both
+    sides place the scene's mesh (common.scene). `number` counts the epoch's scenes (0 first, then each
+    refresh): a decoder keeps the newest."""
+
+    kind: ClassVar[MessageKind] = MessageKind.SCENE
+    epoch: int
+    number: int
+    codec: int
+    width: int
+    height: int
+    params: tuple                     # float32 values, one per parameter of the session (GLOBAL_NAMES + AUs)
+    data: bytes
+
+    def __post_init__(self):
+        _set_u(self, "epoch", 32, "epoch")
+        _set_u(self, "number", 16, "scene number")
+        _need(self.codec in CODEC_NAMES, f"unknown scene codec {self.codec}")
+        w, h = _picture_size((self.width, self.height), "scene size", False)
+        object.__setattr__(self, "width", w)
+        object.__setattr__(self, "height", h)
+        values = tuple(_finite(v, "scene parameter", -MAX_SCENE_PARAM, MAX_SCENE_PARAM) for v in self.params)
+        _need(1 <= len(values) <= 6 + MAX_AUS, f"{len(values)} scene parameters outside 1..{6 + MAX_AUS}")
+        object.__setattr__(self, "params", tuple(float(np.float32(v)) for v in values))
+        _need(isinstance(self.data, (bytes, bytearray)), "scene data must be bytes")
+        object.__setattr__(self, "data", bytes(self.data))
+        _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"scene of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
 
     @property
     def codec_name(self) -> str:
@@ -331,7 +384,7 @@ class StatsMessage:
         """Aggregate per-frame figures: `reports` is a non-empty sequence of (seq, psnr_db or None, ssim,
         encoder_ms, iterations, lost, reinitialised); PSNR is clipped to [0, 200] (identical images: inf)."""
         rows = list(reports)
-        measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and math.isfinite(p) and p > 0]
+        measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and not math.isnan(p) and p > 0]
         ms = sorted(r[3] for r in rows)
         tracked = [r[4] for r in rows if not r[5]]
         psnr = [min(p, PSNR_MAX) for p, _ in measured]
@@ -348,7 +401,7 @@ _STATS_FIXED = (("psnr_mean_db", 0.01, 0.0, PSNR_MAX), ("psnr_min_db", 0.01, 0.0
                 ("encoder_ms_max", 0.01, 0.0, 655.35), ("iterations_mean", 0.01, 0.0, 655.35))
 
 
-Message = InfoMessage | TextureMessage | FramesMessage | StatsMessage
+Message = InfoMessage | TextureMessage | SceneMessage | FramesMessage | StatsMessage
 
 
 @dataclass(frozen=True)
@@ -402,8 +455,9 @@ def _str8(s: str) -> bytes:
 
 
 def _encode_info(m: InfoMessage) -> bytes:
-    out = [struct.pack("<BIHHdHHHQ", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
-                       m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns),
+    out = [struct.pack("<BIHHdHHHQHH", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+                       m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns, m.scene_size[0],
+                       m.scene_size[1]),
            _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
     out += [_str8(n) for n in m.au_names]
     out.append(struct.pack("<B", len(m.shape_names)))
@@ -416,7 +470,7 @@ def _encode_info(m: InfoMessage) -> bytes:
 
 def _decode_info(payload: bytes) -> InfoMessage:
     r = _Reader(payload, "info")
-    version, epoch, w, h, fps, period, tw, th, first = r.unpack("BIHHdHHHQ")
+    version, epoch, w, h, fps, period, tw, th, first, sw, sh = r.unpack("BIHHdHHHQHH")
     _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
     model_id = r.string("model id")
     checksum = r.take(32).hex()
@@ -432,7 +486,7 @@ def _decode_info(payload: bytes) -> InfoMessage:
     entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus)]
     r.done()
     return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
-                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version)
+                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh))
 
 
 _TEXTURE_HEAD = struct.Struct("<IBBHH")
@@ -448,9 +502,25 @@ def _decode_texture(payload: bytes) -> TextureMessage:
     return TextureMessage(epoch, codec, w, h, r.rest(), convention)
 
 
+_SCENE_HEAD = struct.Struct("<IHBHHB")     # epoch, number, codec, width, height, parameter count
+
+
+def _encode_scene(m: SceneMessage) -> bytes:
+    return (_SCENE_HEAD.pack(m.epoch, m.number, m.codec, m.width, m.height, len(m.params))
+            + np.asarray(m.params, "<f4").tobytes() + m.data)
+
+
+def _decode_scene(payload: bytes) -> SceneMessage:
+    r = _Reader(payload, "scene")
+    epoch, number, codec, w, h, n = r.unpack("IHBHHB")
+    params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
+    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest())
+
+
 _CODECS = {
     TYPE_INFO: (InfoMessage, _encode_info, _decode_info, MAX_INFO_PAYLOAD),
     TYPE_TEXTURE: (TextureMessage, _encode_texture, _decode_texture, _TEXTURE_HEAD.size + MAX_TEXTURE_BYTES),
+    TYPE_SCENE: (SceneMessage, _encode_scene, _decode_scene, _SCENE_HEAD.size + 4 * (6 + MAX_AUS) + MAX_TEXTURE_BYTES),
 }
 _TYPE_OF = {cls: t for t, (cls, _, _, _) in _CODECS.items()}
 
@@ -511,6 +581,9 @@ def _decode_compact(data: bytes):
         _need(head == COMPACT | COMPACT_STATS, f"reserved bits set in the stats head 0x{head:02x}")
         f = _STATS.unpack_from(data)
         (check,) = _STATS_CHECK.unpack_from(data, _STATS.size)
+        # values the fields would clamp are refused, so a decoded report encodes to the bytes it came from
+        _need(max(f[7], f[8]) <= PSNR_MAX * 100, f"stats PSNR {f[7]}, {f[8]} (0.01 dB) past {PSNR_MAX} dB")
+        _need(f[9] >= -32767, f"stats SSIM {f[9]} (1/32767) below -1")
         return StatsMessage(f[1], f[2], f[3], f[4], f[5], f[6], f[7] * 0.01, f[8] * 0.01, f[9] / 32767,
                             f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check)
     seq_low = head & (SEQ_MOD - 1)

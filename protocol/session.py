@@ -10,9 +10,10 @@ priority other than the default, `express`, a wildcard subscription, a timestamp
            Zenoh sends a lone message at once whether express or not (measured: the same latency).
            Best-effort instead on a datagram link (`datagram_link`: a UDP endpoint), see below.
   stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
-  info, texture  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a texture
-           again on a refresh), ahead of any frame queued behind them, and a decoder cannot render without them,
-           so they wait for room rather than vanish; also served by a queryable (late joiners fetch them).
+  info, texture, scene  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a
+           texture or scene again on a refresh), ahead of any frame queued behind them, and a decoder cannot render
+           without them, so they wait for room rather than vanish; also served by a queryable (late joiners fetch
+           them).
   alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
            to learn that an encoder is present and when it leaves (session closed, process killed, link lost).
 On UDP (measured with demo.link_relay, issue 17) Zenoh 1.10 retransmits nothing (a reliable message takes the
@@ -20,15 +21,16 @@ UDP link all the same), sends each declaration once, and drops a datagram that a
 sequence-number channel (one per priority and reliability): jitter turns into loss. So on a datagram link the
 frames are best-effort, alone on their channel (reliable frames beside the stats were lost to jitter alone), a
 lost one is asked for again on the back channel (protocol.feedback); the encoder's puts and declarations on one
-channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 1.5 s (not 10 s) and a peer
-whose Close was lost is given up after a 3 s lease. What a lost declaration breaks, the decoder repairs with a
-new session (decoder.link_watch).
+channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 0.6 s (not 10 s) and a peer
+whose Close was lost is given up after a 2 s lease. What a lost declaration breaks is declared again
+(protocol.redeclare), or the decoder opens a new session (decoder.link_watch).
 The decoder subscribes to each message key by name, not to `mbvp/<session>/**`: a wildcard subscription makes
 every put carry its key's suffix. Shared memory is off (on one host Zenoh passes messages of 3 KB or more
 through it, which would hide them from a byte count on the socket, and it is of no use between two machines).
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -42,9 +44,10 @@ import zenoh
 
 from common.cli import ZENOH_MODES, ZenohOptions
 from common.errors import InputError
-from protocol.feedback import FrameHistory
+from protocol.feedback import FeedbackResponder, FrameHistory
 from protocol.keys import MessageKind, SessionKeys
-from protocol.messages import Packet
+from protocol.messages import Packet, decode_message
+from protocol.redeclare import Redeclarable
 
 FRAMES_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
 SETUP_QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH,
@@ -61,16 +64,21 @@ FRAME_QUEUE = 16
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
-SETUP_RETRY = 0.5        # a decoder asks the queryables for info and texture at most once per this many seconds
+SETUP_RETRY = 0.5        # a decoder asks the queryables for its setup at most once per this many seconds
+SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE)   # the setup, in the order it is sent
 
 # On UDP a peer's Close may be lost: the other side notices it gone only when the lease runs out (Zenoh's
-# default 10 s), and until then does not connect again: 3 s (a keep-alive every 0.75 s on an idle link). A lost
-# handshake datagram stalls the handshake for its timeout (default 10 s): 1.5 s.
-UDP_LEASE_MS = 3000
-UDP_HANDSHAKE_TIMEOUT_MS = 1500
+# default 10 s), and until then does not connect again: 2 s (a keep-alive every 0.5 s on an idle link). A lost
+# handshake datagram stalls the handshake for its timeout (default 10 s): 0.6 s (a dozen round trips of 50 ms).
+UDP_LEASE_MS = 2000
+UDP_HANDSHAKE_TIMEOUT_MS = 600
 # On a datagram link one channel's datagrams leave at least this far apart: twice the +-5 ms jitter of the
 # impaired links measured (issue 17), so that a later one cannot overtake an earlier one (which Zenoh drops).
 DATAGRAM_SPACING_S = 0.012
+# ... and the encoder declares its queryables and back-channel subscriber again this long after the start
+# (protocol.redeclare): a declaration lost to one of them is repaired, at a few bytes each; it puts its info
+# again then too (about 100 bytes).
+REDECLARE_AFTER_S = (0.5, 1.0, 2.0, 4.0, 8.0)
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -193,6 +201,24 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise SessionError(f"cannot open the Zenoh session: {_first_line(e)}") from None
 
 
+@contextlib.contextmanager
+def closing_session(zsession: zenoh.Session):
+    """A `with` block around an open Zenoh session that closes it at the end; a close that fails (on UDP it
+    times out when the peer went without a word) is logged, not raised: the session is over either way."""
+    try:
+        yield zsession
+    finally:
+        try:
+            zsession.close()
+        except Exception as e:
+            logging.getLogger("protocol").warning("closing the Zenoh session: %s", _first_line(e))
+
+
+def session_of(config: zenoh.Config):
+    """`with session_of(config) as zs`: open_session, then closing_session."""
+    return closing_session(open_session(config))
+
+
 def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     """`tcp/HOST:PORT` with a port that was free a moment ago (bind to port 0 and release it)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -210,19 +236,21 @@ def ntp_seconds(ts) -> float | None:
 # ---------------------------------------------------------------------------------------------------- encoder
 
 class EncoderPublisher:
-    """The encoder's side of a session: publishes info/texture (and serves them to late joiners), frames and
+    """The encoder's side of a session: publishes info/scene/texture (and serves them to late joiners), frames and
     stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
     `on_setup_query`, when set, is called after each info query it answered (a decoder joining).
     `datagram`: the link may be UDP (`datagram_link(config)`; the module's notes): best-effort frames, puts and
-    declarations of a channel paced. The frames messages sent last stay in `history`, to be sent again
-    (`resend_frame`) when a decoder missed them (protocol.feedback)."""
+    declarations of a channel paced. `intra`, when given, makes it answer the decoders' back channel
+    (`feedback`, a protocol.feedback.FeedbackResponder): the frames messages sent last stay in `history` and go
+    again when a decoder missed them, an intra frame is asked of `intra()`, the setup is re-published."""
 
-    def __init__(self, zsession: zenoh.Session, name: str, timestamps: bool = False, datagram: bool = False):
+    def __init__(self, zsession: zenoh.Session, name: str, timestamps: bool = False, datagram: bool = False,
+                 intra=None):
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self.timestamps = bool(timestamps)   # a Zenoh timestamp on every frames put (~26 bytes more each)
         self._lock = threading.Lock()
-        self._setup = {}          # MessageKind -> bytes, the latest info / texture, served by the queryables
+        self._setup = {}          # MessageKind -> bytes, the latest info / scene / texture, served by the queryables
         self.bytes_sent = {kind: 0 for kind in MessageKind}
         self.history = FrameHistory()
         spacing = DATAGRAM_SPACING_S if datagram else 0.0
@@ -230,15 +258,27 @@ class EncoderPublisher:
         frames_qos = dict(FRAMES_QOS, reliability=zenoh.Reliability.BEST_EFFORT) if datagram else FRAMES_QOS
         self._frames = zsession.declare_publisher(self.keys.frames, **frames_qos)
         self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
-        self._info = zsession.declare_publisher(self.keys.info, **SETUP_QOS)
-        self._texture = zsession.declare_publisher(self.keys.texture, **SETUP_QOS)
+        self._setup_publishers = {kind: zsession.declare_publisher(self.keys.key(kind), **SETUP_QOS)
+                                  for kind in SETUP_KINDS}
         self._queryables = []
-        for kind in (MessageKind.INFO, MessageKind.TEXTURE):
+        for kind in SETUP_KINDS:
             self.pace["declarations"].wait()
-            self._queryables.append(zsession.declare_queryable(self.keys.key(kind), self._serve(kind), complete=True))
+            self._queryables.append(Redeclarable(self.keys.key(kind), self._declare_queryable, self._serve(kind),
+                                                 stale=lambda query: query.drop()))
         self._token = None
         self._closed = False
+        self._stopping = threading.Event()
+        self._again = None                # the thread that declares again (a datagram link)
         self.on_setup_query = None    # called (on a Zenoh thread) after a late joiner fetched the info
+        self._epoch = None            # the epoch of the info published last
+        self.feedback = None
+        if intra is not None:
+            self.pace["declarations"].wait()
+            self.feedback = FeedbackResponder(zsession, name, lambda: self._epoch, self.history, self.resend_frame,
+                                              intra, self.republish_setup, self.redeclare)
+
+    def _declare_queryable(self, key: str, callback):
+        return self.zsession.declare_queryable(key, callback, complete=True)
 
     def _serve(self, kind):
         def reply(query):
@@ -252,15 +292,14 @@ class EncoderPublisher:
         return reply
 
     def publish(self, packet: Packet) -> None:
-        """Put one encoded message on its channel; info and texture are also kept for the queryables."""
+        """Put one encoded message on its channel; the setup (info, scene, texture) is also kept for the
+        queryables."""
         if packet.kind is MessageKind.FRAMES:
             self.send_frame(packet.data)
         elif packet.kind is MessageKind.STATS:
             self.send_stats(packet.data)
-        elif packet.kind is MessageKind.INFO:
-            self.publish_info(packet.data)
         else:
-            self.publish_texture(packet.data)
+            self.publish_setup(packet.kind, packet.data)
 
     def announce(self, info: bytes | None = None, texture: bytes | None = None) -> None:
         """Publish info (and texture) when given, keep them for the queryables, then declare the liveliness
@@ -272,24 +311,49 @@ class EncoderPublisher:
         if self._token is None:
             self.pace["declarations"].wait()
             self._token = self.zsession.liveliness().declare_token(self.keys.alive)
+            if self.pace["declarations"].spacing:          # a datagram link: see protocol.redeclare
+                self._again = threading.Thread(target=self._declare_again, name="redeclare", daemon=True)
+                self._again.start()
+
+    def _declare_again(self) -> None:
+        """The queryables and the back channel's subscriber declared again, and the info put again,
+        REDECLARE_AFTER_S after the start (a datagram link: neither a lost info put nor a lost declaration of
+        the queryables that serve the setup then keeps a decoder from starting; scene and texture, kilobytes,
+        come by query or on the back channel's request)."""
+        start = time.monotonic()
+        for after in REDECLARE_AFTER_S:
+            if self._stopping.wait(max(0.0, start + after - time.monotonic())):
+                return
+            try:
+                self.redeclare()
+                self.republish_setup([MessageKind.INFO])
+            except Exception as e:          # closed under it: nothing left to repair
+                logging.getLogger("protocol").debug("declaring again stopped: %s", e)
+                return
+
+    def redeclare(self) -> None:
+        """Declare the queryables (and the back channel's subscriber) once more (protocol.redeclare)."""
+        for q in [*self._queryables, *([self.feedback.subscriber] if self.feedback is not None else [])]:
+            self.pace["declarations"].wait()
+            q.again()                                      # nothing once closed
+
+    def publish_setup(self, kind: MessageKind, data: bytes) -> None:
+        """Info, scene or texture (the one-time setup, or a refresh): published and served to whoever asks later
+        (a new info is a new epoch: the frame history starts afresh)."""
+        with self._lock:
+            if kind is MessageKind.INFO and self._setup.get(kind) != bytes(data):
+                self.history.reset()
+                self._epoch = decode_message(data).epoch
+            self._setup[kind] = bytes(data)
+        self.pace["setup"].wait()
+        self._setup_publishers[kind].put(data)
+        self.bytes_sent[kind] += len(data)
 
     def publish_info(self, data: bytes) -> None:
-        """The session description (a new epoch: the frame history starts afresh)."""
-        with self._lock:
-            if self._setup.get(MessageKind.INFO) != bytes(data):
-                self.history.reset()
-            self._setup[MessageKind.INFO] = bytes(data)
-        self.pace["setup"].wait()
-        self._info.put(data)
-        self.bytes_sent[MessageKind.INFO] += len(data)
+        self.publish_setup(MessageKind.INFO, data)
 
     def publish_texture(self, data: bytes) -> None:
-        """The one-time texture (or a refresh): published and served to whoever asks later."""
-        with self._lock:
-            self._setup[MessageKind.TEXTURE] = bytes(data)
-        self.pace["setup"].wait()
-        self._texture.put(data)
-        self.bytes_sent[MessageKind.TEXTURE] += len(data)
+        self.publish_setup(MessageKind.TEXTURE, data)
 
     def send_frame(self, data: bytes) -> None:
         self.pace["frames"].wait()
@@ -306,14 +370,14 @@ class EncoderPublisher:
         self.pace["frames"].wait()
         self._frames.put(data)
 
-    def republish_setup(self) -> None:
-        """Put info and texture once more (a decoder lacks them and its queries do not get through)."""
+    def republish_setup(self, kinds=SETUP_KINDS) -> None:
+        """Put the setup (info, scene, texture) once more (a decoder lacks it and its queries do not get through)."""
         with self._lock:
             setup = dict(self._setup)
-        for kind, publisher in ((MessageKind.INFO, self._info), (MessageKind.TEXTURE, self._texture)):
+        for kind in kinds:
             if kind in setup:
                 self.pace["setup"].wait()
-                publisher.put(setup[kind])
+                self._setup_publishers[kind].put(setup[kind])
 
     def send_stats(self, data: bytes) -> None:
         self._stats.put(data)
@@ -329,12 +393,17 @@ class EncoderPublisher:
         if self._closed:
             return
         self._closed = True
+        self._stopping.set()
         time.sleep(linger)
+        if self._again is not None:
+            self._again.join(2.0)        # not in a Zenoh call when the session closes (that aborts the process)
+        if self.feedback is not None:
+            self.feedback.close()        # no resend after the publishers went
         if self._token is not None:
             self._token.undeclare()
         for q in self._queryables:
             q.undeclare()
-        for p in (self._frames, self._stats, self._info, self._texture):
+        for p in (self._frames, self._stats, *self._setup_publishers.values()):
             p.undeclare()
 
     def __enter__(self):
@@ -375,7 +444,7 @@ class DecoderSubscription:
     """The decoder's side of a session: subscribes to its keys and to the encoder's liveliness token and hands
     every sample to `deliver(Delivery | Presence)` (called on Zenoh's threads: keep it short, e.g. queue.put)."""
 
-    def __init__(self, zsession: zenoh.Session, name: str, deliver):
+    def __init__(self, zsession: zenoh.Session, name: str, deliver, datagram: bool = False):
         self.zsession = zsession
         self.keys = SessionKeys.of(name)
         self._deliver = deliver
@@ -383,7 +452,11 @@ class DecoderSubscription:
         self._setup_running = self._setup_again = False
         self._setup_last = -SETUP_RETRY
         self._worker = None
-        self._subs = [zsession.declare_subscriber(self.keys.key(kind), self._on_sample) for kind in MessageKind]
+        self._pace = Pacer(DATAGRAM_SPACING_S if datagram else 0.0)
+        self._subs = {}
+        for kind in MessageKind:
+            self._pace.wait()
+            self._subs[kind] = Redeclarable(self.keys.key(kind), zsession.declare_subscriber, self._on_sample)
         self._alive = zsession.liveliness().declare_subscriber(self.keys.alive, self._on_token, history=True)
 
     def _on_sample(self, sample) -> None:
@@ -398,10 +471,10 @@ class DecoderSubscription:
         self._deliver(Presence(sample.kind == zenoh.SampleKind.PUT, time.time(), str(sample.key_expr)))
 
     def request_setup(self, timeout: float = 2.0) -> int:
-        """Ask the encoder's queryables for info and texture (a late joiner); replies are delivered like
-        samples with via_query=True. Returns how many replies came back."""
+        """Ask the encoder's queryables for its setup (info, scene, texture: a late joiner); replies are delivered
+        like samples with via_query=True. Returns how many replies came back."""
         n = 0
-        for kind in (MessageKind.INFO, MessageKind.TEXTURE):
+        for kind in SETUP_KINDS:
             for reply in self.zsession.get(self.keys.key(kind), timeout=timeout,
                                            priority=SETUP_QOS["priority"],
                                            congestion_control=SETUP_QOS["congestion_control"]):
@@ -438,6 +511,12 @@ class DecoderSubscription:
                     return
                 self._setup_again = False
 
+    def declare_again(self, kinds=tuple(MessageKind)) -> None:
+        """Declare the subscribers of these keys once more (protocol.redeclare), spaced on a datagram link."""
+        for kind in kinds:
+            self._pace.wait()
+            self._subs[kind].again()
+
     def encoder_alive(self, timeout: float = 1.0) -> bool:
         """Whether an encoder's liveliness token exists now (a liveliness query)."""
         return any(r.ok is not None for r in self.zsession.liveliness().get(self.keys.alive, timeout=timeout))
@@ -449,7 +528,7 @@ class DecoderSubscription:
         if self._worker is not None:
             self._worker.join(3.0)
         self._alive.undeclare()
-        for sub in self._subs:
+        for sub in self._subs.values():
             sub.undeclare()
 
     def __enter__(self):

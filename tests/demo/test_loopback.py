@@ -225,3 +225,28 @@ def test_no_child_outlives_an_interrupted_or_killed_loopback(default_run, tmp_pa
         if proc.poll() is None:
             proc.kill()
             proc.wait(30)
+
+
+def test_a_bad_impairment_is_one_line_and_exit_2(tmp_path):
+    for args, words in ((("--impair", "loss=5"), "loss=5"), (("--impair", "delay=20"), "delay=20"),
+                        (("--impair", "loss=1%"), "UDP datagrams only"), (("--impair", "wobble=1"), "unknown")):
+        p = loopback("--out", tmp_path / "out", *args, timeout=60)
+        assert p.returncode == 2, p.stderr
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and words in lines[0] and "Traceback" not in p.stderr, p.stderr
+
+
+@pytest.mark.slow
+def test_an_impaired_udp_loopback_reports_how_the_sent_frames_fared(tmp_path):
+    spec = "delay=20ms,jitter=5ms,loss=1%,seed=3"
+    p = loopback("--seconds", 6, "--out", tmp_path, "--link", "udp", "--impair", spec, "--no-video", timeout=300)
+    assert p.returncode == 0, p.stderr
+    r = json.loads((tmp_path / "report.json").read_text())
+    assert r["link"] == {"kind": "udp", "impairment": spec}
+    d = r["delivery"]
+    assert d["frames_sent"] == r["frames_sent"] > 0 and d["garbage"] == 0
+    assert d["rendered_own"] + d["rendered_frozen"] + d["never_rendered"] == d["frames_sent"]
+    assert d["own_fraction"] >= 0.9, d
+    assert d["frozen_stretches"]["longest_frames"] < d["frozen_stretches"]["intra_period_frames"]
+    assert r["link_units"]["up"]["units"] > 0
+    assert "own / frozen / never" in p.stdout + p.stderr

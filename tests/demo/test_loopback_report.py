@@ -86,6 +86,8 @@ def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_fac
     expected = 20 * math.log10(255 / 10)
     assert report["psnr_db"]["mean"] == pytest.approx(expected) and report["psnr_db"]["min"] == pytest.approx(expected)
     assert report["frames_compared"] == 4 and len(seen) == 4 and min(seen) > 100
+    # the whole picture: the source is the render plus 10 grey levels everywhere, background included
+    assert report["frame_psnr_db"]["mean"] == pytest.approx(expected) and 0 < report["frame_ssim"] < 1
     assert np.isnan(series.decoder_psnr[2]) and np.isnan(series.decoded_params[2]).all()    # seq 2 never drawn
     assert report["psnr_fidelity_db"]["max_abs_diff"] == pytest.approx(0.0, abs=1e-9)
     assert report["duration_s"] == pytest.approx(5 / FPS)
@@ -126,7 +128,7 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     assert len(text.splitlines()) < 30                                       # one screen
     checks = target_checks(report)
     assert checks["latency p50 (ms)"][2] and checks["latency p99 (ms)"][2]
-    assert not checks["bit rate (bit/s)"][2] and not checks["face PSNR (dB)"][2]     # 1320 bit/s, 28.1 dB
+    assert not checks["socket steady (bit/s)"][2] and not checks["face PSNR (dB)"][2]   # 60 kbit/s, 28.1 dB
     other = json.loads(json.dumps(report))
     other["latency_ms"]["p50"] = 10.5
     third = json.loads(json.dumps(report))
@@ -134,9 +136,10 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     med = median_report([report, other, third])
     assert med["latency_ms"]["p50"] == pytest.approx(6.5) and med["runs"] == 3
     from demo.benchmarks.loopback import checks as bench_checks
-    result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": bench_checks(med)}
+    result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": {"synthetic": bench_checks(med)}}
     md = markdown(result)
-    assert "| latency capture->rendered p50 (ms) | 6.500 | <= 8 | met |" in md
+    assert "| latency p50 (ms) | 6.50 met | <= 8 |" in md
+    assert "| face PSNR (dB) | 28.13 **not met** | >= 31 |" in md
 
 
 def test_socket_figures_split_the_steady_state_per_frame():
@@ -161,3 +164,17 @@ def test_socket_figures_split_the_steady_state_per_frame():
     per = r["socket_bytes_per_frame"]
     assert per["total"] == pytest.approx(20.0, rel=1e-3) and per["coded_parameters"] == 5 and per["our_headers"] == 2
     assert 0.85 < per["stats"] <= 1.0 and per["zenoh"] == pytest.approx(20.0 - 7.0 - per["stats"], rel=1e-3)
+
+
+def test_delivery_figures_sort_the_sent_frames_by_fate():
+    from demo.loopback_report import delivery_figures
+    sent = np.arange(10.0)[:, None] * np.ones((1, 3))              # frame q's parameters: q, q, q
+    # decoded: 0-2 own, 3 never, 4-5 frozen (showing frame 2), 6 garbage, 7-9 own; 42 was never sent
+    seq = [0, 1, 2, 4, 5, 6, 7, 8, 9, 42]
+    params = [sent[0], sent[1], sent[2], sent[2], sent[2], sent[5], sent[7], sent[8], sent[9], sent[0]]
+    frozen = [False, False, False, True, True, False, False, False, False, False]
+    d = delivery_figures(np.arange(10), sent, seq, np.array(params), frozen, intra_period=50)
+    assert (d["frames_sent"], d["rendered_own"], d["rendered_frozen"], d["never_rendered"], d["garbage"]) == \
+        (10, 6, 2, 1, 1)
+    assert d["own_fraction"] == pytest.approx(0.6)
+    assert d["frozen_stretches"] == {"count": 1, "longest_frames": 4, "intra_period_frames": 50}   # frames 3..6

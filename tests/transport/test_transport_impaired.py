@@ -1,10 +1,10 @@
 """Impaired links without netem (issue 17): real encoder and decoder processes over real Zenoh, through
-demo.link_relay's user-space relay. UDP with 20 +- 5 ms and 1 % or 5 % of the datagrams lost (after the first
-30 of each direction, the handshake and the declarations, as the team's checker spares them): the session
-starts, >= 90 % of the sent frames are drawn with their own parameters, bit for bit, every frozen stretch is
-shorter than one intra period, the rest is frozen (the last good face), never garbage, and the decoder
-recovers. TCP under delay spikes: every frame arrives, none waits longer than a spike's hold (plus the delay
-and some slack for a loaded machine), and the latency does not build up from one spike to the next.
+demo.link_relay's user-space relay. UDP with 20 +- 5 ms and 1 % or 5 % of the datagrams lost from the first
+one on (the handshake, the declarations and the setup puts too): the session starts, >= 90 % of the sent
+frames are drawn with their own parameters, bit for bit, every frozen stretch is shorter than one intra
+period, the rest is frozen (the last good face), never garbage, and the decoder recovers. TCP under delay
+spikes: every frame arrives, none waits longer than a spike's hold (plus the delay and some slack for a loaded
+machine), and the latency does not build up from one spike to the next.
 """
 import json
 
@@ -13,7 +13,8 @@ import pytest
 
 from child_process import ChildProcess
 from demo.link_relay import LinkRelay, free_port
-from test_transport_pair import make_track, make_video
+from demo.loopback_report import delivery_figures
+from pair_material import make_track, make_video
 
 pytestmark = pytest.mark.slow
 
@@ -58,58 +59,36 @@ def pair(tmp_path, clip, kind, spec, frames):
     return np.load(tmp_path / "sent.npz"), np.load(tmp_path / "dec.npz"), report, counts, enc.text()
 
 
-def fates(sent, dec):
-    """Per sent frame (in order): 'own' (drawn with its own parameters, bit for bit), 'frozen', 'never', or
-    'garbage' (drawn, not frozen, with other parameters)."""
-    rows = {int(s): (p, bool(f)) for s, p, f in zip(dec["seq"], dec["params"], dec["frozen"])}
-    out = []
-    for s, p in zip(sent["seq"].tolist(), sent["params"]):
-        if s not in rows:
-            out.append("never")
-        elif rows[s][1]:
-            out.append("frozen")
-        else:
-            out.append("own" if np.array_equal(rows[s][0], p, equal_nan=True) else "garbage")
-    return out
-
-
-def stretches(fate):
-    """Lengths of the runs of frames not drawn with their own parameters."""
-    runs, n = [], 0
-    for f in fate:
-        if f == "own":
-            runs += [n] if n else []
-            n = 0
-        else:
-            n += 1
-    return runs + ([n] if n else [])
+def fates(sent, dec, intra_period):
+    """demo.loopback_report's account of the sent frames (own parameters, frozen, never, garbage, stretches)."""
+    return delivery_figures(sent["seq"], sent["params"], dec["seq"], dec["params"], dec["frozen"], intra_period)
 
 
 @pytest.mark.parametrize("loss, seed", [(1, 3), (5, 1)])
-def test_udp_loss_freezes_briefly_never_draws_garbage_and_recovers(tmp_path, clip, loss, seed):
-    spec = f"delay=20ms,jitter=5ms,loss={loss}%,spare=30,seed={seed}"
+def test_udp_loss_from_the_first_datagram_freezes_briefly_never_draws_garbage_and_recovers(tmp_path, clip, loss, seed):
+    spec = f"delay=20ms,jitter=5ms,loss={loss}%,seed={seed}"       # lossy from the handshake on: the start too
     sent, dec, rep, counts, enc_log = pair(tmp_path, clip, "udp", spec, UDP_FRAMES)
-    fate = fates(sent, dec)
-    assert len(fate) == UDP_FRAMES and rep["epochs"] == 1          # the session started, once
-    assert counts.up.dropped >= 2, counts                           # the link did lose datagrams
-    assert "garbage" not in fate                                    # never a wrong face
-    own = fate.count("own") / len(fate)
-    assert own >= 0.90, (own, stretches(fate), rep)
-    assert max(stretches(fate), default=0) < PERIOD, stretches(fate)
+    fig = fates(sent, dec, rep["intra_period"])
+    assert fig["frames_sent"] == UDP_FRAMES and rep["epochs"] == 1      # the session started, once
+    assert counts.up.dropped >= 2, counts                               # the link did lose datagrams
+    assert fig["garbage"] == 0                                          # never a wrong face
+    assert fig["own_fraction"] >= 0.90, (fig, rep)
+    assert fig["frozen_stretches"]["longest_frames"] < PERIOD, fig
     # the decoder saw the gaps and asked; the encoder answered from its history
     assert rep["feedback"]["sent"]["resend"] >= 1 and "frames messages sent again" in enc_log
     # it recovers: the last intra period is drawn with its own parameters but for a stray loss
-    assert fate[-PERIOD:].count("own") >= 0.8 * PERIOD, fate[-PERIOD:]
+    tail = fates({k: sent[k][-PERIOD:] for k in ("seq", "params")}, dec, PERIOD)
+    assert tail["own_fraction"] >= 0.8, tail
     frozen_rows = dec["params"][dec["frozen"]]
-    assert np.all(np.isfinite(frozen_rows))                          # a frozen frame shows the last good face
+    assert np.all(np.isfinite(frozen_rows))                            # a frozen frame shows the last good face
 
 
 def test_tcp_delay_spikes_delay_frames_by_at_most_the_hold_and_lose_none(tmp_path, clip):
     spec = f"delay={DELAY_MS}ms,spike=2s/{SPIKE_HOLD_MS}ms"
     n = 175                                                           # 7 s: three spikes
     sent, dec, rep, counts, _ = pair(tmp_path, clip, "tcp", spec, n)
-    fate = fates(sent, dec)
-    assert fate == ["own"] * n and rep["frames_lost"] == 0           # TCP: every frame, in order, exact
+    fig = fates(sent, dec, rep["intra_period"])
+    assert fig["rendered_own"] == n and rep["frames_lost"] == 0       # TCP: every frame, in order, exact
     latency = dec["latency_ms"]
     assert np.percentile(latency, 50) < DELAY_MS + 100
     # a frame captured during a stall leaves when it ends: the spikes did happen ...

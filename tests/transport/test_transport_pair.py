@@ -10,38 +10,13 @@ import cv2
 import numpy as np
 import pytest
 
-from common.param_file import ParamTrack
-from common.params import GLOBAL_NAMES, PAPER_AUS
-from common.projection import FaceShape
+from common.params import PAPER_AUS
 from child_process import PY, REPO, ChildProcess
+from encoder.codec import EncoderConfig
+from pair_material import H, W, make_track, make_video
+from protocol.quantiser import Quantiser
 from protocol.session import free_tcp_endpoint
 
-W, H = 160, 120
-
-
-def make_track(path, n, fps=50.0, seed=0):
-    """A smooth synthetic parameter track (head turns, jaw) in the contract layout."""
-    rng = np.random.default_rng(seed)
-    t = np.arange(n) / fps
-    p = np.zeros((n, 12))
-    p[:, 0] = 0.1 * np.sin(0.9 * t + rng.uniform(0, 6))
-    p[:, 1] = 0.2 * np.sin(1.3 * t + rng.uniform(0, 6))
-    p[:, 4] = 0.05 * np.sin(0.4 * t)
-    p[:, 6] = 0.5 + 0.5 * np.sin(4 * t)
-    shape = FaceShape(au_names=PAPER_AUS)
-    v = np.array([shape.project(x, W, H) for x in p])
-    ParamTrack(list(GLOBAL_NAMES + PAPER_AUS), p, [], np.zeros(0), v, (W, H), fps).save(path)
-    return p
-
-
-def make_video(path, n, fps=50.0):
-    """A small MJPG video of textured frames (the texture and the analysis read it)."""
-    w = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (W, H))
-    rng = np.random.default_rng(1)
-    base = cv2.GaussianBlur(rng.integers(0, 255, (H, W, 3), dtype=np.uint8), (9, 9), 3)
-    for i in range(n):
-        w.write(np.roll(base, i, axis=1))
-    w.release()
 
 
 def encoder(ep_args, session, inp, log, *extra):
@@ -99,7 +74,9 @@ def test_decoder_started_first_gets_every_frame_and_exact_parameters(tmp_path):
         s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
         assert d["seq"].tolist() == s["seq"].tolist() == list(range(n))
         truth = np.load(tmp_path / "truth.npz")["params"]
-        assert np.abs(d["params"] - truth).max() < 0.01            # within the quantiser steps
+        # the encoder's noise gate keeps a value until the input moves more than `hysteresis` steps from it
+        steps = Quantiser.default(PAPER_AUS, (W, H)).steps
+        assert np.all(np.abs(d["params"] - truth) <= (EncoderConfig.hysteresis + 1e-9) * steps + 1e-12)
         assert len(list((tmp_path / "png").glob("*.png"))) == n
         cap = cv2.VideoCapture(str(tmp_path / "out.mp4"))
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
