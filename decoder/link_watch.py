@@ -35,6 +35,8 @@ RESTART_STALL_S = 3.0    # an epoch followed, its encoder not gone, yet no frame
 RESTART_QUIET_S = 5.0    # a peer connected but nothing at all from it in this session for this long
 UNANSWERED_INTRA = (4, 1.0)   # this many intra requests over this many seconds and no decodable frame: the
 #                               back channel does not reach the encoder (its declaration lost), a new session
+#                               (once: an encoder that does not answer at all is left as it is)
+UNANSWERED = "intra frames asked for, none came"
 REDECLARE_AFTER_S = (1.0, 2.0)   # while one of these lasts, the subscriptions are declared again this long after
 RESTART_SPACING_S = (2.0, 30.0)   # restarts at least this far apart: doubling from the first to the second
 
@@ -147,8 +149,9 @@ class LinkWatch:
         """(what is wrong, since when, how long before a new session is due), or None."""
         if self._setup_wanted is not None:
             return "the session's setup missing", self._setup_wanted, RESTART_SETUP_S
-        if self._unanswered >= UNANSWERED_INTRA[0] and self.sender is not None:
-            return "intra frames asked for, none came", self._unanswered_since, UNANSWERED_INTRA[1]
+        if (self._unanswered >= UNANSWERED_INTRA[0] and self.sender is not None
+                and not any(r.startswith(UNANSWERED) for r in self.restarts)):   # once: the encoder may not answer
+            return UNANSWERED, self._unanswered_since, UNANSWERED_INTRA[1]
         if self.frames_here:
             return None
         if self.decoder.info is not None and not self.left:

@@ -25,6 +25,8 @@ log = logging.getLogger("decoder")
 EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its info arrives
 INTRA_RETRY_S = 0.25     # while frames stay undecodable, an intra frame is asked for again this often
 ASKED_MEMORY = 256       # sequence numbers whose resend was asked for, remembered (the reorder window is 8)
+RESEND_TRIES = 2         # a missing frame is asked for this many times at most ...
+RESEND_RETRY_S = 0.08    # ... this far apart (a round trip and a frame: the request or the resend may be lost)
 
 
 # ---- events: what the caller acts on, in order with the frames ------------------------------------------
@@ -139,7 +141,7 @@ class Receiver:
         self.stats = []                   # StatsMessages of the current epoch (latest last; bounded)
         self._pending = {}                # epoch id -> {message type: (message, Delivery)} that came before its info
         self._early: list = []            # frames messages that came before any info
-        self._asked: dict[int, None] = {}  # frames whose resend was asked for (insertion order: oldest first)
+        self._asked: dict[int, list] = {}  # seq -> [last asked, times] of frames asked for (oldest first)
         self._intra_asked: float | None = None   # when an intra frame was last asked for (None: decoding)
         self._now = 0.0
         self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_picture, SceneMessage: self._on_picture,
@@ -302,14 +304,20 @@ class Receiver:
                 or (self.epoch.scene is None and tuple(info.scene_size) != (0, 0)))
 
     def _ask_missing(self) -> None:
-        """A FramesMissing for the frames of each gap the reorder buffer waits on not asked for yet (once: the
-        buffer waits only a round trip or two)."""
+        """A FramesMissing for the frames of each gap the reorder buffer waits on that were not asked for yet,
+        or asked for RESEND_RETRY_S ago and still missing (RESEND_TRIES times at most: the buffer waits only a
+        few round trips)."""
         for seq, count in self.buffer.missing():
-            new = [(seq + k) & 0xFFFFFFFF for k in range(count) if (seq + k) & 0xFFFFFFFF not in self._asked]
+            new = []
+            for s in ((seq + k) & 0xFFFFFFFF for k in range(count)):
+                asked = self._asked.get(s)
+                if asked is None or (asked[1] < RESEND_TRIES and self._now - asked[0] >= RESEND_RETRY_S):
+                    new.append(s)
             if not new:
                 continue
             for s in new:
-                self._asked[s] = None
+                tries = self._asked.pop(s, [0.0, 0])[1]
+                self._asked[s] = [self._now, tries + 1]
             while len(self._asked) > ASKED_MEMORY:
                 del self._asked[next(iter(self._asked))]
             self._out.append(FramesMissing(new[0], ((new[-1] - new[0]) & 0xFFFFFFFF) + 1))

@@ -7,25 +7,31 @@ it. A second declaration costs a few bytes, so the programs declare again while 
 (decoder.link_watch) or a few times after the session starts (protocol.session.EncoderPublisher). Zenoh sends
 nothing for a second subscriber or queryable on a key its session already declared (measured: 0 bytes), so
 each new declaration is on a variant of the key that matches it all the same, with a `$*` (zero or more
-characters) put into its last chunk: `mbvp/s/info` -> `mbvp/s/$*info`, `mbvp/s/i$*nfo`, ... (a put to a
+characters) put into its last chunk: `mbvp/s/info` -> `mbvp/s/$*info`, `mbvp/s/i$*nfo`, ..., `mbvp/s/$*i$*nfo`, ... (a put to a
 wildcard subscription carries its key in full: a few bytes more per sample, only where it was repaired). The old
 declarations stay (undeclaring one whose successor was lost would break a route that worked); only the newest
 one's callback acts, so every sample or query is handled once however many of them the local session holds.
 """
 from __future__ import annotations
 
+import itertools
 import threading
 
 
 def variant(key: str, n: int) -> str | None:
-    """The n-th spelling of `key` that matches the same samples (0: the key itself; then a `$*` before each
-    character of its last chunk and after it), None when there are no more."""
+    """The n-th spelling of `key` that matches the same samples: 0 the key itself, then its last chunk with a
+    `$*` put before each of its characters or after the last, then with two of them, ... (2^(L+1) - 1 variants
+    for a last chunk of L characters); None when there are no more."""
     head, _, last = key.rpartition("/")
     if n == 0:
         return key
-    if n > len(last) + 1:
-        return None
-    return f"{head}/{last[:n - 1]}$*{last[n - 1:]}"
+    for size in range(1, len(last) + 2):
+        for places in itertools.combinations(range(len(last) + 1), size):
+            n -= 1
+            if n == 0:
+                cut = [0, *places, len(last)]
+                return f"{head}/" + "$*".join(last[a:b] for a, b in zip(cut, cut[1:]))
+    return None
 
 
 class Redeclarable:

@@ -64,6 +64,7 @@ FRAME_QUEUE = 16
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
+CLOSE_SETTLE_S = 0.1     # after a session's close, before the program goes on (closing_session)
 SETUP_RETRY = 0.5        # a decoder asks the queryables for its setup at most once per this many seconds
 SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE)   # the setup, in the order it is sent
 
@@ -75,10 +76,11 @@ UDP_HANDSHAKE_TIMEOUT_MS = 600
 # On a datagram link one channel's datagrams leave at least this far apart: twice the +-5 ms jitter of the
 # impaired links measured (issue 17), so that a later one cannot overtake an earlier one (which Zenoh drops).
 DATAGRAM_SPACING_S = 0.012
-# ... and the encoder declares its queryables and back-channel subscriber again this long after the start
-# (protocol.redeclare): a declaration lost to one of them is repaired, at a few bytes each; it puts its info
+# ... and the encoder declares its queryables and back-channel subscriber again this long after the start and
+# after each change of its peers (protocol.redeclare): a declaration lost to one of them is repaired, at a few bytes each; it puts its info
 # again then too (about 100 bytes).
 REDECLARE_AFTER_S = (0.5, 1.0, 2.0, 4.0, 8.0)
+PEERS_POLL_S = 0.1       # how often the encoder looks for a change of its peers (to declare again)
 
 
 # ---------------------------------------------------------------------------------------------- configuration
@@ -212,6 +214,10 @@ def closing_session(zsession: zenoh.Session):
             zsession.close()
         except Exception as e:
             logging.getLogger("protocol").warning("closing the Zenoh session: %s", _first_line(e))
+        # Zenoh's own threads let go of the Python callbacks after the close returns; one still doing so when
+        # the interpreter finalises aborts the process ("FATAL: exception not rethrown", seen about once in 20
+        # UDP runs): give them a moment.
+        time.sleep(CLOSE_SETTLE_S)
 
 
 def session_of(config: zenoh.Config):
@@ -317,19 +323,30 @@ class EncoderPublisher:
 
     def _declare_again(self) -> None:
         """The queryables and the back channel's subscriber declared again, and the info put again,
-        REDECLARE_AFTER_S after the start (a datagram link: neither a lost info put nor a lost declaration of
-        the queryables that serve the setup then keeps a decoder from starting; scene and texture, kilobytes,
-        come by query or on the back channel's request)."""
-        start = time.monotonic()
-        for after in REDECLARE_AFTER_S:
-            if self._stopping.wait(max(0.0, start + after - time.monotonic())):
-                return
+        REDECLARE_AFTER_S after the start and after each change of the peers connected (a decoder's new
+        session: the declarations a new transport exchanges at its start may be lost as well). On a datagram
+        link neither a lost info put nor a lost declaration of the queryables that serve the setup then keeps
+        a decoder from starting; scene and texture, kilobytes, come by query or on the back channel's request."""
+        start, due, peers = time.monotonic(), 0, self._peers()
+        while not self._stopping.wait(PEERS_POLL_S):
+            now_peers = self._peers()
+            if now_peers != peers:
+                start, due, peers = time.monotonic(), 0, now_peers
+            if due >= len(REDECLARE_AFTER_S) or time.monotonic() - start < REDECLARE_AFTER_S[due]:
+                continue
+            due += 1
             try:
                 self.redeclare()
                 self.republish_setup([MessageKind.INFO])
             except Exception as e:          # closed under it: nothing left to repair
                 logging.getLogger("protocol").debug("declaring again stopped: %s", e)
                 return
+
+    def _peers(self) -> set:
+        try:
+            return {str(z) for z in self.zsession.info.peers_zid()}
+        except Exception:                   # a closing session
+            return set()
 
     def redeclare(self) -> None:
         """Declare the queryables (and the back channel's subscriber) once more (protocol.redeclare)."""

@@ -4,7 +4,8 @@ face until the next intra frame, asks for one (IntraNeeded, again while it lasts
 import numpy as np
 
 from decoder.jitter_buffer import ReorderBuffer
-from decoder.receiver import INTRA_RETRY_S, DecodedFrame, FramesMissing, IntraNeeded, Receiver
+from decoder.receiver import (INTRA_RETRY_S, RESEND_RETRY_S, RESEND_TRIES, DecodedFrame, FramesMissing, IntraNeeded,
+                              Receiver)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage, encode_message
@@ -95,14 +96,16 @@ def test_a_gap_given_up_freezes_until_the_next_intra_frame_and_asks_for_it_until
     assert intra[-1][0] < 0.04 * PERIOD                      # and no more once decoding is back
 
 
-def test_resend_requests_are_not_repeated_and_start_afresh_with_a_new_epoch():
+def test_a_resend_is_asked_for_again_once_and_requests_start_afresh_with_a_new_epoch():
     info, frames = stream(12)
-    rx = Receiver(DecoderReport(), reorder_wait=0.1)
+    rx = Receiver(DecoderReport(), reorder_wait=0.3)
     rx.handle(Delivery(MessageKind.INFO, info, None, 0.0))
     out = []
-    for i in (0, 1, 3, 4, 5):
-        out += rx.handle(frames_msg(frames[i][0], 0.04 * i))
-    assert [x for x in out if isinstance(x, FramesMissing)] == [FramesMissing(2, 1)]
+    for i in (0, 1, 3, 4, 5, 6, 7, 8):
+        out += [(0.04 * i, x) for x in rx.handle(frames_msg(frames[i][0], 0.04 * i))]
+    asks = [(t, x) for t, x in out if isinstance(x, FramesMissing)]
+    assert [x for _, x in asks] == [FramesMissing(2, 1)] * RESEND_TRIES          # asked again, then no more
+    assert asks[0][0] == 0.04 * 3 and asks[1][0] - asks[0][0] >= RESEND_RETRY_S - 1e-9
     info2, frames2 = stream(6, seed=2)                        # another encoder epoch numbers from 0 again
     out = rx.handle(Delivery(MessageKind.INFO, info2, None, 1.0))
     for i in (0, 2):

@@ -20,7 +20,7 @@ pytestmark = pytest.mark.slow
 
 FPS = 25.0
 PERIOD = 50                 # the encoder's default intra period: 2 s of frames
-UDP_FRAMES = 300
+UDP_FRAMES = 500                # 20 s: a start that needs a second session costs a few per cent of it
 SPIKE_HOLD_MS, DELAY_MS = 300, 20
 
 

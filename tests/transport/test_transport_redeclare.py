@@ -3,6 +3,8 @@ relay: Zenoh sends nothing for a second subscriber on a key its session already 
 goes on the wire; a subscription or queryable declared several times hands every sample or query over once."""
 import time
 
+import zenoh
+
 from demo.link_relay import LinkRelay, free_port
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage, encode_message
@@ -14,8 +16,14 @@ INFO = encode_message(InfoMessage.create(("jaw_drop",), (64, 48), 25.0, intra_pe
 
 
 def test_variants_match_the_key_and_run_out():
-    assert [variant("mbvp/s/info", n) for n in range(7)] == [
-        "mbvp/s/info", "mbvp/s/$*info", "mbvp/s/i$*nfo", "mbvp/s/in$*fo", "mbvp/s/inf$*o", "mbvp/s/info$*", None]
+    assert [variant("mbvp/s/info", n) for n in range(8)] == [
+        "mbvp/s/info", "mbvp/s/$*info", "mbvp/s/i$*nfo", "mbvp/s/in$*fo", "mbvp/s/inf$*o", "mbvp/s/info$*",
+        "mbvp/s/$*i$*nfo", "mbvp/s/$*in$*fo"]
+    every = [variant("mbvp/s/info", n) for n in range(32)]
+    assert len(set(every)) == 32 and every[-1] == "mbvp/s/$*i$*n$*f$*o$*" and variant("mbvp/s/info", 32) is None
+    for v in every:                                   # each a valid key expression matching the key, and no other
+        k = zenoh.KeyExpr(v)
+        assert k.intersects(zenoh.KeyExpr("mbvp/s/info")) and not k.intersects(zenoh.KeyExpr("mbvp/s/frames"))
 
 
 def settle(cond, timeout=3.0):
