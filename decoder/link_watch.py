@@ -33,7 +33,7 @@ SILENT_S = 5.0           # exit_on_end: nothing for this long and no encoder tok
 RESTART_SETUP_S = 3.0    # frames or the encoder's token seen, the setup still missing this long: a new session
 RESTART_STALL_S = 3.0    # an epoch followed, its encoder not gone, yet no frame in this session for this long
 RESTART_QUIET_S = 5.0    # a peer connected but nothing at all from it in this session for this long
-UNANSWERED_INTRA = (4, 1.0)   # this many intra requests over this many seconds and no decodable frame: the
+UNANSWERED_INTRA = (8, 2.0)   # this many intra requests over this many seconds and no decodable frame: the
 #                               back channel does not reach the encoder (its declaration lost), a new session
 #                               (once: an encoder that does not answer at all is left as it is)
 UNANSWERED = "intra frames asked for, none came"
@@ -113,7 +113,8 @@ class LinkWatch:
     # ---- the periodic look
     def tick(self, now: float) -> Verdict:
         self._setup(now)
-        if self.exit_on_end and self.decoder.report.frames_received and now - self.last_sample >= SILENT_S:
+        if self.exit_on_end and self.decoder.report.frames_received and now - self.last_sample >= SILENT_S \
+                and (self.samples_here or not any(self.zsession.info.peers_zid())):  # else: a session to reopen
             if not self.sub.encoder_alive(timeout=0.5):
                 log.info("nothing for %.0f s and no encoder token: the session ended", now - self.last_sample)
                 return Verdict.ENDED

@@ -20,7 +20,9 @@ On UDP (measured with demo.link_relay, issue 17) Zenoh 1.10 retransmits nothing 
 UDP link all the same), sends each declaration once, and drops a datagram that arrives after a later one of its
 sequence-number channel (one per priority and reliability): jitter turns into loss. So on a datagram link the
 frames are best-effort, alone on their channel (reliable frames beside the stats were lost to jitter alone), a
-lost one is asked for again on the back channel (protocol.feedback); the encoder's puts and declarations on one
+lost one is asked for again on the back channel (protocol.feedback); info, scene and texture are put best-effort
+too (reliability buys nothing there, and a session whose reliable channel stopped delivering, seen under 5 %
+loss, still gets them); the encoder's puts and declarations on one
 channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 0.6 s (not 10 s) and a peer
 whose Close was lost is given up after a 2 s lease. What a lost declaration breaks is declared again
 (protocol.redeclare), or the decoder opens a new session (decoder.link_watch).
@@ -264,7 +266,8 @@ class EncoderPublisher:
         frames_qos = dict(FRAMES_QOS, reliability=zenoh.Reliability.BEST_EFFORT) if datagram else FRAMES_QOS
         self._frames = zsession.declare_publisher(self.keys.frames, **frames_qos)
         self._stats = zsession.declare_publisher(self.keys.stats, **STATS_QOS)
-        self._setup_publishers = {kind: zsession.declare_publisher(self.keys.key(kind), **SETUP_QOS)
+        setup_qos = dict(SETUP_QOS, reliability=zenoh.Reliability.BEST_EFFORT) if datagram else SETUP_QOS
+        self._setup_publishers = {kind: zsession.declare_publisher(self.keys.key(kind), **setup_qos)
                                   for kind in SETUP_KINDS}
         self._queryables = []
         for kind in SETUP_KINDS:
