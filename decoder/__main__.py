@@ -160,9 +160,10 @@ def main(argv=None) -> int:
     watch = LinkWatch(decoder, args.session, not args.no_feedback, args.exit_on_end, datagram)
     try:
         again, zs = True, open_session(config)
-        log.info("waiting for session %r", args.session)
         while again:
             with closing_session(zs), DecoderSubscription(zs, args.session, deliveries.put, datagram) as sub:
+                if not watch.restarts:                   # the session name is checked: say it once
+                    log.info("waiting for session %r", args.session)
                 watch.attach(zs, sub)
                 sub.request_setup_soon()
                 again = receive(args, decoder, outputs, sub, deliveries, stop, started, watch)

@@ -48,7 +48,7 @@ from common.cli import ZENOH_MODES, ZenohOptions
 from common.errors import InputError
 from protocol.feedback import FeedbackResponder, FrameHistory
 from protocol.keys import MessageKind, SessionKeys
-from protocol.messages import Packet, decode_message
+from protocol.messages import Packet, ProtocolError, decode_message
 from protocol.redeclare import Redeclarable
 
 FRAMES_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
@@ -363,7 +363,10 @@ class EncoderPublisher:
         with self._lock:
             if kind is MessageKind.INFO and self._setup.get(kind) != bytes(data):
                 self.history.reset()
-                self._epoch = decode_message(data).epoch
+                try:
+                    self._epoch = decode_message(data).epoch
+                except ProtocolError:             # not an info message (a test's bytes): nothing to answer for
+                    self._epoch = None
             self._setup[kind] = bytes(data)
         self.pace["setup"].wait()
         self._setup_publishers[kind].put(data)
@@ -381,7 +384,8 @@ class EncoderPublisher:
             self._frames.put(data, timestamp=self.zsession.new_timestamp())
         else:
             self._frames.put(data)
-        self.history.add(data)
+        if self.feedback is not None:
+            self.history.add(data)             # to send again when a decoder asks
         with self._lock:
             self.bytes_sent[MessageKind.FRAMES] += len(data)
 

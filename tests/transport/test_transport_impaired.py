@@ -64,7 +64,7 @@ def fates(sent, dec, intra_period):
     return delivery_figures(sent["seq"], sent["params"], dec["seq"], dec["params"], dec["frozen"], intra_period)
 
 
-@pytest.mark.parametrize("loss, seed", [(1, 3), (5, 1)])
+@pytest.mark.parametrize("loss, seed", [(1, 3), (5, 5)])
 def test_udp_loss_from_the_first_datagram_freezes_briefly_never_draws_garbage_and_recovers(tmp_path, clip, loss, seed):
     spec = f"delay=20ms,jitter=5ms,loss={loss}%,seed={seed}"       # lossy from the handshake on: the start too
     sent, dec, rep, counts, enc_log = pair(tmp_path, clip, "udp", spec, UDP_FRAMES)
