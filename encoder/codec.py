@@ -59,6 +59,8 @@ class EncoderConfig:
     texture: bool = True                 # send the one-time texture (False: decoders draw a grey face)
     analysis: bool = True                # the analysis-by-synthesis of every frame (needs the texture)
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
+    relight_refresh: bool = True         # a new texture when the tracker re-learnt its texture modes under a
+    #                                      lasting change of the light (encoder.relighting)
     scene: bool = True                   # send the scene around the face (with the texture; False: black)
     scene_refresh: bool = True           # a new scene when the picture outside the face stays wrong
     live: bool = False                   # a camera: frames before the first face are dropped, not held
@@ -188,7 +190,7 @@ class Encoder:
                                                            report.lost or report.params is None)
             if report.verdict is Verdict.REINITIALISE:
                 self.feed.reinitialise()
-            elif report.verdict is Verdict.REFRESH:
+            elif report.verdict is Verdict.REFRESH or (report.relit and self.config.relight_refresh):
                 out.packets += self._refresh_texture(report.image, report)
             if (self.scene_watch is not None and report.residual is not None and not report.lost
                     and self.scene_watch.due(report.seq)):
@@ -294,7 +296,7 @@ class Encoder:
             sent = quantiser.dequantise(q)
         report = FrameReport(coded.seq, index, capture_ns, sent, coded.kind is FrameKind.INTRA, 0, 0, f.lost,
                              f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
-                             image=f.image, _t0=t0)
+                             image=f.image, _t0=t0, relit=f.relit)
         self._to_analyse.append(report)
         self._open.append(report)
         return report

@@ -68,6 +68,7 @@ class EnrolmentResult:
     errors: list[float]            # e (Eq. 11) of each final fit under the model
     texture_frame: tuple[np.ndarray, np.ndarray]
     last_frame: np.ndarray         # the window's last frame (the block matcher's first reference)
+    textures: np.ndarray | None = None   # (N, L) j (Eq. 7) of each window frame at its final fit
 
 
 def face_height(projection: ModelProjection, p) -> float:
@@ -248,9 +249,12 @@ class Enrolment:
                               refine=self.config.refine_rounds)
         if threshold_info:
             model.threshold_info = {**threshold_info, **model.threshold_info}
-        errors = [model.search.error(model.work(f, p), p) for f, p in zip(frames, params)]
+        works = [model.work(f, p) for f, p in zip(frames, params)]
+        errors = [model.search.error(wk, p) for wk, p in zip(works, params)]
+        textures = np.stack([self.normaliser.vector(wk.image, model.projection.vertices(p, wk))
+                             for wk, p in zip(works, params)])
         best = int(np.argmin([abs(p[0]) + abs(p[1]) + abs(p[2]) for p in params]))
         result = EnrolmentResult(model, [wf.index for wf in self.window], params, errors,
-                                 (frames[best], model.projection.frame_vertices(params[best])), frames[-1])
+                                 (frames[best], model.projection.frame_vertices(params[best])), frames[-1], textures)
         self.window = []
         return result

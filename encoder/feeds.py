@@ -27,6 +27,7 @@ class FeedFrame:
     reinitialised: bool = False
     iterations: int = 0
     error: float = 0.0
+    relit: bool = False               # the tracker's texture modes were learnt again under a new light
 
 
 def finite(x) -> float:
@@ -109,7 +110,7 @@ class TrackedFeed:
             return FeedFrame(i, None, image, True, bool(r.recovered), int(r.iterations), finite(r.error))
         p = r.params if tuple(r.params.au_names) == tuple(tracker.au_names) else r.params.with_aus(tracker.au_names)
         return FeedFrame(i, np.asarray(p.vector(), float), image, False, bool(r.recovered), int(r.iterations),
-                         finite(r.error))
+                         finite(r.error), bool(r.relit))
 
     def reinitialise(self) -> None:
         """Re-initialise the tracker on the next frame: a search from a fresh landmark fit (sigma kept)

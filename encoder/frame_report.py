@@ -39,6 +39,7 @@ class FrameReport:
     scene_refreshed: bool = False        # a new scene went out after this frame
     refresh_bytes: int = 0               # bytes of the texture and scene refreshes that went out after it
     stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
+    relit: bool = False                  # the tracker learnt its texture modes again under a new light here
     image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
     _t0: float = field(default=0.0, repr=False)
 

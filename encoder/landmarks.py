@@ -106,6 +106,24 @@ class LandmarkDetector:
         faces.sort(key=lambda f: -f.area)
         return faces
 
+    def detect_scaled(self, image_rgb, scale: float) -> list[DetectedFace]:
+        """`detect` on the image resized by `scale` (<= 1), at upsample 0 and with no second pass: a detection
+        whose cost is bounded (scale^2 of a full one), for faces at least about 80 / scale pixels tall. The
+        boxes are mapped back to the full image, and the landmarks are found there."""
+        import cv2
+        import dlib
+
+        image = _as_rgb(image_rgb)
+        scale = float(min(1.0, scale))
+        small = image if scale >= 1.0 else cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        rects, scores, _ = self._detector.run(small, 0, 0.0)
+        faces = []
+        for rect, score in zip(rects, scores):
+            box = tuple(int(round(x / scale)) for x in (rect.left(), rect.top(), rect.right(), rect.bottom()))
+            faces.append(DetectedFace(box, self._shape(image, dlib.rectangle(*box)), float(score)))
+        faces.sort(key=lambda f: -f.area)
+        return faces
+
     def landmarks(self, image_rgb, box) -> np.ndarray:
         """The 68 landmarks (68, 2) for a given box (left, top, right, bottom): tracking by detection, or
         a box predicted from the previous frame's points (see `box_from_points`)."""

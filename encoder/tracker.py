@@ -3,67 +3,30 @@
 Paper Sec. IV-VII made automatic: the person model is learnt over the first second (encoder.enrolment,
 Sec. V.A and App. A, the hand initialisation of Sec. V.B replaced by dlib landmarks), Sec. VII's block
 matcher moves the model before each search (Sec. IV.C), and the residual threshold learnt at enrolment
-declares the track lost; a lost or doubtful track is recovered from the detector.
+declares the track lost; a lost or doubtful track is recovered from the detector - the enrolled person among
+the faces in view, at a bounded cost while nobody is there (encoder.reacquisition) - and a lasting change of
+the light on the face has the texture model learnt again (encoder.relighting).
 """
 from __future__ import annotations
 
 import collections
-import enum
 import math
 import time
-from dataclasses import dataclass
 
 import numpy as np
 
-from common.landmark_fit import CORRESPONDENCE, fit_landmarks
 from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
-from common.texture_space import TextureConvention
 from common.warp import normaliser
 from encoder.aam import SearchResult
 from encoder.block_matcher import BlockMatcher
 from encoder.enrolment import Enrolment, EnrolmentResult, PersonModel
 from encoder.landmarks import LandmarkDetector
+from encoder.reacquisition import DetectionSchedule, candidate_starts
+from encoder.relighting import LightingWatch, relearn_texture
 from encoder.texture_model import mirror_permutation
 from encoder.tracker_config import InitialFit, TrackerConfig, load_initial_fit  # noqa: F401 (the tracker's API)
-
-
-@dataclass
-class FrameResult:
-    """The tracker's answer for one frame."""
-
-    params: FaceParams
-    vertices: np.ndarray              # (113, 2) projected vertices, frame pixels
-    error: float                      # residual e of Eq. (11) at the final p' (nan when none)
-    iterations: int                   # Delta p computations of the search (Eq. 12), 0 when none ran
-    lost: bool                        # no trustworthy fit in this frame (params hold the last good fit)
-    ms: float                         # time spent on the frame in `track` (decoding excluded)
-    enrolling: bool = False           # a landmark fit of the enrolment window (before the AAM model exists)
-    pending: bool = False             # ... fitted alone, before the person's shape is known: not final yet
-    recovered: bool = False           # re-initialised from the detector in this frame
-    motion: tuple = (0, 0)            # Sec. VII block displacement applied before the search (pixels)
-    search: SearchResult | None = None
-
-
-class TrackerState(enum.Enum):
-    """Where the tracker is. Automatic start: WAITING (no face yet) -> ENROLLING (the window fills; the
-    person's shape is measured on its first frames) -> TRACKING. Given start (`init`): WAITING -> TRACKING
-    with a model of frame 0 while the window is tracked, then with the final one. LOST: the last frame had no
-    acceptable fit; the next one is recovered."""
-
-    WAITING = "waiting"
-    ENROLLING = "enrolling"
-    TRACKING = "tracking"
-    LOST = "lost"
-
-
-# The texture space of the normalised image (TrackerConfig.mouth_interior False / True): the paper's s-bar, or
-# the decoder's texture space with the mouth interior
-TRACKER_CONVENTIONS = {False: TextureConvention.NEUTRAL_FRONTAL_BOX, True: TextureConvention.OPEN_MOUTH_FRONTAL_BOX}
-
-# Weights over the 113 vertices of the point between the eyes (mean of the four eye corners, dlib 36, 39,
-# 42, 45), the centre of Sec. VII's reference block.
-BETWEEN_EYES = CORRESPONDENCE[[36, 39, 42, 45]].mean(0)
+from encoder.tracker_result import BETWEEN_EYES, TRACKER_CONVENTIONS, FrameResult, TrackerState  # noqa: F401
 
 
 class AamTracker:
@@ -105,6 +68,8 @@ class AamTracker:
         self._resolved: list[tuple[int, FrameResult]] = []
         self._window_start = 0                  # frame number of the enrolment window's first frame
         self._landmark_fits: dict = {}          # automatic bootstrap: frame number -> its landmark fit
+        self.schedule = DetectionSchedule(self.fps)  # detection while lost (encoder.reacquisition)
+        self.lighting: LightingWatch | None = None   # the light on the face, once the model is final
 
     # ---- public -----------------------------------------------------------------------------------
     @property
@@ -227,13 +192,14 @@ class AamTracker:
                 p[4] += m.dx / f
                 p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
-        res = model.search.run(model.work(frame, p), p)
+        work = model.work(frame, p)
+        res = model.search.run(work, p)
         verts = model.projection.frame_vertices(res.params)
         if (self._reinitialise_requested or self._suspect(res.error)
                 or not self._acceptable(res.params, res.error, verts)):
             self._reinitialise_requested = False
             return self._recover(frame, res, motion)
-        return self._accept(frame, res, motion, verts=verts)
+        return self._accept(frame, res, motion, verts=verts, work=work)
 
     def _suspect(self, e: float) -> bool:
         """A jump of e far above its recent level (a fit that slid off while staying under the lost
@@ -246,19 +212,35 @@ class AamTracker:
         level = float(np.median(recent))
         return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
 
-    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None) -> FrameResult:
+    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None, work=None) -> FrameResult:
         self._recent_errors.append(float(res.error))
         self._p = res.params.copy()
         self._last_good = self._p.copy()
         self.state = TrackerState.TRACKING
+        self.schedule.found()
         verts = self.model.projection.frame_vertices(self._p) if verts is None else verts
         if self.config.motion_estimation:
             self._matcher.set_reference(frame, BETWEEN_EYES @ verts)   # Sec. VII step 1 for the next frame
         return FrameResult(FaceParams(self._p, self.au_names), verts, res.error, res.iterations, False, 0.0,
-                           recovered=recovered, motion=motion, search=res)
+                           recovered=recovered, motion=motion, search=res, relit=self._watch_light(frame, work))
+
+    def _watch_light(self, frame, work=None) -> bool:
+        """The light on the face at the fit just accepted (encoder.relighting; `work`: the search's working
+        image, when there is one); True when the texture model was learnt again under a light that changed
+        and stayed."""
+        if self.lighting is None or self._enrolment is not None:
+            return False
+        work = self.model.work(frame, self._p) if work is None else work
+        if not self.lighting.observe(self.normaliser.vector(work.image, self.model.projection.vertices(self._p, work))):
+            return False
+        relearn_texture(self.model, self.lighting.settled_textures(), self.config.n_modes, self._mirror)
+        self._recent_errors.clear()
+        return True
 
     def _lost_result(self, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
         self.state = TrackerState.LOST
+        if self.lighting is not None:
+            self.lighting.interrupt()
         if self._matcher is not None:
             self._matcher.reset()
         p = self._last_good if self._last_good is not None else np.zeros(len(self.names))
@@ -280,28 +262,31 @@ class AamTracker:
                     and 8 <= bottom - top <= 4 * self.frame_size[1])
 
     def _recover(self, frame, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
-        """Re-initialise from the detector (pose and AUs, sigma fixed) and search from there; the better
-        acceptable one of that and `res` (the tracked search, if any) is kept; lost when neither is."""
+        """Re-initialise from the detector (pose and AUs, sigma fixed) and search from there, from every face
+        found (encoder.reacquisition); the acceptable one of those and `res` (the tracked search, if any)
+        with the lowest e is kept; lost when none is."""
         model = self.model
-        p0 = self._detect_params(frame)
-        again = model.search.run(model.work(frame, p0), p0) if p0 is not None else None
-        good = [r for r in (res, again) if r is not None and self._acceptable(r.params, r.error)]
+        tried = [res] if res is not None else []
+        for p0 in self._candidate_starts(frame):
+            tried.append(model.search.run(model.work(frame, p0), p0))
+        good = [r for r in tried if self._acceptable(r.params, r.error)]
         if good:
             best = min(good, key=lambda r: r.error)
-            return self._accept(frame, best, motion, recovered=best is again)
-        tried = [r for r in (res, again) if r is not None]
+            return self._accept(frame, best, motion, recovered=best is not res)
         return self._lost_result(min(tried, key=lambda r: r.error) if tried else None, motion)
 
-    def _detect_params(self, frame) -> np.ndarray | None:
-        """p' from a fresh detection and landmark fit with the person's sigma (the automatic replacement of
-        the paper's hand fitting), or None when no face is found."""
-        faces = self.detector.detect(frame)
-        if not faces:
-            return None
-        w, h = self.frame_size
-        shape = self.model.shape
-        fit = fit_landmarks(faces[0].points, w, h, self.au_names, shape.su_names, sigma=shape.sigma)
-        return fit.params.vector()
+    def _candidate_starts(self, frame) -> list[np.ndarray]:
+        """p' of the faces in view: from a detection at full size when the last frame was tracked (with dlib's
+        upsampled second pass only for a face too small to need none); when it was lost, from a downscaled
+        one, and only when the schedule says so (encoder.reacquisition)."""
+        scale = self.schedule.scale(self.model.face_height(self._last_good))
+        if self.state is TrackerState.LOST:
+            if not self.schedule.due(frame):
+                return []
+            faces = self.detector.detect_scaled(frame, scale)
+        else:
+            faces = self.detector.detect_scaled(frame, 1.0) if scale < 1.0 else self.detector.detect(frame)
+        return candidate_starts(faces, self.frame_size, self.model.shape, self.au_names)
 
     # ---- the start: enrolment (encoder.enrolment) -------------------------------------------------
     def _collect(self, frame) -> FrameResult:
@@ -396,6 +381,9 @@ class AamTracker:
         self.enrolment_results = [FrameResult(FaceParams(p, self.au_names), model.projection.frame_vertices(p), e, 0,
                                               False, 0.0) for p, e in zip(enrolled.fits, enrolled.errors)]
         self.texture_frame = enrolled.texture_frame
+        if self.config.relight:
+            self.lighting = LightingWatch(self.normaliser, self.fps)
+            self.lighting.reference(enrolled.textures)
         last = enrolled.fits[-1]
         self._matcher = BlockMatcher.for_face(model.face_height(last), base=model.factor)
         self._p = last.copy()

@@ -48,6 +48,8 @@ class TrackerConfig:
                                              # window, then is learnt again there (False: at the landmark fits)
     anchor: bool = True                      # ... and its tracked fits are shifted to the landmark fits' mean
     bounded: bool = True                     # the search stays in the fold-free AU box (False: the paper's)
+    relight: bool = True                     # a lasting change of the light on the face: the texture modes are
+                                             # learnt again (encoder.relighting; False: the enrolled ones stay)
 
     def __post_init__(self):
         self.au_names = tuple(self.au_names)

@@ -1,0 +1,74 @@
+"""Finding the enrolled person again after a lost track (issue 17 item 3): among several faces, and at a bounded
+cost while nobody is there.
+
+The paper re-adapts the model by hand when the track is lost (Sec. V.B, Fig. 9); here every face the detector
+finds (encoder.landmarks) gives a start p' (Eq. 6) by the landmark fit with the person's sigma (Eq. 5), the AAM
+search (Sec. IV.C) runs from each, and the caller keeps the acceptable one with the lowest residual e (Eq. 11)
+under the person's texture model (Eq. 1): the enrolled person, not the largest face in view.
+
+While the track is lost the detection is made cheap and rare (`DetectionSchedule`): on the frame downscaled so
+the enrolled face would be about `face_px` tall (dlib's HOG window is 80 px), and, once nobody has been found
+for `idle_after_s`, only when the picture has changed since the last look (a 32 x 32 thumbnail's mean absolute
+difference) or `heartbeat_s` has passed.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from common.landmark_fit import fit_landmarks
+
+MAX_CANDIDATES = 3              # faces tried per detection, largest first
+
+
+@dataclass
+class DetectionSchedule:
+    """When a lost tracker looks for faces, and at what scale (see the module docstring)."""
+
+    fps: float = 25.0
+    face_px: float = 120.0           # the enrolled face's height (model vertices) in the downscaled frame
+    idle_after_s: float = 0.4        # lost this long with no face found: look only on a change or a heartbeat
+    heartbeat_s: float = 0.5
+    change_grey: float = 2.0         # thumbnail mean absolute difference (grey levels) that counts as a change
+    lost_frames: int = 0             # consecutive lost frames
+    looks: int = 0                   # detections run while lost
+    skipped: int = 0                 # lost frames without one
+    _since_look: int = 10 ** 9
+    _thumbnail: np.ndarray | None = None
+
+    def scale(self, face_height_px: float) -> float:
+        """The downscale for a detection of a face about `face_height_px` tall (<= 1)."""
+        return float(min(1.0, self.face_px / max(1.0, face_height_px)))
+
+    def found(self) -> None:
+        """The track is back."""
+        self.lost_frames = 0
+        self._thumbnail = None
+
+    def due(self, frame: np.ndarray) -> bool:
+        """Called once per lost frame: whether to look for faces in it."""
+        self.lost_frames += 1
+        self._since_look += 1
+        idle = self.lost_frames > max(1, int(round(self.idle_after_s * self.fps)))
+        thumbnail = None
+        if idle:
+            thumbnail = cv2.resize(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY), (32, 32),
+                                   interpolation=cv2.INTER_AREA).astype(np.float32)
+            changed = self._thumbnail is None or float(np.abs(thumbnail - self._thumbnail).mean()) > self.change_grey
+            if not changed and self._since_look < max(1, int(round(self.heartbeat_s * self.fps))):
+                self.skipped += 1
+                return False
+        self._since_look = 0
+        self._thumbnail = thumbnail
+        self.looks += 1
+        return True
+
+
+def candidate_starts(faces, frame_size, shape, au_names, limit: int = MAX_CANDIDATES) -> list[np.ndarray]:
+    """p' (Eq. 6) of each detected face (up to `limit`, largest first) from its 68 landmarks, sigma fixed to
+    the person's (common.landmark_fit)."""
+    w, h = frame_size
+    return [fit_landmarks(face.points, w, h, au_names, shape.su_names, sigma=shape.sigma).params.vector()
+            for face in faces[:limit]]

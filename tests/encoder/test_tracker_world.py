@@ -1,0 +1,200 @@
+"""The world in front of the camera (issue 17 item 3) on demo.synthetic_world's scenes, automatic start:
+a stranger in view, the person away and back, a hand over the mouth, a lasting change of the light."""
+import functools
+
+import numpy as np
+import pytest
+
+from common.candide import default_model
+from common.projection import vertex_bounds
+from encoder import Encoder
+from encoder.codec import EncoderConfig
+from encoder.landmarks import LandmarkDetector
+from encoder.reacquisition import DetectionSchedule
+from encoder.relighting import LightingWatch, light_groups
+from encoder.tracker import AamTracker, TrackerConfig
+from synthetic_material import synthetic_sequence
+
+
+@functools.lru_cache(maxsize=4)
+def world(scene):
+    from demo.synthetic_world import make_world
+    return make_world(scene)
+
+
+@functools.lru_cache(maxsize=8)
+def tracked(scene, relight=True):
+    w = world(scene)
+    tracker = AamTracker(TrackerConfig(relight=relight), w.truth.image_size, w.truth.fps)
+    return tracker, [tracker.track(f) for f in w.frames]
+
+
+def centre_error(w, results):
+    """Per frame: the tracked model's centre from the person's true one (pixels), and the face height."""
+    used = default_model().used_vertices()
+    est = np.array([r.vertices.mean(0) for r in results])
+    error = np.linalg.norm(est - w.truth.vertices.mean(1), axis=1)
+    height = np.array([vertex_bounds(v, used)[3] - vertex_bounds(v, used)[1] for v in w.truth.vertices])
+    return error, height
+
+
+def returns(visible) -> list[int]:
+    """Frames where the person is fully in view again after being away."""
+    v = np.asarray(visible, int)
+    return [int(i) + 1 for i in np.flatnonzero(np.diff(v) == 1)]
+
+
+def test_two_faces_the_person_stays_tracked_and_is_picked_again_over_the_larger_stranger():
+    w = world("two-faces")
+    tracker, results = tracked("two-faces")
+    back = returns(w.visible)
+    assert len(back) == 1
+    # the stranger is the largest face when the person comes back: a largest-face re-acquisition takes her
+    faces = LandmarkDetector().detect(w.frames[back[0]])
+    stranger_centre = w.stranger_vertices[back[0]].mean(0)
+    assert len(faces) == 2 and np.linalg.norm(faces[0].points.mean(0) - stranger_centre) < 30
+    error, height = centre_error(w, results)
+    to_stranger = np.linalg.norm(np.array([r.vertices.mean(0) for r in results]) - w.stranger_vertices.mean(1), axis=1)
+    tracked_frames = np.array([not r.lost and not r.enrolling for r in results])
+    assert np.all(to_stranger[tracked_frames] > 100)                       # never on the stranger
+    on_person = tracked_frames & w.visible & (error < 0.05 * height)
+    assert on_person.sum() >= 0.97 * (w.visible & ~np.array([r.enrolling for r in results])).sum()
+    assert not any(r.lost for r in results[back[0] + 3:])                  # back within 3 frames, and stays
+    assert tracker.final and tracker.enrolment_indices == list(range(25))  # one enrolment, at the start
+
+
+def test_absent_detection_is_throttled_and_the_track_resumes_in_the_same_session():
+    w = world("absent")
+    tracker, results = tracked("absent")
+    lost = np.array([r.lost for r in results])
+    away = ~w.visible
+    assert lost[away].mean() > 0.9 and away.mean() > 0.4
+    schedule = tracker.schedule
+    assert schedule.looks + schedule.skipped >= lost.sum() - 3                 # every lost frame was scheduled
+    assert schedule.looks < 0.4 * lost.sum()                                   # most of them looked at nothing
+    error, height = centre_error(w, results)
+    for k in returns(w.visible):
+        assert not lost[k + 2:k + 30].any() and np.all(error[k + 2:k + 30] < 0.05 * height[k + 2:k + 30])
+    assert tracker.enrolment_indices == list(range(25))
+
+
+def test_absent_encoder_keeps_one_session_and_sends_every_frame():
+    w = world("absent")
+    setups, reports = 0, []
+    with Encoder(w.truth.image_size, w.truth.fps, EncoderConfig(analysis=False, scene=False)) as encoder:
+        for frame in w.frames:
+            out = encoder.encode(frame)
+            setups += out.session_started
+            reports += out.frames
+        reports += encoder.finish().frames
+    assert setups == 1 and [r.source_index for r in reports] == list(range(len(w.frames)))
+    sent = np.array([r.params is not None for r in reports])
+    assert not sent[~w.visible].any() and sent[w.visible].mean() > 0.95
+
+
+def test_hand_over_the_mouth_the_fit_holds_or_is_lost_never_drifts():
+    w = world("occlusion")
+    _, results = tracked("occlusion")
+    error, height = centre_error(w, results)
+    held = np.array([not r.lost for r in results]) & w.occluded
+    truth = w.truth.params
+    est = np.array([r.params.vector() for r in results])
+    assert np.all(error[held] < 0.05 * height[held])
+    assert np.all(np.abs(est[held, :3] - truth[held, :3]) < 0.15)
+    after = np.flatnonzero(w.occluded)[-1] + 1
+    assert not any(r.lost for r in results[after:]) and np.all(error[after + 3:] < 0.03 * height[after + 3:])
+
+
+def test_lasting_light_change_relearns_the_texture_model_and_the_residual_recovers():
+    w = world("lighting")
+    tracker, results = tracked("lighting")
+    _, fixed = tracked("lighting", relight=False)
+    e = np.array([r.error for r in results])
+    e_fixed = np.array([r.error for r in fixed])
+    t = np.arange(len(e)) / w.truth.fps
+    before, late = (t >= 1.0) & (t < 2.0), t >= 4.5
+    assert [i for i, r in enumerate(results) if r.relit] and sum(r.relit for r in results) == 1
+    assert np.median(e[late]) < 3 * np.median(e[before])
+    assert np.median(e_fixed[late]) > 10 * np.median(e[before])           # without it, it stays high
+    assert not any(r.lost for r in results[25:])
+    error, height = centre_error(w, results)
+    assert np.all(error[late] < 0.03 * height[late])
+
+
+def test_lasting_light_change_the_encoder_refreshes_the_texture_and_the_picture_recovers():
+    w = world("lighting")
+    figures = {}
+    for relight in (True, False):
+        config = EncoderConfig(tracker=TrackerConfig(relight=relight), relight_refresh=relight, scene=False)
+        reports = []
+        with Encoder(w.truth.image_size, w.truth.fps, config) as encoder:
+            for frame in w.frames:
+                reports += encoder.process(frame).frames
+            reports += encoder.flush().frames
+            figures[relight] = (encoder.refreshes, np.array([r.psnr_db for r in reports]))
+    t = np.arange(len(w.frames)) / w.truth.fps
+    before, late = (t >= 1.0) & (t < 2.0), t >= 4.5
+    refreshes, psnr = figures[True]
+    assert len(refreshes) == 1
+    assert np.median(psnr[late]) > np.median(psnr[before]) - 2.0
+    assert np.median(figures[False][1][late]) < np.median(psnr[before]) - 10.0
+    assert figures[False][0] == []
+
+
+def test_the_light_watch_stays_quiet_on_a_normal_sequence():
+    frames, truth = synthetic_sequence(60, 320, 3)
+    tracker = AamTracker(TrackerConfig(), (320, 320), truth.fps)
+    results = [tracker.track(f) for f in frames]
+    assert tracker.lighting is not None and tracker.lighting.changes == 0 and not any(r.relit for r in results)
+
+
+def test_light_groups_average_each_channel_over_each_half():
+    tracker = AamTracker(TrackerConfig(), (320, 320), 25.0)
+    groups = light_groups(tracker.normaliser)
+    assert groups.shape == (6, tracker.normaliser.vector_length)
+    assert np.allclose(groups.sum(1), 1.0) and np.all((groups > 0).sum(0) == 1)
+    j = np.tile(np.array([10.0, 20.0, 40.0], np.float32), tracker.normaliser.n_pixels)
+    assert np.allclose(groups @ j, [10, 20, 40, 10, 20, 40])
+    watch = LightingWatch(tracker.normaliser, 25.0, settle_s=0.2)
+    watch.reference([j] * 3)
+    assert not any(watch.observe(j * 1.2) for _ in range(10))                  # 20 %: under the 40 % limit
+    fired = [watch.observe(j * 0.5) for _ in range(5)]
+    assert fired == [False, False, False, False, True]                         # moved, then settled for 0.2 s
+    assert np.allclose(watch.light(watch.settled_textures()[0]), watch._reference)
+
+
+def test_detection_schedule_looks_on_a_change_or_a_heartbeat():
+    schedule = DetectionSchedule(fps=25.0, idle_after_s=0.2, heartbeat_s=0.4)
+    empty = np.full((64, 64, 3), 90, np.uint8)
+    looks = [schedule.due(empty) for _ in range(30)]
+    # the first 0.2 s every frame (the 6th is the first idle one: its thumbnail is new), then every 10th (0.4 s)
+    assert looks == [True] * 6 + ([False] * 9 + [True]) * 2 + [False] * 4
+    changed = empty.copy()
+    changed[16:48, 16:48] = 200
+    assert schedule.due(changed) is True and schedule.due(changed) is False  # a change: at once, then quiet
+    schedule.found()
+    assert schedule.lost_frames == 0 and schedule.scale(240.0) == 0.5 and schedule.scale(60.0) == 1.0
+
+
+def test_scaled_detection_finds_the_face_and_its_landmarks_at_full_size():
+    frames, _ = synthetic_sequence(16, 320, 5)
+    detector = LandmarkDetector()
+    full, small = detector.detect(frames[0]), detector.detect_scaled(frames[0], 0.7)
+    assert len(full) == len(small) == 1
+    assert np.abs(np.array(full[0].box) - np.array(small[0].box)).max() < 12
+    assert np.median(np.linalg.norm(full[0].points - small[0].points, axis=1)) < 3
+    assert detector.detect_scaled(np.zeros((320, 320, 3), np.uint8), 0.5) == []
+
+
+@pytest.mark.parametrize("scene", ["two-faces", "absent", "occlusion", "lighting"])
+def test_world_scenes_have_their_events(scene):
+    w = world(scene)
+    assert len(w.frames) == len(w.truth.params) == len(w.visible) and w.frames[0].shape == (512, 512, 3)
+    if scene in ("two-faces", "absent"):
+        assert 0 < w.visible.sum() < len(w.visible)
+    if scene == "occlusion":
+        assert w.occluded.sum() == 25
+    if scene == "lighting":
+        assert w.gain[0] == 1.0 and w.gain[-1] < 0.7
+    if scene == "two-faces":
+        assert w.stranger is not None and w.stranger_vertices.shape == w.truth.vertices.shape
