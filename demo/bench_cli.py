@@ -22,7 +22,7 @@ import traceback
 from common.cli import ArgumentParser, InputError
 
 SECTIONS = ("foundation", "landmarks", "protocol", "tracker", "transport", "loopback", "codecs", "baseline",
-            "scaling")
+            "scaling", "world")
 PACKAGE = "demo.benchmarks"
 DEFAULT_OUT = "bench-out"
 
@@ -300,7 +300,7 @@ def _check_writable(out: str) -> None:
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="python -m demo bench",
                        description="Measure everything (tracker, protocol, transport, loopback, codecs, "
-                                   "baseline, scaling) and write DIR/bench.json and DIR/bench.md.")
+                                   "baseline, scaling, world) and write DIR/bench.json and DIR/bench.md.")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--quick", action="store_true", help="the reduced set CI runs (about 2 minutes)")
     p.add_argument("--only", metavar="SECTION[,SECTION]",

@@ -11,7 +11,8 @@ Scenes (`SCENES`), each `make_world(scene, ...)`:
   * ``lighting``: a gain ramp: over 0.8 s the light turns warmer, darker and comes from one side (a
     horizontal gain gradient per channel), and stays so.
 The person's truth is a ParamTrack (Eq. 6 rows and Eq. 3 vertices, ARCHITECTURE.md's layout) with, per frame,
-`visible` (the face is fully in the frame), `occluded` (the hand is on it) and `gain` (mean light gain).
+`visible` (the face is fully in the frame), `present` (some of it is), `occluded` (the hand is on it) and `gain`
+(the mean light gain).
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.candide import default_model
 from common.landmark_fit import CORRESPONDENCE
 from common.param_file import ParamTrack
 from common.params import GLOBAL_NAMES, PAPER_AUS
@@ -30,6 +32,7 @@ MOUTH = CORRESPONDENCE[48:68].mean(0)         # weights over the 113 vertices of
 HAND_RGB = (196, 142, 112)                    # the hand's skin tone (another person's skin than the faces')
 FINAL_LIGHT = {"level": 0.72, "slope": 0.5, "colour": (1.0, 0.88, 0.72)}   # the lighting scene's end state
 RAMP_S = 0.8                                  # ... reached over this long
+SLIDE_S = 0.8                                 # walking out of the frame, or into it, takes this long
 NOISE_GREY = 1.5                              # sensor noise (grey levels, standard deviation)
 
 
@@ -81,14 +84,14 @@ def smooth_step(t: np.ndarray) -> np.ndarray:
 
 
 def away_path(n: int, fps: float, spans, slide_s: float, distance_px: float) -> np.ndarray:
-    """Horizontal displacement (pixels) per frame: 0 while present; for each (leave_s, back_s) in `spans` it
-    slides out over `slide_s` to `distance_px`, stays away, and slides back in over `slide_s` ending at back_s."""
+    """Horizontal displacement (pixels) per frame: 0 while present; for each (gone_s, back_s) in `spans` it
+    slides out over the `slide_s` before gone_s to `distance_px`, stays there until back_s and slides back
+    in over the `slide_s` after it."""
     t = np.arange(n) / fps
     out = np.zeros(n)
-    for leave, back in spans:
-        going = smooth_step((t - leave) / slide_s)
-        coming = 1.0 - smooth_step((t - (back - slide_s)) / slide_s)
-        out += distance_px * np.where(t < back - slide_s, going, coming) * ((t >= leave) & (t < back))
+    for gone, back in spans:
+        out += distance_px * np.minimum(smooth_step((t - (gone - slide_s)) / slide_s),
+                                        1.0 - smooth_step((t - back) / slide_s))
     return out
 
 
@@ -123,12 +126,25 @@ class WorldSequence:
     scene: str
     frames: list
     truth: ParamTrack
-    visible: np.ndarray
+    visible: np.ndarray            # the person's face fully in the frame
+    present: np.ndarray            # ... some of it
     occluded: np.ndarray
     gain: np.ndarray
     stranger: np.ndarray | None = None
     stranger_vertices: np.ndarray | None = None
     info: dict = field(default_factory=dict)
+
+    def centre_error(self, vertices) -> tuple[np.ndarray, np.ndarray]:
+        """Per frame: how far the centre of tracked `vertices` (N, 113, 2) is from the person's true one
+        (pixels), and the person's true face height (pixels, used vertices)."""
+        used = default_model().used_vertices()
+        error = np.linalg.norm(np.asarray(vertices).mean(1) - self.truth.vertices.mean(1), axis=1)
+        top, bottom = self.truth.vertices[:, used, 1].min(1), self.truth.vertices[:, used, 1].max(1)
+        return error, bottom - top
+
+    def returns(self) -> list[int]:
+        """The frames where the person is fully in view again after being away."""
+        return [int(i) + 1 for i in np.flatnonzero(np.diff(self.visible.astype(int)) == 1)]
 
 
 def _head(face_rgb, frames: int, size: int, fps: float, seed: int, k: float, offset_px) -> Head:
@@ -154,15 +170,15 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
         arrive = 1.6
         stranger.params[:, 4] += away_path(n, fps, [(-1.0, arrive)], 0.4, 0.6 * size) / focal_length(size)
         info["stranger_from_s"] = arrive
-        info["away_s"] = (3.0, 4.2)
-        dx = away_path(n, fps, [info["away_s"]], 0.3, -0.6 * size)
+        info["away_s"] = (3.4, 4.6)
+        dx = away_path(n, fps, [info["away_s"]], SLIDE_S, -0.6 * size)
     else:
         person = _head(default_face(), n, size, fps, seed, 1.0, (0.0, 0.0))
         dx = np.zeros(n)
-        if scene == "absent":             # away half of the time: 2 s here, 2 s away, ... (slides of 0.3 s)
-            spans = [(s + 2.0, s + 4.0) for s in np.arange(0.0, n / fps - 2.0, 4.0)]
+        if scene == "absent":             # out of the frame half of the time: walks out at 2 s, in at 5 s, ...
+            spans = [(s + 2.8, s + 5.0) for s in np.arange(0.0, n / fps - 2.8, 5.6)]
             info["away_s"] = spans
-            dx = away_path(n, fps, spans, 0.3, 0.9 * size)
+            dx = away_path(n, fps, spans, SLIDE_S, 0.9 * size)
         elif scene == "occlusion":        # the hand from 2 s to 3 s
             t = np.arange(n) / fps
             occluded = (t >= 2.0) & (t < 3.0)
@@ -176,6 +192,7 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
     bounds = [vertex_bounds(v, used, (size, size)) for v in vertices]
     visible = np.array([b[4] == len(used) for b in bounds])
     person.shown = np.array([b[4] > 0 for b in bounds])
+    present = person.shown.copy()
     if stranger is not None:
         s_used = stranger.shape.model.used_vertices()
         stranger.shown = np.array([vertex_bounds(stranger.shape.project(row, size, size), s_used, (size, size))[4] > 0
@@ -184,7 +201,7 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
     truth = ParamTrack(list(GLOBAL_NAMES + PAPER_AUS), person.params, list(person.source.fit.su_names),
                        person.source.fit.sigma.copy(), vertices, (size, size), float(fps))
     gain = np.array([light_gain(size, a).mean() for a in gain_amount])
-    world = WorldSequence(scene, rendered, truth, visible, occluded, gain, info=info)
+    world = WorldSequence(scene, rendered, truth, visible, present, occluded, gain, info=info)
     if stranger is not None:
         world.stranger = stranger.params
         world.stranger_vertices = np.stack([stranger.shape.project(row, size, size) for row in stranger.params])
@@ -222,3 +239,22 @@ def _render(person: Head, stranger: Head | None, size: int, occluded, vertices, 
     finally:
         for r in renderers:
             r.release()
+
+
+def without_person(frames, away, seed: int = 0) -> list:
+    """Real video with the person gone: the frames flagged in `away` (bool per frame) replaced by the room of
+    the first frame (its face's box, grown to the head, inpainted) with sensor noise; the others kept."""
+    import cv2
+
+    from encoder.landmarks import LandmarkDetector
+
+    first = np.ascontiguousarray(frames[0])
+    left, top, right, bottom = LandmarkDetector().detect(first)[0].box
+    h = bottom - top
+    mask = np.zeros(first.shape[:2], np.uint8)
+    mask[max(0, top - h // 2):bottom + h // 3, max(0, left - h // 3):right + h // 3] = 255
+    room_rgb = cv2.inpaint(first, mask, 5, cv2.INPAINT_TELEA).astype(np.float32)
+    rng = np.random.default_rng((seed, 29))
+    return [np.clip(room_rgb + rng.normal(0.0, NOISE_GREY, first.shape[:2])[:, :, None], 0, 255).astype(np.uint8)
+            if gone else frame for frame, gone in zip(frames, away)]
+

@@ -4,15 +4,20 @@ cost while nobody is there.
 The paper re-adapts the model by hand when the track is lost (Sec. V.B, Fig. 9); here every face the detector
 finds (encoder.landmarks) gives a start p' (Eq. 6) by the landmark fit with the person's sigma (Eq. 5), the AAM
 search (Sec. IV.C) runs from each, and the caller keeps the acceptable one with the lowest residual e (Eq. 11)
-under the person's texture model (Eq. 1): the enrolled person, not the largest face in view.
+under the person's texture model (Eq. 1): the enrolled person, not the largest face in view; a lost track is
+taken up again only below `reacquire_threshold`, so a stranger alone in view is not tracked as the person.
 
-While the track is lost the detection is made cheap and rare (`DetectionSchedule`): on the frame downscaled so
+A re-initialisation while the track still holds (a doubtful fit) detects on the frame downscaled to at most
+`detect_pixels` (a 360 x 288 frame: a 512 x 512 frame's full detection costs about 38 ms on a 2-core guest, the
+frame budget is 40 ms), as long as the face stays `tracking_face_px` tall. While the track is lost the
+detection is made cheaper and rare (`DetectionSchedule`): on the frame downscaled so
 the enrolled face would be about `face_px` tall (dlib's HOG window is 80 px), and, once nobody has been found
 for `idle_after_s`, only when the picture has changed since the last look (a 32 x 32 thumbnail's mean absolute
 difference) or `heartbeat_s` has passed.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -29,6 +34,8 @@ class DetectionSchedule:
 
     fps: float = 25.0
     face_px: float = 120.0           # the enrolled face's height (model vertices) in the downscaled frame
+    detect_pixels: float = 360 * 288  # a re-initialisation while the track holds: at most this many pixels,
+    tracking_face_px: float = 160.0  # ... unless the face would be shorter than this
     idle_after_s: float = 0.4        # lost this long with no face found: look only on a change or a heartbeat
     heartbeat_s: float = 0.5
     change_grey: float = 2.0         # thumbnail mean absolute difference (grey levels) that counts as a change
@@ -39,8 +46,14 @@ class DetectionSchedule:
     _thumbnail: np.ndarray | None = None
 
     def scale(self, face_height_px: float) -> float:
-        """The downscale for a detection of a face about `face_height_px` tall (<= 1)."""
+        """The downscale (<= 1) for a lost track's detection of a face about `face_height_px` tall."""
         return float(min(1.0, self.face_px / max(1.0, face_height_px)))
+
+    def tracking_scale(self, face_height_px: float, frame_size) -> float:
+        """The downscale (<= 1) for the re-initialisation of a track that still holds: to `detect_pixels`,
+        unless that would make the face shorter than `tracking_face_px`."""
+        budget = math.sqrt(self.detect_pixels / max(1.0, float(frame_size[0]) * float(frame_size[1])))
+        return float(min(1.0, max(budget, self.tracking_face_px / max(1.0, face_height_px))))
 
     def found(self) -> None:
         """The track is back."""
@@ -72,3 +85,14 @@ def candidate_starts(faces, frame_size, shape, au_names, limit: int = MAX_CANDID
     w, h = frame_size
     return [fit_landmarks(face.points, w, h, au_names, shape.su_names, sigma=shape.sigma).params.vector()
             for face in faces[:limit]]
+
+
+def reacquire_threshold(threshold: float, info: dict, margin: float) -> float:
+    """The e (Eq. 11) up to which a lost track is taken up again: `margin` of the way from the enrolment's
+    good fits to its wrong ones (`info`: AamTracker.threshold_info), at most the lost `threshold`. A
+    stranger's face under the person's model lands near the lost threshold, the person's own well below."""
+    if "e_good_max" not in info or "e_bad_p10" not in info:
+        return threshold
+    good, bad = float(info["e_good_max"]), float(info["e_bad_p10"])
+    return min(threshold, good + margin * max(0.0, bad - good))
+

@@ -80,6 +80,16 @@ class LightingWatch:
         settled = (lights.max(0) - lights.min(0)).max() < SETTLED
         return bool(moved.all() and settled)
 
+    def check(self, model: PersonModel, frame, p, work=None, n_modes: int = 10, mirror=None) -> bool:
+        """`observe` the texture j (Eq. 7) of `frame` at the accepted fit p (on `work`, the search's working
+        image, or a new one); when the light has changed and settled, the model's texture modes are learnt
+        again on the settled frames (`relearn_texture`) and True is returned."""
+        work = model.work(frame, p) if work is None else work
+        if not self.observe(model.search.normaliser.vector(work.image, model.projection.vertices(p, work))):
+            return False
+        relearn_texture(model, self.settled_textures(), n_modes, mirror)
+        return True
+
     def settled_textures(self) -> np.ndarray:
         """The textures of the settled stretch (settle, L); the reference moves to their light."""
         textures = np.stack([j for _, j in self._recent])

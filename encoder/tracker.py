@@ -22,8 +22,8 @@ from encoder.aam import SearchResult
 from encoder.block_matcher import BlockMatcher
 from encoder.enrolment import Enrolment, EnrolmentResult, PersonModel
 from encoder.landmarks import LandmarkDetector
-from encoder.reacquisition import DetectionSchedule, candidate_starts
-from encoder.relighting import LightingWatch, relearn_texture
+from encoder.reacquisition import DetectionSchedule, candidate_starts, reacquire_threshold
+from encoder.relighting import LightingWatch
 from encoder.texture_model import mirror_permutation
 from encoder.tracker_config import InitialFit, TrackerConfig, load_initial_fit  # noqa: F401 (the tracker's API)
 from encoder.tracker_result import BETWEEN_EYES, TRACKER_CONVENTIONS, FrameResult, TrackerState  # noqa: F401
@@ -114,6 +114,11 @@ class AamTracker:
     def threshold(self) -> float:
         """The lost threshold on e (Eq. 11) learnt at enrolment (inf before)."""
         return self.model.threshold if self.model is not None else np.inf
+
+    @property
+    def reacquire_threshold(self) -> float:
+        """The e up to which a lost track is taken up again (encoder.reacquisition.reacquire_threshold)."""
+        return reacquire_threshold(self.threshold, self.threshold_info, self.config.reacquire_margin)
 
     @property
     def threshold_info(self) -> dict:
@@ -225,15 +230,12 @@ class AamTracker:
                            recovered=recovered, motion=motion, search=res, relit=self._watch_light(frame, work))
 
     def _watch_light(self, frame, work=None) -> bool:
-        """The light on the face at the fit just accepted (encoder.relighting; `work`: the search's working
-        image, when there is one); True when the texture model was learnt again under a light that changed
-        and stayed."""
+        """The light on the face at the fit just accepted (`work`: the search's working image, if any); True
+        when the texture modes were learnt again under a changed light (encoder.relighting)."""
         if self.lighting is None or self._enrolment is not None:
             return False
-        work = self.model.work(frame, self._p) if work is None else work
-        if not self.lighting.observe(self.normaliser.vector(work.image, self.model.projection.vertices(self._p, work))):
+        if not self.lighting.check(self.model, frame, self._p, work, self.config.n_modes, self._mirror):
             return False
-        relearn_texture(self.model, self.lighting.settled_textures(), self.config.n_modes, self._mirror)
         self._recent_errors.clear()
         return True
 
@@ -270,8 +272,12 @@ class AamTracker:
         for p0 in self._candidate_starts(frame):
             tried.append(model.search.run(model.work(frame, p0), p0))
         good = [r for r in tried if self._acceptable(r.params, r.error)]
+        if self.state is TrackerState.LOST:      # taken up again only by a fit that looks like the person
+            good = [r for r in good if r.error <= self.reacquire_threshold]
         if good:
             best = min(good, key=lambda r: r.error)
+            if self.state is TrackerState.LOST:
+                self._recent_errors.clear()      # a new stretch of track: the old level of e says nothing of it
             return self._accept(frame, best, motion, recovered=best is not res)
         return self._lost_result(min(tried, key=lambda r: r.error) if tried else None, motion)
 
@@ -279,13 +285,14 @@ class AamTracker:
         """p' of the faces in view: from a detection at full size when the last frame was tracked (with dlib's
         upsampled second pass only for a face too small to need none); when it was lost, from a downscaled
         one, and only when the schedule says so (encoder.reacquisition)."""
-        scale = self.schedule.scale(self.model.face_height(self._last_good))
+        height = self.model.face_height(self._last_good)
         if self.state is TrackerState.LOST:
             if not self.schedule.due(frame):
                 return []
-            faces = self.detector.detect_scaled(frame, scale)
+            faces = self.detector.detect_scaled(frame, self.schedule.scale(height))
         else:
-            faces = self.detector.detect_scaled(frame, 1.0) if scale < 1.0 else self.detector.detect(frame)
+            scale = self.schedule.tracking_scale(height, self.frame_size)
+            faces = self.detector.detect_scaled(frame, scale) if scale < 1.0 else self.detector.detect(frame)
         return candidate_starts(faces, self.frame_size, self.model.shape, self.au_names)
 
     # ---- the start: enrolment (encoder.enrolment) -------------------------------------------------

@@ -41,6 +41,7 @@ class TrackerConfig:
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
     work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
     lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
+    reacquire_margin: float = 0.25           # a lost track is taken up again at e <= e_good + this * (e_bad - e_good)
     suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
     suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
     min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame

@@ -1,12 +1,11 @@
 """The world in front of the camera (issue 17 item 3) on demo.synthetic_world's scenes, automatic start:
 a stranger in view, the person away and back, a hand over the mouth, a lasting change of the light."""
 import functools
+import os
 
 import numpy as np
 import pytest
 
-from common.candide import default_model
-from common.projection import vertex_bounds
 from encoder import Encoder
 from encoder.codec import EncoderConfig
 from encoder.landmarks import LandmarkDetector
@@ -30,24 +29,13 @@ def tracked(scene, relight=True):
 
 
 def centre_error(w, results):
-    """Per frame: the tracked model's centre from the person's true one (pixels), and the face height."""
-    used = default_model().used_vertices()
-    est = np.array([r.vertices.mean(0) for r in results])
-    error = np.linalg.norm(est - w.truth.vertices.mean(1), axis=1)
-    height = np.array([vertex_bounds(v, used)[3] - vertex_bounds(v, used)[1] for v in w.truth.vertices])
-    return error, height
-
-
-def returns(visible) -> list[int]:
-    """Frames where the person is fully in view again after being away."""
-    v = np.asarray(visible, int)
-    return [int(i) + 1 for i in np.flatnonzero(np.diff(v) == 1)]
+    return w.centre_error([r.vertices for r in results])
 
 
 def test_two_faces_the_person_stays_tracked_and_is_picked_again_over_the_larger_stranger():
     w = world("two-faces")
     tracker, results = tracked("two-faces")
-    back = returns(w.visible)
+    back = w.returns()
     assert len(back) == 1
     # the stranger is the largest face when the person comes back: a largest-face re-acquisition takes her
     faces = LandmarkDetector().detect(w.frames[back[0]])
@@ -67,13 +55,13 @@ def test_absent_detection_is_throttled_and_the_track_resumes_in_the_same_session
     w = world("absent")
     tracker, results = tracked("absent")
     lost = np.array([r.lost for r in results])
-    away = ~w.visible
-    assert lost[away].mean() > 0.9 and away.mean() > 0.4
+    away = ~w.present
+    assert lost[away].all() and 0.4 < away.mean() < 0.6
     schedule = tracker.schedule
     assert schedule.looks + schedule.skipped >= lost.sum() - 3                 # every lost frame was scheduled
     assert schedule.looks < 0.4 * lost.sum()                                   # most of them looked at nothing
     error, height = centre_error(w, results)
-    for k in returns(w.visible):
+    for k in w.returns():
         assert not lost[k + 2:k + 30].any() and np.all(error[k + 2:k + 30] < 0.05 * height[k + 2:k + 30])
     assert tracker.enrolment_indices == list(range(25))
 
@@ -89,7 +77,7 @@ def test_absent_encoder_keeps_one_session_and_sends_every_frame():
         reports += encoder.finish().frames
     assert setups == 1 and [r.source_index for r in reports] == list(range(len(w.frames)))
     sent = np.array([r.params is not None for r in reports])
-    assert not sent[~w.visible].any() and sent[w.visible].mean() > 0.95
+    assert not sent[~w.present].any() and sent[w.visible].mean() > 0.95
 
 
 def test_hand_over_the_mouth_the_fit_holds_or_is_lost_never_drifts():
@@ -174,6 +162,9 @@ def test_detection_schedule_looks_on_a_change_or_a_heartbeat():
     assert schedule.due(changed) is True and schedule.due(changed) is False  # a change: at once, then quiet
     schedule.found()
     assert schedule.lost_frames == 0 and schedule.scale(240.0) == 0.5 and schedule.scale(60.0) == 1.0
+    assert schedule.tracking_scale(200.0, (360, 288)) == 1.0                  # franck.mp4's size: as it was
+    assert schedule.tracking_scale(250.0, (512, 512)) == 0.64                 # the face stays 160 px tall
+    assert abs(schedule.tracking_scale(600.0, (1024, 1024)) - (360 * 288) ** 0.5 / 1024) < 1e-9  # pixel budget
 
 
 def test_scaled_detection_finds_the_face_and_its_landmarks_at_full_size():
@@ -191,10 +182,36 @@ def test_world_scenes_have_their_events(scene):
     w = world(scene)
     assert len(w.frames) == len(w.truth.params) == len(w.visible) and w.frames[0].shape == (512, 512, 3)
     if scene in ("two-faces", "absent"):
-        assert 0 < w.visible.sum() < len(w.visible)
+        assert 0 < w.present.sum() < len(w.present) and np.all(w.present[w.visible])
     if scene == "occlusion":
         assert w.occluded.sum() == 25
     if scene == "lighting":
         assert w.gain[0] == 1.0 and w.gain[-1] < 0.7
     if scene == "two-faces":
         assert w.stranger is not None and w.stranger_vertices.shape == w.truth.vertices.shape
+
+
+FRANCK = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "franck.mp4")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.exists(FRANCK), reason="../shared/data/franck.mp4 (the real test video) is not here")
+def test_franck_leaves_and_comes_back_the_track_resumes_with_the_same_model():
+    from demo.synthetic_world import without_person
+    from encoder.sources import open_source
+
+    with open_source(FRANCK) as source:
+        frames = [f for _, f in zip(range(300), source)]
+        size, fps = source.size, source.fps
+    away = np.zeros(len(frames), bool)
+    away[100:200] = True
+    tracker = AamTracker(TrackerConfig(), size, fps)
+    material = without_person(frames, away)
+    results = [tracker.track(f) for f in material[:100]]
+    model, enrolled = tracker.model, list(tracker.enrolment_indices)
+    results += [tracker.track(f) for f in material[100:]]
+    lost = np.array([r.lost for r in results])
+    assert lost[away].all() and not lost[30:100].any()
+    assert not lost[202:].any()                                               # back within 2 frames
+    assert tracker.model is model and tracker.enrolment_indices == enrolled        # no new enrolment
+    assert tracker.schedule.looks < 0.4 * away.sum()
