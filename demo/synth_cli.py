@@ -1,5 +1,7 @@
 """`python -m demo synth`: a synthetic test sequence with exact ground truth (Sec. VIII) from a face photo:
-DIR/video.avi (lossless FFV1) and DIR/truth.npz (contract layout, ARCHITECTURE.md).
+DIR/video.avi (lossless FFV1) and DIR/truth.npz (contract layout, ARCHITECTURE.md). `--scene NAME`: one of
+demo.synthetic_world's scenes of the world in front of the camera (issue 17 item 3) instead, with
+DIR/scene.npz beside (per frame: visible, present, occluded, gain; the stranger's rows).
 """
 from __future__ import annotations
 
@@ -15,12 +17,16 @@ PROG = "python -m demo synth"
 
 def _parser() -> ArgumentParser:
     from demo.synthetic import MOTIONS
+    from demo.synthetic_world import SCENES
 
     p = ArgumentParser(prog=PROG, description="Fit the Candide model to a face photo, animate it with a seeded "
                        "semi-random motion and render it on black (the paper's Sec. VIII synthetic ground truth).")
-    p.add_argument("--face", required=True, metavar="IMAGE", help="face photo (any format OpenCV reads)")
+    p.add_argument("--face", metavar="IMAGE", help="face photo (any format OpenCV reads); needed without --scene")
     p.add_argument("--out", required=True, metavar="DIR", help="output folder: video.avi and truth.npz")
-    p.add_argument("--frames", type=int, default=120, help="number of frames (default 120)")
+    p.add_argument("--scene", choices=SCENES, help="the world in front of the camera: two-faces (a stranger in view, "
+                   "the person away and back), absent (away half of the time), occlusion (a hand over the mouth), "
+                   "lighting (a lasting change of the light); the person is --face or the astronaut")
+    p.add_argument("--frames", type=int, default=None, help="number of frames (default 120; a scene: its own)")
     p.add_argument("--size", type=int, default=512, help="frame width and height in pixels (default 512)")
     p.add_argument("--fps", type=float, default=25.0, help="frame rate (default 25)")
     p.add_argument("--seed", type=int, default=0, help="motion seed: same seed, same truth bytes (default 0)")
@@ -73,16 +79,46 @@ def write_video(path: str, frames, fps: float, size: int) -> int:
     return n
 
 
+def write_scene(args, face) -> int:
+    """`--scene`: demo.synthetic_world's scene -> DIR/video.avi, DIR/truth.npz (the person), DIR/scene.npz."""
+    from common.renderer import RendererError
+    from demo.synthetic import FaceNotFound
+    from demo.synthetic_world import make_world
+
+    try:
+        world = make_world(args.scene, args.frames, args.size, args.fps, args.seed, face)
+    except FaceNotFound:
+        raise InputError(f"no face found in {args.face}") from None
+    except RendererError as e:
+        raise InputError(str(e)) from None
+    video, truth = os.path.join(args.out, "video.avi"), os.path.join(args.out, "truth.npz")
+    n = write_video(video, world.frames, args.fps, args.size)
+    world.truth.save(truth)
+    world.save_scene(os.path.join(args.out, "scene.npz"))
+    print(f"{PROG}: {n} frames {args.size}x{args.size} at {args.fps:g} fps (scene {args.scene}, seed {args.seed}) -> "
+          f"{video}, {truth}, {os.path.join(args.out, 'scene.npz')}; the person in view in {int(world.present.sum())}, "
+          f"hand over the mouth in {int(world.occluded.sum())}")
+    return 0
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    if args.frames < 1:
+    if args.face is None and args.scene is None:
+        raise InputError("--face IMAGE is needed (or --scene NAME)")
+    if args.scene is not None and args.motion != "gentle":
+        raise InputError("--motion does not go with --scene (the scenes move gently)")
+    if args.frames is None and args.scene is None:
+        args.frames = 120
+    if args.frames is not None and args.frames < 1:
         raise InputError(f"--frames must be at least 1, got {args.frames}")
     if not 64 <= args.size <= 4096:
         raise InputError(f"--size must be between 64 and 4096, got {args.size}")
     if not 0 < args.fps <= 1000:
         raise InputError(f"--fps must be positive, got {args.fps}")
-    face = read_face(args.face)
+    face = read_face(args.face) if args.face is not None else None
     prepare_out(args.out)
+    if args.scene is not None:
+        return write_scene(args, face)
 
     from common.param_file import ParamFileError
     from common.renderer import RendererError

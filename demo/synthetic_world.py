@@ -28,6 +28,7 @@ from common.projection import FaceShape, focal_length, vertex_bounds
 from demo.synthetic import FaceModelFit, default_face, fit_face, make_motion
 
 SCENES = ("two-faces", "absent", "occlusion", "lighting")
+DEFAULT_FRAMES = {"two-faces": 200, "absent": 300, "occlusion": 150, "lighting": 175}
 MOUTH = CORRESPONDENCE[48:68].mean(0)         # weights over the 113 vertices of the mouth's centre
 HAND_RGB = (196, 142, 112)                    # the hand's skin tone (another person's skin than the faces')
 FINAL_LIGHT = {"level": 0.72, "slope": 0.5, "colour": (1.0, 0.88, 0.72)}   # the lighting scene's end state
@@ -142,6 +143,14 @@ class WorldSequence:
         top, bottom = self.truth.vertices[:, used, 1].min(1), self.truth.vertices[:, used, 1].max(1)
         return error, bottom - top
 
+    def save_scene(self, path: str) -> None:
+        """The scene's per-frame flags beside the truth: `visible`, `present`, `occluded`, `gain`, and the
+        stranger's rows and vertices (two-faces) - DIR/scene.npz of `demo synth --scene`."""
+        extra = {} if self.stranger is None else {"stranger_params": self.stranger,
+                                                  "stranger_vertices": self.stranger_vertices}
+        np.savez_compressed(path, scene=np.array(self.scene), visible=self.visible, present=self.present,
+                            occluded=self.occluded, gain=self.gain, **extra)
+
     def returns(self) -> list[int]:
         """The frames where the person is fully in view again after being away."""
         return [int(i) + 1 for i in np.flatnonzero(np.diff(self.visible.astype(int)) == 1)]
@@ -155,17 +164,19 @@ def _head(face_rgb, frames: int, size: int, fps: float, seed: int, k: float, off
 
 
 def make_world(scene: str, frames: int | None = None, size: int = 512, fps: float = 25.0,
-               seed: int = 0) -> WorldSequence:
-    """One scene of SCENES (see the module docstring); `frames` defaults to the scene's natural length."""
+               seed: int = 0, face_rgb=None) -> WorldSequence:
+    """One scene of SCENES (see the module docstring); `frames` defaults to the scene's natural length, the
+    person's face photo to the astronaut (`face_rgb`). Raises demo.synthetic.FaceNotFound, ValueError."""
     if scene not in SCENES:
         raise ValueError(f"scene must be one of {SCENES}, got {scene!r}")
-    n = int(frames or {"two-faces": 200, "absent": 300, "occlusion": 150, "lighting": 175}[scene])
+    n = int(frames or DEFAULT_FRAMES[scene])
+    face = default_face() if face_rgb is None else face_rgb
     info: dict = {}
     stranger = None
     gain_amount = np.zeros(n)
     occluded = np.zeros(n, bool)
     if scene == "two-faces":             # the stranger steps in at 1.6 s and stays; the person is away 3-4.2 s
-        person = _head(default_face(), n, size, fps, seed, 0.62, (-0.22 * size, 0.02 * size))
+        person = _head(face, n, size, fps, seed, 0.62, (-0.22 * size, 0.02 * size))
         stranger = _head(stranger_face(), n, size, fps, seed + 1, 0.8, (0.24 * size, -0.02 * size))
         arrive = 1.6
         stranger.params[:, 4] += away_path(n, fps, [(-1.0, arrive)], 0.4, 0.6 * size) / focal_length(size)
@@ -173,7 +184,7 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
         info["away_s"] = (3.4, 4.6)
         dx = away_path(n, fps, [info["away_s"]], SLIDE_S, -0.6 * size)
     else:
-        person = _head(default_face(), n, size, fps, seed, 1.0, (0.0, 0.0))
+        person = _head(face, n, size, fps, seed, 1.0, (0.0, 0.0))
         dx = np.zeros(n)
         if scene == "absent":             # out of the frame half of the time: walks out at 2 s, in at 5 s, ...
             spans = [(s + 2.8, s + 5.0) for s in np.arange(0.0, n / fps - 2.8, 5.6)]

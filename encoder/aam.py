@@ -163,6 +163,7 @@ class SearchResult:
     evaluations: int = 0                             # normalised images computed (Eq. 7)
     converged: bool = True                           # False when the iteration cap stopped it
     seconds: float = 0.0
+    texture: np.ndarray | None = field(default=None, repr=False)   # j (Eq. 7) at the final p'
 
     @property
     def initial_error(self) -> float:
@@ -192,8 +193,12 @@ class AamSearch:
 
     def evaluate(self, work: WorkingImage, p: np.ndarray) -> tuple[float, np.ndarray]:
         """(e, Delta p) at p' on the working image: Eq. (7) then the fused Eq. (8)-(12)."""
+        return self._evaluate(work, p)[:2]
+
+    def _evaluate(self, work: WorkingImage, p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        """`evaluate`, and the normalised image j it analysed."""
         j = self.normaliser.vector(work.image, self.projection.vertices(p, work))
-        return self._analyse(j)
+        return (*self._analyse(j), j)
 
     def error(self, work: WorkingImage, p: np.ndarray) -> float:
         return self.evaluate(work, p)[0]
@@ -203,7 +208,7 @@ class AamSearch:
         t0 = time.perf_counter()
         cap = self.max_iterations if max_iterations is None else int(max_iterations)
         p = np.asarray(p0, float).copy()
-        e, dp = self.evaluate(work, p)
+        e, dp, j = self._evaluate(work, p)
         res = SearchResult(p, e, 0, [e], [p.copy()], 1)
         converged = False
         while res.iterations < cap:
@@ -212,11 +217,11 @@ class AamSearch:
                 pk = p + frac * dp
                 if self.bounds is not None:
                     pk = np.clip(pk, *self.bounds)
-                ek, dpk = self.evaluate(work, pk)
+                ek, dpk, jk = self._evaluate(work, pk)
                 res.evaluations += 1
                 if ek < e:                                   # Eq. (14)-(15)
                     gain = e - ek
-                    p, e, dp = pk, ek, dpk
+                    p, e, dp, j = pk, ek, dpk, jk
                     res.errors_per_iter.append(e)
                     res.params_per_iter.append(p.copy())
                     break
@@ -226,6 +231,6 @@ class AamSearch:
             if gain <= self.tolerance * (e + gain):          # the step bought (relatively) nothing
                 converged = True
                 break
-        res.params, res.error, res.converged = p, e, converged
+        res.params, res.error, res.converged, res.texture = p, e, converged, j
         res.seconds = time.perf_counter() - t0
         return res

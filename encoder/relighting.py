@@ -72,7 +72,7 @@ class LightingWatch:
         if self._reference is None:
             return False
         light = self.light(j)
-        self._recent.append((light, np.asarray(j, np.float32).copy()))
+        self._recent.append((light, np.asarray(j, np.float32)))     # (a search's j is its own array)
         if len(self._recent) < self.settle:
             return False
         lights = np.array([x for x, _ in self._recent])
@@ -80,12 +80,14 @@ class LightingWatch:
         settled = (lights.max(0) - lights.min(0)).max() < SETTLED
         return bool(moved.all() and settled)
 
-    def check(self, model: PersonModel, frame, p, work=None, n_modes: int = 10, mirror=None) -> bool:
-        """`observe` the texture j (Eq. 7) of `frame` at the accepted fit p (on `work`, the search's working
-        image, or a new one); when the light has changed and settled, the model's texture modes are learnt
+    def check(self, model: PersonModel, frame, p, texture=None, n_modes: int = 10, mirror=None) -> bool:
+        """`observe` the texture j (Eq. 7) of `frame` at the accepted fit p (`texture`: the search's own, or
+        None: sampled here); when the light has changed and settled, the model's texture modes are learnt
         again on the settled frames (`relearn_texture`) and True is returned."""
-        work = model.work(frame, p) if work is None else work
-        if not self.observe(model.search.normaliser.vector(work.image, model.projection.vertices(p, work))):
+        if texture is None:
+            work = model.work(frame, p)
+            texture = model.search.normaliser.vector(work.image, model.projection.vertices(p, work))
+        if not self.observe(texture):
             return False
         relearn_texture(model, self.settled_textures(), n_modes, mirror)
         return True

@@ -116,11 +116,6 @@ class AamTracker:
         return self.model.threshold if self.model is not None else np.inf
 
     @property
-    def reacquire_threshold(self) -> float:
-        """The e up to which a lost track is taken up again (encoder.reacquisition.reacquire_threshold)."""
-        return reacquire_threshold(self.threshold, self.threshold_info, self.config.reacquire_margin)
-
-    @property
     def threshold_info(self) -> dict:
         return self.model.threshold_info if self.model is not None else {}
 
@@ -197,14 +192,13 @@ class AamTracker:
                 p[4] += m.dx / f
                 p[5] -= m.dy / f
                 motion = (m.dx, m.dy)
-        work = model.work(frame, p)
-        res = model.search.run(work, p)
+        res = model.search.run(model.work(frame, p), p)
         verts = model.projection.frame_vertices(res.params)
         if (self._reinitialise_requested or self._suspect(res.error)
                 or not self._acceptable(res.params, res.error, verts)):
             self._reinitialise_requested = False
             return self._recover(frame, res, motion)
-        return self._accept(frame, res, motion, verts=verts, work=work)
+        return self._accept(frame, res, motion, verts=verts)
 
     def _suspect(self, e: float) -> bool:
         """A jump of e far above its recent level (a fit that slid off while staying under the lost
@@ -217,7 +211,7 @@ class AamTracker:
         level = float(np.median(recent))
         return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
 
-    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None, work=None) -> FrameResult:
+    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None) -> FrameResult:
         self._recent_errors.append(float(res.error))
         self._p = res.params.copy()
         self._last_good = self._p.copy()
@@ -226,15 +220,16 @@ class AamTracker:
         verts = self.model.projection.frame_vertices(self._p) if verts is None else verts
         if self.config.motion_estimation:
             self._matcher.set_reference(frame, BETWEEN_EYES @ verts)   # Sec. VII step 1 for the next frame
+        texture, res.texture = res.texture, None          # the results kept by callers stay small
         return FrameResult(FaceParams(self._p, self.au_names), verts, res.error, res.iterations, False, 0.0,
-                           recovered=recovered, motion=motion, search=res, relit=self._watch_light(frame, work))
+                           recovered=recovered, motion=motion, search=res, relit=self._watch_light(frame, texture))
 
-    def _watch_light(self, frame, work=None) -> bool:
-        """The light on the face at the fit just accepted (`work`: the search's working image, if any); True
+    def _watch_light(self, frame, texture=None) -> bool:
+        """The light on the face at the fit just accepted (`texture`: the search's j there, if any); True
         when the texture modes were learnt again under a changed light (encoder.relighting)."""
         if self.lighting is None or self._enrolment is not None:
             return False
-        if not self.lighting.check(self.model, frame, self._p, work, self.config.n_modes, self._mirror):
+        if not self.lighting.check(self.model, frame, self._p, texture, self.config.n_modes, self._mirror):
             return False
         self._recent_errors.clear()
         return True
@@ -245,6 +240,8 @@ class AamTracker:
             self.lighting.interrupt()
         if self._matcher is not None:
             self._matcher.reset()
+        if res is not None:
+            res.texture = None
         p = self._last_good if self._last_good is not None else np.zeros(len(self.names))
         return FrameResult(FaceParams(p, self.au_names), self.model.projection.frame_vertices(p),
                            float(res.error) if res is not None else float("nan"),
@@ -271,20 +268,20 @@ class AamTracker:
         tried = [res] if res is not None else []
         for p0 in self._candidate_starts(frame):
             tried.append(model.search.run(model.work(frame, p0), p0))
-        good = [r for r in tried if self._acceptable(r.params, r.error)]
-        if self.state is TrackerState.LOST:      # taken up again only by a fit that looks like the person
-            good = [r for r in good if r.error <= self.reacquire_threshold]
+        lost = self.state is TrackerState.LOST   # then taken up again only by a fit that looks like the person
+        bound = reacquire_threshold(self.threshold, self.threshold_info, self.config.reacquire_margin) if lost \
+            else np.inf
+        good = [r for r in tried if self._acceptable(r.params, r.error) and r.error <= bound]
         if good:
             best = min(good, key=lambda r: r.error)
-            if self.state is TrackerState.LOST:
+            if lost:
                 self._recent_errors.clear()      # a new stretch of track: the old level of e says nothing of it
             return self._accept(frame, best, motion, recovered=best is not res)
         return self._lost_result(min(tried, key=lambda r: r.error) if tried else None, motion)
 
     def _candidate_starts(self, frame) -> list[np.ndarray]:
-        """p' of the faces in view: from a detection at full size when the last frame was tracked (with dlib's
-        upsampled second pass only for a face too small to need none); when it was lost, from a downscaled
-        one, and only when the schedule says so (encoder.reacquisition)."""
+        """p' of the faces in view, from a detection at the scale (and, when lost, the times) that the
+        schedule says (encoder.reacquisition)."""
         height = self.model.face_height(self._last_good)
         if self.state is TrackerState.LOST:
             if not self.schedule.due(frame):

@@ -215,3 +215,11 @@ def test_franck_leaves_and_comes_back_the_track_resumes_with_the_same_model():
     assert not lost[202:].any()                                               # back within 2 frames
     assert tracker.model is model and tracker.enrolment_indices == enrolled        # no new enrolment
     assert tracker.schedule.looks < 0.4 * away.sum()
+
+
+def test_reacquire_threshold_lies_between_good_and_wrong_fits():
+    from encoder.reacquisition import reacquire_threshold
+    info = {"e_good_max": 0.01, "e_bad_p10": 1.01}
+    assert reacquire_threshold(0.5, info, 0.25) == pytest.approx(0.26)
+    assert reacquire_threshold(0.2, info, 0.25) == 0.2                     # never above the lost threshold
+    assert reacquire_threshold(0.5, {}, 0.25) == 0.5                       # no enrolment figures: the threshold
