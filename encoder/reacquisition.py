@@ -9,8 +9,8 @@ taken up again only below `reacquire_threshold`, so a stranger alone in view is 
 
 A re-initialisation while the track still holds (a doubtful fit) detects on the frame downscaled to at most
 `detect_pixels` (a 360 x 288 frame: a 512 x 512 frame's full detection costs about 38 ms on a 2-core guest, the
-frame budget is 40 ms), as long as the face stays `tracking_face_px` tall. While the track is lost the
-detection is made cheaper and rare (`DetectionSchedule`): on the frame downscaled so
+frame budget is 40 ms), as long as the face stays `face_px` tall. While the track is lost the detection is
+made as cheap as that and rare (`DetectionSchedule`): on the frame downscaled so
 the enrolled face would be about `face_px` tall (dlib's HOG window is 80 px), and, once nobody has been found
 for `idle_after_s`, only when the picture has changed since the last look (a 32 x 32 thumbnail's mean absolute
 difference) or `heartbeat_s` has passed.
@@ -34,8 +34,8 @@ class DetectionSchedule:
 
     fps: float = 25.0
     face_px: float = 120.0           # the enrolled face's height (model vertices) in the downscaled frame
-    detect_pixels: float = 360 * 288  # a re-initialisation while the track holds: at most this many pixels,
-    tracking_face_px: float = 160.0  # ... unless the face would be shorter than this
+    detect_pixels: float = 360 * 288  # a re-initialisation while the track holds: at most this many pixels
+    small_face_px: float = 160.0     # ... and a face shorter than this gets dlib's upsampled second pass
     idle_after_s: float = 0.4        # lost this long with no face found: look only on a change or a heartbeat
     heartbeat_s: float = 0.5
     change_grey: float = 2.0         # thumbnail mean absolute difference (grey levels) that counts as a change
@@ -49,11 +49,13 @@ class DetectionSchedule:
         """The downscale (<= 1) for a lost track's detection of a face about `face_height_px` tall."""
         return float(min(1.0, self.face_px / max(1.0, face_height_px)))
 
-    def tracking_scale(self, face_height_px: float, frame_size) -> float:
+    def tracking_scale(self, face_height_px: float, frame_size) -> float | None:
         """The downscale (<= 1) for the re-initialisation of a track that still holds: to `detect_pixels`,
-        unless that would make the face shorter than `tracking_face_px`."""
+        unless that would make the face shorter than `face_px`; None for a face under `small_face_px` in a
+        frame within the budget: the frame as it is, with dlib's upsampled second pass (`detect`)."""
         budget = math.sqrt(self.detect_pixels / max(1.0, float(frame_size[0]) * float(frame_size[1])))
-        return float(min(1.0, max(budget, self.tracking_face_px / max(1.0, face_height_px))))
+        scale = float(min(1.0, max(budget, self.face_px / max(1.0, face_height_px))))
+        return None if scale >= 1.0 and face_height_px < self.small_face_px else scale
 
     def found(self) -> None:
         """The track is back."""

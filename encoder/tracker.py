@@ -289,7 +289,7 @@ class AamTracker:
             faces = self.detector.detect_scaled(frame, self.schedule.scale(height))
         else:
             scale = self.schedule.tracking_scale(height, self.frame_size)
-            faces = self.detector.detect_scaled(frame, scale) if scale < 1.0 else self.detector.detect(frame)
+            faces = self.detector.detect(frame) if scale is None else self.detector.detect_scaled(frame, scale)
         return candidate_starts(faces, self.frame_size, self.model.shape, self.au_names)
 
     # ---- the start: enrolment (encoder.enrolment) -------------------------------------------------

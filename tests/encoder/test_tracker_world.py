@@ -163,8 +163,9 @@ def test_detection_schedule_looks_on_a_change_or_a_heartbeat():
     schedule.found()
     assert schedule.lost_frames == 0 and schedule.scale(240.0) == 0.5 and schedule.scale(60.0) == 1.0
     assert schedule.tracking_scale(200.0, (360, 288)) == 1.0                  # franck.mp4's size: as it was
-    assert schedule.tracking_scale(250.0, (512, 512)) == 0.64                 # the face stays 160 px tall
-    assert abs(schedule.tracking_scale(600.0, (1024, 1024)) - (360 * 288) ** 0.5 / 1024) < 1e-9  # pixel budget
+    assert schedule.tracking_scale(100.0, (360, 288)) is None                 # a small face: upsampled too
+    assert schedule.tracking_scale(250.0, (512, 512)) == pytest.approx((360 * 288) ** 0.5 / 512)  # the budget
+    assert schedule.tracking_scale(600.0, (2048, 2048)) == 0.2                # the face stays 120 px tall
 
 
 def test_scaled_detection_finds_the_face_and_its_landmarks_at_full_size():
