@@ -76,6 +76,7 @@ class Decoder:
         self.model = self.receiver.model
         self.animator: FaceAnimator | None = None
         self._held: deque = deque()     # (DecodedFrame, held since) waiting for the epoch's texture
+        self._next_scene: SceneArrived | None = None     # a refresh, drawn from its first frame on
         if self.render:
             with Renderer(64, 64, self.model) as r:      # the GL context and the face program, made now
                 r.render_params(FaceShape(self.model), np.zeros(12))
@@ -155,10 +156,13 @@ class Decoder:
                 if self.animator is not None:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
+                self._next_scene = None
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
             elif isinstance(item, (TextureArrived, SceneArrived)) and self.animator is not None:
                 if isinstance(item, TextureArrived):
                     self.animator.set_texture(item.texture, item.convention)
+                elif self.animator.has_scene:
+                    self._next_scene = item      # frames before its first one may still come: the old scene's
                 else:
                     self.animator.set_scene(item.image, item.params, item.number)
                 out.append(item)
@@ -176,6 +180,10 @@ class Decoder:
             self.report.frames_waiting_intra += 1
             return None
         rgb = mask = None
+        nxt = self._next_scene
+        if nxt is not None and ((f.seq - nxt.first_seq) & 0xFFFFFFFF) < 0x80000000:
+            self.animator.set_scene(nxt.image, nxt.params, nxt.number)
+            self._next_scene = None
         if self.render:
             rgb, mask = self.animator.draw(f.params)     # no face seen yet in this epoch (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())

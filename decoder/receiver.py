@@ -52,11 +52,13 @@ class TextureArrived:
 @dataclass(frozen=True)
 class SceneArrived:
     """The current epoch's scene around the face (RGB uint8, decoded) and the parameters p the face had in it
-    (common.scene places the scene's mesh from them); `number`: the epoch's scene count (0 first)."""
+    (common.scene places the scene's mesh from them); `number`: the epoch's scene count (0 first); `first_seq`:
+    the first frame to draw in front of it."""
 
     image: np.ndarray
     params: np.ndarray
     number: int
+    first_seq: int = 0
 
 
 @dataclass(frozen=True)
@@ -224,7 +226,7 @@ class Receiver:
             return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
         if isinstance(msg, SceneMessage):
-            self.epoch.scene = SceneArrived(image, np.asarray(msg.params, np.float64), msg.number)
+            self.epoch.scene = SceneArrived(image, np.asarray(msg.params, np.float64), msg.number, msg.first_seq)
             self.report.scenes += 1
             self._out.append(self.epoch.scene)
         else:

@@ -331,7 +331,8 @@ class Encoder:
         if not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
             return []
         number = (self.scene.message.number + 1) & 0xFFFF
-        scene = self.scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number)
+        scene = self.scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number,
+                                           (report.seq + 1) & 0xFFFFFFFF)
         self.analysis.set_scene(scene.decoded, scene.mesh)
         self._scene_seq = report.seq
         self.scene_refresh_bytes += len(scene.packet.data)

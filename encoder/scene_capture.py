@@ -37,9 +37,10 @@ class CapturedScene:
         return np.asarray(self.message.params, np.float64)
 
 
-def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int) -> CapturedScene:
+def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int,
+                  first_seq: int = 0) -> CapturedScene:
     """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
-    `number` of encoder `epoch`. Its quality is chosen over the part of the frame the decoder shows from it
+    `number` of encoder `epoch`, drawn from frame `first_seq` on. Its quality is chosen over the part of the frame the decoder shows from it
     (everything but the inside of the face's outline)."""
     h, w = frame.shape[:2]
     vertices = shape.project(np.asarray(params, np.float64), w, h)
@@ -47,7 +48,7 @@ def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, numbe
     k = 2 * SCENE_HIDDEN_MARGIN + 1
     hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
     message = encode_scene(frame, epoch, number, params, mask=~hidden, target_psnr=SCENE_TARGET_PSNR_DB,
-                           max_bytes=SCENE_MAX_BYTES)
+                           max_bytes=SCENE_MAX_BYTES, first_seq=first_seq)
     decoded = decode_scene(message)
     # both ends place the mesh from the message's own (float32) parameters
     return CapturedScene(message, encode_packet(message), decoded,

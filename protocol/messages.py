@@ -264,7 +264,9 @@ class SceneMessage:
     """The scene around the face (`mbvp/<session>/scene`, paper Sec. VI.C): a compressed RGB image of a whole
     source frame (any size; drawn over the frame) and the parameters p the face had in it, from which both
     sides place the scene's mesh (common.scene). `number` counts the epoch's scenes (0 first, then each
-    refresh): a decoder keeps the newest."""
+    refresh): a decoder keeps the newest. `first_seq`: the sequence number of the first frame drawn in front of
+    it (the frames before it keep the previous scene, as the encoder predicted them, whatever order the keys'
+    messages arrive in)."""
 
     kind: ClassVar[MessageKind] = MessageKind.SCENE
     epoch: int
@@ -274,10 +276,12 @@ class SceneMessage:
     height: int
     params: tuple                     # float32 values, one per parameter of the session (GLOBAL_NAMES + AUs)
     data: bytes
+    first_seq: int = 0
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
         _set_u(self, "number", 16, "scene number")
+        _set_u(self, "first_seq", 32, "scene's first frame")
         _need(self.codec in CODEC_NAMES, f"unknown scene codec {self.codec}")
         w, h = _picture_size((self.width, self.height), "scene size", False)
         object.__setattr__(self, "width", w)
@@ -502,19 +506,19 @@ def _decode_texture(payload: bytes) -> TextureMessage:
     return TextureMessage(epoch, codec, w, h, r.rest(), convention)
 
 
-_SCENE_HEAD = struct.Struct("<IHBHHB")     # epoch, number, codec, width, height, parameter count
+_SCENE_HEAD = struct.Struct("<IHIBHHB")    # epoch, number, first frame, codec, width, height, parameter count
 
 
 def _encode_scene(m: SceneMessage) -> bytes:
-    return (_SCENE_HEAD.pack(m.epoch, m.number, m.codec, m.width, m.height, len(m.params))
+    return (_SCENE_HEAD.pack(m.epoch, m.number, m.first_seq, m.codec, m.width, m.height, len(m.params))
             + np.asarray(m.params, "<f4").tobytes() + m.data)
 
 
 def _decode_scene(payload: bytes) -> SceneMessage:
     r = _Reader(payload, "scene")
-    epoch, number, codec, w, h, n = r.unpack("IHBHHB")
+    epoch, number, first_seq, codec, w, h, n = r.unpack("IHIBHHB")
     params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
-    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest())
+    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq)
 
 
 _CODECS = {

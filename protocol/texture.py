@@ -128,12 +128,14 @@ def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: in
 
 def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str = "webp", quality: int | None = None,
                  mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
-                 max_bytes: int = MAX_BYTES) -> SceneMessage:
-    """A SceneMessage of a whole frame `rgb` in which the face had parameters `params`; the quality is chosen
-    over `mask` (the part of the frame the decoder shows from it) unless `quality` is given."""
+                 max_bytes: int = MAX_BYTES, first_seq: int = 0) -> SceneMessage:
+    """A SceneMessage of a whole frame `rgb` in which the face had parameters `params`, drawn from frame
+    `first_seq` on; the quality is chosen over `mask` (the part of the frame the decoder shows from it) unless
+    `quality` is given."""
     h, w = np.shape(rgb)[:2]
     codec_id, data = compress_picture(rgb, codec, quality, mask, target_psnr, max_bytes, "scene")
-    return SceneMessage(int(epoch), int(number), codec_id, w, h, tuple(float(x) for x in params), data)
+    return SceneMessage(int(epoch), int(number), codec_id, w, h, tuple(float(x) for x in params), data,
+                        int(first_seq))
 
 
 # ---- bomb-proof decoding ------------------------------------------------------------------------

@@ -9,7 +9,7 @@ import pytest
 
 from common.params import FaceParams
 from common.projection import FaceShape
-from common.quality import outline_mask
+from common.quality import outline_mask, psnr
 from decoder import Decoder, RenderedFrame
 from decoder.codec import EncoderLeft, EpochStarted, SceneArrived, SetupNeeded, TextureArrived
 from encoder import Encoder, EncoderConfig
@@ -263,15 +263,19 @@ def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_en
         assert all(w.rgb.any() for w in waited)          # the face is drawn (untextured) rather than not at all
 
 
-def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_draws():
+@pytest.mark.parametrize("bundle", [1, 4])
+def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_draws(bundle):
     """A lamp comes on in the corner at frame 30 and stays: once the change has lasted and settled (and the
     scenes' minimum interval has passed) the encoder sends a new scene; the decoder draws it and the picture
-    outside the face matches the source again."""
+    outside the face matches the source again. With bundles the new scene goes out before the bundle that holds
+    the last frames of the old one: the decoder still draws those with the old scene (the scene's first frame),
+    so every whole-frame check the encoder made is the decoder's picture to the last bit."""
     frames, truth = synthetic_sequence(150, SIZE, 3)
     lit = [f.copy() for f in frames]
     for f in lit[30:]:
         f[8:60, 8:90] = (250, 230, 160)
-    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(), init=truth_start(truth)) as enc, Decoder() as dec:
+    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(bundle=bundle), init=truth_start(truth)) as enc, \
+            Decoder() as dec:
         reports, rendered, events, _ = run_pair(lit, enc, dec)
         watch = enc.scene_watch
     assert len(enc.scene_refreshes) == 1 and enc.scene_refreshes[0] >= watch.min_interval
@@ -287,6 +291,12 @@ def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_dr
     old = [reports[r.frame.seq].frame_psnr_db for r in before if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     new = [reports[r.frame.seq].frame_psnr_db for r in after if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert old and new and min(new) > max(old) + 3          # the encoder's own check of the whole frame
+    assert scenes[1].first_seq == enc.scene_refreshes[0] + 1
+    checked = [r for r in rendered if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
+    assert len(checked) >= 20
+    for r in checked:                                        # the decoder's picture is the one the encoder measured
+        assert psnr(lit[reports[r.frame.seq].source_index], r.rgb) == pytest.approx(
+            reports[r.frame.seq].frame_psnr_db, abs=1e-6)
 
 
 def test_the_scene_watch_waits_for_a_change_to_last_and_settle():

@@ -135,8 +135,9 @@ def main():
     tiny = np.zeros((8, 8, 3), np.uint8)
     tiny[2:6, 2:6] = (255, 128, 0)
     jpeg = cv2.imencode(".jpg", tiny, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
-    texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg)
-    scene = SceneMessage(info.epoch, 1, CODEC_JPEG, 8, 8, (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6, jpeg)
+    texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg, 2)
+    scene = SceneMessage(info.epoch, 1, CODEC_JPEG, 8, 8, (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6, jpeg,
+                         first_seq=250)
     stats = StatsMessage(seq=24, frames=25, measured=23, lost=2, reinitialised=1, refreshed=0, psnr_mean_db=34.56,
                          psnr_min_db=29.1, ssim_mean=0.9375, encoder_ms_p50=3.25, encoder_ms_max=12.5,
                          iterations_mean=4.2).signed(info.epoch)
@@ -156,7 +157,8 @@ def main():
                                "width": texture.width, "height": texture.height, "data_hex": texture.data.hex()}},
         "scene": {"hex": encode_message(scene).hex(),
                   "fields": {"epoch": scene.epoch, "number": scene.number, "codec": scene.codec, "width": scene.width,
-                             "height": scene.height, "params": list(scene.params), "data_hex": scene.data.hex()}},
+                             "height": scene.height, "params": list(scene.params), "data_hex": scene.data.hex(),
+                             "first_seq": scene.first_seq}},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),

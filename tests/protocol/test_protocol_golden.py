@@ -59,10 +59,10 @@ def test_texture_both_ways(golden):
 def test_scene_both_ways(golden):
     g, f = golden["scene"], golden["scene"]["fields"]
     msg = SceneMessage(f["epoch"], f["number"], f["codec"], f["width"], f["height"], tuple(f["params"]),
-                       bytes.fromhex(f["data_hex"]))
+                       bytes.fromhex(f["data_hex"]), f["first_seq"])
     assert encode_message(msg).hex() == g["hex"]
     back = decode_message(bytes.fromhex(g["hex"]))
-    assert back == msg and decode_scene(back).shape == (f["height"], f["width"], 3)
+    assert back == msg and back.first_seq == 250 and decode_scene(back).shape == (f["height"], f["width"], 3)
 
 
 def test_stats_both_ways(golden):

@@ -357,21 +357,22 @@ def test_message_sizes():
 
 def test_scene_round_trip_layout_and_refusals():
     from protocol.messages import SceneMessage, CODEC_WEBP
-    m = SceneMessage(5, 7, CODEC_WEBP, 320, 240, (0.1, -0.25, 3.0), b"RIFF....")
+    m = SceneMessage(5, 7, CODEC_WEBP, 320, 240, (0.1, -0.25, 3.0), b"RIFF....", first_seq=0xFFFFFFF0)
     data = encode_message(m)
     assert data[5] == 3 and decode_message(data) == SceneMessage(5, 7, CODEC_WEBP, 320, 240,
                                                                  tuple(float(np.float32(x)) for x in m.params),
-                                                                 b"RIFF....")
+                                                                 b"RIFF....", 0xFFFFFFF0)
     p = data[HEADER.size:-4]
-    assert struct.unpack_from("<IHBHHB", p) == (5, 7, CODEC_WEBP, 320, 240, 3)
-    assert np.frombuffer(p[12:24], "<f4").tolist() == [np.float32(0.1), -0.25, 3.0] and p[24:] == b"RIFF...."
+    assert struct.unpack_from("<IHIBHHB", p) == (5, 7, 0xFFFFFFF0, CODEC_WEBP, 320, 240, 3)
+    assert np.frombuffer(p[16:28], "<f4").tolist() == [np.float32(0.1), -0.25, 3.0] and p[28:] == b"RIFF...."
     for kwargs, reason in ((dict(codec=9), "unknown scene codec 9"), (dict(params=()), "0 scene parameters"),
                            (dict(params=(math.nan,)), "scene parameter is not finite"),
                            (dict(width=0), "scene size 0x240 outside"), (dict(number=70000), "scene number"),
+                           (dict(first_seq=1 << 32), "scene's first frame"),
                            (dict(data=b""), "scene of 0 bytes")):
         args = dict(epoch=5, number=7, codec=CODEC_WEBP, width=320, height=240, params=(0.0,), data=b"x")
         args.update(kwargs)
         with pytest.raises(ProtocolError, match=reason):
             SceneMessage(**args)
     with pytest.raises(ProtocolError, match="truncated scene payload"):
-        decode_message(reseal(data[:HEADER.size + 14] + data[-4:]))
+        decode_message(reseal(data[:HEADER.size + 18] + data[-4:]))
