@@ -29,7 +29,7 @@ from common.projection import FaceShape
 from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
-from encoder.scene_capture import CapturedScene, SceneWatch, capture_scene
+from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage, encode_packet
@@ -61,11 +61,14 @@ class EncoderConfig:
     texture_refresh: bool = False        # a new texture when the residual stays past its threshold, fit good
     scene: bool = True                   # send the scene around the face (with the texture; False: black)
     scene_refresh: bool = True           # a new scene when the picture outside the face stays wrong
+    scene_budget_bps: float | None = SCENE_BUDGET_BPS    # the refreshes' long-run rate (None: unlimited)
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
 
     def __post_init__(self):
+        if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
+            raise EncoderError(f"scene budget {self.scene_budget_bps} bit/s must be > 0")
         if not 1 <= int(self.bundle) <= MAX_BUNDLE:
             raise EncoderError(f"bundle of {self.bundle} frames outside 1..{MAX_BUNDLE}")
         if self.intra_period is not None and not 1 <= int(self.intra_period) <= 65535:
@@ -274,7 +277,9 @@ class Encoder:
                                                             can_reinitialise=feed.can_reinitialise)
                 if self.scene is not None:
                     self.analysis.set_scene(self.scene.decoded, self.scene.mesh)
-                    self.scene_watch = SceneWatch.for_session(self.fps) if cfg.scene_refresh else None
+                    if cfg.scene_refresh:
+                        self.scene_watch = SceneWatch.for_session(self.fps, cfg.scene_budget_bps)
+                        self.scene_watch.sent(len(self.scene.packet.data))
         return packets
 
     def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> FrameReport:
@@ -332,8 +337,9 @@ class Encoder:
             return []
         number = (self.scene.message.number + 1) & 0xFFFF
         scene = self.scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number,
-                                           (report.seq + 1) & 0xFFFFFFFF)
+                                           (report.seq + 1) & 0xFFFFFFFF, self.scene_watch.refresh_target_db())
         self.analysis.set_scene(scene.decoded, scene.mesh)
+        self.scene_watch.sent(len(scene.packet.data))
         self._scene_seq = report.seq
         self.scene_refresh_bytes += len(scene.packet.data)
         self.scene_refreshes.append(report.seq)

@@ -17,8 +17,11 @@ from common.scene import SceneMesh
 from protocol.messages import Packet, SceneMessage, encode_packet
 from protocol.texture import decode_scene, encode_scene
 
-SCENE_TARGET_PSNR_DB = 36.0   # the scene image's own PSNR over what the decoder shows of it
+SCENE_TARGET_PSNR_DB = 36.0   # the scene image's own PSNR over what the decoder shows of it (the first one)
+SCENE_REFRESH_MARGIN_DB = 3.0 # a refresh aims this far above what the last scene gave fresh (warp error included)
+SCENE_REFRESH_MIN_DB = 30.0   # ... but not below this
 SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB at the target, 512 x 512 ~6-10 KB)
+SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s, frames ~3.6, setup ~0.9
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
 
 
@@ -38,16 +41,16 @@ class CapturedScene:
 
 
 def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int,
-                  first_seq: int = 0) -> CapturedScene:
+                  first_seq: int = 0, target_psnr: float = SCENE_TARGET_PSNR_DB) -> CapturedScene:
     """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
-    `number` of encoder `epoch`, drawn from frame `first_seq` on. Its quality is chosen over the part of the frame the decoder shows from it
-    (everything but the inside of the face's outline)."""
+    `number` of encoder `epoch`, drawn from frame `first_seq` on. Its quality is chosen over the part of the
+    frame the decoder shows from it (everything but the inside of the face's outline) to reach `target_psnr`."""
     h, w = frame.shape[:2]
     vertices = shape.project(np.asarray(params, np.float64), w, h)
     inside = outline_mask(vertices, shape.model.used_vertices(), (h, w)).astype(np.uint8)
     k = 2 * SCENE_HIDDEN_MARGIN + 1
     hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
-    message = encode_scene(frame, epoch, number, params, mask=~hidden, target_psnr=SCENE_TARGET_PSNR_DB,
+    message = encode_scene(frame, epoch, number, params, mask=~hidden, target_psnr=target_psnr,
                            max_bytes=SCENE_MAX_BYTES, first_seq=first_seq)
     decoded = decode_scene(message)
     # both ends place the mesh from the message's own (float32) parameters
@@ -64,26 +67,44 @@ class SceneWatch:
     reference (or the face's motion has folded the scene's mesh), and the source itself has been still there
     over the last `lasting` checks (its picture outside the face as close to the one `lasting` checks before as
     a fresh scene is to the source) - a passing hand or a gesture does not freeze into the scene; someone who sat
-    down, a moved camera, a switched light do. At most once per `min_interval` frames."""
+    down, a moved camera, a switched light do. At most once per `min_interval` frames, and within a budget: the
+    refreshes' bytes are paid from a credit that grows by `budget_bps` (None: no budget) over the frames checked,
+    held to at most two scenes' worth; a refresh waits until the credit covers the last scene's size (what the
+    next one is likely to cost). A folded mesh is not made to wait: the picture would tear."""
 
     every: int
     lasting: int
     min_interval: int
     drop_db: float = 3.0
     learn: int = 3
+    budget_bps: float | None = None
+    fps: float = 25.0
+    credit_bytes: float = 0.0
+    scene_bytes: int = 0              # the last scene's size (the estimate of the next)
+    waited: int = 0                   # checks that wanted a new scene but found the budget spent
     checks: int = 0
     refreshes: int = 0
     unsettled: int = 0                # checks that found a lasting mismatch while the source still moved
     reference_db: float | None = None
+    last_reference_db: float | None = None    # the reference of the scene before the current learning
     _learning: list = field(default_factory=list)
     _run: int = 0
     _past: list = field(default_factory=list)     # (small grey source, small face mask) of the last checks
 
     @classmethod
-    def for_session(cls, fps: float) -> "SceneWatch":
+    def for_session(cls, fps: float, budget_bps: float | None = None) -> "SceneWatch":
         """Five checks a second (every 5th frame at 25 fps), a lasting change 1 s long, 4 s between scenes."""
         every = max(1, int(round(fps / 5.0)))
-        return cls(every, max(2, int(round(fps / every))), max(1, int(round(4.0 * fps))))
+        return cls(every, max(2, int(round(fps / every))), max(1, int(round(4.0 * fps))), budget_bps=budget_bps,
+                   fps=float(fps))
+
+    def sent(self, nbytes: int) -> None:
+        """A scene of `nbytes` went out (the first one too: it sets the size estimate and fills the credit)."""
+        if self.scene_bytes == 0:
+            self.credit_bytes = float(nbytes)        # the session starts able to pay for one refresh
+        else:
+            self.credit_bytes -= nbytes
+        self.scene_bytes = int(nbytes)
 
     def due(self, seq: int) -> bool:
         """Whether frame `seq` is one to check."""
@@ -93,6 +114,9 @@ class SceneWatch:
         """One check (`residual`: AnalysisBySynthesis.compare_frame of `source_rgb`): True when a new scene should
         go out now."""
         self.checks += 1
+        if self.budget_bps is not None:
+            self.credit_bytes = min(self.credit_bytes + self.budget_bps / 8.0 * self.every / self.fps,
+                                    2.0 * max(self.scene_bytes, 1))
         background = residual.background_psnr_db if math.isfinite(residual.background_psnr_db) else 200.0
         small = _small(source_rgb), _small(residual.face.astype(np.uint8) * 255) > 0
         self._past = (self._past + [small])[-(self.lasting + 1):]
@@ -107,6 +131,9 @@ class SceneWatch:
             return False
         if not self._settled():
             self.unsettled += 1
+            return False
+        if (self.budget_bps is not None and residual.folded == 0 and self.credit_bytes < self.scene_bytes):
+            self.waited += 1
             return False
         self.refreshes += 1
         self.restart()
@@ -125,12 +152,25 @@ class SceneWatch:
 
     def restart(self) -> None:
         """A new scene went out: learn its reference afresh."""
+        if self.reference_db is not None:
+            self.last_reference_db = self.reference_db
         self.reference_db, self._learning, self._run = None, [], 0
+
+    def refresh_target_db(self) -> float:
+        """The quality a refresh aims at: a little above what the last scene gave while fresh (camera noise and
+        the warp's own error, which no scene quality removes), at most the first scene's target - bytes spent
+        past what the warp can show are wasted (a still room gives a high reference, a moving body a low one)."""
+        if self.last_reference_db is None:
+            return SCENE_TARGET_PSNR_DB
+        return float(np.clip(self.last_reference_db + SCENE_REFRESH_MARGIN_DB, SCENE_REFRESH_MIN_DB,
+                             SCENE_TARGET_PSNR_DB))
 
     def as_dict(self) -> dict:
         return {"every": self.every, "lasting": self.lasting, "min_interval": self.min_interval,
                 "drop_db": self.drop_db, "checks": self.checks, "refreshes": self.refreshes,
-                "unsettled": self.unsettled, "reference_db": self.reference_db}
+                "unsettled": self.unsettled, "reference_db": self.reference_db, "budget_bps": self.budget_bps,
+                "waited": self.waited, "credit_bytes": self.credit_bytes,
+                "last_reference_db": self.last_reference_db}
 
 
 def _small(image: np.ndarray) -> np.ndarray:

@@ -322,3 +322,36 @@ def test_the_scene_watch_waits_for_a_change_to_last_and_settle():
     assert not any(check(40.0, base) for _ in range(6))
     frame = 0                                                             # a fold counts as a mismatch too,
     assert not any(check(40.0, base, folded=2) for _ in range(3))        # but not within the minimum interval
+
+
+def test_scene_refreshes_stay_within_their_budget_and_aim_at_what_the_warp_can_show():
+    """With a budget, a lasting settled change waits until the credit (budget_bps over the frames checked, from
+    one scene's worth at the start) covers the last scene's size; a folded mesh does not wait. A refresh aims a
+    few dB above what the last scene gave fresh, within [SCENE_REFRESH_MIN_DB, SCENE_TARGET_PSNR_DB]."""
+    from encoder.analysis_by_synthesis import FrameResidual
+    from encoder.scene_capture import SCENE_REFRESH_MIN_DB, SCENE_TARGET_PSNR_DB, SceneWatch
+    base = np.random.default_rng(1).integers(0, 255, (64, 64, 3)).astype(np.uint8)
+    face = np.zeros((64, 64), bool)
+    w = SceneWatch(every=5, lasting=2, min_interval=1, budget_bps=800.0, fps=25.0)   # 20 bytes a check
+    w.sent(1000)
+    frame = 0
+
+    def check(psnr_db, folded=0):
+        nonlocal frame
+        frame += 5
+        return w.observe(FrameResidual(psnr_db + 5, psnr_db, folded, face), base, frame)
+
+    assert not any(check(31.0) for _ in range(3)) and w.reference_db == 31.0
+    assert w.refresh_target_db() == SCENE_TARGET_PSNR_DB               # nothing learnt of a fresh scene yet
+    assert not check(25.0) and check(25.0)                            # the start's credit pays the first one
+    assert w.refresh_target_db() == pytest.approx(31.0 + 3.0)
+    w.sent(1000)                                                        # credit now 1000 + 5 x 20 - 1000
+    assert not any(check(20.0) for _ in range(3))                     # learning the new scene's reference
+    waits = 0
+    while not check(10.0):
+        waits += 1
+    assert w.waited == waits - 1 and w.credit_bytes >= 1000 and waits >= (1000 - 200) // 20   # the 1st: not lasting yet
+    assert w.refresh_target_db() == SCENE_REFRESH_MIN_DB               # 20 + 3 dB, held at the floor
+    w.sent(1000)
+    assert not any(check(20.0) for _ in range(3))
+    assert not check(10.0, folded=1) and check(10.0, folded=1)         # no credit, but a fold cannot wait
