@@ -165,7 +165,8 @@ def _codec_inputs(results: dict) -> dict:
     for clip, report in _loopback_report(results.get("loopback")).items():
         try:
             psnr = float(report["psnr_db"]["mean"])
-            bps = float(report["bitrate_bps"]) + 8.0 * float(report.get("texture_bytes", 0)) / AMORTISE_S
+            setup = report.get("texture_bytes", 0) + report.get("scene_bytes", 0)      # the one-time pictures
+            bps = float(report["bitrate_bps"]) + 8.0 * float(setup) / AMORTISE_S
         except (KeyError, TypeError, ValueError):
             continue
         if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
@@ -175,7 +176,14 @@ def _codec_inputs(results: dict) -> dict:
             if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
                 entry["source"] = "demo loopback (face PSNR and SSIM, coded parameters + texture)"
-            if isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
+            frame = report.get("frame_psnr_db", {})
+            if isinstance(frame, dict) and isinstance(frame.get("mean"), (int, float)):
+                entry["frame_psnr_db"] = float(frame["mean"])            # the whole picture (issue 16)
+                entry["frame_ssim"] = float(report.get("frame_ssim", math.nan))
+            if isinstance(report.get("socket_bitrate_amortised_bps"), (int, float)):
+                # counted at the socket, the setup (texture, scene) over 60 s like each codec's key frame
+                entry["socket_bitrate_bps"] = float(report["socket_bitrate_amortised_bps"])
+            elif isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
                 entry["socket_bitrate_bps"] = float(report["socket_bitrate_steady_bps"])   # counted at the socket
             ours[clip] = entry
     return {"ours": ours} if ours else {}

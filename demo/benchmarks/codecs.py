@@ -91,6 +91,18 @@ def face_quality(frames, decoded, masks) -> dict:
     return {"psnr_db": float(np.mean(p)), "ssim": float(np.mean(s)), "psnr_db_min": float(np.min(p))}
 
 
+FRAME_SSIM_EVERY = 5            # SSIM of the whole frame on every 5th frame (PSNR on every frame)
+
+
+def frame_quality(frames, decoded) -> dict:
+    """Mean over frames of the whole picture's PSNR (dB, each capped at 200 like the loopback's) and SSIM (on
+    every FRAME_SSIM_EVERY-th frame), as demo loopback measures the decoder's whole frame (issue 16)."""
+    from common.quality import psnr, ssim
+    p = [min(psnr(a, b), 200.0) for a, b in zip(frames, decoded)]
+    s = [ssim(a, b) for a, b in list(zip(frames, decoded))[::FRAME_SSIM_EVERY]]
+    return {"frame_psnr_db": float(np.mean(p)), "frame_ssim": float(np.mean(s))}
+
+
 def available(encoder: str, decoder: str) -> str | None:
     """None when PyAV has both codecs, else the reason."""
     import av
@@ -158,12 +170,14 @@ def measure_point(clip: Clip, encoder: str, decoder: str, options: dict, bitrate
     total = 8.0 * sum(sizes)
     first = 8.0 * sizes[0]
     q = face_quality(clip.frames, decoded[:len(clip.frames)], clip.masks)
+    q.update(frame_quality(clip.frames, decoded[:len(clip.frames)]))
     return {"bitrate_bps": total / duration,
             # the key frame spread over AMORTISE_S like our texture, the rest at its own rate
             "bitrate_60s_bps": (total - first) / duration + first / AMORTISE_S,
             "key_frame_bytes": int(sizes[0]),
             **codec_transport.socket_figures(link.send(packets), duration, AMORTISE_S),
             "psnr_db": q["psnr_db"], "psnr_db_min": q["psnr_db_min"], "ssim": q["ssim"],
+            "frame_psnr_db": q["frame_psnr_db"], "frame_ssim": q["frame_ssim"],
             "fps": len(clip.frames) / seconds}
 
 
@@ -357,7 +371,7 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
             our = {"ssim": estimate["ssim"], **ours[clip.name]}
         entry = {"description": clip.description, "frames": len(clip.frames), "ours": our, "codecs": {},
                  "targets": {"default": dict(DEFAULT_TARGET),
-                             "ours": {"psnr_db": our["psnr_db"], "ssim": our["ssim"]}}}
+                             "ours": {key: our[key] for key in QUALITY_KEYS if key in our}}}
         if estimate is not None:
             entry["ours_estimate"] = estimate
         if targets and clip.name in targets:
@@ -395,10 +409,21 @@ def _need_text(n: dict) -> str:
 
 def _point_row(name: str, requested, p: dict) -> str:
     if "error" in p:
-        return f"| {name} | {requested} | failed: {p['error']} | | | | | | |"
+        return f"| {name} | {requested} | failed: {p['error']} | | | | | | | | |"
     return (f"| {name} | {requested} | {p['bitrate_bps'] / 1e3:.1f} ({p['bitrate_60s_bps'] / 1e3:.1f}) | "
             f"{p['socket_bps'] / 1e3:.1f} ({p['socket_60s_bps'] / 1e3:.1f}) | {p['key_frame_bytes']} | "
-            f"{p['framing_bytes_per_packet']:.1f} | {p['psnr_db']:.2f} | {p['ssim']:.3f} | {p['fps']:.0f} |")
+            f"{p['framing_bytes_per_packet']:.1f} | {p['psnr_db']:.2f} | {p['ssim']:.3f} | "
+            f"{p.get('frame_psnr_db', math.nan):.2f} | {p.get('frame_ssim', math.nan):.3f} | {p['fps']:.0f} |")
+
+
+QUALITY_KEYS = ("psnr_db", "ssim", "frame_psnr_db", "frame_ssim")
+QUALITY_LABELS = {"psnr_db": ("PSNR", "dB", 1), "ssim": ("SSIM", "", 3), "frame_psnr_db": ("frame PSNR", "dB", 1),
+                  "frame_ssim": ("frame SSIM", "", 3)}
+
+
+def _target_text(key: str, value: float) -> str:
+    name, unit, digits = QUALITY_LABELS[key]
+    return f"{name} {value:.{digits}f}" + (f" {unit}" if unit else "")
 
 
 def markdown(result: dict) -> str:
@@ -410,6 +435,8 @@ def markdown(result: dict) -> str:
                   f"Ours: {our['bitrate_bps']:.0f} bit/s (parameters {our.get('parameters_bps', float('nan')):.0f} "
                   f"bit/s + texture {our.get('texture_bytes', 0)} B over {result['amortise_s']:.0f} s), "
                   f"face PSNR {our['psnr_db']:.2f} dB, SSIM {our['ssim']:.3f}"
+                  + (f", whole frame PSNR {our['frame_psnr_db']:.2f} dB, SSIM {our.get('frame_ssim', math.nan):.3f}"
+                     if "frame_psnr_db" in our else "")
                   + (f", model covers {100 * our['mask_covered']:.0f} % of the mask" if "mask_covered" in our else "")
                   + f" - {our['source']}.", "",
                   f"Ours at the socket: {sock['socket_bps']:.0f} bit/s"
@@ -420,30 +447,28 @@ def markdown(result: dict) -> str:
             lines += [f"(This bench's own estimate: {e['bitrate_bps']:.0f} bit/s, face PSNR {e['psnr_db']:.2f} dB, "
                       f"SSIM {e['ssim']:.3f} - {e['source']}.)", ""]
         lines += ["| codec | requested kbit/s | bitstream kbit/s (key frame over 60 s) | socket kbit/s (key frame "
-                  "over 60 s) | key frame B | framing B/packet | face PSNR dB | SSIM | enc+dec fps |",
-                  "|---|---|---|---|---|---|---|---|---|"]
+                  "over 60 s) | key frame B | framing B/packet | face PSNR dB | SSIM | frame PSNR dB | frame SSIM "
+                  "| enc+dec fps |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, codec in clip["codecs"].items():
             if not codec["available"]:
-                lines.append(f"| {name} | unavailable: {codec['reason']} | | | | | | | |")
+                lines.append(f"| {name} | unavailable: {codec['reason']} | | | | | | | | | |")
                 continue
             lines += [_point_row(name, p["requested_kbps"], p) for p in codec["points"]]
             lines += [_point_row(name, label, p) for label, p in codec.get("named", {}).items()]
         lines += ["", "Bitrate each codec needs for a target (key frame over 60 s) and its ratio to ours: at the "
                   "socket (against ours at the socket), then the bitstream alone (against our coded bits):", ""]
-        labels = list(clip["targets"])
+        columns = [(label, key) for label, target in clip["targets"].items() for key in QUALITY_KEYS
+                   if key in target]
         header = "| codec | basis | " + " | ".join(
-            f"{label}: PSNR {clip['targets'][label]['psnr_db']:.1f} dB | {label}: SSIM {clip['targets'][label]['ssim']:.3f}"
-            for label in labels) + " |"
-        lines += [header, "|---|---|" + "---|---|" * len(labels)]
+            f"{label}: {_target_text(key, clip['targets'][label][key])}" for label, key in columns) + " |"
+        lines += [header, "|---|---|" + "---|" * len(columns)]
         for name, codec in clip["codecs"].items():
             if not codec["available"]:
-                lines.append(f"| {name} | unavailable | |" + " |" * (2 * len(labels) - 1))
+                lines.append(f"| {name} | unavailable | |" + " |" * (len(columns) - 1))
                 continue
             for basis, key in (("socket", "needed_socket"), ("bitstream", "needed")):
-                cells = []
-                for label in labels:
-                    need = codec[key][label]
-                    cells += [_need_text(need["psnr_db"]), _need_text(need["ssim"])]
+                cells = [_need_text(codec[key][label][k]) for label, k in columns]
                 lines.append(f"| {name} | {basis} | " + " | ".join(cells) + " |")
         transport = next((c["transport"] for c in clip["codecs"].values() if c.get("available")), None)
         if transport:

@@ -197,6 +197,12 @@ def test_bench_codecs_read_the_loopback_report():
     both = bench_cli._codec_inputs({"loopback": {"synthetic": {**report, "ssim": 0.95}, "targets": decoy}})
     assert both["ours"]["synthetic"]["psnr_db"] == 31.5 and both["ours"]["synthetic"]["ssim"] == 0.95
     assert bench_cli._codec_inputs({}) == {}
+    # issue 16: the whole frame and the scene, and the socket with the setup over 60 s like a codec's key frame
+    full = {**report, "scene_bytes": 3000, "frame_psnr_db": {"mean": 27.5, "min": 20.0}, "frame_ssim": 0.9,
+            "socket_bitrate_steady_bps": 4000.0, "socket_bitrate_amortised_bps": 5000.0}
+    ours = bench_cli._codec_inputs({"loopback": full})["ours"]["synthetic"]
+    assert ours["bitrate_bps"] == pytest.approx(600.0 + 8 * 18000 / 60.0)
+    assert (ours["frame_psnr_db"], ours["frame_ssim"], ours["socket_bitrate_bps"]) == (27.5, 0.9, 5000.0)
 
 
 # ---- codecs -----------------------------------------------------------------------------------
@@ -214,7 +220,7 @@ def test_codecs_needed_bitrate_interpolates_in_log_rate():
 
 def test_codecs_h264_round_trip_and_face_quality():
     """A real libx264 encode/decode of a few frames: every frame comes back, more bits give more quality."""
-    from demo.benchmarks.codecs import CODECS, available, encode_decode, face_quality
+    from demo.benchmarks.codecs import CODECS, available, encode_decode, face_quality, frame_quality
     encoder, decoder, options = CODECS["H.264 (libx264)"]
     if available(encoder, decoder):
         pytest.skip(available(encoder, decoder))
@@ -232,6 +238,8 @@ def test_codecs_h264_round_trip_and_face_quality():
     q_low, q_high = face_quality(frames, low, masks), face_quality(frames, high, masks)
     assert q_high["psnr_db"] > q_low["psnr_db"] and q_high["psnr_db"] > 30
     assert 0 < q_low["ssim"] <= q_high["ssim"] <= 1
+    f_low, f_high = frame_quality(frames, low), frame_quality(frames, high)       # the whole picture
+    assert f_high["frame_psnr_db"] > f_low["frame_psnr_db"] and 0 < f_low["frame_ssim"] <= f_high["frame_ssim"] <= 1
 
 
 def test_codecs_missing_codec_is_reported():
