@@ -1,8 +1,9 @@
 """What the loopback shows: a side-by-side video (source | decoded | residual) and PNG plots - parameter
 tracks against the truth like the paper's Fig. 12, the latency histogram, bits per frame, PSNR per frame.
 
-The residual panel is |source - decoded| over the face mask, amplified RESIDUAL_GAIN times (black: equal),
-the mask's outline in grey.
+The residual panel is |source - decoded| over the whole frame (the scene around the face is part of the
+picture, issue 16), amplified RESIDUAL_GAIN times (black: equal), the face region's outline in grey; the decoded
+panel names the frame's PSNR, whole and over the face region.
 """
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import math
 import cv2
 import numpy as np
 
+from common.quality import psnr
 from decoder.sink import VideoFile
 
 RESIDUAL_GAIN = 8
@@ -20,7 +22,6 @@ GLOBALS = ("rx", "ry", "rz", "scale", "tx", "ty")
 def residual_image(source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> np.ndarray:
     d = cv2.absdiff(source, decoded).astype(np.uint16) * RESIDUAL_GAIN
     out = np.minimum(d, 255).astype(np.uint8)
-    out[~mask] = 0
     contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     cv2.drawContours(out, contours, -1, (96, 96, 96), 1)
     return out
@@ -42,7 +43,10 @@ class SideBySide:
 
     def write(self, source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> None:
         panels = [source.copy(), decoded.copy(), residual_image(source, decoded, mask)]
-        for p, text in zip(panels, ("source", "decoded", f"residual x{RESIDUAL_GAIN}")):
+        quality = f"decoded: frame {min(psnr(source, decoded), 99.0):.1f} dB"
+        if mask.any():
+            quality += f", face {min(psnr(source, decoded, mask), 99.0):.1f} dB"
+        for p, text in zip(panels, ("source", quality, f"residual x{RESIDUAL_GAIN}")):
             _label(p, text)
         self._video.write(np.concatenate(panels, axis=1))
 

@@ -164,3 +164,26 @@ def test_socket_figures_split_the_steady_state_per_frame():
     per = r["socket_bytes_per_frame"]
     assert per["total"] == pytest.approx(20.0, rel=1e-3) and per["coded_parameters"] == 5 and per["our_headers"] == 2
     assert 0.85 < per["stats"] <= 1.0 and per["zenoh"] == pytest.approx(20.0 - 7.0 - per["stats"], rel=1e-3)
+
+
+def test_the_side_by_side_shows_the_whole_frame_residual_and_names_both_psnrs(tmp_path):
+    """Issue 16: the residual panel covers the scene around the face too (an error outside the face region is
+    seen), the face region's outline drawn on it; the video has the three panels side by side."""
+    import av
+    from demo.loopback_media import RESIDUAL_GAIN, SideBySide, residual_image
+    source = np.full((64, 64, 3), 100, np.uint8)
+    decoded = source.copy()
+    decoded[2:10, 2:10] = 110                      # outside the face
+    decoded[30:34, 30:34] = 90                     # inside it
+    mask = np.zeros((64, 64), bool)
+    mask[20:44, 20:44] = True
+    r = residual_image(source, decoded, mask)
+    assert (r[4, 4] == 10 * RESIDUAL_GAIN).all() and (r[32, 32] == 10 * RESIDUAL_GAIN).all()
+    assert (r[20, 30] == 96).all() and (r[50, 50] == 0).all()          # the outline; equal pixels black
+    side = SideBySide(str(tmp_path / "sbs.mp4"), 25.0)
+    for _ in range(3):
+        side.write(source, decoded, mask)
+    side.close()
+    with av.open(str(tmp_path / "sbs.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 3 and frames[0].shape == (64, 192, 3)
