@@ -96,12 +96,23 @@ def away_path(n: int, fps: float, spans, slide_s: float, distance_px: float) -> 
     return out
 
 
-def light_gain(size: int, amount: float) -> np.ndarray:
-    """The lighting scene's gain map (size, size, 3) at `amount` (0: none, 1: FINAL_LIGHT): a level, a
-    left-to-right slope (light from the right) and a colour cast, blended from 1 by `amount`."""
-    x = (np.arange(size) + 0.5) / size - 0.5
+def light_gain(size, amount: float) -> np.ndarray:
+    """The lighting scene's gain map (H, W, 3) for `size` (W, H; or one side) at `amount` (0: none, 1:
+    FINAL_LIGHT): a level, a left-to-right slope (light from the right) and a colour cast, blended from 1."""
+    w, h = (size, size) if np.isscalar(size) else size
+    x = (np.arange(w) + 0.5) / w - 0.5
     final = (FINAL_LIGHT["level"] + FINAL_LIGHT["slope"] * x)[None, :, None] * np.asarray(FINAL_LIGHT["colour"])
-    return (1.0 + amount * (final - 1.0)) * np.ones((size, 1, 1))
+    return (1.0 + amount * (final - 1.0)) * np.ones((h, 1, 1))
+
+
+def relit(frames, start_s: float, fps: float) -> list:
+    """Real video under the lighting scene's change: from `start_s` the light ramps over RAMP_S to FINAL_LIGHT."""
+    out = []
+    for i, frame in enumerate(frames):
+        amount = float(smooth_step((i / fps - start_s) / RAMP_S))
+        gain = light_gain((frame.shape[1], frame.shape[0]), amount) if amount > 0 else 1.0
+        out.append(np.clip(frame * gain, 0, 255).astype(np.uint8) if amount > 0 else frame)
+    return out
 
 
 def hand(frame: np.ndarray, vertices: np.ndarray, used) -> np.ndarray:

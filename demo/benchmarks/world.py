@@ -130,11 +130,52 @@ def franck_absent(limit: int) -> dict | None:
     return absent_figures(without_person(frames, ~present), size, fps, present)
 
 
+def franck_hand_and_light(limit: int = 300) -> dict | None:
+    """franck.mp4's first `limit` frames with a hand over the mouth for a second (4-5 s, where the tracker put
+    the mouth on the clean video), and with the lasting light change from 4 s: how the fits compare with the
+    clean video's; None when the video is not there."""
+    from common.candide import default_model
+    from demo.synthetic_world import hand, relit
+    from encoder.sources import open_source
+
+    if not os.path.exists(FRANCK):
+        return None
+    with open_source(FRANCK) as source:
+        frames = [f for _, f in zip(range(limit), source)]
+        size, fps = source.size, source.fps
+
+    def track(material, relight=True):
+        tracker = AamTracker(TrackerConfig(relight=relight), size, fps)
+        return [tracker.track(f) for f in material]
+
+    clean = track(frames)
+    used = default_model().used_vertices()
+    covered = (np.arange(len(frames)) >= 4 * fps) & (np.arange(len(frames)) < 5 * fps)
+    results = track([hand(f.copy(), clean[i].vertices, used) if covered[i] else f for i, f in enumerate(frames)])
+    height = np.array([np.ptp(r.vertices[used, 1]) for r in clean])
+    off = np.linalg.norm(np.array([r.vertices.mean(0) for r in results]) -
+                         np.array([r.vertices.mean(0) for r in clean]), axis=1) / height
+    lost = np.array([r.lost for r in results])
+    held = covered & ~lost
+    out = {"hand": {"frames": int(covered.sum()), "held": int(held.sum()), "lost": int((covered & lost).sum()),
+                    "max_off_centre_pct": float(100 * off[held].max()) if held.any() else None,
+                    "lost_after": int(lost[~covered & (np.arange(len(frames)) >= 5 * fps)].sum())}}
+    late = np.arange(len(frames)) >= 7 * fps
+    e_clean = np.array([r.error for r in clean])
+    for relight in (True, False):
+        lit = track(relit(frames, 4.0, fps), relight)
+        out["light_relight" if relight else "light_enrolled_model_kept"] = {
+            "e_clean_after": float(np.median(e_clean[late])),
+            "e_after": float(np.median([r.error for r in np.array(lit, object)[late]])),
+            "relit_frames": [i for i, r in enumerate(lit) if r.relit], "lost": int(sum(r.lost for r in lit))}
+    return out
+
+
 def run(quick: bool = False, progress=None) -> dict:
     from demo.synthetic_world import make_world
 
     scenes = ["absent"] if quick else ["absent", "two-faces", "occlusion", "lighting"]
-    steps = Steps(progress, len(scenes) + (0 if quick else 1))
+    steps = Steps(progress, len(scenes) + (0 if quick else 2))
     result: dict = {"quick": quick}
     for name in scenes:
         w = make_world(name, frames=200 if quick else None)
@@ -146,6 +187,8 @@ def run(quick: bool = False, progress=None) -> dict:
         steps.step()
     if not quick:
         result["franck_absent"] = franck_absent(600) or {"skipped": f"{FRANCK} is not there"}
+        steps.step()
+        result["franck"] = franck_hand_and_light() or {"skipped": f"{FRANCK} is not there"}
         steps.step()
     return result
 
@@ -180,6 +223,17 @@ def markdown(result: dict) -> str:
             lines.append(f"Lighting ({key.replace('_', ' ')}): tracker e {x['e_before']:.4f} before, "
                          f"{x['e_after']:.4f} after; analysis-by-synthesis PSNR {x['psnr_before_db']:.2f} -> "
                          f"{x['psnr_after_db']:.2f} dB; texture refreshes {x['texture_refreshes']}.")
+    f = result.get("franck")
+    if isinstance(f, dict) and "hand" in f:
+        h = f["hand"]
+        lines.append(f"franck.mp4, hand over the mouth: {h['frames']} frames, {h['held']} held, {h['lost']} lost; "
+                     f"held fits at most {h['max_off_centre_pct']:.1f} % of the face height from the clean video's; "
+                     f"{h['lost_after']} lost after.")
+        for key in ("light_relight", "light_enrolled_model_kept"):
+            x = f[key]
+            lines.append(f"franck.mp4, light change ({key[6:].replace('_', ' ')}): tracker e {x['e_after']:.4f} "
+                         f"after (clean video {x['e_clean_after']:.4f}); relearnt at {x['relit_frames']}, "
+                         f"{x['lost']} lost.")
     if isinstance(result.get("franck_absent"), dict) and "skipped" in result["franck_absent"]:
         lines.append(f"franck.mp4: skipped ({result['franck_absent']['skipped']}).")
     return "\n".join(lines)

@@ -6,6 +6,7 @@ import os
 import numpy as np
 import pytest
 
+from common.candide import default_model
 from encoder import Encoder
 from encoder.codec import EncoderConfig
 from encoder.landmarks import LandmarkDetector
@@ -195,15 +196,68 @@ def test_world_scenes_have_their_events(scene):
 FRANCK = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "franck.mp4")
 
 
-@pytest.mark.slow
-@pytest.mark.skipif(not os.path.exists(FRANCK), reason="../shared/data/franck.mp4 (the real test video) is not here")
-def test_franck_leaves_and_comes_back_the_track_resumes_with_the_same_model():
-    from demo.synthetic_world import without_person
+needs_franck = pytest.mark.skipif(not os.path.exists(FRANCK),
+                                  reason="../shared/data/franck.mp4 (the real test video) is not here")
+
+
+@functools.lru_cache(maxsize=1)
+def franck(n=300):
+    """franck.mp4's first n frames, its size and rate, and the tracker's results on them as they are."""
     from encoder.sources import open_source
 
     with open_source(FRANCK) as source:
-        frames = [f for _, f in zip(range(300), source)]
+        frames = [f for _, f in zip(range(n), source)]
         size, fps = source.size, source.fps
+    tracker = AamTracker(TrackerConfig(), size, fps)
+    return frames, size, fps, [tracker.track(f) for f in frames]
+
+
+@pytest.mark.slow
+@needs_franck
+def test_franck_hand_over_the_mouth_holds_the_fit_on_the_face():
+    from demo.synthetic_world import hand
+
+    frames, size, fps, clean = franck()
+    used = default_model().used_vertices()
+    covered = np.zeros(len(frames), bool)
+    covered[100:125] = True                                                   # one second
+    material = [hand(f.copy(), clean[i].vertices, used) if covered[i] else f for i, f in enumerate(frames)]
+    tracker = AamTracker(TrackerConfig(), size, fps)
+    results = [tracker.track(f) for f in material]
+    centre = np.array([r.vertices.mean(0) for r in results])
+    reference = np.array([r.vertices.mean(0) for r in clean])
+    height = np.array([np.ptp(r.vertices[used, 1]) for r in clean])
+    off = np.linalg.norm(centre - reference, axis=1) / height
+    held = covered & ~np.array([r.lost for r in results])
+    assert np.all(off[held] < 0.05) and not any(r.lost for r in results[125:])
+    assert np.all(off[130:] < 0.02)                                           # and back on the clean track
+
+
+@pytest.mark.slow
+@needs_franck
+def test_franck_lasting_light_change_relearns_once_and_the_residual_recovers():
+    from demo.synthetic_world import relit
+
+    frames, size, fps, clean = franck()
+    material = relit(frames, 4.0, fps)
+    errors = {}
+    for relight in (True, False):
+        tracker = AamTracker(TrackerConfig(relight=relight), size, fps)
+        results = [tracker.track(f) for f in material]
+        assert not any(r.lost for r in results)
+        errors[relight] = np.array([r.error for r in results])
+        assert sum(r.relit for r in results) == (1 if relight else 0)
+    e_clean = np.array([r.error for r in clean])
+    assert np.median(errors[True][180:]) < 1.5 * np.median(e_clean[180:])
+    assert np.median(errors[False][180:]) > 2.5 * np.median(e_clean[180:])
+
+
+@pytest.mark.slow
+@needs_franck
+def test_franck_leaves_and_comes_back_the_track_resumes_with_the_same_model():
+    from demo.synthetic_world import without_person
+
+    frames, size, fps, _ = franck()
     away = np.zeros(len(frames), bool)
     away[100:200] = True
     tracker = AamTracker(TrackerConfig(), size, fps)
