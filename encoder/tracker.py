@@ -9,7 +9,6 @@ the light on the face has the texture model learnt again (encoder.relighting).
 """
 from __future__ import annotations
 
-import collections
 import math
 import time
 
@@ -24,6 +23,7 @@ from encoder.enrolment import Enrolment, EnrolmentResult, PersonModel
 from encoder.landmarks import LandmarkDetector
 from encoder.reacquisition import DetectionSchedule, candidate_starts, reacquire_threshold
 from encoder.relighting import LightingWatch
+from encoder.residual_level import ResidualLevel
 from encoder.texture_model import mirror_permutation
 from encoder.tracker_config import InitialFit, TrackerConfig, load_initial_fit  # noqa: F401 (the tracker's API)
 from encoder.tracker_result import BETWEEN_EYES, TRACKER_CONVENTIONS, FrameResult, TrackerState  # noqa: F401
@@ -62,7 +62,8 @@ class AamTracker:
         self._p: np.ndarray | None = None
         self._last_good: np.ndarray | None = None
         self._reinitialise_requested = False
-        self._recent_errors: collections.deque = collections.deque(maxlen=10)
+        self._level = ResidualLevel(self.config.suspect_ratio, self.config.suspect_floor,
+                                    int(round(self.config.hold_seconds * self.fps)) if self.config.hold_aus else 0)
         self._matcher: BlockMatcher | None = None
         self._used = None
         self._resolved: list[tuple[int, FrameResult]] = []
@@ -194,25 +195,16 @@ class AamTracker:
                 motion = (m.dx, m.dy)
         res = model.search.run(model.work(frame, p), p)
         verts = model.projection.frame_vertices(res.params)
-        if (self._reinitialise_requested or self._suspect(res.error)
-                or not self._acceptable(res.params, res.error, verts)):
+        suspect = self._level.suspect(res.error, self.threshold, self.threshold_info.get("e_good_median", 0.0))
+        if self._reinitialise_requested or suspect or not self._acceptable(res.params, res.error, verts):
             self._reinitialise_requested = False
-            return self._recover(frame, res, motion)
+            return self._recover(frame, res, motion, suspect)
         return self._accept(frame, res, motion, verts=verts)
 
-    def _suspect(self, e: float) -> bool:
-        """A jump of e far above its recent level (a fit that slid off while staying under the lost
-        threshold): worth a look by the detector, whose fit then competes with the tracked one."""
-        recent = self._recent_errors
-        if self.config.suspect_ratio <= 0 or len(recent) < 5:
-            return False
-        if e <= self.config.suspect_floor * self.threshold:
-            return False
-        level = float(np.median(recent))
-        return e > self.config.suspect_ratio * max(level, self.threshold_info.get("e_good_median", 0.0))
-
-    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None) -> FrameResult:
-        self._recent_errors.append(float(res.error))
+    def _accept(self, frame, res: SearchResult, motion=(0, 0), recovered=False, verts=None,
+                held=False) -> FrameResult:
+        if not held:                             # a held fit's e stays out of the recent level
+            self._level.add(res.error)
         self._p = res.params.copy()
         self._last_good = self._p.copy()
         self.state = TrackerState.TRACKING
@@ -222,7 +214,8 @@ class AamTracker:
             self._matcher.set_reference(frame, BETWEEN_EYES @ verts)   # Sec. VII step 1 for the next frame
         texture, res.texture = res.texture, None          # the results kept by callers stay small
         return FrameResult(FaceParams(self._p, self.au_names), verts, res.error, res.iterations, False, 0.0,
-                           recovered=recovered, motion=motion, search=res, relit=self._watch_light(frame, texture))
+                           recovered=recovered, motion=motion, search=res, held=held,
+                           relit=self._watch_light(frame, texture))
 
     def _watch_light(self, frame, texture=None) -> bool:
         """The light on the face at the fit just accepted (`texture`: the search's j there, if any); True
@@ -231,7 +224,7 @@ class AamTracker:
             return False
         if not self.lighting.check(self.model, frame, self._p, texture, self.config.n_modes, self._mirror):
             return False
-        self._recent_errors.clear()
+        self._level.restart()
         return True
 
     def _lost_result(self, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
@@ -260,10 +253,11 @@ class AamTracker:
         return bool(inside >= self.config.min_inside * len(self._used)
                     and 8 <= bottom - top <= 4 * self.frame_size[1])
 
-    def _recover(self, frame, res: SearchResult | None, motion=(0, 0)) -> FrameResult:
+    def _recover(self, frame, res: SearchResult | None, motion=(0, 0), suspect=False) -> FrameResult:
         """Re-initialise from the detector (pose and AUs, sigma fixed) and search from there, from every face
         found (encoder.reacquisition); the acceptable one of those and `res` (the tracked search, if any)
-        with the lowest e is kept; lost when none is."""
+        with the lowest e is kept, a `suspect` tracked one with its AUs held (encoder.residual_level);
+        lost when none is."""
         model = self.model
         tried = [res] if res is not None else []
         for p0 in self._candidate_starts(frame):
@@ -275,7 +269,11 @@ class AamTracker:
         if good:
             best = min(good, key=lambda r: r.error)
             if lost:
-                self._recent_errors.clear()      # a new stretch of track: the old level of e says nothing of it
+                self._level.restart()            # a new stretch of track: the old level of e says nothing of it
+            held = self._level.hold(res.params, self._last_good) if suspect and best is res else None
+            if held is not None:
+                best.params = held
+                return self._accept(frame, best, motion, held=True)
             return self._accept(frame, best, motion, recovered=best is not res)
         return self._lost_result(min(tried, key=lambda r: r.error) if tried else None, motion)
 

@@ -44,6 +44,8 @@ class TrackerConfig:
     reacquire_margin: float = 0.25           # a lost track is taken up again at e <= e_good + this * (e_bad - e_good)
     suspect_ratio: float = 4.0               # e above this many times its recent median: re-detect too,
     suspect_floor: float = 0.05              # ... when e is also above this fraction of the lost threshold
+    hold_aus: bool = True                    # ... and when the detector does no better (a hand over the mouth),
+    hold_seconds: float = 2.0                # the AUs are held at the last good fit's, for up to this long
     min_inside: float = 0.75                 # fraction of the model's vertices that must lie in the frame
     bootstrap: bool = True                   # automatic start: the model of the window's first fit tracks the
                                              # window, then is learnt again there (False: at the landmark fits)

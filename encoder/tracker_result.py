@@ -28,6 +28,7 @@ class FrameResult:
     recovered: bool = False           # re-initialised from the detector in this frame
     motion: tuple = (0, 0)            # Sec. VII block displacement applied before the search (pixels)
     search: SearchResult | None = None
+    held: bool = False                # a suspect fit the detector could not better: pose searched, AUs held
     relit: bool = False               # the texture model was learnt again under a new light in this frame
 
 

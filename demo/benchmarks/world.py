@@ -82,8 +82,13 @@ def occlusion(w) -> dict:
     est = np.array([r.params.vector() for r in results])
     hand = w.occluded
     held = hand & np.array([not r.lost for r in results])
-    after = np.flatnonzero(hand)[-1] + 1
+    first, after = np.flatnonzero(hand)[0], np.flatnonzero(hand)[-1] + 1
+    e = np.array([r.error for r in results])
+    au = np.abs(est[:, 6:] - w.truth.params[:, 6:]).mean(1)
     return {"hand_frames": int(hand.sum()), "held": int(held.sum()), "lost": int((hand & ~held).sum()),
+            "aus_held": int(sum(r.held for r in results)), "e_before": float(np.median(e[25:first])),
+            "e_after": float(np.median(e[after + 5:])), "au_error_before": float(au[25:first].mean()),
+            "au_error_under_hand": float(au[hand].mean()), "au_error_after": float(au[after + 5:].mean()),
             "max_centre_error_pct": float(100 * (error[held] / height[held]).max()) if held.any() else None,
             "max_rotation_error_rad": float(np.abs(est[held, :3] - w.truth.params[held, :3]).max()) if held.any()
             else None, "lost_after": int(sum(r.lost for r in results[after:]))}
@@ -215,9 +220,12 @@ def markdown(result: dict) -> str:
                      "return, past the larger stranger.")
     if "occlusion" in result:
         o = result["occlusion"]
-        lines.append(f"Hand over the mouth: {o['hand_frames']} frames, {o['held']} held, {o['lost']} flagged lost; "
-                     f"held fits at most {o['max_centre_error_pct']:.1f} % of the face height off centre and "
-                     f"{o['max_rotation_error_rad']:.3f} rad off; {o['lost_after']} lost after.")
+        lines.append(f"Hand over the mouth: {o['hand_frames']} frames, {o['held']} held ({o['aus_held']} with the AUs "
+                     f"held), {o['lost']} flagged lost; held fits at most {o['max_centre_error_pct']:.1f} % of the "
+                     f"face height off centre and {o['max_rotation_error_rad']:.3f} rad off; {o['lost_after']} lost "
+                     f"after; e {o['e_before']:.4f} before, {o['e_after']:.4f} after; mean AU error "
+                     f"{o['au_error_before']:.3f} before, {o['au_error_under_hand']:.3f} under the hand, "
+                     f"{o['au_error_after']:.3f} after.")
     if "lighting" in result:
         for key, x in result["lighting"].items():
             lines.append(f"Lighting ({key.replace('_', ' ')}): tracker e {x['e_before']:.4f} before, "

@@ -92,6 +92,26 @@ def test_hand_over_the_mouth_the_fit_holds_or_is_lost_never_drifts():
     assert np.all(np.abs(est[held, :3] - truth[held, :3]) < 0.15)
     after = np.flatnonzero(w.occluded)[-1] + 1
     assert not any(r.lost for r in results[after:]) and np.all(error[after + 3:] < 0.03 * height[after + 3:])
+    held = np.array([r.held for r in results])
+    assert held[w.occluded].mean() > 0.8 and not held[~w.occluded].any()    # the AUs held under the hand
+    e = np.array([r.error for r in results])
+    assert np.median(e[after + 5:]) < 2 * np.median(e[25:np.flatnonzero(w.occluded)[0]])   # and right after it
+
+
+def test_residual_level_suspects_a_jump_and_holds_the_aus_for_a_while():
+    from encoder.residual_level import ResidualLevel
+
+    level = ResidualLevel(ratio=4.0, floor=0.05, hold_frames=3)
+    for e in (0.010, 0.012, 0.011, 0.009, 0.010):
+        assert not level.suspect(e, threshold=0.5)
+        level.add(e)
+    assert level.suspect(0.2, threshold=0.5) and not level.suspect(0.03, threshold=0.5)
+    assert not level.suspect(0.02, threshold=0.1)                             # under the floor: 0.05 x 0.1 < 0.02
+    p, good = np.arange(12.0), -np.arange(12.0)
+    held = [level.hold(p, good) for _ in range(4)]
+    assert all(np.array_equal(h, np.r_[p[:6], good[6:]]) for h in held[:3]) and held[3] is None
+    level.add(0.01)
+    assert level.held == 0 and level.holds == 3 and level.hold(p, None) is None
 
 
 def test_lasting_light_change_relearns_the_texture_model_and_the_residual_recovers():
