@@ -3,13 +3,14 @@ talking heads of Sec. VIII (demo.synthetic) in a room, with what a real call bri
 view, the person leaving and coming back, a hand over the mouth, a lasting change of the lighting.
 
 Scenes (`SCENES`), each `make_world(scene, ...)`:
-  * ``two-faces``: the person (skimage's astronaut) on the left, a stranger (matplotlib's Grace Hopper
-    portrait) on the right with a larger face; the person steps out of the frame for a second and comes
-    back, so a re-acquisition has two faces to choose from.
-  * ``absent``: the person leaves (slides out of the frame) and comes back, away half of the time.
-  * ``occlusion``: a hand (a skin-coloured patch with finger shading) over the mouth for one second.
-  * ``lighting``: a gain ramp: over 0.8 s the light turns warmer, darker and comes from one side (a
-    horizontal gain gradient per channel), and stays so.
+  * ``two-faces``: the person (skimage's astronaut) on the left, enrolled alone; a stranger (matplotlib's
+    Grace Hopper portrait) walks in on the right at 1.6 s with a larger face and stays; the person walks out
+    of the frame (gone 3.4-4.6 s) and comes back, so a re-acquisition has two faces to choose from.
+  * ``absent``: the person walks out (0.8 s) and back in, out of the frame about half of the time.
+  * ``occlusion``: a hand (a skin-coloured patch with finger shading) over the mouth for one second (2-3 s).
+  * ``lighting``: a gain ramp: from 2 s, over 0.8 s, the light turns warmer, darker and comes from one side
+    (a horizontal gain gradient per channel), and stays so.
+Every frame gets sensor noise. `without_person` and `relit` do the same to real video (franck.mp4).
 The person's truth is a ParamTrack (Eq. 6 rows and Eq. 3 vertices, ARCHITECTURE.md's layout) with, per frame,
 `visible` (the face is fully in the frame), `present` (some of it is), `occluded` (the hand is on it) and `gain`
 (the mean light gain).
@@ -186,7 +187,7 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
     stranger = None
     gain_amount = np.zeros(n)
     occluded = np.zeros(n, bool)
-    if scene == "two-faces":             # the stranger steps in at 1.6 s and stays; the person is away 3-4.2 s
+    if scene == "two-faces":             # the stranger walks in at 1.6 s and stays; the person is gone 3.4-4.6 s
         person = _head(face, n, size, fps, seed, 0.62, (-0.22 * size, 0.02 * size))
         stranger = _head(stranger_face(), n, size, fps, seed + 1, 0.8, (0.24 * size, -0.02 * size))
         arrive = 1.6
@@ -197,7 +198,7 @@ def make_world(scene: str, frames: int | None = None, size: int = 512, fps: floa
     else:
         person = _head(face, n, size, fps, seed, 1.0, (0.0, 0.0))
         dx = np.zeros(n)
-        if scene == "absent":             # out of the frame half of the time: walks out at 2 s, in at 5 s, ...
+        if scene == "absent":             # out of the frame half of the time: gone 2.8-5.0 s, 8.4-10.6 s, ...
             spans = [(s + 2.8, s + 5.0) for s in np.arange(0.0, n / fps - 2.8, 5.6)]
             info["away_s"] = spans
             dx = away_path(n, fps, spans, SLIDE_S, 0.9 * size)
