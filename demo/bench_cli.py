@@ -172,6 +172,7 @@ def _codec_inputs(results: dict) -> dict:
         if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
             entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
                      "texture_bytes": int(report.get("texture_bytes", 0)),
+                     "scene_bytes": int(report.get("scene_bytes", 0)),
                      "source": "demo loopback (face PSNR, bitrate; SSIM from the codec bench's own estimate)"}
             if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
@@ -183,6 +184,7 @@ def _codec_inputs(results: dict) -> dict:
             if isinstance(report.get("socket_bitrate_amortised_bps"), (int, float)):
                 # counted at the socket, the setup (texture, scene) over 60 s like each codec's key frame
                 entry["socket_bitrate_bps"] = float(report["socket_bitrate_amortised_bps"])
+                entry["socket_source"] = "demo loopback: every byte on the connection in steady state + the setup over 60 s"
             elif isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
                 entry["socket_bitrate_bps"] = float(report["socket_bitrate_steady_bps"])   # counted at the socket
             ours[clip] = entry

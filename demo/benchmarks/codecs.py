@@ -377,7 +377,8 @@ def run(quick: bool = False, ours: dict | None = None, targets: dict | None = No
         if targets and clip.name in targets:
             entry["targets"]["given"] = dict(targets[clip.name])
         duration = len(clip.frames) / clip.fps
-        entry["ours_socket"] = ({"socket_bps": float(our["socket_bitrate_bps"]), "source": our["source"]}
+        entry["ours_socket"] = ({"socket_bps": float(our["socket_bitrate_bps"]),
+                                 "source": our.get("socket_source", our["source"])}
                                 if "socket_bitrate_bps" in our else
                                 codec_transport.ours_on_socket(clip.our_payloads["frames"],
                                                                clip.our_payloads["texture"], duration, AMORTISE_S))
@@ -433,7 +434,9 @@ def markdown(result: dict) -> str:
         sock = clip["ours_socket"]
         lines += [f"**{clip_name}**: {clip['description']}.", "",
                   f"Ours: {our['bitrate_bps']:.0f} bit/s (parameters {our.get('parameters_bps', float('nan')):.0f} "
-                  f"bit/s + texture {our.get('texture_bytes', 0)} B over {result['amortise_s']:.0f} s), "
+                  f"bit/s + texture {our.get('texture_bytes', 0)} B"
+                  + (f" + scene {our['scene_bytes']} B" if our.get("scene_bytes") else "")
+                  + f" over {result['amortise_s']:.0f} s), "
                   f"face PSNR {our['psnr_db']:.2f} dB, SSIM {our['ssim']:.3f}"
                   + (f", whole frame PSNR {our['frame_psnr_db']:.2f} dB, SSIM {our.get('frame_ssim', math.nan):.3f}"
                      if "frame_psnr_db" in our else "")
