@@ -230,6 +230,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "initialisation": initialisation,
         "image_size": [w, h],
         "rejected": dict(drep.get("rejected", {})),
+        # held TEXTURE_WAIT_S for a late texture or scene, then drawn without it (not what the encoder measured)
+        "frames_drawn_before_setup": int(drep.get("frames_drawn_before_texture", 0)),
     }
     if getattr(files, "link", None) is not None and files.link.exists():
         report.update(socket_figures(json.loads(files.link.read_text()), sent, report["startup_ms"], duration))
