@@ -65,6 +65,12 @@ def run(quick: bool = False, progress=None) -> dict:
                     background = np.random.default_rng(1).integers(0, 256, (side, side, 3), dtype=np.uint8)
                     ms_bg = median_ms(lambda: renderer.render(uv, depth, background), max(frames // 2, 10), runs)
                     entry["fps_with_background"] = 1e3 / ms_bg
+                    # what the decoder draws per frame in a session with a scene (issue 16): the scene's mesh
+                    # warped with the face, the face feathered in front of it
+                    from common.scene import SceneMesh
+                    renderer.set_scene(background, SceneMesh((side, side), uv))
+                    ms_scene = median_ms(lambda: renderer.render(uv, depth), max(frames // 2, 10), runs)
+                    entry["fps_with_scene"] = 1e3 / ms_scene
                 result["render"][f"{side}x{side}"] = entry
                 steps.step()
     except RendererError as exc:          # no EGL: the warp figures still stand
@@ -86,6 +92,9 @@ def markdown(result: dict) -> str:
         lines.append(f"| Renderer render + read-back {name} | {entry['fps']:.0f} fps ({entry['ms']:.2f} ms) | {target} |")
         if "fps_with_background" in entry:
             lines.append(f"| Renderer {name} over a background image | {entry['fps_with_background']:.0f} fps | |")
+        if "fps_with_scene" in entry:
+            lines.append(f"| Renderer {name} in front of a scene (its mesh warped with the face, feathered edge) | "
+                         f"{entry['fps_with_scene']:.0f} fps | >= {RENDER_TARGET_FPS:.0f} fps |")
     if "render_error" in result:
         lines.append(f"| Renderer | unavailable: {result['render_error']} | |")
     lines.append("")
