@@ -50,12 +50,24 @@ def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, numbe
     inside = outline_mask(vertices, shape.model.used_vertices(), (h, w)).astype(np.uint8)
     k = 2 * SCENE_HIDDEN_MARGIN + 1
     hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
-    message = encode_scene(frame, epoch, number, params, mask=~hidden, target_psnr=target_psnr,
+    message = encode_scene(flatten_hidden(frame, hidden), epoch, number, params, mask=~hidden, target_psnr=target_psnr,
                            max_bytes=SCENE_MAX_BYTES, first_seq=first_seq)
     decoded = decode_scene(message)
     # both ends place the mesh from the message's own (float32) parameters
     return CapturedScene(message, encode_packet(message), decoded,
                          SceneMesh.for_params(shape, message.params, (w, h)))
+
+
+def flatten_hidden(frame: np.ndarray, hidden: np.ndarray) -> np.ndarray:
+    """`frame` with the part the face always covers (`hidden`) filled with the mean colour of the pixels just
+    around it: the decoder never shows it, and its detail would cost the image coder a fifth of the scene's
+    bytes (franck: 2846 -> 2176 B at the same 36 dB over the shown part)."""
+    if not hidden.any():
+        return frame
+    ring = (cv2.dilate(hidden.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0) & ~hidden
+    out = frame.copy()
+    out[hidden] = np.round(frame[ring].mean(0)) if ring.any() else frame[hidden].mean(0)
+    return out
 
 
 @dataclass

@@ -4,6 +4,7 @@ refresh after a lighting change, bad bytes at the decoder."""
 import math
 import time
 
+import cv2
 import numpy as np
 import pytest
 
@@ -355,3 +356,19 @@ def test_scene_refreshes_stay_within_their_budget_and_aim_at_what_the_warp_can_s
     w.sent(1000)
     assert not any(check(20.0) for _ in range(3))
     assert not check(10.0, folded=1) and check(10.0, folded=1)         # no credit, but a fold cannot wait
+
+
+def test_the_scene_image_flattens_what_the_face_always_covers():
+    """The part of the scene the face always covers is one colour (the mean just around it) before compression:
+    the shown part is unchanged and the scene costs fewer bytes at the same quality over what is shown."""
+    from encoder.scene_capture import flatten_hidden
+    from protocol.texture import choose_quality
+    rng = np.random.default_rng(3)
+    frame = cv2.resize(rng.integers(0, 256, (36, 48, 3)).astype(np.uint8), (192, 144), interpolation=cv2.INTER_LINEAR)
+    hidden = np.zeros((144, 192), bool)
+    hidden[30:110, 60:130] = True
+    flat = flatten_hidden(frame, hidden)
+    assert np.array_equal(flat[~hidden], frame[~hidden]) and len(np.unique(flat[hidden].reshape(-1, 3), axis=0)) == 1
+    assert np.array_equal(flatten_hidden(frame, np.zeros_like(hidden)), frame)
+    before, after = (choose_quality(f, ~hidden, "webp", 36.0, 100_000) for f in (frame, flat))
+    assert len(after.data) < 0.9 * len(before.data)
