@@ -22,7 +22,7 @@ import traceback
 from common.cli import ArgumentParser, InputError
 
 SECTIONS = ("foundation", "landmarks", "protocol", "tracker", "transport", "loopback", "codecs", "baseline",
-            "scaling")
+            "scaling", "world")
 PACKAGE = "demo.benchmarks"
 DEFAULT_OUT = "bench-out"
 
@@ -165,17 +165,27 @@ def _codec_inputs(results: dict) -> dict:
     for clip, report in _loopback_report(results.get("loopback")).items():
         try:
             psnr = float(report["psnr_db"]["mean"])
-            bps = float(report["bitrate_bps"]) + 8.0 * float(report.get("texture_bytes", 0)) / AMORTISE_S
+            setup = report.get("texture_bytes", 0) + report.get("scene_bytes", 0)      # the one-time pictures
+            bps = float(report["bitrate_bps"]) + 8.0 * float(setup) / AMORTISE_S
         except (KeyError, TypeError, ValueError):
             continue
         if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
             entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
                      "texture_bytes": int(report.get("texture_bytes", 0)),
+                     "scene_bytes": int(report.get("scene_bytes", 0)),
                      "source": "demo loopback (face PSNR, bitrate; SSIM from the codec bench's own estimate)"}
             if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
                 entry["source"] = "demo loopback (face PSNR and SSIM, coded parameters + texture)"
-            if isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
+            frame = report.get("frame_psnr_db", {})
+            if isinstance(frame, dict) and isinstance(frame.get("mean"), (int, float)):
+                entry["frame_psnr_db"] = float(frame["mean"])            # the whole picture (issue 16)
+                entry["frame_ssim"] = float(report.get("frame_ssim", math.nan))
+            if isinstance(report.get("socket_bitrate_amortised_bps"), (int, float)):
+                # counted at the socket, the setup (texture, scene) over 60 s like each codec's key frame
+                entry["socket_bitrate_bps"] = float(report["socket_bitrate_amortised_bps"])
+                entry["socket_source"] = "demo loopback: every byte on the connection in steady state + the setup over 60 s"
+            elif isinstance(report.get("socket_bitrate_steady_bps"), (int, float)):
                 entry["socket_bitrate_bps"] = float(report["socket_bitrate_steady_bps"])   # counted at the socket
             ours[clip] = entry
     return {"ours": ours} if ours else {}
@@ -300,7 +310,7 @@ def _check_writable(out: str) -> None:
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="python -m demo bench",
                        description="Measure everything (tracker, protocol, transport, loopback, codecs, "
-                                   "baseline, scaling) and write DIR/bench.json and DIR/bench.md.")
+                                   "baseline, scaling, world) and write DIR/bench.json and DIR/bench.md.")
     p.add_argument("--out", default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default {DEFAULT_OUT}/)")
     p.add_argument("--quick", action="store_true", help="the reduced set CI runs (about 2 minutes)")
     p.add_argument("--only", metavar="SECTION[,SECTION]",

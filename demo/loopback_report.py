@@ -231,6 +231,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "initialisation": initialisation,
         "image_size": [w, h],
         "rejected": dict(drep.get("rejected", {})),
+        # held TEXTURE_WAIT_S for a late texture or scene, then drawn without it (not what the encoder measured)
+        "frames_drawn_before_setup": int(drep.get("frames_drawn_before_texture", 0)),
     }
     report["delivery"] = delivery_figures(seq, sent["params"], dseq, dparams, dec["frozen"], drep.get("intra_period"))
     report["back_channel"] = {k: drep.get(k) for k in ("feedback", "sessions_reopened", "reopened_because")}

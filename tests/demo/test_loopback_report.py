@@ -178,3 +178,26 @@ def test_delivery_figures_sort_the_sent_frames_by_fate():
         (10, 6, 2, 1, 1)
     assert d["own_fraction"] == pytest.approx(0.6)
     assert d["frozen_stretches"] == {"count": 1, "longest_frames": 4, "intra_period_frames": 50}   # frames 3..6
+
+
+def test_the_side_by_side_shows_the_whole_frame_residual_and_names_both_psnrs(tmp_path):
+    """Issue 16: the residual panel covers the scene around the face too (an error outside the face region is
+    seen), the face region's outline drawn on it; the video has the three panels side by side."""
+    import av
+    from demo.loopback_media import RESIDUAL_GAIN, SideBySide, residual_image
+    source = np.full((64, 64, 3), 100, np.uint8)
+    decoded = source.copy()
+    decoded[2:10, 2:10] = 110                      # outside the face
+    decoded[30:34, 30:34] = 90                     # inside it
+    mask = np.zeros((64, 64), bool)
+    mask[20:44, 20:44] = True
+    r = residual_image(source, decoded, mask)
+    assert (r[4, 4] == 10 * RESIDUAL_GAIN).all() and (r[32, 32] == 10 * RESIDUAL_GAIN).all()
+    assert (r[20, 30] == 96).all() and (r[50, 50] == 0).all()          # the outline; equal pixels black
+    side = SideBySide(str(tmp_path / "sbs.mp4"), 25.0)
+    for _ in range(3):
+        side.write(source, decoded, mask)
+    side.close()
+    with av.open(str(tmp_path / "sbs.mp4")) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == 3 and frames[0].shape == (64, 192, 3)
