@@ -42,8 +42,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace files (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="send the first N source frames")
-    p.add_argument("--intra-period", type=int, default=None, metavar="N",
-                   help="an intra frame at least every N frames (default: 2 s of frames)")
+    p.add_argument("--intra-period", type=int, default=None, metavar="N", help="an intra frame every N (default 2 s)")
     p.add_argument("--hysteresis", type=float, default=EncoderConfig.hysteresis, metavar="STEPS",
                    help=f"quantiser noise gate in steps (default {EncoderConfig.hysteresis:g}; 0 = plain rounding)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
@@ -52,16 +51,16 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--stats", choices=[e.value for e in StatsEvery], default=StatsEvery.SECOND.value,
                    help="how often the analysis-by-synthesis report goes out: every frame, aggregated over each "
                         "second (default), or never")
-    p.add_argument("--zenoh-timestamps", action="store_true", help="put a Zenoh timestamp on every frames message "
-                   "(about 26 bytes each), so a decoder can measure the transport alone")
+    p.add_argument("--zenoh-timestamps", action="store_true", help="a Zenoh timestamp on each frames message (~26 B)")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
     p.add_argument("--scene", choices=("refresh", "once", "off"), default="refresh", help="the picture around the "
                    "face: sent once, and again when it changes lastingly (default), only once, or not (black)")
+    p.add_argument("--scene-budget", type=float, default=EncoderConfig.scene_budget_bps, metavar="BIT/S",
+                   help=f"long-run rate of the scene refreshes (default {EncoderConfig.scene_budget_bps:g})")
     p.add_argument("--no-analysis", action="store_true", help="skip the analysis-by-synthesis (nothing measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
-    p.add_argument("--linger", type=float, default=0.3, metavar="SECONDS",
-                   help="after the last frame, wait this long before leaving so late packets flush")
+    p.add_argument("--linger", type=float, default=0.3, metavar="S", help="wait S s after the last frame (flush)")
     p.add_argument("--record", metavar="FILE", help="write the dequantised parameters sent (.npz) at the end, "
                    "with each frame's source index, analysis-by-synthesis residual, timings and bytes")
     p.add_argument("--save-source", metavar="FILE",
@@ -116,7 +115,8 @@ def make_encoder(args, source, replay) -> Encoder:
     tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
-                           live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats))
+                           live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
+                           scene_budget_bps=args.scene_budget)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
