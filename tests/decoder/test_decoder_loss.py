@@ -8,27 +8,16 @@ from decoder.receiver import (INTRA_RETRY_S, RESEND_RETRY_S, RESEND_TRIES, Decod
                               Receiver)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
-from protocol.messages import InfoMessage, encode_message
-from protocol.parameter_coder import ParameterEncoder
 from protocol.session import Delivery
+from coded_walk import coded_walk
 
 PERIOD = 25 * 2          # 2 s of frames at 25 fps
 
 
 def stream(n, period=PERIOD, seed=1):
     """info bytes and n (frames message bytes, dequantised parameters) of a random walk, one frame each."""
-    info = InfoMessage.create(("jaw_drop",), (64, 48), 25.0, intra_period=period, texture_size=(0, 0),
-                              first_capture_ns=10**9)
-    enc = ParameterEncoder(info)
-    rng = np.random.default_rng(seed)
-    x = np.zeros(info.n_params)
-    out = []
-    for i in range(n):
-        x = x + rng.normal(0, 0.02, x.shape)
-        q = info.quantiser.quantise(x)
-        enc.add(q, 10**9 + 40_000_000 * i)
-        out.append((encode_message(enc.flush()), info.quantiser.dequantise(q)))
-    return encode_message(info), out
+    _, info, frames = coded_walk(("jaw_drop",), n, period, seed, sigma=0.02)
+    return info, frames
 
 
 def frames_msg(data, t):

@@ -6,9 +6,9 @@ from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Receiver,
                               TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
-from protocol.messages import InfoMessage, encode_message
-from protocol.parameter_coder import ParameterEncoder
+from protocol.messages import encode_message
 from protocol.session import Delivery, Presence
+from coded_walk import coded_walk
 
 EVENT_NAMES = {SetupNeeded: "setup", EpochStarted: "epoch", TextureArrived: "texture", SceneArrived: "scene",
                EncoderLeft: "gone"}
@@ -17,19 +17,8 @@ AUS = ("jaw_drop", "lip_stretcher")
 
 
 def session(period=10, epoch=None, n=40, seed=0):
-    """info bytes, [(frame bytes, dequantised params)] for n frames of a smooth random walk."""
-    info = InfoMessage.create(AUS, (64, 48), 25.0, intra_period=period, texture_size=(0, 0), epoch=epoch,
-                              first_capture_ns=1_000_000_000)
-    enc = ParameterEncoder(info)
-    rng = np.random.default_rng(seed)
-    x = np.zeros(info.n_params)
-    frames = []
-    for i in range(n):
-        x = x + rng.normal(0, 0.01, x.shape)
-        q = info.quantiser.quantise(x)
-        enc.add(q, 1_000_000_000 + 40_000_000 * i)
-        frames.append((encode_message(enc.flush()), info.quantiser.dequantise(q)))
-    return info, encode_message(info), frames
+    """info, info bytes, [(frame bytes, dequantised params)] for n frames of a smooth random walk."""
+    return coded_walk(AUS, n, period, seed, epoch=epoch)
 
 
 def d(kind, data, t=0.0):
