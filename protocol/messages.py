@@ -141,6 +141,13 @@ def _picture_size(size, what: str, none_allowed: bool) -> tuple[int, int]:
     return w, h
 
 
+def _set_image_data(obj, what: str) -> None:
+    """obj.data: the compressed image of a texture or scene, bytes within 1..MAX_TEXTURE_BYTES."""
+    _need(isinstance(obj.data, (bytes, bytearray)), f"{what} data must be bytes")
+    object.__setattr__(obj, "data", bytes(obj.data))
+    _need(1 <= len(obj.data) <= MAX_TEXTURE_BYTES, f"{what} of {len(obj.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+
+
 # ---- messages -----------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class InfoMessage:
@@ -244,15 +251,10 @@ class TextureMessage:
         _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention} (this "
               f"decoder draws {' and '.join(map(str, TEXTURE_CONVENTIONS))})")
         _need(self.codec in CODEC_NAMES, f"unknown texture codec {self.codec}")
-        _set_u(self, "width", 16, "texture width")
-        _set_u(self, "height", 16, "texture height")
-        _need(1 <= self.width <= MAX_TEXTURE_SIDE and 1 <= self.height <= MAX_TEXTURE_SIDE,
-              f"texture size {self.width}x{self.height} outside 1..{MAX_TEXTURE_SIDE}")
-        _need(self.width * self.height <= MAX_TEXTURE_PIXELS,
-              f"texture {self.width}x{self.height} passes the cap of {MAX_TEXTURE_PIXELS} pixels")
-        _need(isinstance(self.data, (bytes, bytearray)), "texture data must be bytes")
-        object.__setattr__(self, "data", bytes(self.data))
-        _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"texture of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+        w, h = _picture_size((self.width, self.height), "texture size", False)
+        object.__setattr__(self, "width", w)
+        object.__setattr__(self, "height", h)
+        _set_image_data(self, "texture")
 
     @property
     def codec_name(self) -> str:
@@ -289,9 +291,7 @@ class SceneMessage:
         values = tuple(_finite(v, "scene parameter", -MAX_SCENE_PARAM, MAX_SCENE_PARAM) for v in self.params)
         _need(1 <= len(values) <= 6 + MAX_AUS, f"{len(values)} scene parameters outside 1..{6 + MAX_AUS}")
         object.__setattr__(self, "params", tuple(float(np.float32(v)) for v in values))
-        _need(isinstance(self.data, (bytes, bytearray)), "scene data must be bytes")
-        object.__setattr__(self, "data", bytes(self.data))
-        _need(1 <= len(self.data) <= MAX_TEXTURE_BYTES, f"scene of {len(self.data)} bytes outside 1..{MAX_TEXTURE_BYTES}")
+        _set_image_data(self, "scene")
 
     @property
     def codec_name(self) -> str:
