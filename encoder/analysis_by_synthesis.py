@@ -133,9 +133,14 @@ class AnalysisBySynthesis:
     def synthesise(self, params) -> tuple[np.ndarray, np.ndarray]:
         """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, the face
         region: the model's filled outline)."""
+        _, frame, face = self._draw(params)
+        return frame, face
+
+    def _draw(self, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(projected vertices, the decoder's whole frame, the face region) for `params`."""
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         frame, _ = self.renderer.render(vertices, depth)
-        return frame, outline_mask(vertices, self.outline, (self.height, self.width))
+        return vertices, frame, outline_mask(vertices, self.outline, (self.height, self.width))
 
     def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
         """Render `params` and measure the residual against `source_rgb` over the face region (the model's
@@ -156,9 +161,7 @@ class AnalysisBySynthesis:
         """The whole frame the decoder draws for `params` against `source_rgb`: PSNR over the frame and outside
         the face's outline (the scene's part), and how many of the scene mesh's triangles the face's motion has
         folded over."""
-        vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
-        frame, _ = self.renderer.render(vertices, depth)
-        face = outline_mask(vertices, self.outline, (self.height, self.width))
+        vertices, frame, face = self._draw(params)
         folded = self.scene_mesh.folded(vertices) if self.scene_mesh is not None else 0
         return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face)
 
