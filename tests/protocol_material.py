@@ -1,5 +1,6 @@
-"""Shared material of the protocol tests (tests/protocol): session descriptions, random walks of quantised
-parameters, coded frames streams with the encoder's own account of every frame, and envelope resealing."""
+"""Shared material of the protocol tests (tests/protocol) and the decoder's receiving tests: session descriptions,
+random walks of quantised parameters, coded frames streams with the encoder's own account of every frame, a coded
+random walk one frame per message (`coded_walk`), and envelope resealing."""
 from __future__ import annotations
 
 import bisect
@@ -10,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.params import PAPER_AUS
-from protocol.messages import HEADER, FramesMessage, InfoMessage
+from protocol.messages import HEADER, FramesMessage, InfoMessage, encode_message
 from protocol.parameter_coder import CodedFrame, DecodedEntry, FrameKind, ParameterDecoder, ParameterEncoder
 
 T0 = 1_700_000_000_000_000_000           # the sessions' first capture time (Unix ns)
@@ -103,3 +104,23 @@ def reseal(data: bytes) -> bytes:
     if len(body) >= HEADER.size:
         struct.pack_into("<I", body, 6, len(body) - HEADER.size)
     return bytes(body) + struct.pack("<I", zlib.crc32(bytes(body)))
+
+
+WALK_T0 = 1_000_000_000                  # coded_walk's frame 0 capture time (ns)
+
+
+def coded_walk(aus, n, period, seed=0, sigma=0.01, epoch=None):
+    """(info, info bytes, [(frames message bytes, dequantised parameters)] for n frames): a random walk of
+    `sigma` per frame in every parameter, 64x48 at 25 fps, intra every `period` frames, no texture."""
+    info = InfoMessage.create(tuple(aus), (64, 48), 25.0, intra_period=period, texture_size=(0, 0), epoch=epoch,
+                              first_capture_ns=WALK_T0)
+    enc = ParameterEncoder(info)
+    rng = np.random.default_rng(seed)
+    x = np.zeros(info.n_params)
+    frames = []
+    for i in range(n):
+        x = x + rng.normal(0, sigma, x.shape)
+        q = info.quantiser.quantise(x)
+        enc.add(q, WALK_T0 + FRAME_NS * i)
+        frames.append((encode_message(enc.flush()), info.quantiser.dequantise(q)))
+    return info, encode_message(info), frames

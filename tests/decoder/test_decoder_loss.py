@@ -9,7 +9,7 @@ from decoder.receiver import (INTRA_RETRY_S, RESEND_RETRY_S, RESEND_TRIES, Decod
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.session import Delivery
-from coded_walk import coded_walk
+from protocol_material import coded_walk
 
 PERIOD = 25 * 2          # 2 s of frames at 25 fps
 

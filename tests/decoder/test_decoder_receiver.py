@@ -8,7 +8,7 @@ from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import encode_message
 from protocol.session import Delivery, Presence
-from coded_walk import coded_walk
+from protocol_material import coded_walk
 
 EVENT_NAMES = {SetupNeeded: "setup", EpochStarted: "epoch", TextureArrived: "texture", SceneArrived: "scene",
                EncoderLeft: "gone"}
