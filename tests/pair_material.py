@@ -33,3 +33,13 @@ def make_video(path, n, fps=50.0):
     for i in range(n):
         w.write(np.roll(base, i, axis=1))
     w.release()
+
+
+def count_video_frames(path) -> int:
+    """How many frames OpenCV reads from the video at `path`."""
+    cap = cv2.VideoCapture(str(path))
+    n = 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n

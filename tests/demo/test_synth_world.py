@@ -4,11 +4,11 @@ import os
 import subprocess
 import sys
 
-import cv2
 import numpy as np
 import pytest
 
 from common.param_file import load_track
+from pair_material import count_video_frames
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -25,12 +25,7 @@ def test_scene_writes_video_truth_and_flags(tmp_path):
     scene = np.load(tmp_path / "scene.npz")
     assert truth.params.shape[0] == 80 and tuple(truth.image_size) == (256, 256)
     assert str(scene["scene"]) == "occlusion" and scene["occluded"].sum() == 25 and scene["visible"].all()
-    cap = cv2.VideoCapture(str(tmp_path / "video.avi"))
-    n = 0
-    while cap.read()[0]:
-        n += 1
-    cap.release()
-    assert n == 80
+    assert count_video_frames(tmp_path / "video.avi") == 80
 
 
 def test_two_faces_scene_has_the_stranger(tmp_path):

@@ -13,7 +13,7 @@ import pytest
 from common.params import PAPER_AUS
 from child_process import PY, REPO, ChildProcess
 from encoder.codec import EncoderConfig
-from pair_material import H, W, make_track, make_video
+from pair_material import H, W, count_video_frames, make_track, make_video
 from protocol.quantiser import Quantiser
 from protocol.session import free_tcp_endpoint
 
@@ -328,12 +328,7 @@ def test_every_frame_of_a_file_is_decoded_from_the_first(tmp_path):
         assert rep["startup_ms"] > 0 and rep["frames_startup"] >= 1
         s, d = records_equal(tmp_path / "sent.npz", tmp_path / "dec.npz")
         assert s["source_index"].tolist() == list(range(75)) and d["seq"].tolist() == list(range(75))
-        cap = cv2.VideoCapture(str(tmp_path / "out.avi"))
-        count = 0
-        while cap.read()[0]:
-            count += 1
-        cap.release()
-        assert count == 75
+        assert count_video_frames(tmp_path / "out.avi") == 75
     finally:
         for p in procs:
             p.close()
