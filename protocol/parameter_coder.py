@@ -44,6 +44,11 @@ MAX_DEVIATION_MS = (1 << (MAX_EG_PREFIX + TIME_ORDER + 1)) - (1 << TIME_ORDER)  
 MS = 1_000_000                                    # ns
 
 
+def seq_at_or_after(seq: int, ref: int) -> bool:
+    """Whether 32-bit sequence number `seq` is `ref` or comes after it (serial-number order, RFC 1982)."""
+    return ((seq - ref) & MASK32) < 1 << 31
+
+
 class FrameKind(enum.Enum):
     """What a frame of a frames message is."""
 
@@ -406,7 +411,7 @@ class ParameterDecoder(_SessionCoding):
 
     def _note(self, seq: int, msg: FramesMessage, now) -> int:
         end = (seq + msg.count) & MASK32
-        if self._newest is None or ((end - self._newest) & MASK32) < 1 << 31:
+        if self._newest is None or seq_at_or_after(end, self._newest):
             self._newest, self._newest_at = end, now
         return seq
 
