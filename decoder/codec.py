@@ -29,6 +29,7 @@ from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, Fr
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage
+from protocol.parameter_coder import seq_at_or_after
 from protocol.session import Delivery, Presence
 
 TEXTURE_WAIT_S = 1.0     # longest a decoded frame waits for its epoch's declared texture (and scene) before it is
@@ -106,15 +107,13 @@ class Decoder:
         now = time.time() if now is None else now
         out = self._show(self.receiver.poll(now))
         if self._held and now - self._held[0][1] > TEXTURE_WAIT_S:
-            self.report.frames_drawn_before_texture += len(self._held)
-            out += self._release_held()              # the texture is late: show the face moving without it
+            out += self._release_held(before_setup=True)    # the texture is late: show the face moving without it
         return out
 
     def flush(self) -> list:
         """Everything the reorder buffer still holds (end of session), and any frame still held for the texture."""
         out = self._show(self.receiver.flush())
-        self.report.frames_drawn_before_texture += len(self._held)
-        return out + self._release_held()
+        return out + self._release_held(before_setup=True)
 
     def close(self) -> None:
         if self.animator is not None:
@@ -132,7 +131,10 @@ class Decoder:
         return a is not None and ((not a.textured and tuple(a.info.texture_size) != (0, 0))
                                   or (not a.has_scene and tuple(a.info.scene_size) != (0, 0)))
 
-    def _release_held(self) -> list:
+    def _release_held(self, before_setup: bool = False) -> list:
+        """Draw the held frames in their order; `before_setup`: without the setup they waited for (counted)."""
+        if before_setup:
+            self.report.frames_drawn_before_texture += len(self._held)
         out = []
         while self._held:
             shown = self._draw(self._held.popleft()[0])
@@ -152,8 +154,7 @@ class Decoder:
                     out.append(shown)
                 continue
             if isinstance(item, EpochStarted) and self.render:
-                self.report.frames_drawn_before_texture += len(self._held)
-                out += self._release_held()              # the old epoch's frames, with the old epoch's face
+                out += self._release_held(before_setup=True)    # the old epoch's frames, with its face
                 if self.animator is not None:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
@@ -182,7 +183,7 @@ class Decoder:
             return None
         rgb = mask = None
         nxt = self._next_scene
-        if nxt is not None and ((f.seq - nxt.first_seq) & 0xFFFFFFFF) < 0x80000000:
+        if nxt is not None and seq_at_or_after(f.seq, nxt.first_seq):
             self.animator.set_scene(nxt.image, nxt.params, nxt.number)
             self._next_scene = None
         if self.render:
