@@ -276,16 +276,21 @@ def extract_texture(image: np.ndarray, vertices, size=(256, 256),
         image = np.repeat(image[:, :, None], 3, axis=2)
     warp = normaliser(size, colour=True, convention=convention)
     values = np.clip(np.rint(warp.vector(image, vertices)), 0, 255).astype(np.uint8).reshape(-1, 3)
-    width, height = warp.size
-    texture = np.empty((height, width, 3), np.uint8)
     mask = warp.mask.copy()
-    if warp.n_pixels == 0:
-        texture[:] = 0
-        return texture, mask
+    return fill_around(values, mask), mask
+
+
+def fill_around(values: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """An (H, W, C) image whose pixels in `mask` are `values` (n, C), in the mask's raster order, and whose
+    other pixels take the value of the nearest masked pixel (so bilinear sampling at the face's border never
+    pulls in anything else); zeros when the mask is empty."""
+    out = np.zeros(mask.shape + values.shape[1:], values.dtype)
+    if not mask.any():
+        return out
     # label of the nearest masked pixel for every pixel (labels number the masked pixels in raster order,
     # which is exactly the mask order of `values`)
     _, labels = cv2.distanceTransformWithLabels((~mask).astype(np.uint8), cv2.DIST_L2, 5,
                                                 labelType=cv2.DIST_LABEL_PIXEL)
-    texture[:] = values[labels - 1]
-    texture[mask] = values
-    return texture, mask
+    out[:] = values[labels - 1]
+    out[mask] = values
+    return out

@@ -24,8 +24,8 @@ import numpy as np
 from common.projection import FaceShape
 from common.renderer import Renderer
 from decoder.animator import FaceAnimator
-from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Event, FramesMissing, IntraNeeded,  # noqa: F401
-                              Receiver, SceneArrived, SetupNeeded, TextureArrived)
+from decoder.receiver import (AppearanceArrived, DecodedFrame, EncoderLeft, EpochStarted, Event,  # noqa: F401
+                              FramesMissing, IntraNeeded, Receiver, SceneArrived, SetupNeeded, TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
 from protocol.messages import InfoMessage
@@ -60,8 +60,8 @@ class RenderedFrame:
 
 class Decoder:
     """Message bytes in (`decode`, or `deliver` for what a Zenoh subscription hands over), RenderedFrames and
-    events (SetupNeeded, EpochStarted, TextureArrived, SceneArrived, EncoderLeft, FramesMissing, IntraNeeded)
-    out, in the order they happen.
+    events (SetupNeeded, EpochStarted, TextureArrived, SceneArrived, AppearanceArrived, EncoderLeft, FramesMissing,
+    IntraNeeded) out, in the order they happen.
 
     `render=False` decodes the parameters without drawing (rgb and mask are None). Rendering belongs to the
     thread that made the Decoder: call it from one thread.
@@ -79,6 +79,7 @@ class Decoder:
         self.animator: FaceAnimator | None = None
         self._held: deque = deque()     # (DecodedFrame, held since) waiting for the epoch's texture
         self._next_scene: SceneArrived | None = None     # a refresh, drawn from its first frame on
+        self._next_appearance: AppearanceArrived | None = None     # an appearance model, drawn from its first frame on
         if self.render:
             with Renderer(64, 64, self.model) as r:      # the GL context and the face program, made now
                 r.render_params(FaceShape(self.model), np.zeros(12))
@@ -158,8 +159,10 @@ class Decoder:
                 if self.animator is not None:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
-                self._next_scene = None
+                self._next_scene = self._next_appearance = None
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
+            elif isinstance(item, AppearanceArrived) and self.animator is not None:
+                self._next_appearance = item     # frames before its first one are the old appearance's
             elif isinstance(item, (TextureArrived, SceneArrived)) and self.animator is not None:
                 if isinstance(item, TextureArrived):
                     self.animator.set_texture(item.texture, item.convention)
@@ -186,8 +189,12 @@ class Decoder:
         if nxt is not None and seq_at_or_after(f.seq, nxt.first_seq):
             self.animator.set_scene(nxt.image, nxt.params, nxt.number)
             self._next_scene = None
+        nxt = self._next_appearance
+        if nxt is not None and seq_at_or_after(f.seq, nxt.first_seq):
+            self.animator.set_appearance(nxt.model, nxt.number)
+            self._next_appearance = None
         if self.render:
-            rgb, mask = self.animator.draw(f.params)     # no face seen yet in this epoch (params None): blank
+            rgb, mask = self.animator.draw(f.params, f.appearance)     # no face seen yet (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())
         self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen, f.capture_time, shown.rendered_time)
         if self.report.first_rendered_intra is None and f.params is not None:

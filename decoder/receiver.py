@@ -1,4 +1,4 @@
-"""The decoder's receiving state machine: session setup (info, scene, texture), encoder epochs, the reorder buffer and
+"""The decoder's receiving state machine: session setup (info, scene, texture, appearance model), encoder epochs, the reorder buffer and
 the parameter decoder, turning samples from Zenoh into decoded frames in order (the decoder half of Fig. 1).
 
 Every sample is checked: a message that does not parse, that arrived on the wrong key, that belongs to a
@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.appearance import AppearanceModel
 from common.candide import default_model
 from decoder.jitter_buffer import ReorderBuffer
-from protocol.messages import (FramesMessage, InfoMessage, ProtocolError, SceneMessage, StatsMessage, TextureMessage,
-                               check_info, decode_message)
+from protocol.messages import (AppearanceMessage, FramesMessage, InfoMessage, ProtocolError, SceneMessage,
+                               StatsMessage, TextureMessage, check_info, decode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder
 from protocol.session import Delivery, Presence
 from protocol.texture import decode_texture
@@ -66,6 +67,16 @@ class SceneArrived:
 
 
 @dataclass(frozen=True)
+class AppearanceArrived:
+    """The current epoch's appearance model (common.appearance; None: withdrawn, the texture is drawn again),
+    in force from frame `first_seq` on; `number`: the epoch's model count (0 first)."""
+
+    model: AppearanceModel | None
+    number: int
+    first_seq: int
+
+
+@dataclass(frozen=True)
 class EncoderLeft:
     """The encoder's liveliness token went away (it closed, was killed, or the link went down)."""
 
@@ -87,7 +98,8 @@ class IntraNeeded:
     seq: int
 
 
-Event = SetupNeeded | EpochStarted | TextureArrived | SceneArrived | EncoderLeft | FramesMissing | IntraNeeded
+Event = (SetupNeeded | EpochStarted | TextureArrived | SceneArrived | AppearanceArrived | EncoderLeft | FramesMissing
+         | IntraNeeded)
 
 
 @dataclass
@@ -104,6 +116,7 @@ class DecodedFrame:
     capture_time: float               # Unix seconds (as coded; estimated from the frame period when unknown)
     recv_time: float                  # Unix seconds, when the message reached this process
     missing_before: int = 0
+    appearance: np.ndarray | None = None   # the frame's appearance coefficients (info appearance_modes of them)
 
 
 class Epoch:
@@ -115,6 +128,7 @@ class Epoch:
         self.coder = ParameterDecoder(info)
         self.texture = None            # RGB image, once the texture message came
         self.scene = None              # the latest SceneArrived
+        self.appearance = None         # the latest AppearanceArrived
         self.last_params = None
         self.last_time = (0, info.first_capture_ns)    # (seq, capture ns) of the last frame whose time is known
 
@@ -147,7 +161,8 @@ class Receiver:
         self._intra_asked: float | None = None   # when an intra frame was last asked for (None: decoding)
         self._now = 0.0
         self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_picture, SceneMessage: self._on_picture,
-                          FramesMessage: self._on_frames, StatsMessage: self._on_stats}
+                          AppearanceMessage: self._on_picture, FramesMessage: self._on_frames,
+                          StatsMessage: self._on_stats}
 
     # ---------------------------------------------------------------------------------------- intake
     def handle(self, d: Delivery | Presence) -> list:
@@ -222,7 +237,7 @@ class Receiver:
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
         pending = self._pending.pop(info.epoch, {})
         self._pending.clear()
-        for msg, fd in (pending.get(t) for t in (SceneMessage, TextureMessage) if t in pending):
+        for msg, fd in (pending.get(t) for t in (SceneMessage, TextureMessage, AppearanceMessage) if t in pending):
             self._set_picture(msg, fd)
         if ((info.texture_size != (0, 0) and TextureMessage not in pending)
                 or (info.scene_size != (0, 0) and SceneMessage not in pending)):
@@ -232,7 +247,7 @@ class Receiver:
             self._on_frames(msg, fd)
 
     def _on_picture(self, msg, d: Delivery) -> None:
-        """A texture or scene: kept for its epoch's info when that has not come yet (newest of each kind)."""
+        """A texture, scene or appearance model: kept for its epoch's info when that has not come yet (newest of each kind)."""
         if self.epoch is None or msg.epoch != self.epoch.id:
             self._pending.setdefault(msg.epoch, {})[type(msg)] = (msg, d)   # its info may still be on the way
             if len(self._pending) > 4:
@@ -242,6 +257,8 @@ class Receiver:
 
     def _set_picture(self, msg, d: Delivery) -> None:
         info = self.epoch.info
+        if isinstance(msg, AppearanceMessage):
+            return self._set_appearance(msg, d)
         if isinstance(msg, SceneMessage):
             if len(msg.params) != info.n_params:
                 return self._reject(d, f"a scene with {len(msg.params)} parameters for a session of {info.n_params}")
@@ -259,6 +276,25 @@ class Receiver:
         else:
             self.epoch.texture = image
             self._out.append(TextureArrived(image, msg.convention))
+
+    def _set_appearance(self, msg: AppearanceMessage, d: Delivery) -> None:
+        info, last = self.epoch.info, self.epoch.appearance
+        if msg.n_modes > info.appearance_modes:
+            return self._reject(d, f"an appearance model of {msg.n_modes} modes for a session of "
+                                   f"{info.appearance_modes} coefficients")
+        if last is not None and ((msg.number - last.number) & 0xFFFF) >= 0x8000:
+            return self._reject(d, f"appearance {msg.number} is older than appearance {last.number}")
+        if last is not None and msg.number == last.number:
+            return                                      # the same again (a query reply, a re-publication)
+        model = None
+        if not msg.withdrawn:
+            try:
+                model = AppearanceModel.from_picture(decode_texture(msg), msg.gains, msg.convention)
+            except ProtocolError as e:
+                return self._reject(d, str(e))
+        self.report.setup_bytes += len(d.data)
+        self.epoch.appearance = AppearanceArrived(model, msg.number, msg.first_seq)
+        self._out.append(self.epoch.appearance)
 
     def _on_stats(self, msg: StatsMessage, d: Delivery) -> None:
         if self.epoch is None:
@@ -350,9 +386,10 @@ class Receiver:
             except ProtocolError as e:
                 self._reject(d, str(e))
                 entries = [None] * msg.count
+            n = ep.info.n_params
             for j, entry in enumerate(entries):
                 seq = (r.seq + j) & 0xFFFFFFFF
-                params = ep.coder.dequantise(entry) if entry is not None else None
+                params = ep.coder.dequantise(entry) if entry is not None else None     # then the coefficients
                 frozen = params is None
                 if params is not None:
                     ep.last_params = params
@@ -366,6 +403,7 @@ class Receiver:
                     self.report.frames_face_lost += 1
                 capture = ep.capture_ns(seq, entry.capture_ns if entry is not None else None)
                 self.report.captured(capture * 1e-9)
-                out.append(DecodedFrame(seq, ep.id, params, frozen, lost,
+                out.append(DecodedFrame(seq, ep.id, None if params is None else params[:n], frozen, lost,
                                         entry is not None and entry.kind is FrameKind.INTRA, capture * 1e-9,
-                                        d.recv_time, r.missing if j == 0 else 0))
+                                        d.recv_time, r.missing if j == 0 else 0,
+                                        None if params is None or not ep.info.appearance_modes else params[n:]))

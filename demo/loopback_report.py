@@ -18,6 +18,16 @@ from common.quality import outline_mask, psnr, ssim
 from decoder.report import percentiles
 from encoder.analysis_by_synthesis import face_residual
 
+def _appearance_line(choice) -> str:
+    """What the encoder's rate-distortion choice of the appearance model measured (report.json 'appearance')."""
+    if not choice:
+        return "none declared"
+    if not choice["size"]:
+        return "none sent: no candidate gained enough within the budget"
+    return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}: +{choice['gain_db']:.2f} dB measured on "
+            f"the learning frames, ~{choice['rate_bps']:.0f} bit/s")
+
+
 REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",
                "socket_bitrate_bps", "texture_bytes", "setup_bytes", "startup_ms", "latency_ms", "psnr_db",
                "encoder_residual_psnr_db",
@@ -177,7 +187,9 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     refresh_bytes = int(sent["refresh_bytes"])
     scene_bytes = int(sent["scene_bytes"]) if "scene_bytes" in sent.files else 0
     scene_refresh_bytes = int(sent["scene_refresh_bytes"]) if "scene_refresh_bytes" in sent.files else 0
-    setup_bytes = int(sent["info_bytes"]) + int(sent["texture_bytes"]) + scene_bytes
+    appearance_bytes = int(sent["appearance_bytes"]) if "appearance_bytes" in sent.files else 0
+    # the one-time messages, amortised: info, texture, scene and the appearance model(s)
+    setup_bytes = int(sent["info_bytes"]) + int(sent["texture_bytes"]) + scene_bytes + appearance_bytes
     tracked = ~sent["lost"].astype(bool)
     loop = json.loads(str(sent["quality_loop"])) if "quality_loop" in sent.files else None
     flags = sent["flags"].astype(np.int64)
@@ -192,6 +204,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "texture_bytes": int(sent["texture_bytes"]),
         "setup_bytes": setup_bytes,
         "scene_bytes": scene_bytes,
+        "appearance_bytes": appearance_bytes,
+        "appearance": json.loads(str(sent["appearance_choice"])) if "appearance_choice" in sent.files else None,
         "latency_ms": dict(drep["latency_ms"]),
         "startup_ms": float(drep.get("startup_ms", 0.0)),
         "psnr_db": _stat(decoder_psnr),
@@ -404,7 +418,9 @@ def summary_table(report: dict, title: str = "") -> str:
                                         f"{r['duration_s']:.2f} s; {r['wire_bitrate_bps']:.0f} with our headers)"),
         ("bit rate on the socket", f"{r.get('socket_bitrate_steady_bps', 0):.0f} bit/s steady ("
                                    f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included)"),
-        ("texture / scene / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / {r['setup_bytes']}"),
+        ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
+                                                       f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}"),
+        ("appearance model", _appearance_line(r.get("appearance"))),
         ("texture / scene refreshes", f"{r['texture_refreshes']} / {r.get('scene_refreshes', 0)} ("
                                       f"{r['texture_refresh_bytes'] + r.get('scene_refresh_bytes', 0)} bytes; "
                                       f"params + refreshes {r['total_bitrate_bps']:.0f} bit/s)"),

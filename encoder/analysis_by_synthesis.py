@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.appearance import DrawnTexture
 from common.projection import FaceShape
 from common.fused_quality import box_figures, prepare as prepare_figures
 from common.quality import SSIM_RADIUS, outline_mask, psnr, psnr_from_mse, ssim_scale
@@ -104,7 +105,8 @@ def _residual(source_rgb, box, rendered_crop, mask_crop, min_face_pixels: int, s
 
 
 class AnalysisBySynthesis:
-    """Owns a Renderer at the source size with the decoder's texture; `compare(frame, p)` per frame.
+    """Owns a Renderer at the source size with the decoder's texture (the one-time texture, or the appearance
+    model's at each frame's coefficients: common.appearance.DrawnTexture); `compare(frame, p)` per frame.
 
     A Renderer belongs to the thread that made it, so make this object in the thread that calls compare().
     """
@@ -117,36 +119,60 @@ class AnalysisBySynthesis:
         self.ssim_scale = ssim_scale(self.width, self.height)
         prepare_figures()                  # compiled before the first frame, not during it
         self.renderer = Renderer(self.width, self.height, shape.model)
-        self.renderer.set_texture(decoded_texture)
+        self.texture = DrawnTexture(self.renderer)
+        self.texture.set_texture(decoded_texture)
         self.outline = shape.model.used_vertices()      # the vertices whose outline is the face region
         self.scene_mesh = None
 
     def set_texture(self, decoded_texture: np.ndarray) -> None:
         """A texture refresh: the decoder will use this texture from now on."""
-        self.renderer.set_texture(decoded_texture)
+        self.texture.set_texture(decoded_texture)
+
+    def set_appearance(self, model) -> None:
+        """The appearance model (common.appearance) the decoder draws with from now on; None: the texture."""
+        self.texture.set_appearance(model)
 
     def set_scene(self, decoded_scene: np.ndarray, mesh) -> None:
         """The scene the decoder draws behind the face from now on (its decoded image and its mesh)."""
         self.renderer.set_scene(decoded_scene, mesh)
         self.scene_mesh = mesh
 
-    def synthesise(self, params) -> tuple[np.ndarray, np.ndarray]:
-        """The decoder's whole frame for dequantised `params` (vector or FaceParams): (RGB frame, the face
-        region: the model's filled outline)."""
-        _, frame, face = self._draw(params)
+    def mse_with(self, texture: np.ndarray, source_rgb: np.ndarray, params) -> float:
+        """The mean squared error over the face region of the frame drawn for `params` with `texture` (RGB uint8
+        in the current texture convention) instead of the decoder's: what a candidate texture would give
+        (encoder.appearance_capture). The decoder's texture is drawn again afterwards."""
+        self.renderer.set_texture(texture)
+        try:
+            vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
+            region = self.renderer.render_region_rgba(vertices, depth)
+        finally:
+            self.texture.restore()
+        if region is None:
+            return math.nan
+        rgba, (rows, cols) = region
+        mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
+        d = rgba[..., :3][mask].astype(np.float32) - source_rgb[rows, cols][mask].astype(np.float32)
+        return float(np.mean(d * d)) if d.size else math.nan
+
+    def synthesise(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray]:
+        """The decoder's whole frame for dequantised `params` (vector or FaceParams) and appearance
+        coefficients: (RGB frame, the face region: the model's filled outline)."""
+        _, frame, face = self._draw(params, appearance)
         return frame, face
 
-    def _draw(self, params) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _draw(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(projected vertices, the decoder's whole frame, the face region) for `params`."""
+        self.texture.use(appearance)
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         frame, _ = self.renderer.render(vertices, depth)
         return vertices, frame, outline_mask(vertices, self.outline, (self.height, self.width))
 
-    def compare(self, source_rgb: np.ndarray, params) -> SynthesisResidual:
+    def compare(self, source_rgb: np.ndarray, params, appearance=None) -> SynthesisResidual:
         """Render `params` and measure the residual against `source_rgb` over the face region (the model's
         filled outline). Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are
         the decoder's (Renderer.render_region_rgba), and the residual over the region is that of the whole
         frame."""
+        self.texture.use(appearance)
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         f = self.ssim_scale
         region = self.renderer.render_region_rgba(vertices, depth, ssim_margin(f), align=f)
@@ -157,11 +183,11 @@ class AnalysisBySynthesis:
         mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
         return _residual(source_rgb, box, rgba, mask, self.min_face_pixels, f)
 
-    def compare_frame(self, source_rgb: np.ndarray, params) -> FrameResidual:
+    def compare_frame(self, source_rgb: np.ndarray, params, appearance=None) -> FrameResidual:
         """The whole frame the decoder draws for `params` against `source_rgb`: PSNR over the frame and outside
         the face's outline (the scene's part), and how many of the scene mesh's triangles the face's motion has
         folded over."""
-        vertices, frame, face = self._draw(params)
+        vertices, frame, face = self._draw(params, appearance)
         folded = self.scene_mesh.folded(vertices) if self.scene_mesh is not None else 0
         return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face)
 

@@ -1,9 +1,10 @@
 """The encoder half of Fig. 1 as a codec object: frames in, the protocol's messages out (paper Sec. II).
 
 `Encoder` owns the parameter feed (the AAM tracker of Sec. IV-VII, or a recorded track), the quantiser and
-the parameter coder, the one-time texture and scene (Sec. VI.C), the analysis-by-synthesis (Sec. II.A: it
-renders what the decoder will show), the QualityLoop and the SceneWatch, and acts on their verdicts itself. No
-Zenoh, no files.
+the parameter coder, the one-time texture and scene (Sec. VI.C), the appearance model learnt from the session's
+first seconds (Eq. 1, encoder.appearance_capture) and each frame's coefficients of it, the analysis-by-synthesis
+(Sec. II.A: it renders what the decoder will show), the QualityLoop and the SceneWatch, and acts on their
+verdicts itself. No Zenoh, no files.
 
     encoder = Encoder(frame_size, fps)
     for frame in frames:                      # RGB uint8 (H, W, 3)
@@ -27,12 +28,16 @@ from common.errors import InputError
 from common.param_file import ParamTrack
 from common.projection import FaceShape
 from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
+from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
+                                        AppearanceChoice, AppearanceLearner, CapturedAppearance, fit_coefficients,
+                                        withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
-from protocol.messages import MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage, encode_packet
+from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage,
+                               encode_packet)
 from protocol.parameter_coder import FrameKind, ParameterEncoder
 
 
@@ -64,6 +69,9 @@ class EncoderConfig:
     scene: bool = True                   # send the scene around the face (with the texture; False: black)
     scene_refresh: bool = True           # a new scene when the picture outside the face stays wrong
     scene_budget_bps: float | None = SCENE_BUDGET_BPS    # the refreshes' long-run rate (None: unlimited)
+    appearance_modes: int = APPEARANCE_MODES     # appearance coefficients a frame may carry (0: no appearance
+    #                                      model, the one-time texture throughout)
+    appearance_budget_bps: float = APPEARANCE_BUDGET_BPS     # the model (amortised) and its coefficients
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
@@ -73,6 +81,10 @@ class EncoderConfig:
             raise EncoderError(f"scene budget {self.scene_budget_bps} bit/s must be > 0")
         if not 1 <= int(self.bundle) <= MAX_BUNDLE:
             raise EncoderError(f"bundle of {self.bundle} frames outside 1..{MAX_BUNDLE}")
+        if not 0 <= int(self.appearance_modes) <= MAX_APPEARANCE_MODES:
+            raise EncoderError(f"{self.appearance_modes} appearance modes outside 0..{MAX_APPEARANCE_MODES}")
+        if not self.appearance_budget_bps > 0:
+            raise EncoderError(f"appearance budget {self.appearance_budget_bps} bit/s must be > 0")
         if self.intra_period is not None and not 1 <= int(self.intra_period) <= 65535:
             raise EncoderError(f"intra period {self.intra_period} outside 1..65535")
         if not self.hysteresis >= 0:
@@ -117,6 +129,13 @@ class Encoder:
         self.scene_refreshes: list[int] = []     # seq of the frames after which a new scene went out
         self.scene_refresh_bytes = 0
         self._scene_seq = 0                  # the frame the current scene went out with
+        self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
+        self.appearance_choice: AppearanceChoice | None = None   # what the last learning measured
+        self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
+        self.appearance_bytes = 0
+        self._learner: AppearanceLearner | None = None
+        self._appearance_number = 0          # the next appearance message's number
+        self._shape: FaceShape | None = None
         self.frames_in = 0
         self._coder: ParameterEncoder | None = None
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
@@ -183,7 +202,7 @@ class Encoder:
             t = time.perf_counter()
             image = report.image
             if self.analysis is not None and report.params is not None and image is not None:
-                r = self.analysis.compare(image, report.params)    # what the decoder draws, against the source
+                r = self.analysis.compare(image, report.params, report.appearance)   # what the decoder draws
                 report.residual = r if r.valid else None
             report.analysis_ms = (time.perf_counter() - t) * 1e3
             if self.quality_loop is not None and self.analysis is not None:
@@ -203,6 +222,11 @@ class Encoder:
                                      report.reinitialised, report.refreshed))
             report.total_ms = (time.perf_counter() - report._t0) * 1e3
             out.frames.append(report)
+        if self._learner is not None and self._learner.ready and self.analysis is not None:
+            packets = self._learn_appearance()
+            out.packets += packets
+            if out.frames and packets:
+                out.frames[-1].refresh_bytes += len(packets[0].data)
         self._to_analyse = []
         every = {StatsEvery.FRAME: 1, StatsEvery.SECOND: max(1, int(round(self.fps))), StatsEvery.OFF: 0}
         n = every[self.config.stats]
@@ -252,10 +276,11 @@ class Encoder:
             info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
                                       intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0),
                                       first_capture_ns=self._captured[first[0].index][0],
-                                      scene_size=self.frame_size if faces and cfg.scene else (0, 0))
+                                      scene_size=self.frame_size if faces and cfg.scene else (0, 0),
+                                      appearance_modes=cfg.appearance_modes if faces else 0)
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
-        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        shape = self._shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         self.info = info
         self._coder = ParameterEncoder(info, cfg.bundle)
         packets = [encode_packet(info)]
@@ -271,6 +296,8 @@ class Encoder:
                                                      info.epoch)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
+            if info.appearance_modes:
+                self._learner = AppearanceLearner(self.fps, info.appearance_modes, cfg.appearance_budget_bps)
             if cfg.analysis:
                 # the encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual; the
                 # loop learns its threshold from the session's first second of frames
@@ -287,24 +314,70 @@ class Encoder:
     def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> FrameReport:
         """Quantise (with the noise gate) and code one frame into the open frames message; the report waits
         for its analysis."""
-        quantiser = self.info.quantiser
+        appearance = None
         if f.params is None:
             coded = self._coder.add(None, capture_ns)
             self._q = None
             sent = None
         else:
-            x = np.asarray(f.params, float)
-            h = self.config.hysteresis
-            q = quantiser.quantise_hysteresis(x, self._q, h) if h > 0 else quantiser.quantise(x)
+            q, sent, appearance = self._quantise(f)
             coded = self._coder.add(q, capture_ns)
             self._q = q
-            sent = quantiser.dequantise(q)
         report = FrameReport(coded.seq, index, capture_ns, sent, coded.kind is FrameKind.INTRA, 0, 0, f.lost,
                              f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
-                             image=f.image, _t0=t0, relit=f.relit)
+                             image=f.image, _t0=t0, relit=f.relit, appearance=appearance)
         self._to_analyse.append(report)
         self._open.append(report)
         return report
+
+    def _quantise(self, f: FeedFrame):
+        """(q, the parameters p' sent, the appearance coefficients sent or None) of a frame with a face: the
+        parameters through the noise gate, then - at the geometry the decoder will have - the face's
+        coefficients of the appearance model in force (Eq. 8), zeros without one; the learning gets the face."""
+        quantiser, h, n = self.info.quantiser, self.config.hysteresis, self.info.n_params
+        x = np.zeros(self.info.n_coded)
+        x[:n] = f.params
+        if self._q is not None:
+            x[n:] = self._q[n:]                  # the coefficients stay until known (the gate keeps them)
+        gate = (lambda v: quantiser.quantise_hysteresis(v, self._q, h)) if h > 0 else quantiser.quantise
+        q = gate(x)
+        full = quantiser.dequantise(q)
+        sent = full[:n]
+        if not self.info.appearance_modes:
+            return q, sent, None
+        vertices = None
+        if f.image is not None and (self.appearance is not None or self._learner is not None):
+            vertices = self._shape.project(sent, *self.frame_size)
+        if self.appearance is not None and vertices is not None:
+            model = self.appearance.model
+            x[n:] = 0.0
+            x[n:n + model.n_modes] = fit_coefficients(model, f.image, vertices)
+            q = gate(x)                          # the parameters' part is the same as before
+            full = quantiser.dequantise(q)
+        elif self.appearance is None:
+            q[n:] = 0                            # no model in force: the coefficients mean nothing
+            full[n:] = 0.0
+        if self._learner is not None and vertices is not None:
+            self._learner.add(f.image, vertices, sent)
+        return q, sent, full[n:]
+
+    def _learn_appearance(self) -> list[Packet]:
+        """Once the learning has its frames: the appearance model chosen by rate-distortion, in force from the
+        next frame coded (here and at the decoder), or nothing when none is worth its bits."""
+        learner, self._learner = self._learner, None
+        captured, self.appearance_choice = learner.learn(self.texture.decoded, self.analysis.mse_with, self.info.epoch,
+                                                         self._appearance_number, self._coder.seq)
+        if captured is None:
+            return []
+        return self._send_appearance(captured)
+
+    def _send_appearance(self, captured: CapturedAppearance) -> list[Packet]:
+        self._appearance_number = (self._appearance_number + 1) & 0xFFFF
+        self.appearance = captured if captured.model is not None else None
+        self.analysis.set_appearance(captured.model)
+        self.appearance_bytes += len(captured.packet.data)
+        self.appearance_sent.append(captured.message.first_seq)
+        return [captured.packet]
 
     def _close_message(self) -> Packet:
         """The open frames message, its bytes counted on the frame that closed it."""
@@ -328,12 +401,20 @@ class Encoder:
         self.refreshes.append(report.seq)
         report.refreshed = True
         report.refresh_bytes += len(texture.packet.data)
-        return [texture.packet]
+        packets = [texture.packet]
+        if self.info.appearance_modes and self.texture is not None:
+            # the model was learnt against the old face: withdrawn (the new texture is drawn from the next
+            # frame on) and learnt again from the frames to come
+            if self.appearance is not None:
+                packets += self._send_appearance(withdrawal(self.info.epoch, self._appearance_number, self._coder.seq))
+                report.refresh_bytes += len(packets[-1].data)
+            self._learner = AppearanceLearner(self.fps, self.info.appearance_modes, self.config.appearance_budget_bps)
+        return packets
 
     def _check_scene(self, image, report: FrameReport) -> list[Packet]:
         """The whole frame's analysis-by-synthesis; a new scene cut from `image` at the parameters just sent when
         the SceneWatch says the picture outside the face has stayed wrong."""
-        frame = self.analysis.compare_frame(image, report.params)
+        frame = self.analysis.compare_frame(image, report.params, report.appearance)
         report.frame_psnr_db = frame.psnr_db
         if not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
             return []

@@ -37,9 +37,10 @@ class FrameReport:
     refreshed: bool = False              # a texture refresh went out after this frame
     frame_psnr_db: float = math.nan      # the whole frame's analysis-by-synthesis PSNR (NaN: not checked)
     scene_refreshed: bool = False        # a new scene went out after this frame
-    refresh_bytes: int = 0               # bytes of the texture and scene refreshes that went out after it
+    refresh_bytes: int = 0               # bytes of the texture, scene and appearance messages that went out after it
     stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
     relit: bool = False                  # the tracker learnt its texture modes again under a new light here
+    appearance: np.ndarray | None = None     # the appearance coefficients sent (dequantised; None: none declared)
     image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
     _t0: float = field(default=0.0, repr=False)
 

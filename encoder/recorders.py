@@ -28,12 +28,14 @@ class SendRecord:
     def __init__(self):
         self.seq: list[int] = []
         self.params: list[np.ndarray | None] = []
+        self.appearance: list[np.ndarray | None] = []
         self.rows: dict[str, list] = {k: [] for k in COLUMNS}
 
     def add(self, report: FrameReport) -> None:
         """One analysed frame (its figures only: the record keeps no image)."""
         self.seq.append(report.seq)
         self.params.append(report.params)
+        self.appearance.append(report.appearance)
         for k, v in (("source_index", report.source_index), ("capture_ns", report.capture_ns),
                      ("coded_bytes", report.coded_bytes), ("wire_bytes", report.wire_bytes),
                      ("psnr_db", report.psnr_db), ("ssim", report.ssim), ("energy", report.energy),
@@ -62,6 +64,17 @@ class SendRecord:
         extra["scene_refresh_seq"] = np.array(encoder.scene_refreshes, np.int64)
         extra["scene_refresh_bytes"] = np.int64(encoder.scene_refresh_bytes)
         extra["epoch"] = np.int64(info.epoch)
+        if info.appearance_modes:
+            none = np.full(info.appearance_modes, np.nan)
+            extra["appearance"] = np.array([none if a is None else a for a in self.appearance], float).reshape(
+                -1, info.appearance_modes)           # each frame's appearance coefficients sent
+        extra["appearance_seq"] = np.array(encoder.appearance_sent, np.int64)
+        extra["appearance_bytes"] = np.int64(encoder.appearance_bytes)
+        if encoder.appearance_choice is not None:
+            c = encoder.appearance_choice
+            extra["appearance_choice"] = np.array(json.dumps({"size": c.size, "modes": c.n_modes, "gain_db": c.gain_db,
+                                                              "rate_bps": c.rate_bps,
+                                                              "candidates": [list(x) for x in c.candidates]}))
         extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # the calling (loop's) thread
         if encoder.quality_loop is not None:
             extra["quality_loop"] = np.array(json.dumps(encoder.quality_loop.as_dict()))
@@ -98,6 +111,10 @@ class SentTotals:
         if encoder.refreshes:
             text += (f", {len(encoder.refreshes)} texture refreshes ({encoder.refresh_bytes} bytes, "
                      f"{rate(encoder.refresh_bytes):.0f} bit/s)")
+        if encoder.appearance is not None:
+            m = encoder.appearance.model
+            text += (f", an appearance model of {m.n_modes} modes at {m.size[0]}x{m.size[1]} ({encoder.appearance_bytes}"
+                     f" bytes)")
         if encoder.scene_refreshes:
             text += (f", {len(encoder.scene_refreshes)} new scenes ({encoder.scene_refresh_bytes} bytes, "
                      f"{rate(encoder.scene_refresh_bytes):.0f} bit/s)")

@@ -57,6 +57,14 @@ def build_parser() -> ArgumentParser:
                    "face: sent once, and again when it changes lastingly (default), only once, or not (black)")
     p.add_argument("--scene-budget", type=float, default=EncoderConfig.scene_budget_bps, metavar="BIT/S",
                    help=f"long-run rate of the scene refreshes (default {EncoderConfig.scene_budget_bps:g})")
+    p.add_argument("--appearance-modes", type=int, default=EncoderConfig.appearance_modes, metavar="K",
+                   help="appearance coefficients a frame may carry: after the first seconds the encoder learns the "
+                        "person's appearance model (PCA of the face texture) and sends it with up to K modes when "
+                        f"that measurably pays; 0: the one-time texture throughout (default "
+                        f"{EncoderConfig.appearance_modes})")
+    p.add_argument("--appearance-budget", type=float, default=EncoderConfig.appearance_budget_bps, metavar="BIT/S",
+                   help="what the appearance model (amortised over 60 s) and its coefficients may cost together "
+                        f"(default {EncoderConfig.appearance_budget_bps:g})")
     p.add_argument("--no-analysis", action="store_true", help="skip the analysis-by-synthesis (nothing measured)")
     p.add_argument("--wait-for-decoder", type=float, default=0.0, metavar="SECONDS",
                    help="wait up to SECONDS for a subscriber before the first frame (default: start at once)")
@@ -116,7 +124,8 @@ def make_encoder(args, source, replay) -> Encoder:
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
-                           scene_budget_bps=args.scene_budget)
+                           scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
+                           appearance_budget_bps=args.appearance_budget)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 

@@ -4,7 +4,7 @@ Paper Sec. II (model-based coding transmits animation parameters) and the MPEG-4
 the byte-level specification is protocol/README.md. Zenoh sessions live in protocol/session.py.
 """
 from protocol.keys import MessageKind, SessionKeys, session_keys
-from protocol.messages import (MAGIC, MAX_BUNDLE, VERSION, FramesMessage, InfoMessage, Packet, ProtocolError,
+from protocol.messages import (MAGIC, MAX_BUNDLE, VERSION, AppearanceMessage, FramesMessage, InfoMessage, Packet, ProtocolError,
                                SceneMessage, StatsMessage, TextureMessage, check_info, decode_message, encode_message,
                                encode_packet, message_type, new_epoch)
 from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder
@@ -12,7 +12,7 @@ from protocol.quantiser import Quantiser, QuantiserEntry
 
 __all__ = [
     "decode_message", "encode_message", "encode_packet", "ProtocolError", "check_info", "message_type", "new_epoch",
-    "InfoMessage", "TextureMessage", "SceneMessage", "FramesMessage", "StatsMessage", "Packet", "MessageKind", "MAGIC", "VERSION",
+    "InfoMessage", "TextureMessage", "SceneMessage", "AppearanceMessage", "FramesMessage", "StatsMessage", "Packet", "MessageKind", "MAGIC", "VERSION",
     "MAX_BUNDLE", "FrameKind", "ParameterEncoder", "ParameterDecoder", "Quantiser", "QuantiserEntry", "SessionKeys",
     "session_keys",
 ]

@@ -1,4 +1,5 @@
-"""Zenoh key expressions of a videophone session, `mbvp/<session>/info|texture|scene|frames|stats|alive|feedback`.
+"""Zenoh key expressions of a videophone session,
+`mbvp/<session>/info|texture|scene|appearance|frames|stats|alive|feedback`.
 
 The addressing of the wire protocol (protocol/README.md "Key expressions"); no paper section.
 """
@@ -20,6 +21,7 @@ class MessageKind(enum.Enum):
     INFO = "info"
     TEXTURE = "texture"
     SCENE = "scene"
+    APPEARANCE = "appearance"
     FRAMES = "frames"
     STATS = "stats"
 
@@ -30,7 +32,7 @@ class SessionNameError(InputError):
 
 @dataclass(frozen=True)
 class SessionKeys:
-    """The key expressions of one session: `info`, `texture`, `scene`, `frames`, `stats` carry messages; `alive` is
+    """The key expressions of one session: `info`, `texture`, `scene`, `appearance`, `frames`, `stats` carry messages; `alive` is
     the encoder's liveliness token; `feedback` the decoders' back channel; `all` matches every key of the
     session (for a catch-all subscriber)."""
 
@@ -38,6 +40,7 @@ class SessionKeys:
     info: str
     texture: str
     scene: str
+    appearance: str
     frames: str
     stats: str
     alive: str
@@ -48,8 +51,8 @@ class SessionKeys:
             raise SessionNameError(f"bad session name {name!r}: 1-64 letters, digits, '-', '_' or '.' "
                                    "(no / * $ ? # or spaces)")
         base = f"{PREFIX}/{name}"
-        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/scene", f"{base}/frames", f"{base}/stats",
-                   f"{base}/alive")
+        return cls(name, f"{base}/info", f"{base}/texture", f"{base}/scene", f"{base}/appearance", f"{base}/frames",
+                   f"{base}/stats", f"{base}/alive")
 
     @property
     def feedback(self) -> str:

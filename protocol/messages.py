@@ -1,8 +1,9 @@
-"""The wire messages (`info`, `texture`, `scene`, `frames`, `stats`) of protocol version 2 and their strict codec.
+"""The wire messages (`info`, `texture`, `scene`, `appearance`, `frames`, `stats`) of protocol version 2 and their
+strict codec.
 
-What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description, texture and scene
-image (the room around the face, Sec. VI.C) in a
-robust envelope (magic, version, type, length, CRC-32), then per frame (or per bundle of frames) a compact
+What a model-based coder transmits (paper Sec. II, Fig. 1): a one-time session description, texture, scene
+image (the room around the face, Sec. VI.C) and appearance model (the PCA texture model of Eq. 1, whose
+per-frame parameters ride with the animation parameters) in a robust envelope (magic, version, type, length, CRC-32), then per frame (or per bundle of frames) a compact
 message of a few bytes around the entropy-coded parameters, and once a second the encoder's report, both
 checked by a short CRC keyed by the session's epoch. Byte layouts: protocol/README.md.
 """
@@ -33,7 +34,8 @@ VERSION = 2
 TYPE_INFO = 1
 TYPE_TEXTURE = 2
 TYPE_SCENE = 3
-TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_SCENE: "scene"}
+TYPE_APPEARANCE = 4
+TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_SCENE: "scene", TYPE_APPEARANCE: "appearance"}
 
 # compact messages (frames, stats): the first byte has bit 7 set (an envelope starts with "M", 0x4D)
 COMPACT = 0x80
@@ -58,6 +60,8 @@ MAX_NAME = 64
 MAX_SCENE_PARAM = 1e6                 # |p| of a scene's capture parameters (the quantiser's limits are far below)
 MAX_AUS = 65
 MAX_SHAPE_UNITS = 64
+MAX_APPEARANCE_MODES = 16             # appearance coefficients a frame may carry
+MAX_GAIN = 1000.0                     # an appearance mode's gain (pixel value of one unit of its tile)
 MAX_FPS = 1000.0
 MAX_SHAPE_VALUE = 100.0
 MAX_STEP = 1000.0
@@ -168,6 +172,7 @@ class InfoMessage:
     first_capture_ns: int = 0         # capture time of frame 0 (Unix ns): the reference of the frames' times
     protocol_version: int = VERSION
     scene_size: tuple = (0, 0)        # (w, h) of the scene image that will be sent; (0, 0) = none
+    appearance_modes: int = 0         # appearance coefficients each frame carries after the parameters (0: none)
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
@@ -182,8 +187,11 @@ class InfoMessage:
         _need(len(shape) == len(self.shape_names), f"{len(shape)} shape values for {len(self.shape_names)} names")
         object.__setattr__(self, "shape", shape)
         _need(isinstance(self.quantiser, Quantiser), "quantiser must be a Quantiser")
-        _need(len(self.quantiser) == 6 + len(self.au_names),
-              f"quantiser has {len(self.quantiser)} rows for {6 + len(self.au_names)} parameters")
+        _set_u(self, "appearance_modes", 8, "appearance modes")
+        _need(self.appearance_modes <= MAX_APPEARANCE_MODES,
+              f"{self.appearance_modes} appearance modes (at most {MAX_APPEARANCE_MODES})")
+        _need(len(self.quantiser) == self.n_coded,
+              f"quantiser has {len(self.quantiser)} rows for {self.n_coded} coded values")
         for i, e in enumerate(self.quantiser.entries):
             _finite(e.step, f"quantiser step {i}", 0.0, MAX_STEP)
             _need(e.step > 0.0, f"quantiser step {i} is not positive ({e.step})")
@@ -213,22 +221,34 @@ class InfoMessage:
 
     @property
     def n_params(self) -> int:
+        """The animation parameters p' of a frame (pose and AUs: what the face's geometry needs)."""
         return 6 + len(self.au_names)
+
+    @property
+    def n_coded(self) -> int:
+        """The values coded per frame: the parameters, then the appearance coefficients."""
+        return self.n_params + self.appearance_modes
+
+    @property
+    def coded_names(self) -> tuple[str, ...]:
+        return self.names + tuple(f"appearance_{k + 1}" for k in range(self.appearance_modes))
 
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
                texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
-               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0)) -> "InfoMessage":
+               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0), appearance_modes=0) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
-        `step_scale`) unless `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
+        `step_scale`; `appearance_modes` coefficients after the parameters) unless `quantiser` is given; an intra
+        frame every 2 s unless `intra_period`."""
         model = model or default_model()
         au_names = tuple(au_names)
         if intra_period is None:
             intra_period = max(1, int(round(2.0 * float(fps))))
-        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale)
+        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale, appearance_modes)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
-                   int(intra_period), tuple(texture_size), int(first_capture_ns), scene_size=tuple(scene_size))
+                   int(intra_period), tuple(texture_size), int(first_capture_ns), scene_size=tuple(scene_size),
+                   appearance_modes=int(appearance_modes))
 
 
 @dataclass(frozen=True)
@@ -259,6 +279,11 @@ class TextureMessage:
     @property
     def codec_name(self) -> str:
         return CODEC_NAMES[self.codec]
+
+    @property
+    def picture_size(self) -> tuple[int, int]:
+        """(w, h) of the compressed image."""
+        return self.width, self.height
 
 
 @dataclass(frozen=True)
@@ -296,6 +321,67 @@ class SceneMessage:
     @property
     def codec_name(self) -> str:
         return CODEC_NAMES[self.codec]
+
+    @property
+    def picture_size(self) -> tuple[int, int]:
+        return self.width, self.height
+
+
+@dataclass(frozen=True)
+class AppearanceMessage:
+    """The person's appearance model (`mbvp/<session>/appearance`; common.appearance, the PCA texture model of
+    Eq. 1): one compressed picture of width x height tiles side by side, the mean texture then K modes, each mode
+    stored as 128 + mode / gain_k, in standard texture space of `convention`. From frame `first_seq` on, each
+    frame's first K appearance coefficients (info `appearance_modes`, after the parameters) weigh the modes and
+    the texture they make is drawn instead of the one-time texture; the others are 0. `number` counts the
+    epoch's models (0 first): a decoder keeps the newest. A model of size (0, 0) (no picture, K = 0) withdraws
+    the previous one: the one-time texture is drawn again from `first_seq` on."""
+
+    kind: ClassVar[MessageKind] = MessageKind.APPEARANCE
+    epoch: int
+    number: int
+    first_seq: int
+    codec: int                        # CODEC_WEBP or CODEC_JPEG; 0 with no picture
+    width: int                        # one tile's size (the model's textures)
+    height: int
+    gains: tuple                      # K float32 values, positive
+    data: bytes = b""
+    convention: int = int(CURRENT_CONVENTION)
+
+    def __post_init__(self):
+        _set_u(self, "epoch", 32, "epoch")
+        _set_u(self, "number", 16, "appearance number")
+        _set_u(self, "first_seq", 32, "appearance's first frame")
+        _set_u(self, "convention", 8, "texture convention")
+        _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention}")
+        gains = tuple(float(np.float32(_finite(g, "appearance gain", 0.0, MAX_GAIN))) for g in self.gains)
+        _need(all(g > 0 for g in gains), "appearance gains must be positive")
+        _need(len(gains) <= MAX_APPEARANCE_MODES, f"{len(gains)} appearance modes (at most {MAX_APPEARANCE_MODES})")
+        object.__setattr__(self, "gains", gains)
+        w, h = _picture_size((self.width, self.height), "appearance size", True)
+        object.__setattr__(self, "width", w)
+        object.__setattr__(self, "height", h)
+        if self.withdrawn:
+            _need(self.codec == 0 and not gains and self.data == b"",
+                  "an appearance of size 0x0 (a withdrawal) carries no codec, modes or picture")
+            return
+        _need(self.codec in CODEC_NAMES, f"unknown appearance codec {self.codec}")
+        _picture_size(self.picture_size, "appearance picture", False)
+        _set_image_data(self, "appearance")
+
+    @property
+    def withdrawn(self) -> bool:
+        """Whether this message withdraws the model (the one-time texture is drawn again)."""
+        return (self.width, self.height) == (0, 0)
+
+    @property
+    def n_modes(self) -> int:
+        return len(self.gains)
+
+    @property
+    def picture_size(self) -> tuple[int, int]:
+        """(w, h) of the compressed picture: K + 1 tiles side by side."""
+        return self.width * (self.n_modes + 1), self.height
 
 
 @dataclass(frozen=True)
@@ -405,7 +491,7 @@ _STATS_FIXED = (("psnr_mean_db", 0.01, 0.0, PSNR_MAX), ("psnr_min_db", 0.01, 0.0
                 ("encoder_ms_max", 0.01, 0.0, 655.35), ("iterations_mean", 0.01, 0.0, 655.35))
 
 
-Message = InfoMessage | TextureMessage | SceneMessage | FramesMessage | StatsMessage
+Message = InfoMessage | TextureMessage | SceneMessage | AppearanceMessage | FramesMessage | StatsMessage
 
 
 @dataclass(frozen=True)
@@ -459,9 +545,9 @@ def _str8(s: str) -> bytes:
 
 
 def _encode_info(m: InfoMessage) -> bytes:
-    out = [struct.pack("<BIHHdHHHQHH", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+    out = [struct.pack("<BIHHdHHHQHHB", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
                        m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns, m.scene_size[0],
-                       m.scene_size[1]),
+                       m.scene_size[1], m.appearance_modes),
            _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
     out += [_str8(n) for n in m.au_names]
     out.append(struct.pack("<B", len(m.shape_names)))
@@ -474,7 +560,7 @@ def _encode_info(m: InfoMessage) -> bytes:
 
 def _decode_info(payload: bytes) -> InfoMessage:
     r = _Reader(payload, "info")
-    version, epoch, w, h, fps, period, tw, th, first, sw, sh = r.unpack("BIHHdHHHQHH")
+    version, epoch, w, h, fps, period, tw, th, first, sw, sh, n_app = r.unpack("BIHHdHHHQHHB")
     _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
     model_id = r.string("model id")
     checksum = r.take(32).hex()
@@ -487,10 +573,11 @@ def _decode_info(payload: bytes) -> InfoMessage:
     for _ in range(n_su):
         shape_names.append(r.string("shape unit name"))
         shape.append(r.unpack("d")[0])
-    entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus)]
+    _need(n_app <= MAX_APPEARANCE_MODES, f"info declares {n_app} appearance modes (at most {MAX_APPEARANCE_MODES})")
+    entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus + n_app)]
     r.done()
     return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
-                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh))
+                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh), n_app)
 
 
 _TEXTURE_HEAD = struct.Struct("<IBBHH")
@@ -521,10 +608,28 @@ def _decode_scene(payload: bytes) -> SceneMessage:
     return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq)
 
 
+_APPEARANCE_HEAD = struct.Struct("<IHIBBHHB")   # epoch, number, first frame, convention, codec, width, height, K
+
+
+def _encode_appearance(m: AppearanceMessage) -> bytes:
+    return (_APPEARANCE_HEAD.pack(m.epoch, m.number, m.first_seq, m.convention, m.codec, m.width, m.height,
+                                  m.n_modes) + np.asarray(m.gains, "<f4").tobytes() + m.data)
+
+
+def _decode_appearance(payload: bytes) -> AppearanceMessage:
+    r = _Reader(payload, "appearance")
+    epoch, number, first_seq, convention, codec, w, h, k = r.unpack("IHIBBHHB")
+    _need(k <= MAX_APPEARANCE_MODES, f"appearance of {k} modes (at most {MAX_APPEARANCE_MODES})")
+    gains = np.frombuffer(r.take(4 * k), "<f4").astype(np.float64)
+    return AppearanceMessage(epoch, number, first_seq, codec, w, h, tuple(gains.tolist()), r.rest(), convention)
+
+
 _CODECS = {
     TYPE_INFO: (InfoMessage, _encode_info, _decode_info, MAX_INFO_PAYLOAD),
     TYPE_TEXTURE: (TextureMessage, _encode_texture, _decode_texture, _TEXTURE_HEAD.size + MAX_TEXTURE_BYTES),
     TYPE_SCENE: (SceneMessage, _encode_scene, _decode_scene, _SCENE_HEAD.size + 4 * (6 + MAX_AUS) + MAX_TEXTURE_BYTES),
+    TYPE_APPEARANCE: (AppearanceMessage, _encode_appearance, _decode_appearance,
+                      _APPEARANCE_HEAD.size + 4 * MAX_APPEARANCE_MODES + MAX_TEXTURE_BYTES),
 }
 _TYPE_OF = {cls: t for t, (cls, _, _, _) in _CODECS.items()}
 
@@ -600,8 +705,8 @@ def _decode_compact(data: bytes):
 
 
 def encode_message(msg) -> bytes:
-    """The bytes of a message object: an envelope (header + payload + CRC-32, README "Envelope") for info
-    and texture, the compact form for frames and stats."""
+    """The bytes of a message object: an envelope (header + payload + CRC-32, README "Envelope") for info,
+    texture, scene and appearance, the compact form for frames and stats."""
     if isinstance(msg, (FramesMessage, StatsMessage)):
         return _encode_compact(msg)
     t = _TYPE_OF.get(type(msg))

@@ -158,7 +158,7 @@ class _SessionCoding:
 
     def __init__(self, info: InfoMessage):
         self.info = info
-        self.n = info.n_params
+        self.n = info.n_coded
         self.quantiser = info.quantiser
         self.limits = [int(x) for x in info.quantiser.limits]
         self.weights = [e.predictor for e in info.quantiser.entries]
@@ -258,8 +258,9 @@ class ParameterEncoder(_SessionCoding):
         return self._count == 0 and (self._requested or self._pos + self.bundle > self.info.intra_period)
 
     def add(self, q, capture_ns: int) -> CodedFrame:
-        """Code one frame (`q`: integer vector of info.n_params values from Quantiser.quantise, or None when
-        the face is lost) captured at `capture_ns` (Unix ns) into the open message."""
+        """Code one frame (`q`: integer vector of info.n_coded values from Quantiser.quantise, the parameters then
+        the appearance coefficients, or None when the face is lost) captured at `capture_ns` (Unix ns) into the
+        open message."""
         if self._count >= MAX_BUNDLE:
             raise ValueError(f"a frames message holds at most {MAX_BUNDLE} frames: flush first")
         seq = self.seq
@@ -343,7 +344,7 @@ class ParameterEncoder(_SessionCoding):
         out = [int(x) for x in a]
         for i, (x, lim) in enumerate(zip(out, self.limits)):
             if abs(x) > lim:
-                raise ValueError(f"quantised {self.info.names[i]} = {x} outside +-{lim}")
+                raise ValueError(f"quantised {self.info.coded_names[i]} = {x} outside +-{lim}")
         return out
 
 
@@ -489,7 +490,8 @@ class ParameterDecoder(_SessionCoding):
         return out
 
     def dequantise(self, entry: DecodedEntry) -> np.ndarray | None:
-        """p' of a decoded frame (float64, bit-identical to the encoder's Quantiser.dequantise), or None."""
+        """p' of a decoded frame, then its appearance coefficients (float64, bit-identical to the encoder's
+        Quantiser.dequantise), or None."""
         return None if entry.q is None else self.quantiser.dequantise(entry.q)
 
     def _decode_intra(self, dec: RangeDecoder) -> list[int]:
@@ -509,4 +511,4 @@ class ParameterDecoder(_SessionCoding):
     def _check_range(self, q) -> None:
         for i, (x, lim) in enumerate(zip(q, self.limits)):
             if abs(x) > lim:
-                raise ProtocolError(f"decoded {self.info.names[i]} = {x} outside +-{lim}")
+                raise ProtocolError(f"decoded {self.info.coded_names[i]} = {x} outside +-{lim}")

@@ -24,6 +24,10 @@ TRANSLATION_LIMIT_PX = 2.0   # times max(W, H) pixels from the image centre
 AU_LIMIT = 4.0               # animation units beyond +-4 are meaningless for Candide
 
 MAX_LIMIT = 2 ** 24          # no quantised value needs more than 25 bits with its sign
+# Appearance coefficients (common.appearance) travel as integers: the encoder scales each mode so that one step
+# is the precision it wants (APPEARANCE_STEPS_PER_SIGMA steps per standard deviation of the coefficient).
+APPEARANCE_STEPS_PER_SIGMA = 8
+APPEARANCE_LIMIT = 8 * APPEARANCE_STEPS_PER_SIGMA    # +-8 standard deviations
 
 
 def translation_step(height: int, px: float = TRANSLATION_STEP_PX) -> float:
@@ -54,9 +58,11 @@ class Quantiser:
         self.limits.setflags(write=False)
 
     @classmethod
-    def default(cls, au_names, image_size, predictor: int = 5, step_scale: float = 1.0) -> "Quantiser":
-        """The default table for `au_names` in an image of `image_size` = (W, H); `step_scale` multiplies
-        every step (0.5: finer, ~4 dB more rendered PSNR for ~10-20 % more bits)."""
+    def default(cls, au_names, image_size, predictor: int = 5, step_scale: float = 1.0,
+                appearance_modes: int = 0) -> "Quantiser":
+        """The default table for `au_names` in an image of `image_size` = (W, H), then `appearance_modes` rows
+        of step 1 (the coefficients' scale is in the modes); `step_scale` multiplies every parameter's step
+        (0.5: finer, ~4 dB more rendered PSNR for ~10-20 % more bits)."""
         w, h = int(image_size[0]), int(image_size[1])
         k = float(step_scale)
         if not (np.isfinite(k) and 1e-3 <= k <= 1e3):
@@ -74,6 +80,7 @@ class Quantiser:
         for _ in au_names:
             step = AU_STEP * k
             rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(AU_LIMIT / step))), predictor, 3))
+        rows += [QuantiserEntry(1.0, APPEARANCE_LIMIT, predictor, 3)] * int(appearance_modes)
         return cls(rows)
 
     def __len__(self):

@@ -10,8 +10,8 @@ priority other than the default, `express`, a wildcard subscription, a timestamp
            Zenoh sends a lone message at once whether express or not (measured: the same latency).
            Best-effort instead on a datagram link (`datagram_link`: a UDP endpoint), see below.
   stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
-  info, texture, scene  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder epoch (a
-           texture or scene again on a refresh), ahead of any frame queued behind them, and a decoder cannot render
+  info, texture, scene, appearance  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder
+           epoch (a texture, scene or appearance model again on a refresh), ahead of any frame queued behind them, and a decoder cannot render
            without them, so they wait for room rather than vanish; also served by a queryable (late joiners fetch
            them).
   alive    a liveliness token declared by the encoder for its lifetime; decoders subscribe to it (with history)
@@ -68,7 +68,8 @@ CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_
 
 CLOSE_SETTLE_S = 0.1     # after a session's close, before the program goes on (closing_session)
 SETUP_RETRY = 0.5        # a decoder asks the queryables for its setup at most once per this many seconds
-SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE)   # the setup, in the order it is sent
+# the setup, in the order it is sent (the appearance model follows a few seconds later, or never)
+SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE, MessageKind.APPEARANCE)
 
 # On UDP a peer's Close may be lost: the other side notices it gone only when the lease runs out (Zenoh's
 # default 10 s), and until then does not connect again: 2 s (a keep-alive every 0.5 s on an idle link). A lost

@@ -16,7 +16,7 @@ from common.quality import psnr
 from common.texture_space import CURRENT_CONVENTION
 from common.warp import normaliser
 from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
-                               ProtocolError, SceneMessage, TextureMessage)
+                               AppearanceMessage, ProtocolError, SceneMessage, TextureMessage)
 
 TARGET_PSNR_DB = 38.0      # the texture's own PSNR (decoded vs original, over the mask)
 MAX_BYTES = 20_000         # size budget of the compressed texture
@@ -138,6 +138,21 @@ def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str = 
                         int(first_seq))
 
 
+def encode_appearance(picture: np.ndarray, epoch: int, number: int, first_seq: int, gains, codec: str = "webp",
+                      quality: int | None = None, mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
+                      max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION) -> AppearanceMessage:
+    """An AppearanceMessage of `picture` (common.appearance.AppearanceModel.picture: the mean and len(gains)
+    modes side by side) in force from frame `first_seq` on; the quality is chosen over `mask` (the picture's face
+    pixels) unless `quality` is given."""
+    h, w = np.shape(picture)[:2]
+    k = len(gains)
+    if w % (k + 1):
+        raise ValueError(f"an appearance picture {w} wide does not hold {k + 1} tiles")
+    codec_id, data = compress_picture(picture, codec, quality, mask, target_psnr, max_bytes, "appearance")
+    return AppearanceMessage(int(epoch), int(number), int(first_seq), codec_id, w // (k + 1), h,
+                             tuple(float(g) for g in gains), data, int(convention))
+
+
 # ---- bomb-proof decoding ------------------------------------------------------------------------
 def image_dimensions(codec: int, data: bytes) -> tuple[int, int]:
     """(width, height) from the compressed stream's own header, without decoding it. ProtocolError when
@@ -206,23 +221,25 @@ def _jpeg_dimensions(d: bytes) -> tuple[int, int]:
     raise ProtocolError("JPEG stream without a frame header (SOF) before its scan")
 
 
-def decode_texture(msg: TextureMessage | SceneMessage) -> np.ndarray:
-    """The texture's (or scene's) image as RGB uint8 (height, width, 3). The declared size is capped (the
-    message checks it), the stream's own header must declare the same size before anything is decoded, and the
-    decoded image must have it: no decompression bombs. Raises only ProtocolError."""
-    what = "scene" if isinstance(msg, SceneMessage) else "texture"
-    if msg.width * msg.height > MAX_TEXTURE_PIXELS or len(msg.data) > MAX_TEXTURE_BYTES:
-        raise ProtocolError(f"{what} {msg.width}x{msg.height} passes the caps")
+def decode_texture(msg: TextureMessage | SceneMessage | AppearanceMessage) -> np.ndarray:
+    """The texture's (scene's, appearance model's) picture as RGB uint8 (height, width, 3). The declared size is
+    capped (the message checks it), the stream's own header must declare the same size before anything is
+    decoded, and the decoded image must have it: no decompression bombs. Raises only ProtocolError."""
+    what = {SceneMessage: "scene", AppearanceMessage: "appearance"}.get(type(msg), "texture")
+    width, height = msg.picture_size
+    if width * height > MAX_TEXTURE_PIXELS or len(msg.data) > MAX_TEXTURE_BYTES:
+        raise ProtocolError(f"{what} {width}x{height} passes the caps")
+    if msg.codec not in CODEC_NAMES:
+        raise ProtocolError(f"{what} has no picture (codec {msg.codec})")
     w, h = image_dimensions(msg.codec, msg.data)
-    if (w, h) != (msg.width, msg.height):
-        raise ProtocolError(f"{CODEC_NAMES[msg.codec]} stream is {w}x{h}, the message declares "
-                            f"{msg.width}x{msg.height}")
+    if (w, h) != (width, height):
+        raise ProtocolError(f"{CODEC_NAMES[msg.codec]} stream is {w}x{h}, the message declares {width}x{height}")
     rgb = _decompress(msg.data)
     if rgb is None:
         raise ProtocolError(f"undecodable {CODEC_NAMES[msg.codec]} {what}")
-    if rgb.shape != (msg.height, msg.width, 3):
-        raise ProtocolError(f"decoded {what} is {rgb.shape[1]}x{rgb.shape[0]}, declared {msg.width}x{msg.height}")
+    if rgb.shape != (height, width, 3):
+        raise ProtocolError(f"decoded {what} is {rgb.shape[1]}x{rgb.shape[0]}, declared {width}x{height}")
     return rgb
 
 
-decode_scene = decode_texture     # the same bomb-proof path
+decode_scene = decode_appearance_picture = decode_texture     # the same bomb-proof path

@@ -28,7 +28,7 @@ def make_info(aus=PAPER_AUS, period=10, predictor=5, epoch=0x1234, fps=25.0, fir
 def walk(rng: np.random.Generator, n: int, info: InfoMessage, scale: float = 3.0, jumps: float = 0.0) -> list:
     """A random walk of quantised vectors within the limits, with occasional large jumps."""
     lim = info.quantiser.limits
-    q = np.zeros(info.n_params, np.int64)
+    q = np.zeros(info.n_coded, np.int64)
     out = []
     for _ in range(n):
         q = q + np.rint(rng.normal(size=q.shape) * scale).astype(np.int64)

@@ -1,56 +1,26 @@
 """encoder.Encoder and decoder.Decoder in one process, no Zenoh (the embedding API, Fig. 1): a synthetic sequence
 through both draws exactly the encoder's prediction; replays, face-lost frames, intra requests, the texture
 refresh after a lighting change, bad bytes at the decoder."""
-import math
 import time
 
 import cv2
 import numpy as np
 import pytest
 
-from common.params import FaceParams
-from common.projection import FaceShape
-from common.quality import outline_mask, psnr
+from common.quality import psnr
 from decoder import Decoder, RenderedFrame
 from decoder.codec import EncoderLeft, EpochStarted, SceneArrived, SetupNeeded, TextureArrived
 from encoder import Encoder, EncoderConfig
 from encoder.codec import StatsEvery
 from encoder.analysis_by_synthesis import Verdict, face_residual
-from encoder.tracker import InitialFit, TrackerConfig
+from encoder.tracker import TrackerConfig
 from protocol.keys import MessageKind
 from protocol.messages import FramesMessage, StatsMessage, decode_message
 from protocol.session import Presence
+from codec_material import outline, run_pair, truth_start
 from synthetic_material import synthetic_sequence
 
 SIZE, FRAMES = 256, 40
-
-
-def truth_start(truth) -> InitialFit:
-    return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
-                      np.asarray(truth.shape, float))
-
-
-def outline(enc: Encoder, shown: RenderedFrame) -> np.ndarray:
-    """The face region a viewer sees of a decoded frame: the filled outline of the model the decoder drew."""
-    shape = FaceShape(au_names=enc.info.au_names, su_names=enc.info.shape_names, sigma=enc.info.shape)
-    return outline_mask(shape.project(shown.frame.params, SIZE, SIZE), shape.model.used_vertices(), (SIZE, SIZE))
-
-
-def run_pair(frames, encoder: Encoder, decoder: Decoder):
-    """Every frame through encoder.process and its packets through decoder.decode, in order: (encoder reports
-    by seq, rendered frames, decoder events, packets)."""
-    reports, rendered, events, packets = {}, [], [], []
-    for frame in frames:
-        out = encoder.process(frame)
-        packets += out.all_packets
-        for report in out.frames:
-            reports[report.seq] = report
-        for packet in out.all_packets:
-            for item in decoder.decode(packet.data, packet.kind):
-                (rendered if isinstance(item, RenderedFrame) else events).append(item)
-    for item in decoder.flush():
-        (rendered if isinstance(item, RenderedFrame) else events).append(item)
-    return reports, rendered, events, packets
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +79,7 @@ def test_a_replayed_track_codes_its_quantised_rows_and_a_lost_face_freezes_the_p
     track = truth.__class__(truth.names, truth.params.copy(), truth.shape_names, truth.shape, truth.vertices,
                             truth.image_size, truth.fps, {"lost": np.zeros(FRAMES, bool)})
     track.tracker["lost"][10] = True
-    plain = EncoderConfig(hysteresis=0.0)             # plain rounding: the decoder gets round(x / step) * step
+    plain = EncoderConfig(hysteresis=0.0, appearance_modes=0)   # plain rounding: the decoder gets round(x / step) * step
     with Encoder((SIZE, SIZE), truth.fps, plain, replay=track) as enc, Decoder() as dec:
         reports, rendered, _, _ = run_pair(frames, enc, dec)
     q = enc.info.quantiser

@@ -15,8 +15,8 @@ sys.path[:0] = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "
                 os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")]
 
 from common.params import PAPER_AUS  # noqa: E402
-from protocol.messages import (CODEC_JPEG, VERSION, InfoMessage, SceneMessage, StatsMessage,  # noqa: E402
-                               TextureMessage, encode_message)
+from protocol.messages import (CODEC_JPEG, VERSION, AppearanceMessage, InfoMessage, SceneMessage,  # noqa: E402
+                               StatsMessage, TextureMessage, encode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder  # noqa: E402
 from protocol_material import nominal_ns  # noqa: E402
 
@@ -87,13 +87,19 @@ def info_fields(m: InfoMessage) -> dict:
                            "predictor": e.predictor, "intra_order": e.intra_order} for e in m.quantiser.entries],
             "image_size": list(m.image_size), "fps": m.fps, "intra_period": m.intra_period,
             "texture_size": list(m.texture_size), "first_capture_ns": m.first_capture_ns,
-            "scene_size": list(m.scene_size)}
+            "scene_size": list(m.scene_size), "appearance_modes": m.appearance_modes}
+
+
+def appearance_fields(m: AppearanceMessage) -> dict:
+    return {"epoch": m.epoch, "number": m.number, "first_seq": m.first_seq, "convention": m.convention,
+            "codec": m.codec, "width": m.width, "height": m.height, "gains": list(m.gains), "data_hex": m.data.hex()}
 
 
 def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
     """Code `messages` (lists of frame rows as in SINGLE/BUNDLED) and decode them back; the vectors of each."""
     rng = np.random.default_rng(seed)
-    q = info.quantiser.quantise([0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1])
+    start = [0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1, 12.0, -7.0]
+    q = info.quantiser.quantise(start[:info.n_coded])
     enc, dec = ParameterEncoder(info, bundle), ParameterDecoder(info)
     out, frames, k = [], [], 0
     for rows in messages:
@@ -131,13 +137,20 @@ def main():
     info = InfoMessage.create(PAPER_AUS, (512, 384), 25.0, ("head_height", "mouth_width"), (0.0625, -0.125),
                               intra_period=12, epoch=0x0A1B2C3D, first_capture_ns=T0, scene_size=(8, 8))
     info24 = InfoMessage.create(PAPER_AUS, (640, 480), 24.0, intra_period=12, texture_size=(0, 0),
-                                epoch=0x5EED0002, first_capture_ns=T1)
+                                epoch=0x5EED0002, first_capture_ns=T1, appearance_modes=2)
     tiny = np.zeros((8, 8, 3), np.uint8)
     tiny[2:6, 2:6] = (255, 128, 0)
     jpeg = cv2.imencode(".jpg", tiny, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg, 2)
     scene = SceneMessage(info.epoch, 1, CODEC_JPEG, 8, 8, (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6, jpeg,
                          first_seq=250)
+    tiles = np.zeros((8, 16, 3), np.uint8)          # a mean and one mode (128 + mode / gain)
+    tiles[:, :8] = (200, 150, 120)
+    tiles[:, 8:] = 128
+    tiles[2:6, 10:14] = (160, 140, 130)
+    tiles_jpeg = cv2.imencode(".jpg", tiles, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    appearance = AppearanceMessage(info24.epoch, 0, 120, CODEC_JPEG, 8, 8, (0.25,), tiles_jpeg, 2)
+    withdrawal = AppearanceMessage(info24.epoch, 1, 600, 0, 0, 0, ())
     stats = StatsMessage(seq=24, frames=25, measured=23, lost=2, reinitialised=1, refreshed=0, psnr_mean_db=34.56,
                          psnr_min_db=29.1, ssim_mean=0.9375, encoder_ms_p50=3.25, encoder_ms_max=12.5,
                          iterations_mean=4.2).signed(info.epoch)
@@ -159,6 +172,8 @@ def main():
                   "fields": {"epoch": scene.epoch, "number": scene.number, "codec": scene.codec, "width": scene.width,
                              "height": scene.height, "params": list(scene.params), "data_hex": scene.data.hex(),
                              "first_seq": scene.first_seq}},
+        "appearance": {"hex": encode_message(appearance).hex(), "fields": appearance_fields(appearance)},
+        "appearance_withdrawn": {"hex": encode_message(withdrawal).hex(), "fields": appearance_fields(withdrawal)},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),

@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.params import PAPER_AUS
-from protocol import (FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage, decode_message,
+from protocol import (AppearanceMessage, FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage, decode_message,
                       encode_message)
-from protocol.texture import decode_texture, encode_scene, encode_texture
+from protocol.texture import decode_texture, encode_appearance, encode_scene, encode_texture
 from protocol_material import code, make_info, reseal, walk
 
 N_MESSAGES = 60_000        # decode_message on mutated messages of every kind
@@ -101,8 +101,8 @@ class Walker:
 
 
 def valid_messages(info, streams):
-    """The two textures, and valid messages of every kind: two infos, the textures, a scene, frames, a stats
-    report."""
+    """The two textures, and valid messages of every kind: three infos (one with appearance coefficients), the
+    textures, a scene, an appearance model and its withdrawal, frames, a stats report."""
     tex = np.zeros((32, 32, 3), np.uint8)
     tex[8:24, 8:24] = (200, 120, 90)
     textures = [encode_texture(tex, 77, quality=80), encode_texture(tex, 77, codec="jpeg", quality=80)]
@@ -110,7 +110,17 @@ def valid_messages(info, streams):
     report = StatsMessage.of([(k, 30.0 + k, 0.9, 3.0, 5, k == 3, False) for k in range(25)]).signed(77)
     other = make_info(aus=(), shape_names=("head_height",), shape=(0.25,))
     scene = encode_scene(tex, 77, 2, np.linspace(-0.5, 0.5, info.n_params), quality=60)
-    return textures, [info, other] + textures + [scene] + frames + [report]
+    with_appearance = make_info(appearance_modes=3)
+    appearance = [appearance_message(), AppearanceMessage(77, 3, 40, 0, 0, 0, ())]
+    return textures, [info, other, with_appearance] + textures + [scene] + appearance + frames + [report]
+
+
+def appearance_message() -> AppearanceMessage:
+    """A 16x16 appearance model of 2 modes (a 48x16 picture)."""
+    picture = np.full((16, 48, 3), 128, np.uint8)
+    picture[:, :16] = (190, 140, 110)
+    picture[4:12, 20:28] = (150, 130, 120)
+    return encode_appearance(picture, 77, 0, 25, (0.5, 0.25), quality=70)
 
 
 def check_entries(info, msg, seq, entries):
@@ -252,6 +262,23 @@ def test_texture_decoder_raises_only_protocol_error():
     assert rejected > 0 and decoded > 0
     for t in textures:
         assert decode_texture(decode_message(encode_message(t))).shape == (32, 32, 3)
+
+
+def test_appearance_picture_decoder_raises_only_protocol_error():
+    good = appearance_message()
+    rng = np.random.default_rng(6)
+    decoded = rejected = 0
+    for k in range(N_TEXTURES // 4):
+        try:
+            msg = AppearanceMessage(good.epoch, good.number, good.first_seq, good.codec, good.width, good.height,
+                                    good.gains[:2 - (k % 7 == 0)], mutate(rng, good.data))
+            img = decode_texture(decode_message(encode_message(msg)))
+            assert img.shape == (16, 48, 3) and img.dtype == np.uint8
+            decoded += 1
+        except ProtocolError:
+            rejected += 1
+    assert rejected > 0 and decoded > 0
+    assert decode_texture(decode_message(encode_message(good))).shape == (16, 48, 3)
 
 
 def test_the_fuzzing_feeds_at_least_10_5_inputs_to_the_v2_decoders():

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from protocol import (VERSION, FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder,
+from protocol import (VERSION, AppearanceMessage, FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder,
                       ProtocolError, SceneMessage, StatsMessage, TextureMessage, check_info, decode_message,
                       encode_message)
 from protocol.quantiser import Quantiser, QuantiserEntry
@@ -31,7 +31,7 @@ def info_from_fields(f) -> InfoMessage:
     return InfoMessage(f["epoch"], f["model_id"], f["model_checksum"], tuple(f["au_names"]), tuple(f["shape_names"]),
                        tuple(float.fromhex(h) for h in f["shape_hex"]), q, tuple(f["image_size"]), f["fps"],
                        f["intra_period"], tuple(f["texture_size"]), f["first_capture_ns"], f["protocol_version"],
-                       tuple(f["scene_size"]))
+                       tuple(f["scene_size"]), f["appearance_modes"])
 
 
 def test_version(golden):
@@ -63,6 +63,20 @@ def test_scene_both_ways(golden):
     assert encode_message(msg).hex() == g["hex"]
     back = decode_message(bytes.fromhex(g["hex"]))
     assert back == msg and back.first_seq == 250 and decode_scene(back).shape == (f["height"], f["width"], 3)
+
+
+@pytest.mark.parametrize("name", ["appearance", "appearance_withdrawn"])
+def test_appearance_both_ways(golden, name):
+    g, f = golden[name], golden[name]["fields"]
+    msg = AppearanceMessage(f["epoch"], f["number"], f["first_seq"], f["codec"], f["width"], f["height"],
+                            tuple(f["gains"]), bytes.fromhex(f["data_hex"]), f["convention"])
+    assert encode_message(msg).hex() == g["hex"]
+    back = decode_message(bytes.fromhex(g["hex"]))
+    assert back == msg
+    if name == "appearance":
+        assert back.picture_size == (16, 8) and decode_texture(back).shape == (8, 16, 3)
+    else:
+        assert back.withdrawn and back.n_modes == 0
 
 
 def test_stats_both_ways(golden):

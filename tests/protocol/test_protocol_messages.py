@@ -81,10 +81,10 @@ def test_info_payload_layout():
     info = make_info()
     data = encode_message(info)
     p = data[HEADER.size:-4]
-    assert struct.unpack_from("<BIHHdHHHQHH", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256, info.first_capture_ns,
-                                                     0, 0)
-    assert p[35] == len(info.model_id) and p[36:36 + p[35]] == info.model_id.encode()
-    assert p[36 + p[35]:68 + p[35]].hex() == info.model_checksum
+    assert struct.unpack_from("<BIHHdHHHQHHB", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256,
+                                                      info.first_capture_ns, 0, 0, 0)
+    assert p[36] == len(info.model_id) and p[37:37 + p[36]] == info.model_id.encode()
+    assert p[37 + p[36]:69 + p[36]].hex() == info.model_checksum
     assert data[:10] == b"MBVP\x02\x01" + struct.pack("<I", len(p)) and len(data) == OVERHEAD + len(p)
 
 
@@ -102,7 +102,7 @@ V1_FRAME = bytes.fromhex("4d425650010319000000010000003d2c1b0a005a8c38fe9c971700
     (lambda d: b"MBVQ" + d[4:], "bad magic"),
     (lambda d: d[:4] + b"\x01" + d[5:], "unknown protocol version 1"),
     (lambda d: d[:4] + b"\x03" + d[5:], "unknown protocol version 3"),
-    (lambda d: d[:5] + b"\x04" + d[6:], "unknown message type 4"),      # v1's stats type is no envelope type
+    (lambda d: d[:5] + b"\x05" + d[6:], "unknown message type 5"),      # no envelope has type 5
     (lambda d: d[:5] + b"\x09" + d[6:], "unknown message type 9"),
     (lambda d: d + b"\x00", "1 trailing bytes after the texture"),
     (lambda d: d[:-5] + bytes([d[-5] ^ 1]) + d[-4:], "CRC mismatch in texture"),
@@ -161,7 +161,7 @@ def test_info_out_of_range_values(offset, raw, reason):
 def test_info_absurd_counts_and_names():
     info = make_info(shape_names=(), shape=())
     data = encode_message(info)
-    n_off = HEADER.size + 35 + 1 + len(info.model_id) + 32     # the AU count byte
+    n_off = HEADER.size + 36 + 1 + len(info.model_id) + 32     # the AU count byte
     assert data[n_off] == 6
     with pytest.raises(ProtocolError, match="200 AUs"):
         decode_message(reseal(data[:n_off] + b"\xc8" + data[n_off + 1:]))
@@ -338,7 +338,8 @@ def test_key_expressions():
         "mbvp/room-1.a_b/info", "mbvp/room-1.a_b/texture", "mbvp/room-1.a_b/scene", "mbvp/room-1.a_b/frames",
         "mbvp/room-1.a_b/stats", "mbvp/room-1.a_b/alive")
     assert k.all == "mbvp/room-1.a_b/**" and k.kind_of("mbvp/room-1.a_b/frames") is MessageKind.FRAMES
-    assert [k.key(kind) for kind in MessageKind] == [k.info, k.texture, k.scene, k.frames, k.stats]
+    assert [k.key(kind) for kind in MessageKind] == [k.info, k.texture, k.scene, k.appearance, k.frames, k.stats]
+    assert k.appearance == "mbvp/room-1.a_b/appearance"
     assert k.kind_of("mbvp/other/frames") is None
     for bad in ("", "a/b", "a*", "a b", "$x", "x?", "#", "..", "x" * 65):
         with pytest.raises(SessionNameError):

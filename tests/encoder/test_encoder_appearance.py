@@ -1,0 +1,107 @@
+"""The appearance model in the stream (issue 15 item 3): learnt by the encoder from the session's first seconds,
+chosen by measured rate-distortion, sent once, its coefficients coded with every frame; the decoder draws exactly
+what the encoder's analysis-by-synthesis measured, and the face it shows follows what the one-time texture cannot
+(here a light that brightens and dims)."""
+import numpy as np
+import pytest
+
+from common.appearance import AppearanceModel
+from decoder.codec import AppearanceArrived
+from encoder import Encoder, EncoderConfig
+from encoder.analysis_by_synthesis import face_residual
+from encoder.appearance_capture import LEARN_S, AppearanceLearner, _pca
+from encoder.tracker import TrackerConfig
+from decoder import Decoder
+from protocol.keys import MessageKind
+from protocol.messages import AppearanceMessage, decode_message
+from synthetic_material import synthetic_sequence
+from codec_material import outline, run_pair, truth_start
+
+SIZE, FRAMES = 256, 160
+
+
+def flickering(frames):
+    """The frames under a light whose gain swings by +-25 % with a period of 23 frames."""
+    gain = 1.0 + 0.25 * np.sin(2.0 * np.pi * np.arange(len(frames)) / 23.0)
+    return [np.clip(f * g, 0, 255).astype(np.uint8) for f, g in zip(frames, gain)]
+
+
+def pair(frames, truth, modes):
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=modes)
+    with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
+        reports, rendered, events, packets = run_pair(frames, enc, dec)
+        worst = max(abs(face_residual(frames[reports[r.frame.seq].source_index], r.rgb, outline(enc, r)).psnr_db
+                        - reports[r.frame.seq].psnr_db) for r in rendered)
+        return enc, reports, rendered, events, packets, worst
+
+
+@pytest.fixture(scope="module")
+def flicker():
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    frames = flickering(frames)
+    return frames, truth, pair(frames, truth, 4), pair(frames, truth, 0)
+
+
+def test_the_model_is_sent_once_learnt_and_the_decoder_draws_what_the_encoder_measured(flicker):
+    frames, truth, (enc, reports, rendered, events, packets, worst), _ = flicker
+    learnt_at = int(round(LEARN_S * truth.fps))
+    sent = [decode_message(p.data) for p in packets if p.kind is MessageKind.APPEARANCE]
+    assert len(sent) == 1 and isinstance(sent[0], AppearanceMessage) and sent[0].number == 0
+    model = sent[0]
+    assert enc.info.appearance_modes == 4 and 1 <= model.n_modes <= 4
+    assert model.first_seq == enc.appearance_sent[0] and learnt_at <= model.first_seq <= learnt_at + 2
+    arrived = [e for e in events if isinstance(e, AppearanceArrived)]
+    assert len(arrived) == 1 and arrived[0].first_seq == model.first_seq
+    assert np.array_equal(arrived[0].model.modes, enc.appearance.model.modes)     # the decoder's copy = the encoder's
+    # before the model: zeros; from its first frame: coefficients, and the decoder's picture is the prediction
+    coeffs = {r.frame.seq: r.frame.appearance for r in rendered}
+    assert all(not np.any(coeffs[s]) for s in coeffs if s < model.first_seq)
+    assert np.mean([np.any(coeffs[s][:model.n_modes]) for s in coeffs if s >= model.first_seq]) > 0.8
+    assert all(np.array_equal(coeffs[s], reports[s].appearance) for s in coeffs)
+    assert worst == 0.0
+
+
+def test_the_model_follows_a_changing_light_that_the_one_time_texture_cannot(flicker):
+    frames, truth, (enc, reports, *_), (plain, plain_reports, *_) = flicker
+    first = enc.appearance_sent[0]
+    with_model = np.mean([reports[s].psnr_db for s in reports if s >= first])
+    without = np.mean([plain_reports[s].psnr_db for s in plain_reports if s >= first])
+    assert with_model > without + 3.0, (with_model, without)
+    c = enc.appearance_choice
+    assert c.gain_db > 3.0 and c.rate_bps <= enc.config.appearance_budget_bps
+    assert plain.info.appearance_modes == 0 and plain.appearance_choice is None
+
+
+def test_a_steady_face_the_texture_already_shows_gets_no_model():
+    frames, truth = synthetic_sequence(130, SIZE, 4)          # rendered from one texture: nothing to add
+    enc, reports, rendered, events, packets, worst = pair(frames, truth, 4)
+    assert enc.appearance_choice is not None and enc.appearance_choice.size == 0    # measured, not worth it
+    assert not [p for p in packets if p.kind is MessageKind.APPEARANCE] and enc.appearance is None
+    assert all(not np.any(r.frame.appearance) for r in rendered) and worst == 0.0
+
+
+def test_pca_through_the_gram_matrix_matches_the_svd():
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(30, 500)) @ np.diag(np.linspace(3, 0.1, 500))
+    mean, directions, sigma = _pca(X, 5)
+    _, sv, vt = np.linalg.svd(X - X.mean(0), full_matrices=False)
+    assert np.allclose(np.abs(np.sum(directions * vt[:5], axis=1)), 1.0, atol=1e-9)
+    assert np.allclose(sigma, sv[:5] / np.sqrt(30)) and np.allclose(mean, X.mean(0))
+
+
+def test_a_learner_with_no_frames_measured_is_not_ready():
+    learner = AppearanceLearner(25.0, 4)
+    assert not learner.ready and learner.frames_needed == int(round(LEARN_S * 25.0))
+
+
+def test_the_model_survives_its_picture_and_fits_what_it_made():
+    rng = np.random.default_rng(1)
+    mean = rng.uniform(60, 200, (16, 16, 3)).astype(np.float32)
+    modes = rng.normal(0, 2.0, (3, 16, 16, 3)).astype(np.float32)
+    model = AppearanceModel(mean, modes)
+    back = AppearanceModel.from_picture(model.picture(), model.gains())
+    assert np.abs(back.modes - modes).max() <= 0.5 * model.gains().max() + 1e-6
+    assert np.abs(back.mean - np.rint(mean)).max() == 0
+    c = np.array([3.0, -2.0, 5.0])
+    fitted = back.coefficients(back.texture(c))
+    assert np.allclose(fitted, c, atol=0.3)
