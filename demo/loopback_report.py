@@ -419,8 +419,8 @@ def summary_table(report: dict, title: str = "") -> str:
         ("bit rate on the socket", f"{r.get('socket_bitrate_steady_bps', 0):.0f} bit/s steady ("
                                    f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included)"),
         ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
-                                                       f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}"),
-        ("appearance model", _appearance_line(r.get("appearance"))),
+                                                       f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}; "
+                                                       f"appearance: {_appearance_line(r.get('appearance'))}"),
         ("texture / scene refreshes", f"{r['texture_refreshes']} / {r.get('scene_refreshes', 0)} ("
                                       f"{r['texture_refresh_bytes'] + r.get('scene_refresh_bytes', 0)} bytes; "
                                       f"params + refreshes {r['total_bitrate_bps']:.0f} bit/s)"),

@@ -89,6 +89,7 @@ def test_eyes_closed_is_tracked_and_travels_in_info_when_chosen():
         reports = []
         for frame in frames[:12]:
             reports += enc.encode(frame).frames
-    assert enc.info.au_names == WITH_EYES and len(enc.info.quantiser) == 13
+    assert enc.info.au_names == WITH_EYES and enc.info.n_params == 13
+    assert len(enc.info.quantiser) == enc.info.n_coded == 13 + enc.config.appearance_modes
     sent = [r.params for r in reports if r.params is not None]
     assert len(sent) >= 10 and all(len(p) == 13 for p in sent)

@@ -134,7 +134,9 @@ def test_lasting_light_change_the_encoder_refreshes_the_texture_and_the_picture_
     w = world("lighting")
     figures = {}
     for relight in (True, False):
-        config = EncoderConfig(tracker=TrackerConfig(relight=relight), relight_refresh=relight, scene=False)
+        # (no appearance model: it would learn the new light too, which is not what this test is about)
+        config = EncoderConfig(tracker=TrackerConfig(relight=relight), relight_refresh=relight, scene=False,
+                               appearance_modes=0)
         reports = []
         with Encoder(w.truth.image_size, w.truth.fps, config) as encoder:
             for frame in w.frames:

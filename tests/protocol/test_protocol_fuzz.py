@@ -248,18 +248,12 @@ def test_texture_decoder_raises_only_protocol_error():
     info, streams = sessions()
     textures, _ = valid_messages(info, streams)
     rng = np.random.default_rng(5)
-    decoded = rejected = 0
-    for k in range(N_TEXTURES):
+
+    def variant(k):
         texture = textures[k % 2]
-        try:
-            msg = type(texture)(texture.epoch, int(rng.choice([1, 2])) if k % 10 == 0 else texture.codec,
-                                texture.width, texture.height, mutate(rng, texture.data))
-            img = decode_texture(decode_message(encode_message(msg)))
-            assert img.shape == (32, 32, 3) and img.dtype == np.uint8
-            decoded += 1
-        except ProtocolError:
-            rejected += 1
-    assert rejected > 0 and decoded > 0
+        return type(texture)(texture.epoch, int(rng.choice([1, 2])) if k % 10 == 0 else texture.codec,
+                             texture.width, texture.height, mutate(rng, texture.data))
+    assert_pictures_decode_or_refuse(variant, N_TEXTURES, (32, 32, 3))
     for t in textures:
         assert decode_texture(decode_message(encode_message(t))).shape == (32, 32, 3)
 
@@ -267,18 +261,26 @@ def test_texture_decoder_raises_only_protocol_error():
 def test_appearance_picture_decoder_raises_only_protocol_error():
     good = appearance_message()
     rng = np.random.default_rng(6)
+
+    def variant(k):     # one mode too few now and then: the picture no longer matches its tiles
+        return AppearanceMessage(good.epoch, good.number, good.first_seq, good.codec, good.width, good.height,
+                                 good.gains[:2 - (k % 7 == 0)], mutate(rng, good.data))
+    assert_pictures_decode_or_refuse(variant, N_TEXTURES // 4, (16, 48, 3))
+    assert decode_texture(decode_message(encode_message(good))).shape == (16, 48, 3)
+
+
+def assert_pictures_decode_or_refuse(variant, n: int, shape) -> None:
+    """n mutated messages `variant(k)` through the envelope and decode_texture: each decodes to an image of
+    `shape` or raises ProtocolError (nothing else), and both happen."""
     decoded = rejected = 0
-    for k in range(N_TEXTURES // 4):
+    for k in range(n):
         try:
-            msg = AppearanceMessage(good.epoch, good.number, good.first_seq, good.codec, good.width, good.height,
-                                    good.gains[:2 - (k % 7 == 0)], mutate(rng, good.data))
-            img = decode_texture(decode_message(encode_message(msg)))
-            assert img.shape == (16, 48, 3) and img.dtype == np.uint8
+            img = decode_texture(decode_message(encode_message(variant(k))))
+            assert img.shape == shape and img.dtype == np.uint8
             decoded += 1
         except ProtocolError:
             rejected += 1
     assert rejected > 0 and decoded > 0
-    assert decode_texture(decode_message(encode_message(good))).shape == (16, 48, 3)
 
 
 def test_the_fuzzing_feeds_at_least_10_5_inputs_to_the_v2_decoders():
