@@ -81,8 +81,9 @@ class FramesMissing:
 
 @dataclass(frozen=True)
 class IntraNeeded:
-    """Frame seq (and those after it) cannot be decoded - a gap given up, a damaged message: ask the encoder
-    for an intra frame (protocol.feedback INTRA); repeated every INTRA_RETRY_S while it lasts."""
+    """Frame seq (and those after it) cannot be decoded - a gap given up, a damaged message, frames of the epoch
+    that nothing places yet (its first, intra frame lost, or a late join: seq 0): ask the encoder for an intra
+    frame (protocol.feedback INTRA); repeated every INTRA_RETRY_S while it lasts."""
 
     seq: int
 
@@ -282,7 +283,8 @@ class Receiver:
         seq = coder.resolve(msg, d.recv_time)
         if seq is None and not coder.placed and not coder.states_seq(msg):
             self.report.message(msg.count, len(msg.coded), len(d.data), None)
-            self.report.frames_waiting_intra += msg.count   # joined late: nothing to place it by yet
+            self.report.frames_waiting_intra += msg.count   # joined late, or the epoch's first (intra) frame lost:
+            self._ask_intra(0)                              # nothing to place it by until an intra frame comes
             return
         if seq is None:
             self._reject(d, "a frames message whose check fails (another encoder epoch's, or damaged)")

@@ -7,8 +7,11 @@ it. A second declaration costs a few bytes, so the programs declare again while 
 (decoder.link_watch) or a few times after the session starts (protocol.session.EncoderPublisher). Zenoh sends
 nothing for a second subscriber or queryable on a key its session already declared (measured: 0 bytes), so
 each new declaration is on a variant of the key that matches it all the same, with a `$*` (zero or more
-characters) put into its last chunk: `mbvp/s/info` -> `mbvp/s/$*info`, `mbvp/s/i$*nfo`, ..., `mbvp/s/$*i$*nfo`, ... (a put to a
-wildcard subscription carries its key in full: a few bytes more per sample, only where it was repaired). The old
+characters) put into its first chunk: `mbvp/s/info` -> `$*mbvp/s/info`, `m$*bvp/s/info`, ..., `$*m$*bvp/s/info`, ...
+A variant has no wildcard-free prefix, so Zenoh sends it in full rather than as a reference to a key expression
+it declared on that link before: a lost one of those (measured: the batch right behind the handshake, lost or
+overtaken, holds them) would make every later declaration that names it useless, the repair included. A put to
+a wildcard subscription carries its key in full: a few bytes more per sample, only where it was repaired. The old
 declarations stay (undeclaring one whose successor was lost would break a route that worked); only the newest
 one's callback acts, so every sample or query is handled once however many of them the local session holds.
 """
@@ -19,18 +22,21 @@ import threading
 
 
 def variant(key: str, n: int) -> str | None:
-    """The n-th spelling of `key` that matches the same samples: 0 the key itself, then its last chunk with a
+    """The n-th spelling of `key` that matches the same samples: 0 the key itself, then its first chunk with a
     `$*` put before each of its characters or after the last, then with two of them, ... (2^(L+1) - 1 variants
-    for a last chunk of L characters); None when there are no more."""
-    head, _, last = key.rpartition("/")
+    for a first chunk of L characters); None when there are no more. The wildcard goes into the first chunk so
+    that a variant has no wildcard-free prefix: Zenoh then sends it in full, not as a reference to a key
+    expression it declared earlier on that link (a lost one would make every later declaration naming it
+    useless, the repair included)."""
+    first, slash, rest = key.partition("/")
     if n == 0:
         return key
-    for size in range(1, len(last) + 2):
-        for places in itertools.combinations(range(len(last) + 1), size):
+    for size in range(1, len(first) + 2):
+        for places in itertools.combinations(range(len(first) + 1), size):
             n -= 1
             if n == 0:
-                cut = [0, *places, len(last)]
-                return f"{head}/" + "$*".join(last[a:b] for a, b in zip(cut, cut[1:]))
+                cut = [0, *places, len(first)]
+                return "$*".join(first[a:b] for a, b in zip(cut, cut[1:])) + slash + rest
     return None
 
 

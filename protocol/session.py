@@ -23,8 +23,9 @@ frames are best-effort, alone on their channel (reliable frames beside the stats
 lost one is asked for again on the back channel (protocol.feedback); info, scene and texture are put best-effort
 too (reliability buys nothing there, and a session whose reliable channel stopped delivering, seen under 5 %
 loss, still gets them); the encoder's puts and declarations on one
-channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 0.6 s (not 10 s) and a peer
-whose Close was lost is given up after a 2 s lease. What a lost declaration breaks is declared again
+channel leave DATAGRAM_SPACING_S apart; a lost handshake datagram is retried after 0.6 s (not 10 s), a handshake
+whose OpenAck was overtaken by the frame behind it (jitter) is tried again 0.1 s later, and a peer whose Close was
+lost is given up after a 1 s lease. What a lost declaration breaks is declared again
 (protocol.redeclare), or the decoder opens a new session (decoder.link_watch).
 The decoder subscribes to each message key by name, not to `mbvp/<session>/**`: a wildcard subscription makes
 every put carry its key's suffix. Shared memory is off (on one host Zenoh passes messages of 3 KB or more
@@ -71,10 +72,17 @@ SETUP_RETRY = 0.5        # a decoder asks the queryables for its setup at most o
 SETUP_KINDS = (MessageKind.INFO, MessageKind.SCENE, MessageKind.TEXTURE)   # the setup, in the order it is sent
 
 # On UDP a peer's Close may be lost: the other side notices it gone only when the lease runs out (Zenoh's
-# default 10 s), and until then does not connect again: 2 s (a keep-alive every 0.5 s on an idle link). A lost
-# handshake datagram stalls the handshake for its timeout (default 10 s): 0.6 s (a dozen round trips of 50 ms).
-UDP_LEASE_MS = 2000
+# default 10 s), and until then refuses the same peer's next link (one link per transport): 1 s (a keep-alive
+# every 0.25 s on an idle link; the lease runs out only when 4 of them in a row are lost). A lost handshake
+# datagram stalls the handshake for its timeout (default 10 s): 0.6 s (a dozen round trips of 50 ms).
+UDP_LEASE_MS = 1000
 UDP_HANDSHAKE_TIMEOUT_MS = 600
+# The opener's handshake on UDP fails often, not only when a datagram is lost: the listener sends its first
+# frame (its declarations) right behind its OpenAck, and a link with jitter lets that frame overtake the OpenAck
+# (at +-5 ms, measured: 1 to 2 of 3 handshakes); Zenoh 1.10's opener then closes the new transport ("invalid
+# message in response to an OpenSyn") and tries again after its connect retry period. So on UDP it retries
+# sooner and backs off less than on TCP: a failed handshake costs a tenth of a second, not up to one.
+UDP_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 1.5}
 # On a datagram link one channel's datagrams leave at least this far apart: twice the +-5 ms jitter of the
 # impaired links measured (issue 17), so that a later one cannot overtake an earlier one (which Zenoh drops).
 DATAGRAM_SPACING_S = 0.012
@@ -156,6 +164,7 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("transport/link/tx/queue/size/data", json.dumps(FRAME_QUEUE))
         c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
         if any(str(e).startswith("udp/") for e in [*connect, *listen]):
+            c.insert_json5("connect/retry", json.dumps(UDP_CONNECT_RETRY))
             c.insert_json5("transport/link/tx/lease", json.dumps(UDP_LEASE_MS))
             c.insert_json5("transport/unicast/open_timeout", json.dumps(UDP_HANDSHAKE_TIMEOUT_MS))
             c.insert_json5("transport/unicast/accept_timeout", json.dumps(UDP_HANDSHAKE_TIMEOUT_MS))

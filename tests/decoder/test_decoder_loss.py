@@ -100,3 +100,22 @@ def test_a_resend_is_asked_for_again_once_and_requests_start_afresh_with_a_new_e
     for i in (0, 2):
         out += rx.handle(frames_msg(frames2[i][0], 1.0 + 0.04 * i))
     assert [x for x in out if isinstance(x, FramesMissing)] == [FramesMissing(1, 1)]
+
+
+def test_a_lost_first_intra_frame_is_asked_for_at_the_first_frame_that_cannot_be_placed():
+    # the epoch's frame 0 (intra, the only one stating its number) lost: the predicted frames after it cannot
+    # even be placed, so the decoder asks for an intra frame at once (seq 0: it knows no number yet), again
+    # while it lasts, draws nothing meanwhile, and decodes exactly from the intra frame on
+    info, frames = stream(60)
+    rx = Receiver(DecoderReport(), reorder_wait=0.1)
+    rx.handle(Delivery(MessageKind.INFO, info, None, 0.0))
+    out = run(rx, [(0.04 * i, data) for i, (data, _) in enumerate(frames) if i != 0])
+    intra = [(t, x) for t, x in out if isinstance(x, IntraNeeded)]
+    assert intra and intra[0] == (0.04, IntraNeeded(0))                   # at the first frame that came
+    assert len(intra) >= 2 and np.all(np.diff([t for t, _ in intra]) >= INTRA_RETRY_S - 1e-9)
+    assert intra[-1][0] < 0.04 * PERIOD                                   # none once the intra frame came
+    shown = [x for _, x in out if isinstance(x, DecodedFrame)]
+    assert [f.seq for f in shown] == list(range(PERIOD, 60)) and not any(f.frozen for f in shown)
+    for f in shown:
+        assert np.array_equal(f.params, frames[f.seq][1])
+    assert rx.report.frames_waiting_intra == PERIOD - 1

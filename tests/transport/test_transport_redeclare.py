@@ -17,10 +17,10 @@ INFO = encode_message(InfoMessage.create(("jaw_drop",), (64, 48), 25.0, intra_pe
 
 def test_variants_match_the_key_and_run_out():
     assert [variant("mbvp/s/info", n) for n in range(8)] == [
-        "mbvp/s/info", "mbvp/s/$*info", "mbvp/s/i$*nfo", "mbvp/s/in$*fo", "mbvp/s/inf$*o", "mbvp/s/info$*",
-        "mbvp/s/$*i$*nfo", "mbvp/s/$*in$*fo"]
+        "mbvp/s/info", "$*mbvp/s/info", "m$*bvp/s/info", "mb$*vp/s/info", "mbv$*p/s/info", "mbvp$*/s/info",
+        "$*m$*bvp/s/info", "$*mb$*vp/s/info"]
     every = [variant("mbvp/s/info", n) for n in range(32)]
-    assert len(set(every)) == 32 and every[-1] == "mbvp/s/$*i$*n$*f$*o$*" and variant("mbvp/s/info", 32) is None
+    assert len(set(every)) == 32 and every[-1] == "$*m$*b$*v$*p$*/s/info" and variant("mbvp/s/info", 32) is None
     for v in every:                                   # each a valid key expression matching the key, and no other
         k = zenoh.KeyExpr(v)
         assert k.intersects(zenoh.KeyExpr("mbvp/s/info")) and not k.intersects(zenoh.KeyExpr("mbvp/s/frames"))
