@@ -8,17 +8,21 @@ parameters sent, so the decoder's geometry) instead of from a database, and its 
 per frame. What it adds over the one-time texture: what geometry alone cannot show (shading as the head turns,
 the mouth's interior, eyelids, wrinkles).
 
-The choice (`AppearanceLearner.learn`): the first two thirds of the learning frames train a PCA at each
-candidate size, frames of the last third measure it - the mean squared error, over the face a viewer sees, of
-the frame the decoder would draw with each number of modes, against the one-time texture's (the gain in dB),
-drawn by the analysis-by-synthesis itself - and the rate of each is what its picture compresses to,
-amortised over AMORTISE_S, plus the coefficients' bits per frame (their empirical entropy after the noise gate).
-The largest gain within the budget wins, if it passes MIN_GAIN_DB (a margin: the frames measured lie in the
-learning window, so the gain measured is optimistic); the model sent is then learnt from all the
-learning frames.
+The choice (`AppearanceLearner.learn`, LEARN_AT_S into the call, then every RELEARN_EVERY_S while the budget
+has room): a sample of the call's textures so far, all but the last MEASURE_SPAN_S, trains a PCA at each
+candidate size; frames of that last span measure it - the mean squared error, over the face a viewer sees, of
+the frame the decoder would draw with each number of modes, against what it draws now (the one-time texture, or
+the model in force; the gain in dB), drawn by the analysis-by-synthesis itself - and the rate of each is what
+its picture compresses to plus the models sent before, amortised over the call (at least AMORTISE_S), plus the
+coefficients' bits per frame (their empirical entropy after the noise gate). The largest gain within the budget
+wins, if it passes MIN_GAIN_DB (a margin: the frames measured follow the training closely, so the gain measured
+is optimistic); the model sent is then learnt from the whole sample. Learning from a sample of the whole call
+is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2 learnt from the first
+4 s gains 0.6 dB over the one-time texture, one learnt from the first 20 s 2.0 dB (no scene, the outline).
 """
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import cv2
@@ -35,7 +39,11 @@ SIZES = (48, 64, 96)          # candidate model sizes (square textures)
 LEARN_SIZE = max(SIZES)       # the learning textures' size (smaller ones are resized from it)
 MODE_COUNTS = (0, 2, 4, 8)    # candidate numbers of modes (up to the session's)
 MEASURED_FRAMES = 12          # held-out frames each candidate is drawn on
-LEARN_S = 4.0                 # seconds of frames learnt from
+LEARN_AT_S = 8.0              # the first learning, this far into the call ...
+RELEARN_EVERY_S = 30.0        # ... then again this often, from a sample of the whole call so far
+SAMPLE_EVERY = 2              # a texture of every 2nd frame is kept ...
+MAX_SAMPLES = 240             # ... up to this many (then every other one goes and the sampling halves)
+MEASURE_SPAN_S = 2.5          # the candidates are measured on frames of the last seconds, trained on the rest
 MAX_MODES = 8                 # coefficients a frame carries at most (info appearance_modes)
 BUDGET_BPS = 800.0            # the model (amortised) and its coefficients together
 AMORTISE_S = 60.0             # a model is worth this long (as the bench amortises the setup)
@@ -121,8 +129,11 @@ def _gated(c: np.ndarray) -> np.ndarray:
 
 
 class AppearanceLearner:
-    """Collects the session's normalised textures at the parameters sent (`add`) for LEARN_S seconds, and the
-    frames of the last third for measuring, then (`learn`) chooses, builds and compresses the model.
+    """Keeps a sample of the session's normalised textures at the parameters sent (`add`: every SAMPLE_EVERY-th
+    frame, thinned to MAX_SAMPLES as the call goes on, so the sample spans the whole call) and the last frames
+    for measuring; when a learning is `due` (LEARN_AT_S into the call, then each RELEARN_EVERY_S), `learn`
+    chooses, builds and compresses a model from it - trained on the samples before the last MEASURE_SPAN_S,
+    measured on frames of that span, so the gain measured is one on frames the training has not seen.
 
     `measure(texture, frame, params)` -> the mean squared error, over the face a viewer sees, of the frame the
     decoder would draw with `texture` (the encoder's analysis-by-synthesis, AnalysisBySynthesis.mse_with)."""
@@ -133,25 +144,35 @@ class AppearanceLearner:
         self.max_modes = int(max_modes)
         self.budget_bps = float(budget_bps)
         self.convention = convention
-        self.frames_needed = max(9, int(round(LEARN_S * self.fps)))
-        self.n_train = (2 * self.frames_needed) // 3
-        self.measure_every = max(1, (self.frames_needed - self.n_train) // MEASURED_FRAMES)
-        self._textures: list[np.ndarray] = []
-        self._measured: list[tuple] = []          # (frame, parameters sent, texture) of the frames measured on
+        self.frames_seen = 0
+        self.stride = SAMPLE_EVERY
+        self._samples: list[tuple[int, np.ndarray]] = []     # (frame count when taken, texture)
+        span = max(MEASURED_FRAMES, int(round(MEASURE_SPAN_S * self.fps / SAMPLE_EVERY)))
+        self._recent: deque = deque(maxlen=span)            # (frame count, frame, parameters sent, texture)
+        self._next = max(3 * SAMPLE_EVERY * MEASURED_FRAMES, int(round(LEARN_AT_S * self.fps)))
+        self.models_bytes = 0                               # of the models sent so far (for the budget)
+        self.models_sent = 0
 
     @property
-    def ready(self) -> bool:
-        return len(self._textures) >= self.frames_needed
+    def due(self) -> bool:
+        """Whether a learning is due now (the caller then calls `learn`, or `skip`)."""
+        return self.frames_seen >= self._next
+
+    def skip(self) -> None:
+        """No learning now: the next one RELEARN_EVERY_S later."""
+        self._next = self.frames_seen + int(round(RELEARN_EVERY_S * self.fps))
 
     def add(self, frame: np.ndarray, vertices: np.ndarray, params) -> None:
         """One frame's face at the projected `vertices` of the parameters `params` sent."""
-        if self.ready:
+        self.frames_seen += 1
+        if self.frames_seen % self.stride:
             return
         texture = extract_texture(frame, vertices, (LEARN_SIZE, LEARN_SIZE), self.convention)[0]
-        k = len(self._textures)
-        self._textures.append(texture)
-        if k >= self.n_train and (k - self.n_train) % self.measure_every == 0:
-            self._measured.append((frame, np.array(params, float), texture))
+        self._samples.append((self.frames_seen, texture))
+        self._recent.append((self.frames_seen, frame, np.array(params, float), texture))
+        if len(self._samples) > MAX_SAMPLES:               # the call goes on: keep every other, sample half as often
+            self._samples = self._samples[1::2]
+            self.stride *= 2
 
     # ---- the choice --------------------------------------------------------------------------------
     def _model(self, size: int, textures: list, n_modes: int) -> AppearanceModel:
@@ -165,10 +186,28 @@ class AppearanceLearner:
         return AppearanceModel(fill(mean), np.stack([fill(m) for m in modes]) if len(modes)
                                else np.zeros((0, size, size, 3), np.float32), self.convention)
 
-    def choose(self, base_texture: np.ndarray, measure) -> AppearanceChoice:
-        """The rate-distortion choice against the one-time texture (decoded), measured by `measure`."""
-        train = self._textures[:self.n_train]
-        base_mse = np.mean([measure(base_texture, f, p) for f, p, _ in self._measured])
+    def _split(self):
+        """(training textures, measured (frame, params, texture)): the samples before the recent span, and
+        MEASURED_FRAMES frames spread over it."""
+        first = self._recent[0][0]
+        train = [t for n, t in self._samples if n < first]
+        recent = list(self._recent)
+        step = max(1, len(recent) // MEASURED_FRAMES)
+        return train, [(f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES]]
+
+    def choose(self, current, measure) -> AppearanceChoice:
+        """The rate-distortion choice against what is drawn now (`current`: the one-time texture, decoded, or the
+        model in force), measured by `measure`."""
+        train, measured = self._split()
+        if len(train) < 2 * MEASURED_FRAMES:
+            return AppearanceChoice(0, 0, 0.0, 0.0, ())
+        if isinstance(current, AppearanceModel):
+            drawn = [current.texture(np.round(current.coefficients(_resized(t, current.size[0]))))
+                     for _, _, t in measured]
+        else:
+            drawn = [current] * len(measured)
+        now_mse = np.mean([measure(d, f, p) for d, (f, p, _) in zip(drawn, measured)])
+        elapsed_s = self.frames_seen / self.fps
         counts = sorted({k for k in MODE_COUNTS if k <= self.max_modes} | {self.max_modes})
         candidates = []
         for size in SIZES:
@@ -176,13 +215,14 @@ class AppearanceLearner:
             picture = model.picture()          # the mean and each mode: what each tile compresses to, alone
             tile_bytes = np.cumsum([len(compress_picture(np.ascontiguousarray(picture[:, j * size:(j + 1) * size]),
                                                          "webp", PICTURE_QUALITY)[1]) for j in range(model.n_modes + 1)])
-            coeffs = np.stack([model.coefficients(_resized(t, size)) for _, _, t in self._measured])
+            coeffs = np.stack([model.coefficients(_resized(t, size)) for _, _, t in measured])
             for k in counts:
                 sub = AppearanceModel(model.mean, model.modes[:k], self.convention)
-                mse = np.mean([measure(sub.texture(c[:k]), f, p) for (f, p, _), c in zip(self._measured, coeffs)])
-                gain = 10.0 * np.log10(base_mse / max(mse, 1e-6))
+                mse = np.mean([measure(sub.texture(c[:k]), f, p) for (f, p, _), c in zip(measured, coeffs)])
+                gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
                 bits = _entropy_bits(_gated(coeffs[:, :k])) * k if k else 0.0
-                rate = 8.0 * tile_bytes[min(k, model.n_modes)] / AMORTISE_S + bits * self.fps
+                models = self.models_bytes + tile_bytes[min(k, model.n_modes)]
+                rate = 8.0 * models / max(AMORTISE_S, elapsed_s) + bits * self.fps
                 candidates.append((size, k, round(float(gain), 3), round(float(rate), 1)))
         fits = [c for c in candidates if c[3] <= self.budget_bps and c[2] >= MIN_GAIN_DB]
         if not fits:
@@ -190,16 +230,24 @@ class AppearanceLearner:
         size, k, gain, rate = max(fits, key=lambda c: (c[2], -c[3]))
         return AppearanceChoice(size, k, gain, rate, tuple(candidates))
 
-    def learn(self, base_texture: np.ndarray, measure, epoch: int, number: int,
+    def learn(self, current, measure, epoch: int, number: int,
               first_seq: int) -> tuple[CapturedAppearance | None, AppearanceChoice]:
-        """(the chosen model, learnt from every frame collected, as the appearance message `number` of `epoch`
-        in force from frame `first_seq` - None when no candidate is worth its bits -, the choice)."""
-        choice = self.choose(base_texture, measure)
+        """(the chosen model, learnt from every sample, as the appearance message `number` of `epoch` in force
+        from frame `first_seq` - None when no candidate beats what is drawn now by MIN_GAIN_DB within the
+        budget -, the choice); the next learning is scheduled RELEARN_EVERY_S later."""
+        self.skip()
+        if self.models_bytes:          # room for another model about half the size of the average one sent?
+            room = 8.0 * self.models_bytes * (1.0 + 0.5 / self.models_sent) / max(AMORTISE_S, self.frames_seen / self.fps)
+            if room > self.budget_bps:
+                return None, AppearanceChoice(0, 0, 0.0, 0.0, ())
+        choice = self.choose(current, measure)
         if not choice.size:
             return None, choice
-        model = self._model(choice.size, self._textures, choice.n_modes)
+        model = self._model(choice.size, [t for _, t in self._samples], choice.n_modes)
         message = encode_appearance(model.picture(), epoch, number, first_seq, model.gains(), quality=PICTURE_QUALITY,
                                     convention=self.convention)
+        self.models_bytes += len(message.data)
+        self.models_sent += 1
         decoded = AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
         return CapturedAppearance(message, encode_packet(message), decoded, choice), choice
 

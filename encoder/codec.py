@@ -130,7 +130,7 @@ class Encoder:
         self.scene_refresh_bytes = 0
         self._scene_seq = 0                  # the frame the current scene went out with
         self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
-        self.appearance_choice: AppearanceChoice | None = None   # what the last learning measured
+        self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
         self.appearance_bytes = 0
         self._learner: AppearanceLearner | None = None
@@ -222,7 +222,7 @@ class Encoder:
                                      report.reinitialised, report.refreshed))
             report.total_ms = (time.perf_counter() - report._t0) * 1e3
             out.frames.append(report)
-        if self._learner is not None and self._learner.ready and self.analysis is not None:
+        if self._learner is not None and self._learner.due and self.analysis is not None:
             packets = self._learn_appearance()
             out.packets += packets
             if out.frames and packets:
@@ -362,14 +362,12 @@ class Encoder:
         return q, sent, full[n:]
 
     def _learn_appearance(self) -> list[Packet]:
-        """Once the learning has its frames: the appearance model chosen by rate-distortion, in force from the
-        next frame coded (here and at the decoder), or nothing when none is worth its bits."""
-        learner, self._learner = self._learner, None
-        captured, self.appearance_choice = learner.learn(self.texture.decoded, self.analysis.mse_with, self.info.epoch,
-                                                         self._appearance_number, self._coder.seq)
-        if captured is None:
-            return []
-        return self._send_appearance(captured)
+        """A learning is due: the appearance model chosen by rate-distortion against what the decoder draws now,
+        in force from the next frame coded (here and at the decoder), or nothing when none is worth its bits."""
+        current = self.appearance.model if self.appearance is not None else self.texture.decoded
+        captured, self.appearance_choice = self._learner.learn(current, self.analysis.mse_with, self.info.epoch,
+                                                               self._appearance_number, self._coder.seq)
+        return [] if captured is None else self._send_appearance(captured)
 
     def _send_appearance(self, captured: CapturedAppearance) -> list[Packet]:
         self._appearance_number = (self._appearance_number + 1) & 0xFFFF
@@ -408,7 +406,10 @@ class Encoder:
             if self.appearance is not None:
                 packets += self._send_appearance(withdrawal(self.info.epoch, self._appearance_number, self._coder.seq))
                 report.refresh_bytes += len(packets[-1].data)
-            self._learner = AppearanceLearner(self.fps, self.info.appearance_modes, self.config.appearance_budget_bps)
+            old, self._learner = self._learner, AppearanceLearner(self.fps, self.info.appearance_modes,
+                                                                  self.config.appearance_budget_bps)
+            if old is not None:             # the models sent so far still count against the budget
+                self._learner.models_bytes, self._learner.models_sent = old.models_bytes, old.models_sent
         return packets
 
     def _check_scene(self, image, report: FrameReport) -> list[Packet]:

@@ -9,7 +9,7 @@ from common.appearance import AppearanceModel
 from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
-from encoder.appearance_capture import LEARN_S, AppearanceLearner, _pca
+from encoder.appearance_capture import LEARN_AT_S, RELEARN_EVERY_S, AppearanceLearner, _pca
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
@@ -17,7 +17,7 @@ from protocol.messages import AppearanceMessage, decode_message
 from synthetic_material import synthetic_sequence
 from codec_material import outline, run_pair, truth_start
 
-SIZE, FRAMES = 256, 160
+SIZE, FRAMES = 256, 250
 
 
 def flickering(frames):
@@ -44,7 +44,7 @@ def flicker():
 
 def test_the_model_is_sent_once_learnt_and_the_decoder_draws_what_the_encoder_measured(flicker):
     frames, truth, (enc, reports, rendered, events, packets, worst), _ = flicker
-    learnt_at = int(round(LEARN_S * truth.fps))
+    learnt_at = int(round(LEARN_AT_S * truth.fps))
     sent = [decode_message(p.data) for p in packets if p.kind is MessageKind.APPEARANCE]
     assert len(sent) == 1 and isinstance(sent[0], AppearanceMessage) and sent[0].number == 0
     model = sent[0]
@@ -73,7 +73,7 @@ def test_the_model_follows_a_changing_light_that_the_one_time_texture_cannot(fli
 
 
 def test_a_steady_face_the_texture_already_shows_gets_no_model():
-    frames, truth = synthetic_sequence(130, SIZE, 4)          # rendered from one texture: nothing to add
+    frames, truth = synthetic_sequence(230, SIZE, 4)          # rendered from one texture: nothing to add
     enc, reports, rendered, events, packets, worst = pair(frames, truth, 4)
     assert enc.appearance_choice is not None and enc.appearance_choice.size == 0    # measured, not worth it
     assert not [p for p in packets if p.kind is MessageKind.APPEARANCE] and enc.appearance is None
@@ -89,9 +89,19 @@ def test_pca_through_the_gram_matrix_matches_the_svd():
     assert np.allclose(sigma, sv[:5] / np.sqrt(30)) and np.allclose(mean, X.mean(0))
 
 
-def test_a_learner_with_no_frames_measured_is_not_ready():
+def test_learnings_are_due_at_their_times_and_the_sample_spans_the_call():
     learner = AppearanceLearner(25.0, 4)
-    assert not learner.ready and learner.frames_needed == int(round(LEARN_S * 25.0))
+    frame, vertices = np.zeros((64, 64, 3), np.uint8), np.tile([32.0, 32.0], (113, 1))
+    due = []
+    for i in range(1, 2000):
+        learner.add(frame, vertices, np.zeros(12))
+        if learner.due:
+            due.append(i)
+            learner.skip()
+    first = int(round(LEARN_AT_S * 25.0))
+    assert due[:3] == [first, first + int(RELEARN_EVERY_S * 25), first + 2 * int(RELEARN_EVERY_S * 25)]
+    taken = [n for n, _ in learner._samples]
+    assert len(taken) <= 240 and taken[0] <= learner.stride and taken[-1] >= 1999 - learner.stride   # first to last
 
 
 def test_the_model_survives_its_picture_and_fits_what_it_made():
