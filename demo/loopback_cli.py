@@ -25,7 +25,7 @@ import numpy as np
 from common.cli import ArgumentParser, InputError, run, stop_on_signals
 from demo.link_relay import KINDS, parse_impairment
 from encoder.codec import EncoderConfig
-from protocol.messages import MAX_BUNDLE
+from protocol.messages import MAX_APPEARANCE_MODES, MAX_BUNDLE
 
 PROG = "python -m demo loopback"
 DEFAULT_OUT = "loopback-out"
@@ -63,6 +63,9 @@ def build_parser() -> ArgumentParser:
                         "(loss, dup, reorder: UDP only; spike=2s/300ms: delay spikes; see python -m demo relay -h)")
     p.add_argument("--hysteresis", type=float, default=DEFAULT_HYSTERESIS, metavar="STEPS",
                    help=f"the encoder's quantiser noise gate in steps (default {DEFAULT_HYSTERESIS:g}; 0: plain rounding)")
+    p.add_argument("--appearance-modes", type=int, default=EncoderConfig.appearance_modes, metavar="K",
+                   help="the encoder's appearance coefficients per frame (encoder send --appearance-modes; 0: the "
+                        f"one-time texture throughout; default {EncoderConfig.appearance_modes})")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video")
     p.add_argument("--keep-frames", action="store_true", help="keep the decoder's lossless frames (DIR/work/)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
@@ -170,7 +173,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
              stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
              record_source: bool | None = None, pin: bool = True, bundle: int = 1, link: str = "tcp",
-             impair: str | None = None) -> LoopbackResult:
+             impair: str | None = None, appearance_modes: int = EncoderConfig.appearance_modes) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
@@ -183,6 +186,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         raise InputError("--hysteresis must be >= 0 and --timeout > 0")
     if not 1 <= bundle <= MAX_BUNDLE:
         raise InputError(f"--bundle must be in 1..{MAX_BUNDLE}")
+    if not 0 <= appearance_modes <= MAX_APPEARANCE_MODES:
+        raise InputError(f"--appearance-modes must be in 0..{MAX_APPEARANCE_MODES}")
     impairment = parse_impairment(impair)          # LinkSpecError (an InputError) before anything is made
     impairment.check_link(link)
     out_dir = prepare_out(out)
@@ -214,7 +219,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
     opts = PairOptions(input, init_from=init_from, frames=send_frames, enrol_seconds=enrol_seconds,
                        texture_refresh=texture_refresh, timeout=timeout,
                        save_source=camera if record_source is None else bool(record_source),
-                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}")
+                       extra_encoder_args=("--hysteresis", f"{hysteresis:g}", "--appearance-modes", str(appearance_modes))
                        + (("--bundle", str(bundle)) if bundle > 1 else ()), pin=pin, link=link,
                        impairment=impairment)
     expected = send_frames if send_frames is not None else count          # every source frame is sent
@@ -314,7 +319,7 @@ def main(argv=None) -> int:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
                           not args.quiet, stop, args.hysteresis, pin=not args.no_pin, bundle=args.bundle,
-                          link=args.link, impair=args.impair)
+                          link=args.link, impair=args.impair, appearance_modes=args.appearance_modes)
     except Interrupted as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 130

@@ -22,7 +22,12 @@ is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes 
 """
 from __future__ import annotations
 
+import os
+import pickle
+import subprocess
+import sys
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -31,9 +36,9 @@ import numpy as np
 from common.appearance import AppearanceModel
 from common.texture_space import CURRENT_CONVENTION
 from common.warp import extract_texture, fill_around, normaliser
-from protocol.messages import AppearanceMessage, Packet, encode_packet
+from protocol.messages import CODEC_WEBP, AppearanceMessage, Packet, encode_packet
 from protocol.quantiser import APPEARANCE_LIMIT, APPEARANCE_STEPS_PER_SIGMA
-from protocol.texture import compress_picture, decode_texture, encode_appearance
+from protocol.texture import compress_picture, decode_texture
 
 SIZES = (48, 64, 96)          # candidate model sizes (square textures)
 LEARN_SIZE = max(SIZES)       # the learning textures' size (smaller ones are resized from it)
@@ -41,7 +46,7 @@ MODE_COUNTS = (0, 2, 4, 8)    # candidate numbers of modes (up to the session's)
 MEASURED_FRAMES = 12          # held-out frames each candidate is drawn on
 LEARN_AT_S = 8.0              # the first learning, this far into the call ...
 RELEARN_EVERY_S = 30.0        # ... then again this often, from a sample of the whole call so far
-SAMPLE_EVERY = 2              # a texture of every 2nd frame is kept ...
+SAMPLE_EVERY = 4              # a texture of every 4th frame is kept ...
 MAX_SAMPLES = 240             # ... up to this many (then every other one goes and the sampling halves)
 MEASURE_SPAN_S = 2.5          # the candidates are measured on frames of the last seconds, trained on the rest
 MAX_MODES = 8                 # coefficients a frame carries at most (info appearance_modes)
@@ -167,15 +172,72 @@ class AppearanceLearner:
         self.frames_seen += 1
         if self.frames_seen % self.stride:
             return
-        texture = extract_texture(frame, vertices, (LEARN_SIZE, LEARN_SIZE), self.convention)[0]
-        self._samples.append((self.frames_seen, texture))
-        self._recent.append((self.frames_seen, frame, np.array(params, float), texture))
+        # the face's pixels only (filled around when learning, in the learning's process: half the cost here)
+        warp = normaliser((LEARN_SIZE, LEARN_SIZE), colour=True, convention=self.convention)
+        values = np.clip(np.rint(warp.vector(frame, vertices)), 0, 255).astype(np.uint8).reshape(-1, 3)
+        self._samples.append((self.frames_seen, values))
+        self._recent.append((self.frames_seen, frame, np.array(params, float), values))
         if len(self._samples) > MAX_SAMPLES:               # the call goes on: keep every other, sample half as often
             self._samples = self._samples[1::2]
             self.stride *= 2
 
-    # ---- the choice --------------------------------------------------------------------------------
-    def _model(self, size: int, textures: list, n_modes: int) -> AppearanceModel:
+    def start(self) -> "Learning | None":
+        """The learning that is due, as a snapshot another thread may run (`Learning.run`), or None when the
+        budget has no room for another model (about half the average size of those sent) or the sample is too
+        small; the next learning is scheduled RELEARN_EVERY_S later either way."""
+        self.skip()
+        elapsed_s = self.frames_seen / self.fps
+        if self.models_bytes and (8.0 * self.models_bytes * (1.0 + 0.5 / self.models_sent)
+                                  / max(AMORTISE_S, elapsed_s)) > self.budget_bps:
+            return None
+        first = self._recent[0][0]
+        train = [t for n, t in self._samples if n < first]
+        if len(train) < 2 * MEASURED_FRAMES:
+            return None
+        recent = list(self._recent)
+        step = max(1, len(recent) // MEASURED_FRAMES)
+        measured = tuple((f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES])
+        return Learning(tuple(train), measured, tuple(t for _, t in self._samples), elapsed_s, self.models_bytes,
+                        self.max_modes, self.budget_bps, self.fps, self.convention)
+
+    def sent(self, learned: "LearnedModel") -> None:
+        """A model of this learner's went out: it counts against the budget from now on."""
+        self.models_bytes += len(learned.data)
+        self.models_sent += 1
+
+
+@dataclass(frozen=True)
+class LearnedModel:
+    """A chosen model, compressed (`data`: its picture, `gains`) and as the decoder will decode it (`model`)."""
+
+    data: bytes
+    gains: tuple
+    model: AppearanceModel
+    choice: AppearanceChoice
+
+    def captured(self, epoch: int, number: int, first_seq: int) -> CapturedAppearance:
+        """The appearance message `number` of `epoch` in force from frame `first_seq`, ready to send."""
+        w, h = self.model.size
+        message = AppearanceMessage(int(epoch), int(number), int(first_seq), CODEC_WEBP, w, h, self.gains, self.data,
+                                    self.model.convention)
+        return CapturedAppearance(message, encode_packet(message), self.model, self.choice)
+
+
+@dataclass(frozen=True)
+class Learning:
+    """One learning's inputs (a snapshot of the learner's sample): `run` it in any thread."""
+
+    train: tuple                  # textures (LEARN_SIZE^2, the face's pixels only) to train the candidates on
+    measured: tuple               # (frame, parameters sent, texture) to measure them on
+    textures: tuple               # the whole sample: the chosen model's training set
+    elapsed_s: float
+    models_bytes: int             # of the models sent before
+    max_modes: int
+    budget_bps: float
+    fps: float
+    convention: int
+
+    def _model(self, size: int, textures, n_modes: int) -> AppearanceModel:
         """The PCA model of `textures` at `size` with `n_modes` modes, scaled to APPEARANCE_STEPS_PER_SIGMA
         steps per standard deviation and filled around the face (common.warp.fill_around)."""
         mask = normaliser((size, size), convention=self.convention).mask
@@ -186,28 +248,16 @@ class AppearanceLearner:
         return AppearanceModel(fill(mean), np.stack([fill(m) for m in modes]) if len(modes)
                                else np.zeros((0, size, size, 3), np.float32), self.convention)
 
-    def _split(self):
-        """(training textures, measured (frame, params, texture)): the samples before the recent span, and
-        MEASURED_FRAMES frames spread over it."""
-        first = self._recent[0][0]
-        train = [t for n, t in self._samples if n < first]
-        recent = list(self._recent)
-        step = max(1, len(recent) // MEASURED_FRAMES)
-        return train, [(f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES]]
-
-    def choose(self, current, measure) -> AppearanceChoice:
+    def choose(self, current, measure, train, measured) -> AppearanceChoice:
         """The rate-distortion choice against what is drawn now (`current`: the one-time texture, decoded, or the
-        model in force), measured by `measure`."""
-        train, measured = self._split()
-        if len(train) < 2 * MEASURED_FRAMES:
-            return AppearanceChoice(0, 0, 0.0, 0.0, ())
+        model in force), measured by `measure(texture, frame, params)`; `train`, `measured`: as the fields, the
+        textures filled around the face."""
         if isinstance(current, AppearanceModel):
             drawn = [current.texture(np.round(current.coefficients(_resized(t, current.size[0]))))
                      for _, _, t in measured]
         else:
             drawn = [current] * len(measured)
         now_mse = np.mean([measure(d, f, p) for d, (f, p, _) in zip(drawn, measured)])
-        elapsed_s = self.frames_seen / self.fps
         counts = sorted({k for k in MODE_COUNTS if k <= self.max_modes} | {self.max_modes})
         candidates = []
         for size in SIZES:
@@ -222,7 +272,7 @@ class AppearanceLearner:
                 gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
                 bits = _entropy_bits(_gated(coeffs[:, :k])) * k if k else 0.0
                 models = self.models_bytes + tile_bytes[min(k, model.n_modes)]
-                rate = 8.0 * models / max(AMORTISE_S, elapsed_s) + bits * self.fps
+                rate = 8.0 * models / max(AMORTISE_S, self.elapsed_s) + bits * self.fps
                 candidates.append((size, k, round(float(gain), 3), round(float(rate), 1)))
         fits = [c for c in candidates if c[3] <= self.budget_bps and c[2] >= MIN_GAIN_DB]
         if not fits:
@@ -230,26 +280,71 @@ class AppearanceLearner:
         size, k, gain, rate = max(fits, key=lambda c: (c[2], -c[3]))
         return AppearanceChoice(size, k, gain, rate, tuple(candidates))
 
-    def learn(self, current, measure, epoch: int, number: int,
-              first_seq: int) -> tuple[CapturedAppearance | None, AppearanceChoice]:
-        """(the chosen model, learnt from every sample, as the appearance message `number` of `epoch` in force
-        from frame `first_seq` - None when no candidate beats what is drawn now by MIN_GAIN_DB within the
-        budget -, the choice); the next learning is scheduled RELEARN_EVERY_S later."""
-        self.skip()
-        if self.models_bytes:          # room for another model about half the size of the average one sent?
-            room = 8.0 * self.models_bytes * (1.0 + 0.5 / self.models_sent) / max(AMORTISE_S, self.frames_seen / self.fps)
-            if room > self.budget_bps:
-                return None, AppearanceChoice(0, 0, 0.0, 0.0, ())
-        choice = self.choose(current, measure)
+    def run(self, current, measure) -> tuple[LearnedModel | None, AppearanceChoice]:
+        """(the chosen model, learnt from the whole sample and compressed - None when no candidate beats what is
+        drawn now by MIN_GAIN_DB within the budget -, the choice)."""
+        mask = normaliser((LEARN_SIZE, LEARN_SIZE), convention=self.convention).mask
+        texture = lambda v: fill_around(v, mask)      # noqa: E731
+        choice = self.choose(current, measure, [texture(v) for v in self.train],
+                             [(f, p, texture(v)) for f, p, v in self.measured])
         if not choice.size:
             return None, choice
-        model = self._model(choice.size, [t for _, t in self._samples], choice.n_modes)
-        message = encode_appearance(model.picture(), epoch, number, first_seq, model.gains(), quality=PICTURE_QUALITY,
-                                    convention=self.convention)
-        self.models_bytes += len(message.data)
-        self.models_sent += 1
-        decoded = AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
-        return CapturedAppearance(message, encode_packet(message), decoded, choice), choice
+        model = self._model(choice.size, [texture(v) for v in self.textures], choice.n_modes)
+        gains = tuple(float(g) for g in np.float32(model.gains()))
+        _, data = compress_picture(model.picture(np.float32(gains)), "webp", PICTURE_QUALITY)
+        picture = decode_texture(AppearanceMessage(0, 0, 0, CODEC_WEBP, choice.size, choice.size, gains, data,
+                                                   self.convention))
+        return LearnedModel(data, gains, AppearanceModel.from_picture(picture, gains, self.convention), choice), choice
+
+
+class LearningProcess:
+    """Runs `learn_elsewhere` jobs, one at a time, each in a fresh process (encoder.appearance_worker) at the
+    lowest priority; `submit` returns a Future of its result."""
+
+    def __init__(self):
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="appearance")   # waits on the process's pipes
+        self._proc: subprocess.Popen | None = None
+
+    def submit(self, function, *args) -> Future:
+        return self._pool.submit(self._run, pickle.dumps((function, args), protocol=pickle.HIGHEST_PROTOCOL))
+
+    def _run(self, job: bytes):
+        from encoder.appearance_worker import LAUNCH
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join(p for p in sys.path if p))
+        self._proc = subprocess.Popen([sys.executable, "-c", LAUNCH], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                      env=env)
+        out, _ = self._proc.communicate(job)
+        if self._proc.returncode != 0 or not out:
+            raise RuntimeError(f"the appearance learning process ended with status {self._proc.returncode}")
+        ok, result = pickle.loads(out)
+        if not ok:
+            raise RuntimeError(f"the appearance learning failed: {result}")
+        return result
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        proc = self._proc
+        if proc is not None and proc.poll() is None:
+            proc.kill()                        # a learning still running is of no use any more
+        self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
+
+
+def learning_process() -> LearningProcess:
+    """Where the encoder's learnings run: a process of their own each, so that a learning takes nothing from the
+    frame loop but a share of the CPUs."""
+    return LearningProcess()
+
+
+def learn_elsewhere(learning: Learning, current, frame_size, shape, base_texture, scene):
+    """`learning.run` in another process, measured by an analysis-by-synthesis of its own that draws what the
+    decoder draws (the one-time texture `base_texture`, the `scene` (image, mesh) behind the face, or None)."""
+    from encoder.analysis_by_synthesis import AnalysisBySynthesis
+    analysis = AnalysisBySynthesis(*frame_size, shape, base_texture)
+    try:
+        if scene is not None:
+            analysis.set_scene(*scene)
+        return learning.run(current, analysis.mse_with)
+    finally:
+        analysis.close()
 
 
 def _resized(texture: np.ndarray, size: int) -> np.ndarray:

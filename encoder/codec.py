@@ -19,6 +19,7 @@ not measured).
 from __future__ import annotations
 
 import enum
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -30,7 +31,7 @@ from common.projection import FaceShape
 from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
                                         AppearanceChoice, AppearanceLearner, CapturedAppearance, fit_coefficients,
-                                        withdrawal)
+                                        learn_elsewhere, learning_process, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
@@ -39,6 +40,9 @@ from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage,
                                encode_packet)
 from protocol.parameter_coder import FrameKind, ParameterEncoder
+
+
+log = logging.getLogger("encoder")
 
 
 class EncoderError(InputError):
@@ -72,6 +76,8 @@ class EncoderConfig:
     appearance_modes: int = APPEARANCE_MODES     # appearance coefficients a frame may carry (0: no appearance
     #                                      model, the one-time texture throughout)
     appearance_budget_bps: float = APPEARANCE_BUDGET_BPS     # the model (amortised) and its coefficients
+    appearance_in_background: bool = True   # learn the appearance model in a process of its own (False: in the
+    #                                      call that finds it due: deterministic, but that frame waits for it)
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
@@ -134,6 +140,8 @@ class Encoder:
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
         self.appearance_bytes = 0
         self._learner: AppearanceLearner | None = None
+        self._learning = None                # the learning under way (a Future), or its result
+        self._worker = None                  # the appearance learning's process (a ProcessPoolExecutor)
         self._appearance_number = 0          # the next appearance message's number
         self._shape: FaceShape | None = None
         self.frames_in = 0
@@ -222,7 +230,7 @@ class Encoder:
                                      report.reinitialised, report.refreshed))
             report.total_ms = (time.perf_counter() - report._t0) * 1e3
             out.frames.append(report)
-        if self._learner is not None and self._learner.due and self.analysis is not None:
+        if self._learner is not None and self.analysis is not None:
             packets = self._learn_appearance()
             out.packets += packets
             if out.frames and packets:
@@ -256,6 +264,9 @@ class Encoder:
             self._coder.request_intra()
 
     def close(self) -> None:
+        if self._worker is not None:
+            self._worker.shutdown(wait=True, cancel_futures=True)
+            self._worker = None
         if self.analysis is not None:
             self.analysis.close()
             self.analysis = None
@@ -362,12 +373,38 @@ class Encoder:
         return q, sent, full[n:]
 
     def _learn_appearance(self) -> list[Packet]:
-        """A learning is due: the appearance model chosen by rate-distortion against what the decoder draws now,
-        in force from the next frame coded (here and at the decoder), or nothing when none is worth its bits."""
-        current = self.appearance.model if self.appearance is not None else self.texture.decoded
-        captured, self.appearance_choice = self._learner.learn(current, self.analysis.mse_with, self.info.epoch,
-                                                               self._appearance_number, self._coder.seq)
-        return [] if captured is None else self._send_appearance(captured)
+        """The appearance model: a learning started when one is due - chosen by rate-distortion against what
+        the decoder draws now, in a process of its own at the lowest priority unless
+        `config.appearance_in_background` is off (it takes a few hundred ms of CPU) - and, once its result is in, the model sent, in force from the next frame coded (here
+        and at the decoder); nothing when no model is worth its bits."""
+        if self._learning is None and self._learner.due:
+            learning = self._learner.start()
+            if learning is not None:
+                current = self.appearance.model if self.appearance is not None else self.texture.decoded
+                if self.config.appearance_in_background:
+                    scene = (self.scene.decoded, self.scene.mesh) if self.scene is not None else None
+                    self._learning = self._background().submit(
+                        learn_elsewhere, learning, current, self.frame_size, self.analysis.shape, self.texture.decoded,
+                        scene)
+                else:
+                    self._learning = learning.run(current, self.analysis.mse_with)
+        if self._learning is None or (not isinstance(self._learning, tuple) and not self._learning.done()):
+            return []
+        done, self._learning = self._learning, None
+        try:
+            learned, self.appearance_choice = done if isinstance(done, tuple) else done.result()
+        except Exception as e:               # the learning's process failed: logged, the session goes on as it was
+            log.warning("appearance model not learnt: %s", e)
+            return []
+        if learned is None:
+            return []
+        self._learner.sent(learned)
+        return self._send_appearance(learned.captured(self.info.epoch, self._appearance_number, self._coder.seq))
+
+    def _background(self):
+        if self._worker is None:
+            self._worker = learning_process()
+        return self._worker
 
     def _send_appearance(self, captured: CapturedAppearance) -> list[Packet]:
         self._appearance_number = (self._appearance_number + 1) & 0xFFFF
@@ -406,6 +443,7 @@ class Encoder:
             if self.appearance is not None:
                 packets += self._send_appearance(withdrawal(self.info.epoch, self._appearance_number, self._coder.seq))
                 report.refresh_bytes += len(packets[-1].data)
+            self._learning = None           # a learning under way was against the old texture: dropped
             old, self._learner = self._learner, AppearanceLearner(self.fps, self.info.appearance_modes,
                                                                   self.config.appearance_budget_bps)
             if old is not None:             # the models sent so far still count against the budget

@@ -2,6 +2,8 @@
 chosen by measured rate-distortion, sent once, its coefficients coded with every frame; the decoder draws exactly
 what the encoder's analysis-by-synthesis measured, and the face it shows follows what the one-time texture cannot
 (here a light that brightens and dims)."""
+import time
+
 import numpy as np
 import pytest
 
@@ -27,7 +29,8 @@ def flickering(frames):
 
 
 def pair(frames, truth, modes):
-    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=modes)
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=modes,
+                           appearance_in_background=False)     # deterministic: the model from the frame it is due
     with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
         reports, rendered, events, packets = run_pair(frames, enc, dec)
         worst = max(abs(face_residual(frames[reports[r.frame.seq].source_index], r.rgb, outline(enc, r)).psnr_db
@@ -70,6 +73,26 @@ def test_the_model_follows_a_changing_light_that_the_one_time_texture_cannot(fli
     c = enc.appearance_choice
     assert c.gain_db > 3.0 and c.rate_bps <= enc.config.appearance_budget_bps
     assert plain.info.appearance_modes == 0 and plain.appearance_choice is None
+
+
+def test_a_model_learnt_in_the_background_is_drawn_exactly_as_measured(flicker):
+    frames, truth, (sync, sync_reports, *_), _ = flicker
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=4)
+    due = int(round(LEARN_AT_S * truth.fps))
+
+    def at_camera_pace(frames):          # from the learning on, a frame every frame period, as a camera gives them
+        for i, frame in enumerate(frames):
+            if i > due:
+                time.sleep(1.0 / truth.fps)
+            yield frame
+    with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
+        reports, rendered, events, packets = run_pair(at_camera_pace(frames), enc, dec)
+        worst = max(abs(face_residual(frames[reports[r.frame.seq].source_index], r.rgb, outline(enc, r)).psnr_db
+                        - reports[r.frame.seq].psnr_db) for r in rendered)
+    # the same choice as in the encoding thread; in force a few frames later, whenever the worker is done
+    assert enc.appearance_choice == sync.appearance_choice and len(enc.appearance_sent) == 1
+    assert enc.appearance_sent[0] >= sync.appearance_sent[0] and worst == 0.0
+    assert [e.first_seq for e in events if isinstance(e, AppearanceArrived)] == enc.appearance_sent
 
 
 def test_a_steady_face_the_texture_already_shows_gets_no_model():
