@@ -60,8 +60,17 @@ class AppearanceModel:
             basis = self._flat[:, mask].astype(np.float64)                      # (K, n)
             self._fit = (mask, np.linalg.pinv(basis.T))                          # (K, n)
         mask, fit = self._fit
-        d = np.asarray(texture, np.float32).reshape(-1)[mask] - self.mean.reshape(-1)[mask]
-        return fit @ d
+        return self.coefficients_of_face(np.asarray(texture, np.float32).reshape(-1)[mask])
+
+    def coefficients_of_face(self, values: np.ndarray) -> np.ndarray:
+        """`coefficients` of a texture given by its face pixels only (n, 3), in the mask's raster order (as
+        common.warp.Normaliser.vector gives them)."""
+        if not self.n_modes:
+            return np.zeros(0)
+        if self._fit is None:
+            self.coefficients(self.mean)          # makes the projector
+        mask, fit = self._fit
+        return fit @ (np.asarray(values, np.float32).reshape(-1) - self.mean.reshape(-1)[mask])
 
     # ---- as one picture --------------------------------------------------------------------------
     def gains(self) -> np.ndarray:

@@ -35,7 +35,7 @@ import numpy as np
 
 from common.appearance import AppearanceModel
 from common.texture_space import CURRENT_CONVENTION
-from common.warp import extract_texture, fill_around, normaliser
+from common.warp import fill_around, normaliser
 from protocol.messages import CODEC_WEBP, AppearanceMessage, Packet, encode_packet
 from protocol.quantiser import APPEARANCE_LIMIT, APPEARANCE_STEPS_PER_SIGMA
 from protocol.texture import compress_picture, decode_texture
@@ -90,8 +90,8 @@ def withdrawal(epoch: int, number: int, first_seq: int) -> CapturedAppearance:
 def fit_coefficients(model: AppearanceModel, frame: np.ndarray, vertices: np.ndarray) -> np.ndarray:
     """The coefficients (mode units: steps of the quantiser) of the face of `frame` at projected `vertices`
     (Eq. 8 against the decoded modes), clipped to the quantiser's limit."""
-    texture = extract_texture(frame, vertices, model.size, model.convention)[0]
-    return np.clip(model.coefficients(texture), -APPEARANCE_LIMIT, APPEARANCE_LIMIT)
+    values = normaliser(model.size, colour=True, convention=model.convention).vector(frame, vertices)
+    return np.clip(model.coefficients_of_face(values), -APPEARANCE_LIMIT, APPEARANCE_LIMIT)
 
 
 def _pca(X: np.ndarray, k: int):
