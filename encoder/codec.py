@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import enum
 import logging
+from concurrent import futures
 import time
 from dataclasses import dataclass, field
 
@@ -257,6 +258,14 @@ class Encoder:
         out = self.finish()
         after = self.analyse()
         return EncoderOutput(out.setup, out.packets + after.packets, after.frames or out.frames)
+
+    def wait_for_learning(self, timeout: float | None = None) -> bool:
+        """Wait until an appearance learning under way in the background is done (its model then goes out with
+        the next `analyse`); False if `timeout` seconds passed first. For offline runs and tests."""
+        if self._learning is None or isinstance(self._learning, tuple):
+            return True
+        done, _ = futures.wait([self._learning], timeout)
+        return bool(done)
 
     def request_intra(self) -> None:
         """The next coded frame will be intra (e.g. a decoder joined late); safe from any thread."""

@@ -2,8 +2,6 @@
 chosen by measured rate-distortion, sent once, its coefficients coded with every frame; the decoder draws exactly
 what the encoder's analysis-by-synthesis measured, and the face it shows follows what the one-time texture cannot
 (here a light that brightens and dims)."""
-import time
-
 import numpy as np
 import pytest
 
@@ -79,14 +77,13 @@ def test_a_model_learnt_in_the_background_is_drawn_exactly_as_measured(flicker):
     frames, truth, (sync, sync_reports, *_), _ = flicker
     config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=4)
     due = int(round(LEARN_AT_S * truth.fps))
-
-    def at_camera_pace(frames):          # from the learning on, a frame every frame period, as a camera gives them
-        for i, frame in enumerate(frames):
-            if i > due:
-                time.sleep(1.0 / truth.fps)
-            yield frame
     with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
-        reports, rendered, events, packets = run_pair(at_camera_pace(frames), enc, dec)
+        def learnt_meanwhile(frames):    # as if the learning had finished a few frames after it started
+            for i, frame in enumerate(frames):
+                if i == due + 5:
+                    assert enc.wait_for_learning(120.0)
+                yield frame
+        reports, rendered, events, packets = run_pair(learnt_meanwhile(frames), enc, dec)
         worst = max(abs(face_residual(frames[reports[r.frame.seq].source_index], r.rgb, outline(enc, r)).psnr_db
                         - reports[r.frame.seq].psnr_db) for r in rendered)
     # the same choice as in the encoding thread; in force a few frames later, whenever the worker is done
