@@ -165,7 +165,8 @@ def _codec_inputs(results: dict) -> dict:
     for clip, report in _loopback_report(results.get("loopback")).items():
         try:
             psnr = float(report["psnr_db"]["mean"])
-            setup = report.get("texture_bytes", 0) + report.get("scene_bytes", 0)      # the one-time pictures
+            setup = (report.get("texture_bytes", 0) + report.get("scene_bytes", 0)        # the one-time pictures
+                     + report.get("appearance_bytes", 0))                              # and appearance models
             bps = float(report["bitrate_bps"]) + 8.0 * float(setup) / AMORTISE_S
         except (KeyError, TypeError, ValueError):
             continue
@@ -173,6 +174,7 @@ def _codec_inputs(results: dict) -> dict:
             entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
                      "texture_bytes": int(report.get("texture_bytes", 0)),
                      "scene_bytes": int(report.get("scene_bytes", 0)),
+                     "appearance_bytes": int(report.get("appearance_bytes", 0)),
                      "source": "demo loopback (face PSNR, bitrate; SSIM from the codec bench's own estimate)"}
             if isinstance(report.get("ssim"), (int, float)) and math.isfinite(report["ssim"]):
                 entry["ssim"] = float(report["ssim"])
