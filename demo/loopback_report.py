@@ -18,10 +18,21 @@ from common.quality import outline_mask, psnr, ssim
 from decoder.report import percentiles
 from encoder.analysis_by_synthesis import face_residual
 
+def _appearance_of(sent) -> dict | None:
+    """report.json 'appearance': the encoder's latest rate-distortion choice of the appearance model, with the
+    coefficients each frame carried ('declared'); None when the session declared none."""
+    if "appearance" not in sent.files:
+        return None
+    choice = json.loads(str(sent["appearance_choice"])) if "appearance_choice" in sent.files else {}
+    return {"declared": int(sent["appearance"].shape[1]), **choice}
+
+
 def _appearance_line(choice) -> str:
     """What the encoder's rate-distortion choice of the appearance model measured (report.json 'appearance')."""
     if not choice:
         return "none declared"
+    if "size" not in choice:
+        return f"{choice['declared']} coefficients declared, no learning finished in the run"
     if not choice["size"]:
         return "none sent: no candidate gained enough within the budget"
     return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}: +{choice['gain_db']:.2f} dB measured on "
@@ -205,7 +216,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "setup_bytes": setup_bytes,
         "scene_bytes": scene_bytes,
         "appearance_bytes": appearance_bytes,
-        "appearance": json.loads(str(sent["appearance_choice"])) if "appearance_choice" in sent.files else None,
+        "appearance": _appearance_of(sent),
         "latency_ms": dict(drep["latency_ms"]),
         "startup_ms": float(drep.get("startup_ms", 0.0)),
         "psnr_db": _stat(decoder_psnr),
