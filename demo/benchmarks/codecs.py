@@ -285,12 +285,14 @@ def synthetic_clip(seconds: float) -> Clip:
 
 
 def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
-    """The first `seconds` of franck.mp4 with the convex hull of dlib's 68 points as the face mask, and
-    our figures from per-frame landmark fits (a tracking-by-detection stand-in for the AAM track)."""
+    """The first `seconds` of franck.mp4 with the face region a viewer sees as the mask - the filled outline of
+    the model fitted to dlib's 68 points in each frame (common.quality.outline_mask, the region our own quality
+    is measured over) - and our figures from those fits (a tracking-by-detection stand-in for the AAM track)."""
     import cv2
     from common.landmark_fit import fit_landmarks
     from common.params import PAPER_AUS
     from common.projection import FaceShape
+    from common.quality import outline_mask
     from demo.synthetic import fit_face
     from encoder.landmarks import LandmarkDetector, box_from_points
     if not os.path.exists(path):
@@ -299,7 +301,7 @@ def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
     fps = cap.get(cv2.CAP_PROP_FPS) or 24.0
     n = int(round(seconds * fps))
     detector = LandmarkDetector()
-    frames, masks, points = [], [], []
+    frames, points = [], []
     prev = None
     while len(frames) < n:
         ok, bgr = cap.read()
@@ -314,10 +316,7 @@ def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
         else:
             pts = detector.landmarks(rgb, box_from_points(prev))
         prev = pts
-        mask = np.zeros(rgb.shape[:2], np.uint8)
-        cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 1)
         frames.append(rgb)
-        masks.append(mask.astype(bool))
         points.append(pts)
     cap.release()
     if not frames:
@@ -330,6 +329,8 @@ def franck_clip(seconds: float, path: str = FRANCK) -> Clip | None:
         fit = fit_landmarks(pts, w, h, PAPER_AUS, source.fit.su_names, sigma=source.fit.sigma, init=init)
         init = fit.params
         params.append(fit.params.vector())
+    used = shape.model.used_vertices()
+    masks = [outline_mask(shape.project(p, w, h), used, (h, w)) for p in params]
     clip = Clip("franck", f"franck.mp4 frames 0-{len(frames) - 1}, {w}x{h} {fps:g} fps", frames, masks, fps)
     clip.ours, clip.our_payloads = _ours(
         frames, masks, shape, np.array(params), source.texture, PAPER_AUS, (w, h), fps,
@@ -491,7 +492,7 @@ def markdown(result: dict) -> str:
               "our own decoded quality above (the loopback's when the aggregator ran it, else this bench's "
               "estimate), 'given' a target passed to run(). '<=' : the codec's "
               "lowest measured rate already reaches the target; '>' : its highest does not. Quality is the mean "
-              "over frames over the face mask (rendered truth mask; franck: hull of dlib's 68 points); codecs "
+              "over frames over the face mask (rendered truth mask; franck: the filled outline of the model fitted to dlib's 68 points, as ours); codecs "
               "in average-bitrate mode (SVT-AV1: CBR, its only bitrate mode in the low-delay structure), low delay, "
               "one key frame, via PyAV; 'bitstream' counts every packet byte over the clip, 'socket' every byte on "
               "the link, "
