@@ -52,14 +52,7 @@ class AppearanceModel:
     def coefficients(self, texture: np.ndarray) -> np.ndarray:
         """The coefficients whose texture is nearest `texture` (S_h, S_w, 3) over the face's pixels (least
         squares against the modes as decoded, which quantisation leaves not quite orthogonal)."""
-        if not self.n_modes:
-            return np.zeros(0)
-        if self._fit is None:
-            w, h = self.size
-            mask = np.repeat(normaliser((w, h), convention=self.convention).mask.reshape(-1), 3)
-            basis = self._flat[:, mask].astype(np.float64)                      # (K, n)
-            self._fit = (mask, np.linalg.pinv(basis.T))                          # (K, n)
-        mask, fit = self._fit
+        mask, _ = self._projector()
         return self.coefficients_of_face(np.asarray(texture, np.float32).reshape(-1)[mask])
 
     def coefficients_of_face(self, values: np.ndarray) -> np.ndarray:
@@ -67,10 +60,17 @@ class AppearanceModel:
         common.warp.Normaliser.vector gives them)."""
         if not self.n_modes:
             return np.zeros(0)
-        if self._fit is None:
-            self.coefficients(self.mean)          # makes the projector
-        mask, fit = self._fit
+        mask, fit = self._projector()
         return fit @ (np.asarray(values, np.float32).reshape(-1) - self.mean.reshape(-1)[mask])
+
+    def _projector(self):
+        """(the face's values in a flattened texture, the least-squares projector (K, n) onto the modes), made
+        on first use."""
+        if self._fit is None:
+            w, h = self.size
+            mask = np.repeat(normaliser((w, h), convention=self.convention).mask.reshape(-1), 3)
+            self._fit = (mask, np.linalg.pinv(self._flat[:, mask].astype(np.float64).T))
+        return self._fit
 
     # ---- as one picture --------------------------------------------------------------------------
     def gains(self) -> np.ndarray:

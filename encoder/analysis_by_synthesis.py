@@ -35,7 +35,7 @@ import numpy as np
 from common.appearance import DrawnTexture
 from common.projection import FaceShape
 from common.fused_quality import box_figures, prepare as prepare_figures
-from common.quality import SSIM_RADIUS, outline_mask, psnr, psnr_from_mse, ssim_scale
+from common.quality import SSIM_RADIUS, outline_mask, psnr, psnr_from_mse, residual_energy, ssim_scale
 from common.renderer import Renderer, grown_box
 
 
@@ -151,8 +151,9 @@ class AnalysisBySynthesis:
             return math.nan
         rgba, (rows, cols) = region
         mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
-        d = rgba[..., :3][mask].astype(np.float32) - source_rgb[rows, cols][mask].astype(np.float32)
-        return float(np.mean(d * d)) if d.size else math.nan
+        if not mask.any():
+            return math.nan
+        return residual_energy(rgba[..., :3], source_rgb[rows, cols], mask)
 
     def synthesise(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray]:
         """The decoder's whole frame for dequantised `params` (vector or FaceParams) and appearance

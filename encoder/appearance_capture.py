@@ -8,8 +8,8 @@ parameters sent, so the decoder's geometry) instead of from a database, and its 
 per frame. What it adds over the one-time texture: what geometry alone cannot show (shading as the head turns,
 the mouth's interior, eyelids, wrinkles).
 
-The choice (`AppearanceLearner.learn`, LEARN_AT_S into the call, then every RELEARN_EVERY_S while the budget
-has room): a sample of the call's textures so far, all but the last MEASURE_SPAN_S, trains a PCA at each
+The choice (`Learning.run`, started by `AppearanceLearner.start` LEARN_AT_S into the call, then every
+RELEARN_EVERY_S while the budget has room): a sample of the call's textures so far, all but the last MEASURE_SPAN_S, trains a PCA at each
 candidate size; frames of that last span measure it - the mean squared error, over the face a viewer sees, of
 the frame the decoder would draw with each number of modes, against what it draws now (the one-time texture, or
 the model in force; the gain in dB), drawn by the analysis-by-synthesis itself - and the rate of each is what
@@ -22,6 +22,7 @@ is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes 
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import pickle
 import subprocess
@@ -36,9 +37,9 @@ import numpy as np
 from common.appearance import AppearanceModel
 from common.texture_space import CURRENT_CONVENTION
 from common.warp import fill_around, normaliser
-from protocol.messages import CODEC_WEBP, AppearanceMessage, Packet, encode_packet
-from protocol.quantiser import APPEARANCE_LIMIT, APPEARANCE_STEPS_PER_SIGMA
-from protocol.texture import compress_picture, decode_texture
+from protocol.messages import MAX_APPEARANCE_MODES, AppearanceMessage, Packet, encode_packet
+from protocol.quantiser import APPEARANCE_LIMIT, APPEARANCE_STEPS_PER_SIGMA, Quantiser, QuantiserEntry
+from protocol.texture import compress_picture, decode_texture, encode_appearance
 
 SIZES = (48, 64, 96)          # candidate model sizes (square textures)
 LEARN_SIZE = max(SIZES)       # the learning textures' size (smaller ones are resized from it)
@@ -52,11 +53,12 @@ MEASURE_SPAN_S = 2.5          # the candidates are measured on frames of the las
 MAX_MODES = 8                 # coefficients a frame carries at most (info appearance_modes)
 BUDGET_BPS = 800.0            # the model (amortised) and its coefficients together
 AMORTISE_S = 60.0             # a model is worth this long (as the bench amortises the setup)
-MIN_GAIN_DB = 1.0             # less than this over the one-time texture is not worth sending: the frames measured
-#                               lie in the learning window, so the gain measured is optimistic (franck.mp4: +5 dB
-#                               measured, +0.6 dB over 30 s; a steady synthetic face: +0.36 measured, -0.16 later)
+MIN_GAIN_DB = 1.0             # less than this over what is drawn now is not worth sending: the frames measured
+#                               follow the training closely, so the gain measured is optimistic (a steady synthetic
+#                               face: +0.36 dB measured, -0.16 later)
 PICTURE_QUALITY = 80          # WebP quality of the model's picture (the candidates are sized at it too)
 HYSTERESIS = 2.0              # the coefficients' noise gate, in steps (as the parameters')
+COEFFICIENTS = Quantiser([QuantiserEntry(1.0, APPEARANCE_LIMIT)] * MAX_APPEARANCE_MODES)   # info's rows for them
 
 
 @dataclass(frozen=True)
@@ -65,8 +67,9 @@ class AppearanceChoice:
 
     size: int
     n_modes: int
-    gain_db: float                # over the one-time texture, on the held-out learning frames
-    rate_bps: float               # estimated: the picture amortised over AMORTISE_S plus the coefficients
+    gain_db: float                # over what was drawn (texture or model in force), on frames the training left out
+    rate_bps: float               # estimated: the models sent, this one's picture included, amortised over the
+    #                               call (at least AMORTISE_S), plus the coefficients
     candidates: tuple             # (size, modes, gain dB, rate bit/s) of every candidate measured
 
 
@@ -122,26 +125,22 @@ def _entropy_bits(q: np.ndarray) -> float:
 
 
 def _gated(c: np.ndarray) -> np.ndarray:
-    """Coefficient series (frames, K) through the quantiser's noise gate (Quantiser.quantise_hysteresis)."""
+    """Coefficient series (frames, K) through the quantiser's noise gate, as the encoder sends them."""
+    rows = Quantiser(COEFFICIENTS.entries[:c.shape[1]])
     out = np.empty(c.shape, np.int64)
     prev = None
     for i, x in enumerate(c):
-        q = np.sign(x) * np.floor(np.abs(x) + 0.5)
-        if prev is not None:
-            q = np.where(np.abs(x - prev) <= HYSTERESIS, prev, q)
-        out[i] = prev = q
+        out[i] = prev = rows.quantise_hysteresis(x, prev, HYSTERESIS)
     return out
 
 
 class AppearanceLearner:
     """Keeps a sample of the session's normalised textures at the parameters sent (`add`: every SAMPLE_EVERY-th
     frame, thinned to MAX_SAMPLES as the call goes on, so the sample spans the whole call) and the last frames
-    for measuring; when a learning is `due` (LEARN_AT_S into the call, then each RELEARN_EVERY_S), `learn`
-    chooses, builds and compresses a model from it - trained on the samples before the last MEASURE_SPAN_S,
-    measured on frames of that span, so the gain measured is one on frames the training has not seen.
-
-    `measure(texture, frame, params)` -> the mean squared error, over the face a viewer sees, of the frame the
-    decoder would draw with `texture` (the encoder's analysis-by-synthesis, AnalysisBySynthesis.mse_with)."""
+    for measuring; when a learning is `due` (LEARN_AT_S into the call, then each RELEARN_EVERY_S), `start` takes
+    a snapshot of it (a Learning, which chooses, builds and compresses a model - trained on the samples before
+    the last MEASURE_SPAN_S, measured on frames of that span, so the gain measured is one on frames the training
+    has not seen). The budget's figures (models sent) survive a `restart`."""
 
     def __init__(self, fps: float, max_modes: int = MAX_MODES, budget_bps: float = BUDGET_BPS,
                  convention=CURRENT_CONVENTION):
@@ -149,18 +148,23 @@ class AppearanceLearner:
         self.max_modes = int(max_modes)
         self.budget_bps = float(budget_bps)
         self.convention = convention
+        self.models_bytes = 0                               # of the models sent so far (for the budget)
+        self.models_sent = 0
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget the sample and start the schedule again (the one-time texture changed: what was learnt against
+        the old one is of no use); the models sent still count against the budget."""
         self.frames_seen = 0
         self.stride = SAMPLE_EVERY
         self._samples: list[tuple[int, np.ndarray]] = []     # (frame count when taken, texture)
         span = max(MEASURED_FRAMES, int(round(MEASURE_SPAN_S * self.fps / SAMPLE_EVERY)))
         self._recent: deque = deque(maxlen=span)            # (frame count, frame, parameters sent, texture)
         self._next = max(3 * SAMPLE_EVERY * MEASURED_FRAMES, int(round(LEARN_AT_S * self.fps)))
-        self.models_bytes = 0                               # of the models sent so far (for the budget)
-        self.models_sent = 0
 
     @property
     def due(self) -> bool:
-        """Whether a learning is due now (the caller then calls `learn`, or `skip`)."""
+        """Whether a learning is due now (the caller then calls `start`, or `skip`)."""
         return self.frames_seen >= self._next
 
     def skip(self) -> None:
@@ -191,35 +195,33 @@ class AppearanceLearner:
                                   / max(AMORTISE_S, elapsed_s)) > self.budget_bps:
             return None
         first = self._recent[0][0]
-        train = [t for n, t in self._samples if n < first]
-        if len(train) < 2 * MEASURED_FRAMES:
+        n_train = sum(n < first for n, _ in self._samples)     # the sample is in time order: the training is its start
+        if n_train < 2 * MEASURED_FRAMES:
             return None
         recent = list(self._recent)
         step = max(1, len(recent) // MEASURED_FRAMES)
         measured = tuple((f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES])
-        return Learning(tuple(train), measured, tuple(t for _, t in self._samples), elapsed_s, self.models_bytes,
+        return Learning(tuple(t for _, t in self._samples), n_train, measured, elapsed_s, self.models_bytes,
                         self.max_modes, self.budget_bps, self.fps, self.convention)
 
     def sent(self, learned: "LearnedModel") -> None:
         """A model of this learner's went out: it counts against the budget from now on."""
-        self.models_bytes += len(learned.data)
+        self.models_bytes += len(learned.message.data)
         self.models_sent += 1
 
 
 @dataclass(frozen=True)
 class LearnedModel:
-    """A chosen model, compressed (`data`: its picture, `gains`) and as the decoder will decode it (`model`)."""
+    """A chosen model: its message (compressed picture and gains; epoch, number and first frame still 0) and the
+    model as the decoder will decode it."""
 
-    data: bytes
-    gains: tuple
+    message: AppearanceMessage
     model: AppearanceModel
     choice: AppearanceChoice
 
     def captured(self, epoch: int, number: int, first_seq: int) -> CapturedAppearance:
         """The appearance message `number` of `epoch` in force from frame `first_seq`, ready to send."""
-        w, h = self.model.size
-        message = AppearanceMessage(int(epoch), int(number), int(first_seq), CODEC_WEBP, w, h, self.gains, self.data,
-                                    self.model.convention)
+        message = dataclasses.replace(self.message, epoch=int(epoch), number=int(number), first_seq=int(first_seq))
         return CapturedAppearance(message, encode_packet(message), self.model, self.choice)
 
 
@@ -227,9 +229,9 @@ class LearnedModel:
 class Learning:
     """One learning's inputs (a snapshot of the learner's sample): `run` it in any thread."""
 
-    train: tuple                  # textures (LEARN_SIZE^2, the face's pixels only) to train the candidates on
+    textures: tuple               # the sample (LEARN_SIZE^2, the face's pixels only): the chosen model's training set
+    n_train: int                  # ... the first of which train the candidates
     measured: tuple               # (frame, parameters sent, texture) to measure them on
-    textures: tuple               # the whole sample: the chosen model's training set
     elapsed_s: float
     models_bytes: int             # of the models sent before
     max_modes: int
@@ -250,8 +252,8 @@ class Learning:
 
     def choose(self, current, measure, train, measured) -> AppearanceChoice:
         """The rate-distortion choice against what is drawn now (`current`: the one-time texture, decoded, or the
-        model in force), measured by `measure(texture, frame, params)`; `train`, `measured`: as the fields, the
-        textures filled around the face."""
+        model in force), measured by `measure(texture, frame, params)`; `train`: the training textures, `measured`:
+        as the field, both filled around the face."""
         if isinstance(current, AppearanceModel):
             drawn = [current.texture(np.round(current.coefficients(_resized(t, current.size[0]))))
                      for _, _, t in measured]
@@ -263,8 +265,8 @@ class Learning:
         for size in SIZES:
             model = self._model(size, train, self.max_modes)
             picture = model.picture()          # the mean and each mode: what each tile compresses to, alone
-            tile_bytes = np.cumsum([len(compress_picture(np.ascontiguousarray(picture[:, j * size:(j + 1) * size]),
-                                                         "webp", PICTURE_QUALITY)[1]) for j in range(model.n_modes + 1)])
+            tiles = [np.ascontiguousarray(picture[:, j * size:(j + 1) * size]) for j in range(model.n_modes + 1)]
+            tile_bytes = np.cumsum([len(compress_picture(t, "webp", PICTURE_QUALITY)[1]) for t in tiles])
             coeffs = np.stack([model.coefficients(_resized(t, size)) for _, _, t in measured])
             for k in counts:
                 sub = AppearanceModel(model.mean, model.modes[:k], self.convention)
@@ -284,22 +286,23 @@ class Learning:
         """(the chosen model, learnt from the whole sample and compressed - None when no candidate beats what is
         drawn now by MIN_GAIN_DB within the budget -, the choice)."""
         mask = normaliser((LEARN_SIZE, LEARN_SIZE), convention=self.convention).mask
-        texture = lambda v: fill_around(v, mask)      # noqa: E731
-        choice = self.choose(current, measure, [texture(v) for v in self.train],
-                             [(f, p, texture(v)) for f, p, v in self.measured])
+        textures = [fill_around(v, mask) for v in self.textures]
+        choice = self.choose(current, measure, textures[:self.n_train],
+                             [(f, p, fill_around(v, mask)) for f, p, v in self.measured])
         if not choice.size:
             return None, choice
-        model = self._model(choice.size, [texture(v) for v in self.textures], choice.n_modes)
-        gains = tuple(float(g) for g in np.float32(model.gains()))
-        _, data = compress_picture(model.picture(np.float32(gains)), "webp", PICTURE_QUALITY)
-        picture = decode_texture(AppearanceMessage(0, 0, 0, CODEC_WEBP, choice.size, choice.size, gains, data,
-                                                   self.convention))
-        return LearnedModel(data, gains, AppearanceModel.from_picture(picture, gains, self.convention), choice), choice
+        model = self._model(choice.size, textures, choice.n_modes)
+        gains = np.float32(model.gains())
+        message = encode_appearance(model.picture(gains), 0, 0, 0, gains, quality=PICTURE_QUALITY,
+                                    convention=self.convention)
+        decoded = AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
+        return LearnedModel(message, decoded, choice), choice
 
 
 class LearningProcess:
     """Runs `learn_elsewhere` jobs, one at a time, each in a fresh process (encoder.appearance_worker) at the
-    lowest priority; `submit` returns a Future of its result."""
+    lowest priority, so that a learning takes nothing from the frame loop but a share of the CPUs; `submit`
+    returns a Future of its result."""
 
     def __init__(self):
         self._pool = ThreadPoolExecutor(1, thread_name_prefix="appearance")   # waits on the process's pipes
@@ -326,12 +329,6 @@ class LearningProcess:
         if proc is not None and proc.poll() is None:
             proc.kill()                        # a learning still running is of no use any more
         self._pool.shutdown(wait=wait, cancel_futures=cancel_futures)
-
-
-def learning_process() -> LearningProcess:
-    """Where the encoder's learnings run: a process of their own each, so that a learning takes nothing from the
-    frame loop but a share of the CPUs."""
-    return LearningProcess()
 
 
 def learn_elsewhere(learning: Learning, current, frame_size, shape, base_texture, scene):

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import enum
 import logging
-from concurrent import futures
 import time
+from concurrent import futures
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,8 +31,8 @@ from common.param_file import ParamTrack
 from common.projection import FaceShape
 from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
-                                        AppearanceChoice, AppearanceLearner, CapturedAppearance, fit_coefficients,
-                                        learn_elsewhere, learning_process, withdrawal)
+                                        AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningProcess,
+                                        fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
@@ -141,10 +141,9 @@ class Encoder:
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
         self.appearance_bytes = 0
         self._learner: AppearanceLearner | None = None
-        self._learning = None                # the learning under way (a Future), or its result
-        self._worker = None                  # the appearance learning's process (a ProcessPoolExecutor)
+        self._learning: futures.Future | None = None    # the learning under way (or done, not yet sent)
+        self._worker: LearningProcess | None = None     # where learnings run in the background
         self._appearance_number = 0          # the next appearance message's number
-        self._shape: FaceShape | None = None
         self.frames_in = 0
         self._coder: ParameterEncoder | None = None
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
@@ -262,10 +261,7 @@ class Encoder:
     def wait_for_learning(self, timeout: float | None = None) -> bool:
         """Wait until an appearance learning under way in the background is done (its model then goes out with
         the next `analyse`); False if `timeout` seconds passed first. For offline runs and tests."""
-        if self._learning is None or isinstance(self._learning, tuple):
-            return True
-        done, _ = futures.wait([self._learning], timeout)
-        return bool(done)
+        return self._learning is None or bool(futures.wait([self._learning], timeout).done)
 
     def request_intra(self) -> None:
         """The next coded frame will be intra (e.g. a decoder joined late); safe from any thread."""
@@ -300,7 +296,7 @@ class Encoder:
                                       appearance_modes=cfg.appearance_modes if faces else 0)
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
-        shape = self._shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         self.info = info
         self._coder = ParameterEncoder(info, cfg.bundle)
         packets = [encode_packet(info)]
@@ -316,12 +312,12 @@ class Encoder:
                                                      info.epoch)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
-            if info.appearance_modes:
-                self._learner = AppearanceLearner(self.fps, info.appearance_modes, cfg.appearance_budget_bps)
             if cfg.analysis:
                 # the encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual; the
                 # loop learns its threshold from the session's first second of frames
                 self.analysis = AnalysisBySynthesis(*info.image_size, shape, texture.decoded)
+                if info.appearance_modes:       # a model is chosen by what the analysis-by-synthesis measures
+                    self._learner = AppearanceLearner(self.fps, info.appearance_modes, cfg.appearance_budget_bps)
                 self.quality_loop = QualityLoop.for_session(self.fps, None, feed.threshold_info, cfg.texture_refresh,
                                                             can_reinitialise=feed.can_reinitialise)
                 if self.scene is not None:
@@ -367,7 +363,7 @@ class Encoder:
             return q, sent, None
         vertices = None
         if f.image is not None and (self.appearance is not None or self._learner is not None):
-            vertices = self._shape.project(sent, *self.frame_size)
+            vertices = self.analysis.shape.project(sent, *self.frame_size)
         if self.appearance is not None and vertices is not None:
             model = self.appearance.model
             x[n:] = 0.0
@@ -383,25 +379,26 @@ class Encoder:
 
     def _learn_appearance(self) -> list[Packet]:
         """The appearance model: a learning started when one is due - chosen by rate-distortion against what
-        the decoder draws now, in a process of its own at the lowest priority unless
-        `config.appearance_in_background` is off (it takes a few hundred ms of CPU) - and, once its result is in, the model sent, in force from the next frame coded (here
-        and at the decoder); nothing when no model is worth its bits."""
+        the decoder draws now; it takes a few hundred ms of CPU, so it runs in a process of its own at the
+        lowest priority unless `config.appearance_in_background` is off - and, once its result is in, the model
+        sent, in force from the next frame coded (here and at the decoder); nothing when none is worth its bits."""
         if self._learning is None and self._learner.due:
             learning = self._learner.start()
             if learning is not None:
                 current = self.appearance.model if self.appearance is not None else self.texture.decoded
                 if self.config.appearance_in_background:
+                    self._worker = self._worker or LearningProcess()
                     scene = (self.scene.decoded, self.scene.mesh) if self.scene is not None else None
-                    self._learning = self._background().submit(
-                        learn_elsewhere, learning, current, self.frame_size, self.analysis.shape, self.texture.decoded,
-                        scene)
+                    self._learning = self._worker.submit(learn_elsewhere, learning, current, self.frame_size,
+                                                         self.analysis.shape, self.texture.decoded, scene)
                 else:
-                    self._learning = learning.run(current, self.analysis.mse_with)
-        if self._learning is None or (not isinstance(self._learning, tuple) and not self._learning.done()):
+                    self._learning = futures.Future()
+                    self._learning.set_result(learning.run(current, self.analysis.mse_with))
+        if self._learning is None or not self._learning.done():
             return []
         done, self._learning = self._learning, None
         try:
-            learned, self.appearance_choice = done if isinstance(done, tuple) else done.result()
+            learned, self.appearance_choice = done.result()
         except Exception as e:               # the learning's process failed: logged, the session goes on as it was
             log.warning("appearance model not learnt: %s", e)
             return []
@@ -409,11 +406,6 @@ class Encoder:
             return []
         self._learner.sent(learned)
         return self._send_appearance(learned.captured(self.info.epoch, self._appearance_number, self._coder.seq))
-
-    def _background(self):
-        if self._worker is None:
-            self._worker = learning_process()
-        return self._worker
 
     def _send_appearance(self, captured: CapturedAppearance) -> list[Packet]:
         self._appearance_number = (self._appearance_number + 1) & 0xFFFF
@@ -446,17 +438,14 @@ class Encoder:
         report.refreshed = True
         report.refresh_bytes += len(texture.packet.data)
         packets = [texture.packet]
-        if self.info.appearance_modes and self.texture is not None:
+        if self._learner is not None:
             # the model was learnt against the old face: withdrawn (the new texture is drawn from the next
             # frame on) and learnt again from the frames to come
             if self.appearance is not None:
                 packets += self._send_appearance(withdrawal(self.info.epoch, self._appearance_number, self._coder.seq))
                 report.refresh_bytes += len(packets[-1].data)
             self._learning = None           # a learning under way was against the old texture: dropped
-            old, self._learner = self._learner, AppearanceLearner(self.fps, self.info.appearance_modes,
-                                                                  self.config.appearance_budget_bps)
-            if old is not None:             # the models sent so far still count against the budget
-                self._learner.models_bytes, self._learner.models_sent = old.models_bytes, old.models_sent
+            self._learner.restart()
         return packets
 
     def _check_scene(self, image, report: FrameReport) -> list[Packet]:
