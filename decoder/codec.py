@@ -78,8 +78,7 @@ class Decoder:
         self.model = self.receiver.model
         self.animator: FaceAnimator | None = None
         self._held: deque = deque()     # (DecodedFrame, held since) waiting for the epoch's texture
-        self._next_scene: SceneArrived | None = None     # a refresh, drawn from its first frame on
-        self._next_appearance: AppearanceArrived | None = None     # an appearance model, drawn from its first frame on
+        self._switches: dict = {}       # SceneArrived / AppearanceArrived -> the newest, drawn from its first frame on
         if self.render:
             with Renderer(64, 64, self.model) as r:      # the GL context and the face program, made now
                 r.render_params(FaceShape(self.model), np.zeros(12))
@@ -159,23 +158,30 @@ class Decoder:
                 if self.animator is not None:
                     self.animator.close()
                 self.animator = FaceAnimator(item.info, self.model)
-                self._next_scene = self._next_appearance = None
+                self._switches.clear()
                 self.animator.draw(np.zeros(item.info.n_params))    # warm the GL pipeline before the first frame
             elif isinstance(item, AppearanceArrived) and self.animator is not None:
-                self._next_appearance = item     # frames before its first one are the old appearance's
+                self._switches[AppearanceArrived] = item     # frames before its first one are the old appearance's
             elif isinstance(item, (TextureArrived, SceneArrived)) and self.animator is not None:
                 if isinstance(item, TextureArrived):
                     self.animator.set_texture(item.texture, item.convention)
                 elif self.animator.has_scene:
-                    self._next_scene = item      # frames before its first one may still come: the old scene's
+                    self._switches[SceneArrived] = item     # frames before its first may still come: the old scene's
                 else:
-                    self.animator.set_scene(item.image, item.params, item.number)
+                    self._switch(item)
                 out.append(item)
                 if not self._waiting_for_setup():
                     out += self._release_held()          # drawn now, as the encoder predicted, in their order
                 continue
             out.append(item)
         return out
+
+    def _switch(self, item: SceneArrived | AppearanceArrived) -> None:
+        """Draw with this scene, or this appearance model, from now on."""
+        if isinstance(item, SceneArrived):
+            self.animator.set_scene(item.image, item.params, item.number)
+        else:
+            self.animator.set_appearance(item.model, item.number)
 
     def _draw(self, f: DecodedFrame) -> RenderedFrame | None:
         info = self.animator.info if self.animator is not None else self.info
@@ -185,14 +191,10 @@ class Decoder:
             self.report.frames_waiting_intra += 1
             return None
         rgb = mask = None
-        nxt = self._next_scene
-        if nxt is not None and seq_at_or_after(f.seq, nxt.first_seq):
-            self.animator.set_scene(nxt.image, nxt.params, nxt.number)
-            self._next_scene = None
-        nxt = self._next_appearance
-        if nxt is not None and seq_at_or_after(f.seq, nxt.first_seq):
-            self.animator.set_appearance(nxt.model, nxt.number)
-            self._next_appearance = None
+        for kind, nxt in list(self._switches.items()):
+            if seq_at_or_after(f.seq, nxt.first_seq):
+                self._switch(nxt)
+                del self._switches[kind]
         if self.render:
             rgb, mask = self.animator.draw(f.params, f.appearance)     # no face seen yet (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())

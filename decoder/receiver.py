@@ -1,5 +1,6 @@
-"""The decoder's receiving state machine: session setup (info, scene, texture, appearance model), encoder epochs, the reorder buffer and
-the parameter decoder, turning samples from Zenoh into decoded frames in order (the decoder half of Fig. 1).
+"""The decoder's receiving state machine: session setup (info, scene, texture, appearance model), encoder epochs, the
+reorder buffer and the parameter decoder, turning samples from Zenoh into decoded frames in order (the decoder half
+of Fig. 1).
 
 Every sample is checked: a message that does not parse, that arrived on the wrong key, that belongs to a
 different model, or to an encoder epoch we do not follow, is rejected with a logged reason; nothing stops it.
@@ -142,6 +143,11 @@ class Epoch:
         return t0 + int(round(((seq - s0) & 0xFFFFFFFF) * self.info.frame_ns))
 
 
+def _older(number: int, than: int) -> bool:
+    """Whether u16 message number `number` (a scene's, an appearance model's) comes before `than` (serial order)."""
+    return ((number - than) & 0xFFFF) >= 0x8000
+
+
 class Receiver:
     """Feed it `Delivery`s and `Presence` changes (in arrival order) with `handle`; call `poll(now)` regularly.
     Both return, in the order they happen, the DecodedFrames that are ready (in sequence order) and the events
@@ -248,7 +254,8 @@ class Receiver:
             self._on_frames(msg, fd)
 
     def _on_picture(self, msg, d: Delivery) -> None:
-        """A texture, scene or appearance model: kept for its epoch's info when that has not come yet (newest of each kind)."""
+        """A texture, scene or appearance model: kept for its epoch's info when that has not come yet (newest of
+        each kind)."""
         if self.epoch is None or msg.epoch != self.epoch.id:
             self._pending.setdefault(msg.epoch, {})[type(msg)] = (msg, d)   # its info may still be on the way
             if len(self._pending) > 4:
@@ -263,7 +270,7 @@ class Receiver:
         if isinstance(msg, SceneMessage):
             if len(msg.params) != info.n_params:
                 return self._reject(d, f"a scene with {len(msg.params)} parameters for a session of {info.n_params}")
-            if self.epoch.scene is not None and ((msg.number - self.epoch.scene.number) & 0xFFFF) >= 0x8000:
+            if self.epoch.scene is not None and _older(msg.number, self.epoch.scene.number):
                 return self._reject(d, f"scene {msg.number} is older than scene {self.epoch.scene.number}")
         try:
             image = decode_texture(msg)
@@ -283,7 +290,7 @@ class Receiver:
         if msg.n_modes > info.appearance_modes:
             return self._reject(d, f"an appearance model of {msg.n_modes} modes for a session of "
                                    f"{info.appearance_modes} coefficients")
-        if last is not None and ((msg.number - last.number) & 0xFFFF) >= 0x8000:
+        if last is not None and _older(msg.number, last.number):
             return self._reject(d, f"appearance {msg.number} is older than appearance {last.number}")
         if last is not None and msg.number == last.number:
             return                                      # the same again (a query reply, a re-publication)

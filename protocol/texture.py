@@ -242,4 +242,4 @@ def decode_texture(msg: TextureMessage | SceneMessage | AppearanceMessage) -> np
     return rgb
 
 
-decode_scene = decode_appearance_picture = decode_texture     # the same bomb-proof path
+decode_scene = decode_texture     # the same bomb-proof path
