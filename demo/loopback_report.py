@@ -92,7 +92,10 @@ def _p50_p99(values) -> dict:
 
 
 def decoded_frames(path, n: int, width: int, height: int) -> np.ndarray:
-    """The decoder's `--frames-raw` file as an (n, H, W, 3) uint8 array (memory-mapped)."""
+    """The decoder's `--frames-raw` file as an (n, H, W, 3) uint8 array (memory-mapped). Take frames out of it
+    with `np.array(frames[k])` (a copy), not a view: OpenCV's vectorised kernels may read a few bytes past an
+    image's end, and past the last frame there is no mapped page when the file ends on a page boundary
+    (a 512x512 frame is 192 pages): a segmentation fault, seen with opencv-python-headless 5.1."""
     import os
     size = os.path.getsize(path) if os.path.exists(path) else 0
     if size != n * width * height * 3:
@@ -114,7 +117,7 @@ class RecordedSource:
     def __iter__(self):
         for j in range(max(self.at) + 1 if self.at else 0):
             k = self.at.get(j)
-            yield self.blank if k is None else np.asarray(self.frames[k])
+            yield self.blank if k is None else np.array(self.frames[k])
 
     def close(self):
         pass
@@ -164,7 +167,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                 break
         if image is None:
             break
-        decoded = np.asarray(rendered[k])
+        decoded = np.array(rendered[k])
         frame_psnr[row_of[s]] = min(psnr(image, decoded), 200.0)
         frame_ssim[row_of[s]] = ssim(image, decoded)
         if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
