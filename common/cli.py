@@ -54,16 +54,18 @@ def stop_on_signals(stop: threading.Event, signals=(signal.SIGINT, signal.SIGTER
     """Set `stop` on SIGINT/SIGTERM; returns the previous handlers {signal: handler} for restoring.
 
     The handler runs in the main thread between two bytecodes, possibly while that thread is inside
-    `stop.wait()` or inside this very handler's `stop.set()`, which hold the Event's non-reentrant lock: a
-    second signal arriving then would block on that lock forever (a loopback killed with SIGKILL sends its
-    children SIGTERM, and more can follow). So a signal after the first touches nothing but a plain flag."""
+    `stop.wait()` (a paced frame loop waits there most of the time) or inside `stop.set()`, which hold the
+    Event's non-reentrant lock: a `stop.set()` in the handler itself would then block on that lock forever
+    (seen: an encoder that never stopped after SIGINT). So the handler sets the event from a thread of its
+    own, which waits for the main thread to let go of the lock, and a signal after the first (a loopback
+    killed with SIGKILL sends its children SIGTERM, and more can follow) touches nothing but a plain flag."""
     fired = []
 
     def handler(*_):
         if fired:
             return
         fired.append(True)
-        stop.set()
+        threading.Thread(target=stop.set, name="stop-on-signal", daemon=True).start()
 
     return {sig: signal.signal(sig, handler) for sig in signals}
 
