@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +19,7 @@ from protocol.entropy import MAX_EG_PREFIX, CodingError, RangeDecoder, RangeEnco
 from protocol.messages import MAX_BUNDLE, SEQ_MOD, FramesMessage, InfoMessage, ProtocolError
 
 MASK32 = 0xFFFFFFFF
+RECENT_ANCHORS = 4       # a message failing near the newest end is tried near the ends of this many last ones
 N_BUCKETS = 6           # activity buckets (README "Context models")
 UNARY_MAX = 16          # unary bins of the high part before the Exp-Golomb escape
 ESCAPE_ORDER = 2        # Exp-Golomb order of the escape
@@ -375,6 +377,7 @@ class ParameterDecoder(_SessionCoding):
         self.expected: int | None = None    # the next sequence number in order (None before the first message)
         self._newest: int | None = None     # the end of the newest message resolved so far
         self._newest_at: float | None = None
+        self._recent: deque[int] = deque(maxlen=RECENT_ANCHORS)   # the ends of the last messages resolved
         self.frames_decoded = 0
         self.frames_missing = 0             # sequence numbers never seen
         self.frames_skipped = 0             # received but not decodable (waiting for an intra frame)
@@ -408,10 +411,21 @@ class ParameterDecoder(_SessionCoding):
         seq = self._stated_seq(msg)              # an intra frame first: its number is in the stream
         if seq is not None and msg.matches(self.info.epoch, seq):
             return self._note(seq, msg, now)
+        # A foreign or damaged message that passed its check at a candidate ahead (1/256 per candidate) moved
+        # the newest end forward; the real stream's next messages are then more than 16 behind it and would
+        # fail at every candidate. So they are also tried near the ends of the last messages resolved.
+        for anchor in reversed(self._recent):
+            if anchor == self._newest:
+                continue
+            seq = (anchor + (msg.seq_low - anchor + SEQ_MOD // 2) % SEQ_MOD - SEQ_MOD // 2) & MASK32
+            if msg.matches(self.info.epoch, seq):
+                return self._note(seq, msg, now)
         return None
 
     def _note(self, seq: int, msg: FramesMessage, now) -> int:
         end = (seq + msg.count) & MASK32
+        if end not in self._recent:
+            self._recent.append(end)
         if self._newest is None or seq_at_or_after(end, self._newest):
             self._newest, self._newest_at = end, now
         return seq

@@ -483,3 +483,22 @@ def test_a_still_face_on_time_costs_about_nothing():
     assert len(single.messages[0].coded) <= 4 and [len(m.coded) for m in single.messages[1:]] == [0] * 19
     bundled = code(info, [q] * 20, 4)
     assert [len(m.coded) for m in bundled.messages[1:]] == [0] * 4     # 3 bytes on the wire for 4 frames
+
+
+def test_a_foreign_message_passing_ahead_does_not_shut_out_the_real_stream():
+    """A foreign message whose CRC-8 happens to hold at a candidate ahead (1/256 per candidate: random bytes
+    on the frames key, seen in the garbage test) moves the newest end forward by up to 15 + 8 frames; the
+    real stream's next messages, then more than 16 behind it, still resolve at their own numbers (near the
+    ends of the last messages), and none is refused."""
+    info = make_info(period=60)
+    stream = code(info, walk(np.random.default_rng(11), 40, info), 1)
+    dec = ParameterDecoder(info)
+    for k in range(10):
+        assert dec.resolve(stream.messages[k]) == k
+    rng = np.random.default_rng(12)
+    while True:                                         # random bytes that pass as a bundle of 8 at 10 + 15
+        fake = FramesMessage(int((10 + 15) % 32), 8, int(rng.integers(256)), rng.bytes(int(rng.integers(1, 9))))
+        if fake.matches(info.epoch, 25) and not any(fake.matches(info.epoch, s) for s in range(9, 25)):
+            break
+    assert dec.resolve(fake) == 25                     # taken, as the check cannot tell
+    assert [dec.resolve(m) for m in stream.messages[10:40]] == list(range(10, 40))
