@@ -21,7 +21,8 @@ from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
-from encoder.tracker_config import TrackerConfig, load_initial_fit
+from common.params import PAPER_AUS
+from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
 
@@ -77,6 +78,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--texture-refresh", action="store_true",
                    help="send a new texture when the analysis-by-synthesis residual stays past its learnt "
                         "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
+    p.add_argument("--aus", default=",".join(PAPER_AUS), metavar="A,B,...",
+                   help="tracking: the action units tracked and sent (Candide-3's names; default: the paper's six; "
+                        "e.g. add eyes_closed)")
     p.add_argument("--enrol-seconds", type=float, default=None, metavar="S",
                    help="tracking: length of the enrolment window (default 1 s; shorter for short inputs)")
     p.add_argument("--frame-cpu", type=int, default=None, metavar="N",
@@ -91,6 +95,7 @@ def check_args(args) -> None:
         raise InputError("--frames must be at least 1")
     if args.fps is not None and not (0 < args.fps <= 1000):
         raise InputError("--fps must be in (0, 1000]")
+    parse_aus(args.aus)
     if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
         raise InputError("--enrol-seconds must be in (0, 60]")
     if args.frame_cpu is not None and not 0 <= args.frame_cpu < (os.cpu_count() or 1):
@@ -120,7 +125,8 @@ def frames_of(source, replay):
 def make_encoder(args, source, replay) -> Encoder:
     size = tuple(source.size if source is not None else replay.image_size)
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
-    tracker = TrackerConfig() if args.enrol_seconds is None else TrackerConfig(enrol_seconds=float(args.enrol_seconds))
+    tracker = TrackerConfig(au_names=parse_aus(args.aus)) if args.enrol_seconds is None else \
+        TrackerConfig(au_names=parse_aus(args.aus), enrol_seconds=float(args.enrol_seconds))
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),

@@ -12,14 +12,13 @@ import sys
 import numpy as np
 from tqdm import tqdm
 
-from common.candide import default_model
 from common.cli import ArgumentParser, InputError
 from common.param_file import ParamTrack
 from common.params import PAPER_AUS
 from encoder.sources import open_source
 from encoder.texture_model import MODE_CHOICES
 from encoder.tracker import AamTracker
-from encoder.tracker_config import NORMALISED_SIZES, TrackerConfig, load_initial_fit
+from encoder.tracker_config import NORMALISED_SIZES, TrackerConfig, load_initial_fit, parse_aus
 
 NO_FACE_SECONDS = 10.0   # give up when no face has been found for enrolment in this much video
 
@@ -109,10 +108,7 @@ def main(argv=None) -> int:
     if args.every < 1:
         raise InputError("--every must be at least 1")
     size = parse_size(args.size)
-    aus = tuple(a.strip() for a in args.aus.split(",") if a.strip())
-    unknown = [a for a in aus if a not in default_model().au_names]
-    if unknown:
-        raise InputError(f"unknown AU {unknown[0]!r} (see common.candide.default_model().au_names)")
+    aus = parse_aus(args.aus)
     if args.max_iterations < 1:
         raise InputError("--max-iterations must be at least 1")
     out_dir = os.path.dirname(os.path.abspath(args.out))

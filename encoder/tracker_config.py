@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.candide import default_model
+from common.errors import InputError
 from common.param_file import ParamFileError, load_track
 from common.params import PAPER_AUS, FaceParams
 from encoder.aam import DEFAULT_MAX_ITERATIONS
@@ -79,3 +81,17 @@ def load_initial_fit(path: str, size=None) -> InitialFit:
                              f"{size[0]}x{size[1]}")
     return InitialFit(FaceParams.from_names(truth.names, truth.params[0]), tuple(truth.shape_names),
                       np.asarray(truth.shape, float))
+
+
+def parse_aus(text: str) -> tuple:
+    """The AUs of a command line's `--aus a,b,c` (Candide-3's names, common.candide.default_model().au_names)."""
+    aus = tuple(a.strip() for a in text.split(",") if a.strip())
+    if not aus:
+        raise InputError("--aus names no AU")
+    known = default_model().au_names
+    unknown = [a for a in aus if a not in known]
+    if unknown:
+        raise InputError(f"unknown AU {unknown[0]!r} (see common.candide.default_model().au_names)")
+    if len(set(aus)) != len(aus):
+        raise InputError(f"--aus names an AU twice: {text!r}")
+    return aus

@@ -604,7 +604,8 @@ def _encode_scene(m: SceneMessage) -> bytes:
 def _decode_scene(payload: bytes) -> SceneMessage:
     r = _Reader(payload, "scene")
     epoch, number, first_seq, codec, w, h, n = r.unpack("IHIBHHB")
-    params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
+    with np.errstate(invalid="ignore"):      # a signalling NaN casts with a warning; SceneMessage refuses it
+        params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
     return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq)
 
 

@@ -75,3 +75,26 @@ def test_tracks_a_synthetic_video_from_its_truth(tmp_path):
     assert not est.tracker["lost"].any()
     err = np.abs(est.params[:, :6] - seq.truth.params[::2, :6])
     assert err[:, :3].mean() < 0.03 and (err[:, 4:6] * 64).mean() < 1.5
+
+
+def test_the_tracked_action_units_are_chosen_on_the_command_line():
+    """`--aus` (encoder track and encoder send): Candide-3's AU names, in order; unknown, repeated or no names
+    are one-line input errors."""
+    from common.errors import InputError
+    from encoder.send_cli import build_parser, make_encoder
+    from encoder.tracker_config import parse_aus
+
+    assert parse_aus("jaw_drop, eyes_closed") == ("jaw_drop", "eyes_closed")
+    for bad, why in (("jaw_drop,smile", "unknown AU 'smile'"), ("jaw_drop,jaw_drop", "twice"), (" , ", "no AU")):
+        with pytest.raises(InputError, match=why):
+            parse_aus(bad)
+
+    class Source:
+        size, fps, live = (64, 48), 25.0, False
+    args = build_parser().parse_args(["x.mp4", "--session", "s", "--listen", "tcp/127.0.0.1:1",
+                                      "--aus", "jaw_drop,eyes_closed", "--no-analysis"])
+    encoder = make_encoder(args, Source(), None)
+    try:
+        assert encoder.config.tracker.au_names == ("jaw_drop", "eyes_closed")
+    finally:
+        encoder.close()

@@ -241,6 +241,8 @@ def test_bad_command_lines_are_one_line_errors(tmp_path):
          "no such file"),
         (["-m", "encoder", "send", str(tmp_path / "none.mp4"), "--session", "s", "--listen", free_tcp_endpoint(),
           "--frame-cpu", "4096"], "--frame-cpu 4096"),
+        (["-m", "encoder", "send", str(tmp_path / "none.mp4"), "--session", "s", "--listen", free_tcp_endpoint(),
+          "--aus", "jaw_drop,smile"], "unknown AU 'smile'"),
     ]
     for args, needle in cases:
         r = subprocess.run([PY, *args], cwd=REPO, capture_output=True, text=True, timeout=60)
