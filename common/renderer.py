@@ -187,6 +187,7 @@ class Renderer:
         self._background_tex = None
         self._background_vao = None
         self._scene = None                   # (mesh, texture, position buffer, uv buffer, index buffer, vao) or None
+        self.scene_motion = None             # the frame's scene motion (2, 2) pixels (SceneMesh.vertices); None: none
         self._gl = moderngl                  # the module, for its constants in the per-frame calls
         self._linear = moderngl.LINEAR
         self._released = False
@@ -297,7 +298,7 @@ class Renderer:
     def _draw_scene(self, vertices) -> None:
         """The scene's mesh placed by the face at `vertices` (113, 2), behind everything (no depth test)."""
         mesh, tex, pos, _, _, vao = self._scene
-        pos.write(np.ascontiguousarray(mesh.vertices(vertices), np.float32))
+        pos.write(np.ascontiguousarray(mesh.vertices(vertices, self.scene_motion), np.float32))
         self.ctx.disable(self._gl.DEPTH_TEST)
         program = _program("scene")
         program["size"].value = (float(self.width), float(self.height))

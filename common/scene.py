@@ -95,14 +95,16 @@ class SceneMesh:
         head = centre + HEAD_SCALE * (inner - centre)
         keep = in_frame(head)
         head = head[keep]
+        self.head_of = np.nonzero(keep)[0]        # each head ring vertex's inner ring vertex (the same ray)
         # below the face's centre (v down) the head ring follows less and less: NECK_FOLLOW straight below
         down = np.clip((head[:, 1] - centre[1]) / (HEAD_SCALE * radius), 0.0, 1.0)
         self._follow = 1.0 - (1.0 - NECK_FOLLOW) * down
         outer = centre + OUTER_SCALE * (inner - centre)
-        self.n_inner, self.n_head = len(inner), len(head)
+        outer = outer[in_frame(outer)]
+        self.n_inner, self.n_head, self.n_outer = len(inner), len(head), len(outer)
         self._rigid = [FACE_RING.index(i) for i in RIGID_RING]
         self._rigid_capture = inner[self._rigid]
-        capture = np.concatenate([inner, head, outer[in_frame(outer)], _border(w, h)])
+        capture = np.concatenate([inner, head, outer, _border(w, h)])
         self.triangles = np.ascontiguousarray(Delaunay(capture).simplices, np.int32)
         self.texcoords = capture / (w, h)
         self.capture = capture
@@ -118,15 +120,29 @@ class SceneMesh:
     def n_vertices(self) -> int:
         return len(self.capture)
 
-    def vertices(self, face_vertices: np.ndarray) -> np.ndarray:
-        """The mesh's vertex positions (N, 2 pixels) for a frame whose face is at `face_vertices` (113, 2)."""
+    @property
+    def head_ring(self) -> slice:
+        return slice(self.n_inner, self.n_inner + self.n_head)
+
+    @property
+    def outer_ring(self) -> slice:
+        return slice(self.n_inner + self.n_head, self.n_inner + self.n_head + self.n_outer)
+
+    def vertices(self, face_vertices: np.ndarray, motion=None) -> np.ndarray:
+        """The mesh's vertex positions (N, 2 pixels) for a frame whose face is at `face_vertices` (113, 2);
+        `motion` (2, 2 pixels; None: none): the frame's scene motion, a shift of the head ring (row 0) and
+        of the outer ring (row 1) on top of where the face puts them (encoder.scene_motion)."""
         out = self.capture.copy()
         inner = np.asarray(face_vertices, np.float64)[list(FACE_RING)]
         out[:self.n_inner] = inner
         a, t = similarity(self._rigid_capture, inner[self._rigid])
-        head = out[self.n_inner:self.n_inner + self.n_head]
+        head = out[self.head_ring]
         moved = head @ a.T + t
         head += self._follow[:, None] * (moved - head)
+        if motion is not None:
+            m = np.asarray(motion, np.float64).reshape(2, 2)
+            out[self.head_ring] += m[0]
+            out[self.outer_ring] += m[1]
         return out
 
     def folded(self, face_vertices: np.ndarray) -> int:

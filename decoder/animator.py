@@ -48,11 +48,13 @@ class FaceAnimator:
     def has_scene(self) -> bool:
         return self.scene_number is not None
 
-    def draw(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray]:
-        """The frame at `params` p' (and its appearance coefficients, when a model is in force)."""
+    def draw(self, params, appearance=None, scene_motion=None) -> tuple[np.ndarray, np.ndarray]:
+        """The frame at `params` p' (and its appearance coefficients, when a model is in force; its scene
+        motion, (2, 2) pixels, when the session carries it)."""
         if params is None:                              # nothing decodable yet in this epoch
             return self._blank.copy(), np.zeros((self.height, self.width), bool)
         self.texture.use(appearance)
+        self.renderer.scene_motion = scene_motion
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         return self.renderer.render(vertices, depth)
 

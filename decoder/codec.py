@@ -196,7 +196,7 @@ class Decoder:
                 self._switch(nxt)
                 del self._switches[kind]
         if self.render:
-            rgb, mask = self.animator.draw(f.params, f.appearance)     # no face seen yet (params None): blank
+            rgb, mask = self.animator.draw(f.params, f.appearance, f.scene_motion)     # no face seen yet (params None): blank
         shown = RenderedFrame(f, rgb, mask, time.time())
         self.report.rendered(shown.latency_ms, shown.decoder_ms, f.frozen, f.capture_time, shown.rendered_time)
         if self.report.first_rendered_intra is None and f.params is not None:

@@ -119,6 +119,7 @@ class DecodedFrame:
     recv_time: float                  # Unix seconds, when the message reached this process
     missing_before: int = 0
     appearance: np.ndarray | None = None   # the frame's appearance coefficients (info appearance_modes of them)
+    scene_motion: np.ndarray | None = None  # its scene motion (2, 2) pixels, when the info declares it
 
 
 class Epoch:
@@ -395,7 +396,6 @@ class Receiver:
             except ProtocolError as e:
                 self._reject(d, str(e))
                 entries = [None] * msg.count
-            n = ep.info.n_params
             for j, entry in enumerate(entries):
                 seq = (r.seq + j) & 0xFFFFFFFF
                 params = ep.coder.dequantise(entry) if entry is not None else None     # then the coefficients
@@ -412,7 +412,7 @@ class Receiver:
                     self.report.frames_face_lost += 1
                 capture = ep.capture_ns(seq, entry.capture_ns if entry is not None else None)
                 self.report.captured(capture * 1e-9)
-                out.append(DecodedFrame(seq, ep.id, None if params is None else params[:n], frozen, lost,
+                p, appearance, motion = ep.info.split(params) if params is not None else (None, None, None)
+                out.append(DecodedFrame(seq, ep.id, p, frozen, lost,
                                         entry is not None and entry.kind is FrameKind.INTRA, capture * 1e-9,
-                                        d.recv_time, r.missing if j == 0 else 0,
-                                        None if params is None or not ep.info.appearance_modes else params[n:]))
+                                        d.recv_time, r.missing if j == 0 else 0, appearance, motion))

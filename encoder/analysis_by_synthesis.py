@@ -140,8 +140,10 @@ class AnalysisBySynthesis:
     def mse_with(self, texture: np.ndarray, source_rgb: np.ndarray, params) -> float:
         """The mean squared error over the face region of the frame drawn for `params` with `texture` (RGB uint8
         in the current texture convention) instead of the decoder's: what a candidate texture would give
-        (encoder.appearance_capture). The decoder's texture is drawn again afterwards."""
+        (encoder.appearance_capture). The scene behind the face's feathered edge is drawn at rest (no scene
+        motion), as the learning's own process draws it. The decoder's texture is drawn again afterwards."""
         self.renderer.set_texture(texture)
+        self.renderer.scene_motion = None
         try:
             vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
             region = self.renderer.render_region_rgba(vertices, depth)
@@ -155,25 +157,27 @@ class AnalysisBySynthesis:
             return math.nan
         return residual_energy(rgba[..., :3], source_rgb[rows, cols], mask)
 
-    def synthesise(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray]:
-        """The decoder's whole frame for dequantised `params` (vector or FaceParams) and appearance
-        coefficients: (RGB frame, the face region: the model's filled outline)."""
-        _, frame, face = self._draw(params, appearance)
+    def synthesise(self, params, appearance=None, scene_motion=None) -> tuple[np.ndarray, np.ndarray]:
+        """The decoder's whole frame for dequantised `params` (vector or FaceParams), appearance coefficients and
+        scene motion: (RGB frame, the face region: the model's filled outline)."""
+        _, frame, face = self._draw(params, appearance, scene_motion)
         return frame, face
 
-    def _draw(self, params, appearance=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _draw(self, params, appearance=None, scene_motion=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(projected vertices, the decoder's whole frame, the face region) for `params`."""
         self.texture.use(appearance)
+        self.renderer.scene_motion = scene_motion
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         frame, _ = self.renderer.render(vertices, depth)
         return vertices, frame, outline_mask(vertices, self.outline, (self.height, self.width))
 
-    def compare(self, source_rgb: np.ndarray, params, appearance=None) -> SynthesisResidual:
+    def compare(self, source_rgb: np.ndarray, params, appearance=None, scene_motion=None) -> SynthesisResidual:
         """Render `params` and measure the residual against `source_rgb` over the face region (the model's
         filled outline). Only the face's box (plus SSIM's window margin) is drawn and read back: its pixels are
         the decoder's (Renderer.render_region_rgba), and the residual over the region is that of the whole
         frame."""
         self.texture.use(appearance)
+        self.renderer.scene_motion = scene_motion
         vertices, depth = self.shape.project_with_depth(params, self.width, self.height)
         f = self.ssim_scale
         region = self.renderer.render_region_rgba(vertices, depth, ssim_margin(f), align=f)
@@ -184,11 +188,11 @@ class AnalysisBySynthesis:
         mask = outline_mask(vertices, self.outline, rgba.shape[:2], (cols.start, rows.start))
         return _residual(source_rgb, box, rgba, mask, self.min_face_pixels, f)
 
-    def compare_frame(self, source_rgb: np.ndarray, params, appearance=None) -> FrameResidual:
+    def compare_frame(self, source_rgb: np.ndarray, params, appearance=None, scene_motion=None) -> FrameResidual:
         """The whole frame the decoder draws for `params` against `source_rgb`: PSNR over the frame and outside
         the face's outline (the scene's part), and how many of the scene mesh's triangles the face's motion has
         folded over."""
-        vertices, frame, face = self._draw(params, appearance)
+        vertices, frame, face = self._draw(params, appearance, scene_motion)
         folded = self.scene_mesh.folded(vertices) if self.scene_mesh is not None else 0
         return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face)
 

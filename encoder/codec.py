@@ -36,10 +36,11 @@ from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
+from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
-from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, InfoMessage, Packet, ProtocolError, StatsMessage,
-                               encode_packet)
+from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, SCENE_MOTION_NAMES, InfoMessage, Packet,
+                               ProtocolError, StatsMessage, encode_packet)
 from protocol.parameter_coder import FrameKind, ParameterEncoder
 
 
@@ -82,6 +83,9 @@ class EncoderConfig:
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
+    scene_motion: bool = False           # each frame carries the scene's motion (encoder.scene_motion), with a
+    #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
+    #                                      under the refresh policy a wash at equal bits: off by default)
 
     def __post_init__(self):
         if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
@@ -127,6 +131,8 @@ class Encoder:
         self.info: InfoMessage | None = None
         self.texture: CapturedTexture | None = None      # the texture the decoder has now
         self.scene: CapturedScene | None = None          # the scene the decoder has now
+        self._scene_motion: SceneMotion | None = None    # its motion's block matching (info scene_motion)
+        self._shape: FaceShape | None = None
         self.analysis: AnalysisBySynthesis | None = None
         self.quality_loop: QualityLoop | None = None
         self.scene_watch: SceneWatch | None = None
@@ -210,7 +216,8 @@ class Encoder:
             t = time.perf_counter()
             image = report.image
             if self.analysis is not None and report.params is not None and image is not None:
-                r = self.analysis.compare(image, report.params, report.appearance)   # what the decoder draws
+                r = self.analysis.compare(image, report.params, report.appearance,   # what the decoder draws
+                                          report.scene_motion)
                 report.residual = r if r.valid else None
             report.analysis_ms = (time.perf_counter() - t) * 1e3
             if self.quality_loop is not None and self.analysis is not None:
@@ -293,10 +300,12 @@ class Encoder:
                                       intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0),
                                       first_capture_ns=self._captured[first[0].index][0],
                                       scene_size=self.frame_size if faces and cfg.scene else (0, 0),
-                                      appearance_modes=cfg.appearance_modes if faces else 0)
+                                      appearance_modes=cfg.appearance_modes if faces else 0,
+                                      scene_motion=len(SCENE_MOTION_NAMES) if faces and cfg.scene and cfg.scene_motion
+                                      else 0)
         except ProtocolError as e:
             raise EncoderError(f"cannot describe this session: {e}") from None
-        shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
+        shape = self._shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         self.info = info
         self._coder = ParameterEncoder(info, cfg.bundle)
         packets = [encode_packet(info)]
@@ -304,7 +313,7 @@ class Encoder:
         if faces:
             best = min(faces, key=lambda f: abs(f.params[0]) + abs(f.params[1]) + abs(f.params[2]))
             if cfg.scene:              # before the texture: a decoder draws once it has both
-                self.scene = capture_scene(best.image, best.params, shape, info.epoch, 0)
+                self._set_scene(capture_scene(best.image, best.params, shape, info.epoch, 0))
                 self._scene_seq = 0
                 packets.append(self.scene.packet)
                 self.setup_bytes["scene"] = len(self.scene.packet.data)
@@ -330,52 +339,66 @@ class Encoder:
     def _code(self, f: FeedFrame, index: int, capture_ns: int, t0: float) -> FrameReport:
         """Quantise (with the noise gate) and code one frame into the open frames message; the report waits
         for its analysis."""
-        appearance = None
+        appearance = motion = None
         if f.params is None:
             coded = self._coder.add(None, capture_ns)
             self._q = None
             sent = None
         else:
-            q, sent, appearance = self._quantise(f)
+            q, sent, appearance, motion = self._quantise(f)
             coded = self._coder.add(q, capture_ns)
             self._q = q
         report = FrameReport(coded.seq, index, capture_ns, sent, coded.kind is FrameKind.INTRA, 0, 0, f.lost,
                              f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
-                             image=f.image, _t0=t0, relit=f.relit, appearance=appearance)
+                             image=f.image, _t0=t0, relit=f.relit, appearance=appearance,
+                             scene_motion=None if f.params is None else motion)
         self._to_analyse.append(report)
         self._open.append(report)
         return report
 
     def _quantise(self, f: FeedFrame):
-        """(q, the parameters p' sent, the appearance coefficients sent or None) of a frame with a face: the
-        parameters through the noise gate, then - at the geometry the decoder will have - the face's
-        coefficients of the appearance model in force (Eq. 8), zeros without one; the learning gets the face."""
-        quantiser, h, n = self.info.quantiser, self.config.hysteresis, self.info.n_params
-        x = np.zeros(self.info.n_coded)
+        """(q, the parameters p' sent, the appearance coefficients sent or None, the scene motion sent or None)
+        of a frame with a face: the parameters through the noise gate, then - at the geometry the decoder will
+        have - the face's coefficients of the appearance model in force (Eq. 8), zeros without one, and the
+        scene's motion (encoder.scene_motion); the learning gets the face."""
+        info = self.info
+        quantiser, h, n, k = info.quantiser, self.config.hysteresis, info.n_params, info.appearance_modes
+        x = np.zeros(info.n_coded)
         x[:n] = f.params
         if self._q is not None:
-            x[n:] = self._q[n:]                  # the coefficients stay until known (the gate keeps them)
+            x[n:] = quantiser.dequantise(self._q)[n:]    # the extra values stay until known (the gate keeps them)
         gate = (lambda v: quantiser.quantise_hysteresis(v, self._q, h)) if h > 0 else quantiser.quantise
         q = gate(x)
         full = quantiser.dequantise(q)
         sent = full[:n]
-        if not self.info.appearance_modes:
-            return q, sent, None
+        if info.n_coded == n:
+            return q, sent, None, None
         vertices = None
-        if f.image is not None and (self.appearance is not None or self._learner is not None):
-            vertices = self.analysis.shape.project(sent, *self.frame_size)
-        if self.appearance is not None and vertices is not None:
-            model = self.appearance.model
-            x[n:] = 0.0
-            x[n:n + model.n_modes] = fit_coefficients(model, f.image, vertices)
-            q = gate(x)                          # the parameters' part is the same as before
-            full = quantiser.dequantise(q)
-        elif self.appearance is None:
-            q[n:] = 0                            # no model in force: the coefficients mean nothing
-            full[n:] = 0.0
+        if f.image is not None and (self.appearance is not None or self._learner is not None
+                                    or self._scene_motion is not None):
+            vertices = self._shape.project(sent, *self.frame_size)
+        if k:
+            x[n:n + k] = 0.0
+            if self.appearance is not None and vertices is not None:
+                model = self.appearance.model
+                x[n:n + model.n_modes] = fit_coefficients(model, f.image, vertices)
+            elif self.appearance is not None:
+                x[n:n + k] = full[n:n + k]               # no picture: the coefficients stay
+        if self._scene_motion is not None and vertices is not None and self._coder.seq % MOTION_EVERY == 0:
+            x[n + k:] = self._scene_motion.estimate(f.image, vertices).reshape(-1)   # else: the last one stays
+        q = gate(x)                                      # the parameters' part is the same as before
+        if k and self.appearance is None:
+            q[n:n + k] = 0                               # no model in force: the coefficients mean nothing
+        full = quantiser.dequantise(q)
         if self._learner is not None and vertices is not None:
             self._learner.add(f.image, vertices, sent)
-        return q, sent, full[n:]
+        _, appearance, motion = info.split(full)
+        return q, sent, appearance, motion
+
+    def _set_scene(self, scene: CapturedScene) -> None:
+        """The scene the decoder draws from now on, and the block matching of its motion."""
+        self.scene = scene
+        self._scene_motion = SceneMotion(scene.decoded, scene.mesh) if self.info.scene_motion else None
 
     def _learn_appearance(self) -> list[Packet]:
         """The appearance model: a learning started when one is due - chosen by rate-distortion against what
@@ -451,13 +474,14 @@ class Encoder:
     def _check_scene(self, image, report: FrameReport) -> list[Packet]:
         """The whole frame's analysis-by-synthesis; a new scene cut from `image` at the parameters just sent when
         the SceneWatch says the picture outside the face has stayed wrong."""
-        frame = self.analysis.compare_frame(image, report.params, report.appearance)
+        frame = self.analysis.compare_frame(image, report.params, report.appearance, report.scene_motion)
         report.frame_psnr_db = frame.psnr_db
         if not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
             return []
         number = (self.scene.message.number + 1) & 0xFFFF
-        scene = self.scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number,
-                                           (report.seq + 1) & 0xFFFFFFFF, self.scene_watch.refresh_target_db())
+        scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number,
+                              (report.seq + 1) & 0xFFFFFFFF, self.scene_watch.refresh_target_db())
+        self._set_scene(scene)
         self.analysis.set_scene(scene.decoded, scene.mesh)
         self.scene_watch.sent(len(scene.packet.data))
         self._scene_seq = report.seq

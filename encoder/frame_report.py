@@ -41,6 +41,7 @@ class FrameReport:
     stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
     relit: bool = False                  # the tracker learnt its texture modes again under a new light here
     appearance: np.ndarray | None = None     # the appearance coefficients sent (dequantised; None: none declared)
+    scene_motion: np.ndarray | None = None   # the scene motion sent, (2, 2) pixels (None: none declared)
     image: np.ndarray | None = field(default=None, repr=False)   # the source frame (a reference, not a copy)
     _t0: float = field(default=0.0, repr=False)
 

@@ -29,6 +29,7 @@ class SendRecord:
         self.seq: list[int] = []
         self.params: list[np.ndarray | None] = []
         self.appearance: list[np.ndarray | None] = []
+        self.scene_motion: list[np.ndarray | None] = []
         self.rows: dict[str, list] = {k: [] for k in COLUMNS}
 
     def add(self, report: FrameReport) -> None:
@@ -36,6 +37,7 @@ class SendRecord:
         self.seq.append(report.seq)
         self.params.append(report.params)
         self.appearance.append(report.appearance)
+        self.scene_motion.append(report.scene_motion)
         for k, v in (("source_index", report.source_index), ("capture_ns", report.capture_ns),
                      ("coded_bytes", report.coded_bytes), ("wire_bytes", report.wire_bytes),
                      ("psnr_db", report.psnr_db), ("ssim", report.ssim), ("energy", report.energy),
@@ -68,6 +70,10 @@ class SendRecord:
             none = np.full(info.appearance_modes, np.nan)
             extra["appearance"] = np.array([none if a is None else a for a in self.appearance], float).reshape(
                 -1, info.appearance_modes)           # each frame's appearance coefficients sent
+        if info.scene_motion:
+            none = np.full((2, 2), np.nan)
+            extra["scene_motion"] = np.array([none if m is None else m for m in self.scene_motion],
+                                             float).reshape(-1, 2, 2)   # each frame's (head ring, outer ring) shift
         extra["appearance_seq"] = np.array(encoder.appearance_sent, np.int64)
         extra["appearance_bytes"] = np.int64(encoder.appearance_bytes)
         if encoder.appearance_choice is not None:

@@ -78,6 +78,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--texture-refresh", action="store_true",
                    help="send a new texture when the analysis-by-synthesis residual stays past its learnt "
                         "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
+    p.add_argument("--scene-motion", action="store_true",
+                   help="frames also carry the scene's motion: the shifts of the scene mesh's head and outer rings "
+                        "that block matching finds beyond what the face's pose moves (encoder.scene_motion; 4 "
+                        "values a frame); off by default: the scene follows the face's pose alone")
     p.add_argument("--aus", default=",".join(PAPER_AUS), metavar="A,B,...",
                    help="tracking: the action units tracked and sent (Candide-3's names; default: the paper's six; "
                         "e.g. add eyes_closed)")
@@ -131,7 +135,7 @@ def make_encoder(args, source, replay) -> Encoder:
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
-                           appearance_budget_bps=args.appearance_budget)
+                           appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 

@@ -61,6 +61,7 @@ MAX_SCENE_PARAM = 1e6                 # |p| of a scene's capture parameters (the
 MAX_AUS = 65
 MAX_SHAPE_UNITS = 64
 MAX_APPEARANCE_MODES = 16             # appearance coefficients a frame may carry
+SCENE_MOTION_NAMES = ("head_ring_dx", "head_ring_dy", "outer_ring_dx", "outer_ring_dy")   # pixels (common.scene)
 MAX_GAIN = 1000.0                     # an appearance mode's gain (pixel value of one unit of its tile)
 MAX_FPS = 1000.0
 MAX_SHAPE_VALUE = 100.0
@@ -173,6 +174,7 @@ class InfoMessage:
     protocol_version: int = VERSION
     scene_size: tuple = (0, 0)        # (w, h) of the scene image that will be sent; (0, 0) = none
     appearance_modes: int = 0         # appearance coefficients each frame carries after the parameters (0: none)
+    scene_motion: int = 0             # scene motion values each frame carries after them (0 or 4)
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
@@ -190,6 +192,9 @@ class InfoMessage:
         _set_u(self, "appearance_modes", 8, "appearance modes")
         _need(self.appearance_modes <= MAX_APPEARANCE_MODES,
               f"{self.appearance_modes} appearance modes (at most {MAX_APPEARANCE_MODES})")
+        _set_u(self, "scene_motion", 8, "scene motion values")
+        _need(self.scene_motion in (0, len(SCENE_MOTION_NAMES)),
+              f"{self.scene_motion} scene motion values (0 or {len(SCENE_MOTION_NAMES)})")
         _need(len(self.quantiser) == self.n_coded,
               f"quantiser has {len(self.quantiser)} rows for {self.n_coded} coded values")
         for i, e in enumerate(self.quantiser.entries):
@@ -226,29 +231,41 @@ class InfoMessage:
 
     @property
     def n_coded(self) -> int:
-        """The values coded per frame: the parameters, then the appearance coefficients."""
-        return self.n_params + self.appearance_modes
+        """The values coded per frame: the parameters, the appearance coefficients, the scene motion."""
+        return self.n_params + self.appearance_modes + self.scene_motion
 
     @property
     def coded_names(self) -> tuple[str, ...]:
-        return self.names + tuple(f"appearance_{k + 1}" for k in range(self.appearance_modes))
+        return (self.names + tuple(f"appearance_{k + 1}" for k in range(self.appearance_modes))
+                + SCENE_MOTION_NAMES[:self.scene_motion])
+
+    def split(self, values) -> tuple:
+        """A frame's coded values (n_coded) as (parameters p', appearance coefficients or None, scene motion
+        (2, 2) pixels or None), each None where the session carries none."""
+        values = np.asarray(values)
+        n, k = self.n_params, self.appearance_modes
+        appearance = values[n:n + k] if k else None
+        motion = values[n + k:n + k + self.scene_motion].reshape(2, 2) if self.scene_motion else None
+        return values[:n], appearance, motion
 
     @classmethod
     def create(cls, au_names, image_size, fps, shape_names=(), shape=(), intra_period=None,
                texture_size=(256, 256), epoch=None, model=None, quantiser=None, predictor=5,
-               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0), appearance_modes=0) -> "InfoMessage":
+               step_scale=1.0, first_capture_ns=0, scene_size=(0, 0), appearance_modes=0,
+               scene_motion=0) -> "InfoMessage":
         """An info for the shipped model (or `model`) with the default quantiser (steps times
-        `step_scale`; `appearance_modes` coefficients after the parameters) unless `quantiser` is given; an intra
-        frame every 2 s unless `intra_period`."""
+        `step_scale`; `appearance_modes` coefficients after the parameters, then `scene_motion` values) unless
+        `quantiser` is given; an intra frame every 2 s unless `intra_period`."""
         model = model or default_model()
         au_names = tuple(au_names)
         if intra_period is None:
             intra_period = max(1, int(round(2.0 * float(fps))))
-        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale, appearance_modes)
+        quantiser = quantiser or Quantiser.default(au_names, image_size, predictor, step_scale, appearance_modes,
+                                                   scene_motion)
         return cls(new_epoch() if epoch is None else epoch, model.version, model.checksum, au_names,
                    tuple(shape_names), tuple(float(x) for x in shape), quantiser, tuple(image_size), float(fps),
                    int(intra_period), tuple(texture_size), int(first_capture_ns), scene_size=tuple(scene_size),
-                   appearance_modes=int(appearance_modes))
+                   appearance_modes=int(appearance_modes), scene_motion=int(scene_motion))
 
 
 @dataclass(frozen=True)
@@ -545,9 +562,9 @@ def _str8(s: str) -> bytes:
 
 
 def _encode_info(m: InfoMessage) -> bytes:
-    out = [struct.pack("<BIHHdHHHQHHB", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
+    out = [struct.pack("<BIHHdHHHQHHBB", m.protocol_version, m.epoch, m.image_size[0], m.image_size[1], m.fps,
                        m.intra_period, m.texture_size[0], m.texture_size[1], m.first_capture_ns, m.scene_size[0],
-                       m.scene_size[1], m.appearance_modes),
+                       m.scene_size[1], m.appearance_modes, m.scene_motion),
            _str8(m.model_id), bytes.fromhex(m.model_checksum), struct.pack("<B", len(m.au_names))]
     out += [_str8(n) for n in m.au_names]
     out.append(struct.pack("<B", len(m.shape_names)))
@@ -560,7 +577,7 @@ def _encode_info(m: InfoMessage) -> bytes:
 
 def _decode_info(payload: bytes) -> InfoMessage:
     r = _Reader(payload, "info")
-    version, epoch, w, h, fps, period, tw, th, first, sw, sh, n_app = r.unpack("BIHHdHHHQHHB")
+    version, epoch, w, h, fps, period, tw, th, first, sw, sh, n_app, n_motion = r.unpack("BIHHdHHHQHHBB")
     _need(version == VERSION, f"info declares protocol version {version}, header says {VERSION}")
     model_id = r.string("model id")
     checksum = r.take(32).hex()
@@ -574,10 +591,13 @@ def _decode_info(payload: bytes) -> InfoMessage:
         shape_names.append(r.string("shape unit name"))
         shape.append(r.unpack("d")[0])
     _need(n_app <= MAX_APPEARANCE_MODES, f"info declares {n_app} appearance modes (at most {MAX_APPEARANCE_MODES})")
-    entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus + n_app)]
+    _need(n_motion in (0, len(SCENE_MOTION_NAMES)),
+          f"info declares {n_motion} scene motion values (0 or {len(SCENE_MOTION_NAMES)})")
+    entries = [QuantiserEntry(*r.unpack("dIBB")) for _ in range(6 + n_aus + n_app + n_motion)]
     r.done()
     return InfoMessage(epoch, model_id, checksum, tuple(au_names), tuple(shape_names), tuple(shape),
-                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh), n_app)
+                       Quantiser(entries), (w, h), fps, period, (tw, th), first, version, (sw, sh), n_app,
+                       n_motion)
 
 
 _TEXTURE_HEAD = struct.Struct("<IBBHH")

@@ -28,6 +28,9 @@ MAX_LIMIT = 2 ** 24          # no quantised value needs more than 25 bits with i
 # is the precision it wants (APPEARANCE_STEPS_PER_SIGMA steps per standard deviation of the coefficient).
 APPEARANCE_STEPS_PER_SIGMA = 8
 APPEARANCE_LIMIT = 8 * APPEARANCE_STEPS_PER_SIGMA    # +-8 standard deviations
+# The scene's motion (encoder.scene_motion): shifts of the scene mesh's head and outer rings, in frame pixels.
+SCENE_MOTION_STEP_PX = 0.5
+SCENE_MOTION_LIMIT = 48                               # +-24 pixels
 
 
 def translation_step(height: int, px: float = TRANSLATION_STEP_PX) -> float:
@@ -59,10 +62,11 @@ class Quantiser:
 
     @classmethod
     def default(cls, au_names, image_size, predictor: int = 5, step_scale: float = 1.0,
-                appearance_modes: int = 0) -> "Quantiser":
+                appearance_modes: int = 0, scene_motion: int = 0) -> "Quantiser":
         """The default table for `au_names` in an image of `image_size` = (W, H), then `appearance_modes` rows
-        of step 1 (the coefficients' scale is in the modes); `step_scale` multiplies every parameter's step
-        (0.5: finer, ~4 dB more rendered PSNR for ~10-20 % more bits)."""
+        of step 1 (the coefficients' scale is in the modes), then `scene_motion` rows of half a pixel;
+        `step_scale` multiplies every parameter's step (0.5: finer, ~4 dB more rendered PSNR for ~10-20 % more
+        bits)."""
         w, h = int(image_size[0]), int(image_size[1])
         k = float(step_scale)
         if not (np.isfinite(k) and 1e-3 <= k <= 1e3):
@@ -81,6 +85,7 @@ class Quantiser:
             step = AU_STEP * k
             rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(AU_LIMIT / step))), predictor, 3))
         rows += [QuantiserEntry(1.0, APPEARANCE_LIMIT, predictor, 3)] * int(appearance_modes)
+        rows += [QuantiserEntry(SCENE_MOTION_STEP_PX, SCENE_MOTION_LIMIT, predictor, 3)] * int(scene_motion)
         return cls(rows)
 
     def __len__(self):

@@ -79,7 +79,8 @@ def test_a_replayed_track_codes_its_quantised_rows_and_a_lost_face_freezes_the_p
     track = truth.__class__(truth.names, truth.params.copy(), truth.shape_names, truth.shape, truth.vertices,
                             truth.image_size, truth.fps, {"lost": np.zeros(FRAMES, bool)})
     track.tracker["lost"][10] = True
-    plain = EncoderConfig(hysteresis=0.0, appearance_modes=0)   # plain rounding: the decoder gets round(x / step) * step
+    plain = EncoderConfig(hysteresis=0.0, appearance_modes=0,  # plain rounding: the decoder gets round(x / step) * step
+                          scene_motion=False)
     with Encoder((SIZE, SIZE), truth.fps, plain, replay=track) as enc, Decoder() as dec:
         reports, rendered, _, _ = run_pair(frames, enc, dec)
     q = enc.info.quantiser
@@ -342,3 +343,31 @@ def test_the_scene_image_flattens_what_the_face_always_covers():
     assert np.array_equal(flatten_hidden(frame, np.zeros_like(hidden)), frame)
     before, after = (choose_quality(f, ~hidden, "webp", 36.0, 100_000) for f in (frame, flat))
     assert len(after.data) < 0.9 * len(before.data)
+
+
+def test_the_scene_motion_travels_and_the_decoder_draws_it_exactly():
+    """The whole picture drifts (a camera that pans slowly): the face's pose moves the head ring, the block
+    matching finds the rest (encoder.scene_motion); each frame carries it and the decoder draws the whole frame
+    the encoder's analysis-by-synthesis predicts, bit for bit. (What it buys is measured on real video: the
+    synthetic scene is almost plain, 44 dB outside the face either way.)"""
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    drift = [cv2.warpAffine(f, np.float32([[1, 0, 0.15 * k], [0, 1, -0.1 * k]]), (SIZE, SIZE),
+                            borderMode=cv2.BORDER_REFLECT) for k, f in enumerate(frames)]
+    results = {}
+    for on in (True, False):
+        config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=0,
+                               scene_refresh=False, scene_motion=on)
+        with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
+            reports, rendered, _, _ = run_pair(drift, enc, dec)
+            for shown in rendered:
+                sent = reports[shown.frame.seq]
+                if on:
+                    assert np.array_equal(shown.frame.scene_motion, sent.scene_motion)
+                    predicted, _ = enc.analysis.synthesise(sent.params, sent.appearance, sent.scene_motion)
+                    assert np.array_equal(shown.rgb, predicted)                   # the whole frame, exactly
+                else:
+                    assert shown.frame.scene_motion is None and sent.scene_motion is None
+            results[on] = (enc.info.n_coded - enc.info.n_params, [reports[s].scene_motion for s in reports])
+    (extra, motions), (extra_off, _) = results[True], results[False]
+    assert extra == 4 and extra_off == 0
+    assert np.abs(motions[-1]).max() >= 1.0          # 4 px of drift by the end: a shift was found and sent

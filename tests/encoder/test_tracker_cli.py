@@ -92,9 +92,9 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
     class Source:
         size, fps, live = (64, 48), 25.0, False
     args = build_parser().parse_args(["x.mp4", "--session", "s", "--listen", "tcp/127.0.0.1:1",
-                                      "--aus", "jaw_drop,eyes_closed", "--no-analysis"])
+                                      "--aus", "jaw_drop,eyes_closed", "--no-analysis", "--scene-motion"])
     encoder = make_encoder(args, Source(), None)
     try:
-        assert encoder.config.tracker.au_names == ("jaw_drop", "eyes_closed")
+        assert encoder.config.tracker.au_names == ("jaw_drop", "eyes_closed") and encoder.config.scene_motion
     finally:
         encoder.close()

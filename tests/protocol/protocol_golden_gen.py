@@ -23,6 +23,7 @@ from protocol_material import nominal_ns  # noqa: E402
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
 T0 = 1_700_000_000_000_000_000           # info's first capture time (Unix ns) of the single-frame sequence
 T1 = 1_700_000_100_000_000_000           # ... of the bundled one
+T2 = 1_700_000_200_000_000_000           # ... of the one with appearance coefficients and scene motion
 MS = 1_000_000
 
 # A protocol version 1 message (the v1 README's worked `stats` example): a v2 decoder must refuse it.
@@ -56,6 +57,17 @@ SINGLE = [
     ("predicted", False, 3503.0),
 ]
 
+# One frame per message, 25 fps: 12 parameters, 2 appearance coefficients, 4 scene motion values per frame.
+MOTION = [
+    ("intra, the session's first frame (states its number)", False, 0.0),
+    ("predicted", False, 0.0),
+    ("predicted, 3 ms late", False, 3.0),
+    ("predicted", False, 3.0),
+    ("face lost right after a face (states its number)", True, 3.0),
+    ("intra, the face found again", False, 3.0),
+    ("predicted", False, 3.0),
+]
+
 # Bundles of 4, 24 fps, intra period 12. Per message: its frames as (what it covers, face lost, capture offset in
 # ms from the nominal T1 + k / 24 s, request an intra frame before it).
 BUNDLED = [
@@ -87,7 +99,8 @@ def info_fields(m: InfoMessage) -> dict:
                            "predictor": e.predictor, "intra_order": e.intra_order} for e in m.quantiser.entries],
             "image_size": list(m.image_size), "fps": m.fps, "intra_period": m.intra_period,
             "texture_size": list(m.texture_size), "first_capture_ns": m.first_capture_ns,
-            "scene_size": list(m.scene_size), "appearance_modes": m.appearance_modes}
+            "scene_size": list(m.scene_size), "appearance_modes": m.appearance_modes,
+            "scene_motion": m.scene_motion}
 
 
 def appearance_fields(m: AppearanceMessage) -> dict:
@@ -98,7 +111,7 @@ def appearance_fields(m: AppearanceMessage) -> dict:
 def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
     """Code `messages` (lists of frame rows as in SINGLE/BUNDLED) and decode them back; the vectors of each."""
     rng = np.random.default_rng(seed)
-    start = [0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1, 12.0, -7.0]
+    start = [0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1, 12.0, -7.0, 1.5, -0.5, 3.0, 0.0]
     q = info.quantiser.quantise(start[:info.n_coded])
     enc, dec = ParameterEncoder(info, bundle), ParameterDecoder(info)
     out, frames, k = [], [], 0
@@ -138,6 +151,9 @@ def main():
                               intra_period=12, epoch=0x0A1B2C3D, first_capture_ns=T0, scene_size=(8, 8))
     info24 = InfoMessage.create(PAPER_AUS, (640, 480), 24.0, intra_period=12, texture_size=(0, 0),
                                 epoch=0x5EED0002, first_capture_ns=T1, appearance_modes=2)
+    # a session with a scene, 2 appearance coefficients and the scene's motion (4 values) per frame
+    info_motion = InfoMessage.create(PAPER_AUS, (320, 240), 25.0, intra_period=12, epoch=0x3C0FFEE5,
+                                     first_capture_ns=T2, scene_size=(320, 240), appearance_modes=2, scene_motion=4)
     tiny = np.zeros((8, 8, 3), np.uint8)
     tiny[2:6, 2:6] = (255, 128, 0)
     jpeg = cv2.imencode(".jpg", tiny, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
@@ -159,12 +175,14 @@ def main():
                      "ssim_mean", "encoder_ms_p50", "encoder_ms_max", "iterations_mean", "check")}
     single = coded_sequence(info, 1, [[row] for row in SINGLE], T0, 2024)
     bundled = coded_sequence(info24, 4, BUNDLED, T1, 2025)
+    motion = coded_sequence(info_motion, 1, [[row] for row in MOTION], T2, 2026)
     doc = {
         "about": "mbvp wire protocol version 2 golden vectors (protocol/README.md); regenerate only deliberately "
                  "with python tests/protocol/protocol_golden_gen.py",
         "protocol_version": VERSION,
         "info": {"hex": encode_message(info).hex(), "fields": info_fields(info)},
         "info_24fps": {"hex": encode_message(info24).hex(), "fields": info_fields(info24)},
+        "info_motion": {"hex": encode_message(info_motion).hex(), "fields": info_fields(info_motion)},
         "texture": {"hex": encode_message(texture).hex(),
                     "fields": {"epoch": texture.epoch, "convention": texture.convention, "codec": texture.codec,
                                "width": texture.width, "height": texture.height, "data_hex": texture.data.hex()}},
@@ -178,6 +196,7 @@ def main():
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),
         "bundle_sequence": dict(info="info_24fps", **bundled),
+        "motion_sequence": dict(info="info_motion", **motion),
     }
     assert [f["kind"] for m in single["messages"] for f in m["frames"]].count(FrameKind.INTRA.value) == 3
     with open(OUT, "w") as fh:

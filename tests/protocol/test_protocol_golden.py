@@ -15,7 +15,7 @@ from protocol.texture import decode_scene, decode_texture, image_dimensions
 from protocol_material import nominal_ns
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
-SEQUENCES = ("frame_sequence", "bundle_sequence")
+SEQUENCES = ("frame_sequence", "bundle_sequence", "motion_sequence")
 
 
 @pytest.fixture(scope="module")
@@ -31,14 +31,14 @@ def info_from_fields(f) -> InfoMessage:
     return InfoMessage(f["epoch"], f["model_id"], f["model_checksum"], tuple(f["au_names"]), tuple(f["shape_names"]),
                        tuple(float.fromhex(h) for h in f["shape_hex"]), q, tuple(f["image_size"]), f["fps"],
                        f["intra_period"], tuple(f["texture_size"]), f["first_capture_ns"], f["protocol_version"],
-                       tuple(f["scene_size"]), f["appearance_modes"])
+                       tuple(f["scene_size"]), f["appearance_modes"], f["scene_motion"])
 
 
 def test_version(golden):
     assert golden["protocol_version"] == VERSION == 2
 
 
-@pytest.mark.parametrize("name", ["info", "info_24fps"])
+@pytest.mark.parametrize("name", ["info", "info_24fps", "info_motion"])
 def test_info_both_ways(golden, name):
     g = golden[name]
     info = info_from_fields(g["fields"])

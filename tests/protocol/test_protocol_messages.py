@@ -81,10 +81,10 @@ def test_info_payload_layout():
     info = make_info()
     data = encode_message(info)
     p = data[HEADER.size:-4]
-    assert struct.unpack_from("<BIHHdHHHQHHB", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256,
-                                                      info.first_capture_ns, 0, 0, 0)
-    assert p[36] == len(info.model_id) and p[37:37 + p[36]] == info.model_id.encode()
-    assert p[37 + p[36]:69 + p[36]].hex() == info.model_checksum
+    assert struct.unpack_from("<BIHHdHHHQHHBB", p) == (2, EPOCH, 640, 480, 25.0, 50, 256, 256,
+                                                       info.first_capture_ns, 0, 0, 0, 0)
+    assert p[37] == len(info.model_id) and p[38:38 + p[37]] == info.model_id.encode()
+    assert p[38 + p[37]:70 + p[37]].hex() == info.model_checksum
     assert data[:10] == b"MBVP\x02\x01" + struct.pack("<I", len(p)) and len(data) == OVERHEAD + len(p)
 
 
@@ -161,7 +161,7 @@ def test_info_out_of_range_values(offset, raw, reason):
 def test_info_absurd_counts_and_names():
     info = make_info(shape_names=(), shape=())
     data = encode_message(info)
-    n_off = HEADER.size + 36 + 1 + len(info.model_id) + 32     # the AU count byte
+    n_off = HEADER.size + 37 + 1 + len(info.model_id) + 32     # the AU count byte
     assert data[n_off] == 6
     with pytest.raises(ProtocolError, match="200 AUs"):
         decode_message(reseal(data[:n_off] + b"\xc8" + data[n_off + 1:]))
@@ -377,3 +377,21 @@ def test_scene_round_trip_layout_and_refusals():
             SceneMessage(**args)
     with pytest.raises(ProtocolError, match="truncated scene payload"):
         decode_message(reseal(data[:HEADER.size + 18] + data[-4:]))
+
+
+def test_scene_motion_values_follow_the_appearance_coefficients():
+    """info byte 36: the scene motion values each frame carries (0 or 4: the head ring's and the outer ring's
+    shift in pixels), after the parameters and the appearance coefficients, with rows of half a pixel."""
+    info = InfoMessage.create(["jaw_drop"], (320, 240), 25.0, appearance_modes=2, scene_motion=4)
+    back = decode_message(encode_message(info))
+    assert back == info and back.n_coded == 7 + 2 + 4 and encode_message(info)[HEADER.size + 36] == 4
+    assert back.coded_names[-4:] == ("head_ring_dx", "head_ring_dy", "outer_ring_dx", "outer_ring_dy")
+    assert [e.step for e in back.quantiser.entries[-4:]] == [0.5] * 4
+    p, a, m = back.split(np.arange(13.0))
+    assert p.tolist() == list(range(7)) and a.tolist() == [7.0, 8.0] and m.tolist() == [[9.0, 10.0], [11.0, 12.0]]
+    assert InfoMessage.create(["jaw_drop"], (320, 240), 25.0).split(np.zeros(7))[1:] == (None, None)
+    for bad in (1, 3, 5):
+        with pytest.raises(ProtocolError, match="scene motion values"):
+            InfoMessage.create(["jaw_drop"], (320, 240), 25.0, scene_motion=bad)
+    with pytest.raises(ProtocolError, match="scene motion values"):
+        decode_message(_info_payload_edit(InfoMessage.create(["jaw_drop"], (320, 240), 25.0), 36, b"\x03"))
