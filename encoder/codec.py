@@ -350,8 +350,7 @@ class Encoder:
             self._q = q
         report = FrameReport(coded.seq, index, capture_ns, sent, coded.kind is FrameKind.INTRA, 0, 0, f.lost,
                              f.reinitialised, f.iterations, f.error, (time.perf_counter() - t0) * 1e3,
-                             image=f.image, _t0=t0, relit=f.relit, appearance=appearance,
-                             scene_motion=None if f.params is None else motion)
+                             image=f.image, _t0=t0, relit=f.relit, appearance=appearance, scene_motion=motion)
         self._to_analyse.append(report)
         self._open.append(report)
         return report
@@ -377,13 +376,12 @@ class Encoder:
         if f.image is not None and (self.appearance is not None or self._learner is not None
                                     or self._scene_motion is not None):
             vertices = self._shape.project(sent, *self.frame_size)
-        if k:
+        if k and self.appearance is None:
+            x[n:n + k] = 0.0                             # no model in force
+        elif k and vertices is not None:                 # (no picture: the coefficients stay)
+            model = self.appearance.model
             x[n:n + k] = 0.0
-            if self.appearance is not None and vertices is not None:
-                model = self.appearance.model
-                x[n:n + model.n_modes] = fit_coefficients(model, f.image, vertices)
-            elif self.appearance is not None:
-                x[n:n + k] = full[n:n + k]               # no picture: the coefficients stay
+            x[n:n + model.n_modes] = fit_coefficients(model, f.image, vertices)
         if self._scene_motion is not None and vertices is not None and self._coder.seq % MOTION_EVERY == 0:
             x[n + k:] = self._scene_motion.estimate(f.image, vertices).reshape(-1)   # else: the last one stays
         q = gate(x)                                      # the parameters' part is the same as before

@@ -52,8 +52,7 @@ class SceneMotion:
         energy = gx * gx + gy * gy
         c = mesh.capture
         head, outer = mesh.head_ring, mesh.outer_ring
-        inner_of = np.asarray(mesh.head_of)
-        points = [c[head], 0.5 * (c[inner_of] + c[head])]
+        points = [c[head], 0.5 * (c[mesh.head_of] + c[head])]
         if mesh.n_outer == mesh.n_head:                   # the same rays (no ring point left the frame)
             points.append(0.5 * (c[head] + c[outer]))
         points.append(c[outer])
@@ -131,38 +130,34 @@ def _sample(maps: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
 
 
 def _barycentric(mesh: SceneMesh, points: np.ndarray):
-    """(triangle index (B,), barycentric weights (B, 3)) of `points` in the mesh at capture."""
+    """(triangle index (P,), barycentric weights (P, 3)) of `points` (P, 2) in the mesh at capture: the triangle
+    each point is most inside of (all points against all triangles at once)."""
     tris = mesh.triangles
-    a, b, c = (mesh.capture[tris[:, k]] for k in range(3))
-    tri = np.zeros(len(points), int)
-    bary = np.zeros((len(points), 3))
-    for n, p in enumerate(points):
-        v0, v1, v2 = b - a, c - a, p - a
-        d = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            l1 = (v2[:, 0] * v1[:, 1] - v2[:, 1] * v1[:, 0]) / d
-            l2 = (v0[:, 0] * v2[:, 1] - v0[:, 1] * v2[:, 0]) / d
-        l0 = 1.0 - l1 - l2
-        inside = np.nan_to_num(np.minimum(np.minimum(l0, l1), l2), nan=-np.inf)
-        t = int(np.argmax(inside))
-        tri[n], bary[n] = t, (l0[t], l1[t], l2[t])
-    return tri, bary
+    a, b, c = (mesh.capture[tris[:, k]] for k in range(3))          # (T, 2)
+    v0, v1 = b - a, c - a
+    v2 = np.asarray(points, np.float64).reshape(-1, 1, 2) - a        # (P, T, 2)
+    d = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        l1 = (v2[..., 0] * v1[:, 1] - v2[..., 1] * v1[:, 0]) / d
+        l2 = (v0[:, 0] * v2[..., 1] - v0[:, 1] * v2[..., 0]) / d
+    l0 = 1.0 - l1 - l2
+    tri = np.argmax(np.nan_to_num(np.minimum(np.minimum(l0, l1), l2), nan=-np.inf), axis=1)
+    at = np.arange(len(tri))
+    return tri, np.stack([l0[at, tri], l1[at, tri], l2[at, tri]], 1)
 
 
 def _response(mesh: SceneMesh, centres: np.ndarray) -> np.ndarray:
     """(B, 2): how far a unit shift of the head ring (column 0) and of the outer ring (column 1) moves each
     block, on average over a 5 x 5 grid of its pixels (the mesh's barycentric weights on the ring's vertices)."""
+    if not len(centres):
+        return np.zeros((0, 2))
     r = BLOCK_RADIUS
     offsets = np.stack(np.meshgrid(np.linspace(-r, r, 5), np.linspace(-r, r, 5)), -1).reshape(-1, 2)
-    out = np.zeros((len(centres), 2))
     ring = np.full(mesh.n_vertices, -1)
     ring[mesh.head_ring], ring[mesh.outer_ring] = 0, 1
-    for b, c in enumerate(centres):
-        tri, bary = _barycentric(mesh, c + offsets)
-        corners = ring[mesh.triangles[tri]]                  # (25, 3)
-        for k in range(2):
-            out[b, k] = float(np.mean(np.sum(bary * (corners == k), axis=1)))
-    return out
+    tri, bary = _barycentric(mesh, (centres[:, None, :] + offsets).reshape(-1, 2))
+    corners = ring[mesh.triangles[tri]]                           # (B * 25, 3)
+    return np.stack([np.sum(bary * (corners == k), axis=1).reshape(len(centres), -1).mean(1) for k in range(2)], 1)
 
 
 def _vertex_offset(values: np.ndarray) -> float:

@@ -17,11 +17,11 @@ import time
 from common.cli import (ArgumentParser, InputError, add_zenoh_arguments, pin_this_thread, run, stop_on_signals,
                         zenoh_options)
 from common.param_file import load_track
+from common.params import PAPER_AUS
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
 from encoder.sources import open_source
-from common.params import PAPER_AUS
 from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
