@@ -65,6 +65,15 @@ FRAME_QUEUE = 16
 
 # A peer that connects before the other side listens retries quickly (Zenoh's default backs off to 4 s),
 # so a decoder started first, or an encoder restarted, is picked up within about a second.
+# Zenoh numbers every frame of a link (its transport sequence number, a varint in each frame's header) at a
+# resolution both ends agree on in the handshake (the smaller of the two asked for wins). Its default, 32 bits,
+# starts at a random number and so costs 4 bytes a frame; 8 bits cost 1, and a put of ours is a frame of its
+# own, so that is 3 bytes a frame message fewer on the socket (TCP: 11 -> 8 B of framing per put; UDP: 9 ->
+# 6; measured through demo.link_relay, tests/demo/test_link_relay.py): ~600 bit/s at 25 fps. TCP keeps the
+# order itself; over UDP, where Zenoh drops what it takes for a repeat or a stale frame, 8 bits still tell
+# apart 128 frames in a row (over 5 s of ours), beyond the 1 s lease a link dies of (UDP_LEASE_MS).
+SN_RESOLUTION = "8bit"
+
 CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 CLOSE_SETTLE_S = 0.1     # after a session's close, before the program goes on (closing_session)
@@ -163,6 +172,7 @@ def build_config(connect=(), listen=(), mode: str = "peer", scout: bool = False)
         c.insert_json5("listen/endpoints", json.dumps(list(listen)))
         c.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
         c.insert_json5("transport/link/tx/queue/size/data", json.dumps(FRAME_QUEUE))
+        c.insert_json5("transport/link/tx/sequence_number_resolution", json.dumps(SN_RESOLUTION))
         c.insert_json5("transport/shared_memory/enabled", json.dumps(False))
         if any(str(e).startswith("udp/") for e in [*connect, *listen]):
             c.insert_json5("connect/retry", json.dumps(UDP_CONNECT_RETRY))

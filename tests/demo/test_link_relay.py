@@ -264,6 +264,9 @@ def test_zenoh_puts_all_arrive_and_cost_their_framing(kind, record_property):
         assert cost.received == cost.packets
         assert cost.socket_bytes > cost.payload_bytes
         assert 5 <= cost.framing_per_packet <= 60, cost
+    # 8-bit transport sequence numbers (protocol.session.SN_RESOLUTION): a 6-byte put costs 8 bytes of framing
+    # on TCP, 6 on UDP (Zenoh's default 32 bits: 11 and 9); batching on a loaded machine only lowers it
+    assert six.framing_per_packet <= {"tcp": 9.0, "udp": 7.0}[kind], six
     # the pace hardly changes the bytes per put: at 10 ms a loaded machine may let Zenoh batch a put or two
     assert slow.framing_per_packet - 1.0 <= six.framing_per_packet <= slow.framing_per_packet
     if kind == "udp":
