@@ -21,7 +21,7 @@ from common.params import PAPER_AUS
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
-from encoder.sources import open_source
+from encoder.sources import ReadAhead, open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
@@ -194,7 +194,8 @@ def analyse(args, encoder: Encoder, pub: EncoderPublisher, totals: SentTotals, r
 def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, stop: threading.Event,
            record: SendRecord | None, saver: SourceRecorder | None) -> SentTotals:
     """The frame loop: pace, capture, encode, publish, analyse, publish its stats. A file is paced at its
-    frame rate, each frame captured at its time on that schedule (a frame read late is late from then on);
+    frame rate, each frame captured at its time on that schedule (read ahead by main's ReadAhead while the loop
+    waits, as a camera's frames arrive decoded; a frame read late is late from then on);
     when the encoder fell behind by more than STALL_FRAMES frames (the enrolment's learning), the schedule
     restarts: a file's frames are not owed for that time. A camera's frames carry the time they were taken."""
     totals = SentTotals()
@@ -237,7 +238,7 @@ def main(argv=None) -> int:
     source, replay = open_input(args)
     stop = threading.Event()
     stop_on_signals(stop)
-    saver = None
+    saver = ahead = None
     try:
         encoder = make_encoder(args, source, replay)
         live = source is not None and source.live
@@ -245,10 +246,15 @@ def main(argv=None) -> int:
         record = SendRecord() if args.record else None
         with encoder, session_of(config) as zs, EncoderPublisher(
                 zs, args.session, args.zenoh_timestamps, datagram_link(config), intra=encoder.request_intra) as pub:
+            frames = frames_of(source, replay)
+            if source is not None and not (live or args.as_fast_as_possible):
+                frames = ahead = ReadAhead(frames)   # a paced file: read while the loop waits (started unpinned)
             pin_this_thread(args.frame_cpu)        # the frame loop only: Zenoh's threads, started first, run elsewhere
-            totals = stream(args, encoder, frames_of(source, replay), pub, live, stop, record, saver)
+            totals = stream(args, encoder, frames, pub, live, stop, record, saver)
             pub.close(linger=args.linger)
     finally:
+        if ahead is not None:
+            ahead.close()
         if source is not None:
             source.close()
         if saver is not None:

@@ -180,6 +180,63 @@ class ImageFolderSource(FrameSource):
             yield _rgb(img)
 
 
+class ReadAhead:
+    """The items of `items` (a source's `timed()`) read `depth` ahead in a thread of its own, so that a paced
+    file's next frame is decoded while the frame loop waits for its time and reading it adds nothing to the
+    frame's latency, as a camera's frames arrive decoded (the embedded default's lossless 512x512 frames take
+    ~5 ms each to read here). What the reader raises is raised where the item would have come; `close()` stops
+    the reader (call it before closing the source it reads)."""
+
+    class _End:
+        def __init__(self, error: BaseException | None = None):
+            self.error = error
+
+    def __init__(self, items, depth: int = 2):
+        self._items = iter(items)
+        self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
+        self._stop = threading.Event()
+        self._done = False
+        self._thread = threading.Thread(target=self._read, name="read-ahead", daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            for item in self._items:
+                if not self._offer(item):
+                    return
+        except BaseException as e:      # handed to the consumer, which raises it
+            self._offer(self._End(e))
+            return
+        self._offer(self._End())
+
+    def _offer(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._queue.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        if self._done:
+            raise StopIteration
+        item = self._queue.get()
+        if isinstance(item, self._End):
+            self._done = True
+            if item.error is not None:
+                raise item.error
+            raise StopIteration
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+
+
 def open_source(spec: str, fps: float | None = None) -> FrameSource:
     """Open `spec`: `camera:N`, a folder of images, or a video file. Raises SourceError when it cannot.
     `fps` overrides the rate of folders and cameras (files keep their own)."""

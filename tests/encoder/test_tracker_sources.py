@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from common.cli import InputError
-from encoder.sources import open_source
+from encoder.sources import ReadAhead, open_source
 
 
 def test_image_folder_is_sorted_rgb(tmp_path):
@@ -42,3 +42,39 @@ def test_errors(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(InputError, match="no images"):
         open_source(str(tmp_path / "empty"))
+
+
+def test_read_ahead_gives_a_sources_items_in_order_and_its_error_where_it_happened(tmp_path):
+    """ReadAhead (the paced send's reader thread): every frame of a folder in order, with its time; a later
+    image of the wrong size raises its SourceError after the frames before it, as reading it directly does."""
+    for i in range(6):
+        cv2.imwrite(str(tmp_path / f"{i:02d}.png"), np.full((20, 30, 3), 10 * i, np.uint8))
+    cv2.imwrite(str(tmp_path / "99.png"), np.zeros((21, 30, 3), np.uint8))     # the odd one out, last
+    src = open_source(str(tmp_path))
+    ahead = ReadAhead(src.timed(), depth=2)
+    got = []
+    with pytest.raises(InputError, match="99.png is 30x21"):
+        for frame, t_ns in ahead:
+            got.append((int(frame[0, 0, 0]), t_ns))
+    assert [v for v, _ in got] == [0, 10, 20, 30, 40, 50]
+    assert all(isinstance(t, int) and t > 0 for _, t in got)
+    with pytest.raises(StopIteration):
+        next(ahead)                        # once ended (here by the error), it stays ended
+    ahead.close()
+
+
+def test_read_ahead_close_stops_a_reader_waiting_on_a_full_queue():
+    """A consumer that stops early (--frames, Ctrl-C): close() ends the reader, which was blocked on its full
+    queue, before the source it reads is closed."""
+    pulled = []
+
+    def endless():
+        while True:
+            pulled.append(len(pulled))
+            yield pulled[-1]
+
+    ahead = ReadAhead(endless(), depth=2)
+    assert [next(ahead) for _ in range(3)] == [0, 1, 2]
+    ahead.close()
+    assert not ahead._thread.is_alive()
+    assert len(pulled) <= 3 + 2 + 1        # what was taken, the queue's depth and the one it held
