@@ -86,6 +86,7 @@ class EncoderConfig:
     scene_motion: bool = False           # each frame carries the scene's motion (encoder.scene_motion), with a
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
+    step_scale: float = 1.0              # the quantiser's steps times this (protocol.quantiser; sent in info)
 
     def __post_init__(self):
         if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
@@ -100,6 +101,8 @@ class EncoderConfig:
             raise EncoderError(f"intra period {self.intra_period} outside 1..65535")
         if not self.hysteresis >= 0:
             raise EncoderError(f"hysteresis {self.hysteresis} must be >= 0")
+        if not 0.1 <= self.step_scale <= 10.0:
+            raise EncoderError(f"step scale {self.step_scale} outside 0.1..10")
 
 
 class Encoder:
@@ -297,7 +300,8 @@ class Encoder:
         faces = [f for f in first if f.params is not None and f.image is not None] if cfg.texture else []
         try:
             info = InfoMessage.create(feed.names[6:], self.frame_size, self.fps, feed.shape_names, feed.shape,
-                                      intra_period=cfg.intra_period, texture_size=TEXTURE_SIZE if faces else (0, 0),
+                                      intra_period=cfg.intra_period, step_scale=cfg.step_scale,
+                                      texture_size=TEXTURE_SIZE if faces else (0, 0),
                                       first_capture_ns=self._captured[first[0].index][0],
                                       scene_size=self.frame_size if faces and cfg.scene else (0, 0),
                                       appearance_modes=cfg.appearance_modes if faces else 0,

@@ -46,6 +46,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--intra-period", type=int, default=None, metavar="N", help="an intra frame every N (default 2 s)")
     p.add_argument("--hysteresis", type=float, default=EncoderConfig.hysteresis, metavar="STEPS",
                    help=f"quantiser noise gate in steps (default {EncoderConfig.hysteresis:g}; 0 = plain rounding)")
+    p.add_argument("--step-scale", type=float, default=EncoderConfig.step_scale, metavar="X",
+                   help="the quantiser's steps times X (0.1..10; default 1: 0.11 degree, 0.1 px, 0.01 AU): coarser "
+                        "steps, fewer bits, a coarser face")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")
@@ -100,6 +103,8 @@ def check_args(args) -> None:
     if args.fps is not None and not (0 < args.fps <= 1000):
         raise InputError("--fps must be in (0, 1000]")
     parse_aus(args.aus)
+    if not 0.1 <= args.step_scale <= 10.0:
+        raise InputError("--step-scale must be in [0.1, 10]")
     if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
         raise InputError("--enrol-seconds must be in (0, 60]")
     if args.frame_cpu is not None and not 0 <= args.frame_cpu < (os.cpu_count() or 1):
@@ -135,7 +140,8 @@ def make_encoder(args, source, replay) -> Encoder:
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
-                           appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion)
+                           appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion,
+                           step_scale=args.step_scale)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 

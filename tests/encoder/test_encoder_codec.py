@@ -371,3 +371,19 @@ def test_the_scene_motion_travels_and_the_decoder_draws_it_exactly():
     (extra, motions), (extra_off, _) = results[True], results[False]
     assert extra == 4 and extra_off == 0
     assert np.abs(motions[-1]).max() >= 1.0          # 4 px of drift by the end: a shift was found and sent
+
+
+def test_the_step_scale_coarsens_the_quantiser_the_info_declares_and_the_bits_follow():
+    """EncoderConfig.step_scale (encoder send --step-scale): the info's steps are the default ones times it, so a
+    decoder dequantises with them, and the same track costs fewer coded bytes at coarser steps."""
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    coded, steps = {}, {}
+    for k in (1.0, 3.0):
+        with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(analysis=False, step_scale=k), replay=truth) as enc:
+            outs = [enc.process(f) for f in frames]
+            steps[k] = enc.info.quantiser.steps[:enc.info.n_params]
+            coded[k] = sum(r.coded_bytes for o in outs for r in o.frames)
+    assert np.allclose(steps[3.0], 3.0 * steps[1.0], rtol=1e-12)
+    assert coded[3.0] < coded[1.0]
+    with pytest.raises(Exception, match="step scale"):
+        EncoderConfig(step_scale=0.0)
