@@ -35,7 +35,7 @@ from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX
                                         fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
-from encoder.scene_capture import SCENE_BUDGET_BPS, CapturedScene, SceneWatch, capture_scene
+from encoder.scene_capture import SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, CapturedScene, SceneWatch, capture_scene
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
@@ -145,6 +145,9 @@ class Encoder:
         self.scene_refreshes: list[int] = []     # seq of the frames after which a new scene went out
         self.scene_refresh_bytes = 0
         self._scene_seq = 0                  # the frame the current scene went out with
+        self._scene_job = None               # (future, seq of the frame it goes out after) of a scene being cut
+        self._scene_pool: futures.ThreadPoolExecutor | None = None   # where scenes are cut (one thread)
+        self._scene_delay = max(1, int(round(SCENE_CUT_DELAY_S * self.fps)))   # frames from the cut to its sending
         self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
         self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
@@ -234,7 +237,9 @@ class Encoder:
                 out.packets += self._refresh_texture(report.image, report)
             if (self.scene_watch is not None and report.residual is not None and not report.lost
                     and self.scene_watch.due(report.seq)):
-                out.packets += self._check_scene(image, report)
+                self._check_scene(image, report)
+            if self._scene_job is not None:
+                out.packets += self._send_scene(report)
             self._stats_rows.append((report.seq, report.psnr_db if report.residual is not None else None,
                                      report.ssim, report.published_ms, report.iterations, report.lost,
                                      report.reinitialised, report.refreshed))
@@ -279,6 +284,9 @@ class Encoder:
             self._coder.request_intra()
 
     def close(self) -> None:
+        if self._scene_pool is not None:
+            self._scene_pool.shutdown(wait=True, cancel_futures=True)
+            self._scene_pool = None
         if self._worker is not None:
             self._worker.shutdown(wait=True, cancel_futures=True)
             self._worker = None
@@ -473,16 +481,34 @@ class Encoder:
             self._learner.restart()
         return packets
 
-    def _check_scene(self, image, report: FrameReport) -> list[Packet]:
-        """The whole frame's analysis-by-synthesis; a new scene cut from `image` at the parameters just sent when
-        the SceneWatch says the picture outside the face has stayed wrong."""
+    def _check_scene(self, image, report: FrameReport) -> None:
+        """The whole frame's analysis-by-synthesis; when the SceneWatch says the picture outside the face has
+        stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread, while the frame
+        loop goes on (choosing its quality costs ~100 ms of image coding, which would hold up the next frames):
+        it goes out with the frame `_scene_delay` frames on (_send_scene). While one is being cut the watch
+        waits; the whole frame is still measured."""
         frame = self.analysis.compare_frame(image, report.params, report.appearance, report.scene_motion)
         report.frame_psnr_db = frame.psnr_db
-        if not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
-            return []
+        if self._scene_job is not None or not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
+            return
         number = (self.scene.message.number + 1) & 0xFFFF
-        scene = capture_scene(image, report.params, self.analysis.shape, self.info.epoch, number,
-                              (report.seq + 1) & 0xFFFFFFFF, self.scene_watch.refresh_target_db())
+        send_seq = (report.seq + self._scene_delay) & 0xFFFFFFFF
+        if self._scene_pool is None:
+            self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut")
+        job = self._scene_pool.submit(capture_scene, image.copy(), np.array(report.params, np.float64),
+                                      self.analysis.shape, self.info.epoch, number, (send_seq + 1) & 0xFFFFFFFF,
+                                      self.scene_watch.refresh_target_db())
+        self._scene_job = (job, send_seq)
+
+    def _send_scene(self, report: FrameReport) -> list[Packet]:
+        """The scene cut `_scene_delay` frames ago, once frame `report` (the last one drawn with the old scene)
+        is analysed: in force here and at the decoder from the next frame on (its first_seq). Waits for the
+        cut if it is not done yet, so where it goes out does not depend on the machine's speed."""
+        job, send_seq = self._scene_job
+        if ((report.seq - send_seq) & 0xFFFFFFFF) >= 1 << 31:        # not yet (serial-number arithmetic)
+            return []
+        self._scene_job = None
+        scene = job.result()
         self._set_scene(scene)
         self.analysis.set_scene(scene.decoded, scene.mesh)
         self.scene_watch.sent(len(scene.packet.data))

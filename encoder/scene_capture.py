@@ -22,6 +22,7 @@ SCENE_REFRESH_MARGIN_DB = 3.0 # a refresh aims this far above what the last scen
 SCENE_REFRESH_MIN_DB = 30.0   # ... but not below this
 SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB at the target, 512 x 512 ~6-10 KB)
 SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s, frames ~3.6, setup ~0.9
+SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
 
 

@@ -239,7 +239,8 @@ def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_en
 def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_draws(bundle):
     """A lamp comes on in the corner at frame 30 and stays: once the change has lasted and settled (and the
     scenes' minimum interval has passed) the encoder sends a new scene; the decoder draws it and the picture
-    outside the face matches the source again. With bundles the new scene goes out before the bundle that holds
+    outside the face matches the source again. The scene is cut in a thread and goes out a fixed number of
+    frames later, whatever the machine's speed. With bundles the new scene goes out before the bundle that holds
     the last frames of the old one: the decoder still draws those with the old scene (the scene's first frame),
     so every whole-frame check the encoder made is the decoder's picture to the last bit."""
     frames, truth = synthetic_sequence(150, SIZE, 3)
@@ -264,6 +265,11 @@ def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_dr
     new = [reports[r.frame.seq].frame_psnr_db for r in after if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert old and new and min(new) > max(old) + 3          # the encoder's own check of the whole frame
     assert scenes[1].first_seq == enc.scene_refreshes[0] + 1
+    # it was cut in the background from the frame _scene_delay frames before it went out, at that frame's
+    # parameters, and the frames between were drawn and measured with the old scene
+    cut = enc.scene_refreshes[0] - enc._scene_delay
+    assert enc._scene_delay >= 1 and np.allclose(enc.scene.message.params, reports[cut].params, atol=1e-5)
+    assert not np.allclose(enc.scene.message.params, reports[enc.scene_refreshes[0]].params, atol=1e-5)
     checked = [r for r in rendered if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert len(checked) >= 20
     for r in checked:                                        # the decoder's picture is the one the encoder measured
