@@ -35,13 +35,15 @@ from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX
                                         fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
-from encoder.scene_capture import SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, CapturedScene, SceneWatch, capture_scene
+from encoder.scene_capture import (REFRESH_CODEC, SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE, CapturedScene,
+                                   SceneWatch, capture_scene, lower_priority)
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, SCENE_MOTION_NAMES, InfoMessage, Packet,
                                ProtocolError, StatsMessage, encode_packet)
 from protocol.parameter_coder import FrameKind, ParameterEncoder
+from protocol.texture import PICTURE_CODECS, avif_available
 
 
 log = logging.getLogger("encoder")
@@ -87,6 +89,9 @@ class EncoderConfig:
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
     step_scale: float = 1.0              # the quantiser's steps times this (protocol.quantiser; sent in info)
+    picture_codec: str | None = None     # the pictures' codec: avif, webp, jpeg (None: the texture and the first
+    #                                      scene AVIF where this OpenCV has it, else WebP, refreshes WebP; decoders
+    #                                      before 2026-12-23 read no AVIF)
 
     def __post_init__(self):
         if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
@@ -103,6 +108,10 @@ class EncoderConfig:
             raise EncoderError(f"hysteresis {self.hysteresis} must be >= 0")
         if not 0.1 <= self.step_scale <= 10.0:
             raise EncoderError(f"step scale {self.step_scale} outside 0.1..10")
+        if self.picture_codec is not None and self.picture_codec not in PICTURE_CODECS:
+            raise EncoderError(f"unknown picture codec {self.picture_codec!r} ({', '.join(PICTURE_CODECS)})")
+        if self.picture_codec == "avif" and not avif_available():
+            raise EncoderError("this OpenCV cannot write AVIF pictures (picture codec webp)")
 
 
 class Encoder:
@@ -325,12 +334,13 @@ class Encoder:
         if faces:
             best = min(faces, key=lambda f: abs(f.params[0]) + abs(f.params[1]) + abs(f.params[2]))
             if cfg.scene:              # before the texture: a decoder draws once it has both
-                self._set_scene(capture_scene(best.image, best.params, shape, info.epoch, 0))
+                self._set_scene(capture_scene(best.image, best.params, shape, info.epoch, 0,
+                                              codec=cfg.picture_codec))
                 self._scene_seq = 0
                 packets.append(self.scene.packet)
                 self.setup_bytes["scene"] = len(self.scene.packet.data)
             texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
-                                                     info.epoch)
+                                                     info.epoch, codec=cfg.picture_codec)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
             if cfg.analysis:
@@ -464,7 +474,7 @@ class Encoder:
             return []
         w, h = self.frame_size
         texture = self.texture = capture_texture(image, self.analysis.shape.project(report.params, w, h),
-                                                 self.info.epoch)
+                                                 self.info.epoch, codec=self.config.picture_codec)
         self.analysis.set_texture(texture.decoded)
         self.refresh_bytes += len(texture.packet.data)
         self.refreshes.append(report.seq)
@@ -483,32 +493,36 @@ class Encoder:
 
     def _check_scene(self, image, report: FrameReport) -> None:
         """The whole frame's analysis-by-synthesis; when the SceneWatch says the picture outside the face has
-        stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread, while the frame
-        loop goes on (choosing its quality costs ~100 ms of image coding, which would hold up the next frames):
-        it goes out with the frame `_scene_delay` frames on (_send_scene). While one is being cut the watch
-        waits; the whole frame is still measured."""
+        stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread at the lowest
+        priority, while the frame loop goes on (choosing its quality costs ~0.1 s of WebP coding, which would hold
+        up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene). While
+        one is being cut the watch waits; the whole frame is still measured. Refreshes are WebP (REFRESH_CODEC)
+        unless the config names a codec: AVIF's ~0.3 s made them go out stale, so that the reference the watch
+        then learnt was low and the next refresh came late (franck: 2 refreshes in 30 s, frame PSNR -2 dB)."""
         frame = self.analysis.compare_frame(image, report.params, report.appearance, report.scene_motion)
         report.frame_psnr_db = frame.psnr_db
         if self._scene_job is not None or not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
             return
         number = (self.scene.message.number + 1) & 0xFFFF
-        send_seq = (report.seq + self._scene_delay) & 0xFFFFFFFF
         if self._scene_pool is None:
-            self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut")
+            self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut", initializer=lower_priority)
         job = self._scene_pool.submit(capture_scene, image.copy(), np.array(report.params, np.float64),
-                                      self.analysis.shape, self.info.epoch, number, (send_seq + 1) & 0xFFFFFFFF,
-                                      self.scene_watch.refresh_target_db())
-        self._scene_job = (job, send_seq)
+                                      self.analysis.shape, self.info.epoch, number, 0,
+                                      self.scene_watch.refresh_target_db(), self.config.picture_codec or REFRESH_CODEC)
+        self._scene_job = (job, (report.seq + self._scene_delay) & 0xFFFFFFFF)
 
     def _send_scene(self, report: FrameReport) -> list[Packet]:
-        """The scene cut `_scene_delay` frames ago, once frame `report` (the last one drawn with the old scene)
-        is analysed: in force here and at the decoder from the next frame on (its first_seq). Waits for the
-        cut if it is not done yet, so where it goes out does not depend on the machine's speed."""
-        job, send_seq = self._scene_job
-        if ((report.seq - send_seq) & 0xFFFFFFFF) >= 1 << 31:        # not yet (serial-number arithmetic)
+        """The scene being cut, once it is done and frame `report` - the last one drawn with the old scene - is
+        at least `_scene_delay` frames past the one it was cut from: in force here and at the decoder from the
+        next frame on (its first_seq). Past SCENE_CUT_PATIENCE delays the frame loop waits for the cut."""
+        job, earliest = self._scene_job
+        late = (report.seq - earliest) & 0xFFFFFFFF
+        if late >= 1 << 31:                                          # not yet (serial-number arithmetic)
             return []
+        if not job.done() and late < SCENE_CUT_PATIENCE * self._scene_delay:
+            return []                                                # still being cut: the next frame looks again
         self._scene_job = None
-        scene = job.result()
+        scene = job.result().drawn_from(report.seq + 1)
         self._set_scene(scene)
         self.analysis.set_scene(scene.decoded, scene.mesh)
         self.scene_watch.sent(len(scene.packet.data))

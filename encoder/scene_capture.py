@@ -6,7 +6,9 @@ face stays wrong (someone walked in, the camera moved, the head went where the s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import os
+import threading
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -22,7 +24,9 @@ SCENE_REFRESH_MARGIN_DB = 3.0 # a refresh aims this far above what the last scen
 SCENE_REFRESH_MIN_DB = 30.0   # ... but not below this
 SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB at the target, 512 x 512 ~6-10 KB)
 SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s, frames ~3.6, setup ~0.9
-SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows
+SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows, or
+SCENE_CUT_PATIENCE = 4        # as soon after as the cut is done; past this many delays the frame loop waits for it
+REFRESH_CODEC = "webp"        # refreshes are cut fast (~0.1 s); the one-time pictures take AVIF's ~0.3 s
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
 
 
@@ -40,23 +44,40 @@ class CapturedScene:
     def params(self) -> np.ndarray:
         return np.asarray(self.message.params, np.float64)
 
+    def drawn_from(self, first_seq: int) -> "CapturedScene":
+        """This scene, to be drawn from frame `first_seq` on (a scene cut in the background learns it when it
+        goes out)."""
+        message = replace(self.message, first_seq=int(first_seq) & 0xFFFFFFFF)
+        return CapturedScene(message, encode_packet(message), self.decoded, self.mesh)
+
 
 def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int,
-                  first_seq: int = 0, target_psnr: float = SCENE_TARGET_PSNR_DB) -> CapturedScene:
+                  first_seq: int = 0, target_psnr: float = SCENE_TARGET_PSNR_DB, codec: str | None = None) -> CapturedScene:
     """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
-    `number` of encoder `epoch`, drawn from frame `first_seq` on. Its quality is chosen over the part of the
-    frame the decoder shows from it (everything but the inside of the face's outline) to reach `target_psnr`."""
+    `number` of encoder `epoch`, drawn from frame `first_seq` on, in picture `codec` (None: AVIF where OpenCV
+    has it, protocol.texture.picture_codec). Its quality is chosen over the part of the frame the decoder shows
+    from it (everything but the inside of the face's outline) to reach `target_psnr`."""
     h, w = frame.shape[:2]
     vertices = shape.project(np.asarray(params, np.float64), w, h)
     inside = outline_mask(vertices, shape.model.used_vertices(), (h, w)).astype(np.uint8)
     k = 2 * SCENE_HIDDEN_MARGIN + 1
     hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
-    message = encode_scene(flatten_hidden(frame, hidden), epoch, number, params, mask=~hidden, target_psnr=target_psnr,
+    message = encode_scene(flatten_hidden(frame, hidden), epoch, number, params, codec, mask=~hidden,
+                           target_psnr=target_psnr,
                            max_bytes=SCENE_MAX_BYTES, first_seq=first_seq)
     decoded = decode_scene(message)
     # both ends place the mesh from the message's own (float32) parameters
     return CapturedScene(message, encode_packet(message), decoded,
                          SceneMesh.for_params(shape, message.params, (w, h)))
+
+
+def lower_priority() -> None:
+    """The calling thread at the lowest CPU priority (Linux: a thread's own nice value), so that work done beside
+    the frame loop takes only the time the loop leaves; elsewhere nothing changes."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
+    except (OSError, AttributeError):
+        pass
 
 
 def flatten_hidden(frame: np.ndarray, hidden: np.ndarray) -> np.ndarray:

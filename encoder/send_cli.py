@@ -25,6 +25,7 @@ from encoder.sources import ReadAhead, open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
+from protocol.texture import PICTURE_CODECS, avif_available
 
 PROG = "python -m encoder send"
 STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
@@ -49,6 +50,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--step-scale", type=float, default=EncoderConfig.step_scale, metavar="X",
                    help="the quantiser's steps times X (0.1..10; default 1: 0.11 degree, 0.1 px, 0.01 AU): coarser "
                         "steps, fewer bits, a coarser face")
+    p.add_argument("--picture-codec", choices=PICTURE_CODECS, default=None,
+                   help="the texture's and the scenes' image codec (default: the texture and the first scene avif "
+                        "where this OpenCV writes it, else webp, scene refreshes webp; decoders older than "
+                        "2026-12-23 read webp and jpeg only)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")
@@ -105,6 +110,8 @@ def check_args(args) -> None:
     parse_aus(args.aus)
     if not 0.1 <= args.step_scale <= 10.0:
         raise InputError("--step-scale must be in [0.1, 10]")
+    if args.picture_codec == "avif" and not avif_available():
+        raise InputError("--picture-codec avif: this OpenCV cannot write AVIF (use webp)")
     if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
         raise InputError("--enrol-seconds must be in (0, 60]")
     if args.frame_cpu is not None and not 0 <= args.frame_cpu < (os.cpu_count() or 1):
@@ -141,7 +148,7 @@ def make_encoder(args, source, replay) -> Encoder:
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
                            appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion,
-                           step_scale=args.step_scale)
+                           step_scale=args.step_scale, picture_codec=args.picture_codec)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 

@@ -25,9 +25,11 @@ class CapturedTexture:
     decoded: np.ndarray
 
 
-def capture_texture(frame: np.ndarray, vertices: np.ndarray, epoch: int, size=TEXTURE_SIZE) -> CapturedTexture:
+def capture_texture(frame: np.ndarray, vertices: np.ndarray, epoch: int, size=TEXTURE_SIZE,
+                    codec: str | None = None) -> CapturedTexture:
     """The face of `frame` at projected `vertices` (113, 2) as the texture message of encoder `epoch`, in the
-    current texture convention (common.texture_space; the analysis-by-synthesis renders with the same)."""
-    message = encode_texture(extract_texture(frame, vertices, size, CURRENT_CONVENTION)[0], epoch,
+    current texture convention (common.texture_space; the analysis-by-synthesis renders with the same) and
+    picture `codec` (None: protocol.texture.picture_codec)."""
+    message = encode_texture(extract_texture(frame, vertices, size, CURRENT_CONVENTION)[0], epoch, codec,
                              convention=CURRENT_CONVENTION)
     return CapturedTexture(message, encode_packet(message), decode_texture(message))

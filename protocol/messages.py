@@ -72,7 +72,8 @@ PSNR_MAX = 200.0                      # the PSNR of identical images is sent as 
 # texture codecs and texture-coordinate conventions
 CODEC_WEBP = 1
 CODEC_JPEG = 2
-CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg"}
+CODEC_AVIF = 3        # AV1 still image in HEIF (AVIF), as libavif writes it through OpenCV
+CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg", CODEC_AVIF: "avif"}
 # (common.texture_space): 1 the frontal neutral s-bar, box + 2 % margin, the .wfm's faces (mouth a hole);
 # 2 (what encoders send) the frontal s-bar with the mouth open, the mouth triangles, the interior layered behind
 CONVENTION_NEUTRAL_FRONTAL_BOX = int(TextureConvention.NEUTRAL_FRONTAL_BOX)
@@ -358,7 +359,7 @@ class AppearanceMessage:
     epoch: int
     number: int
     first_seq: int
-    codec: int                        # CODEC_WEBP or CODEC_JPEG; 0 with no picture
+    codec: int                        # CODEC_WEBP, CODEC_JPEG or CODEC_AVIF; 0 with no picture
     width: int                        # one tile's size (the model's textures)
     height: int
     gains: tuple                      # K float32 values, positive

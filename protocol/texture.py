@@ -1,4 +1,4 @@
-"""The texture and scene messages' images: WebP/JPEG compression with an automatic quality choice, and a
+"""The texture and scene messages' images: AVIF/WebP/JPEG compression with an automatic quality choice, and a
 bomb-proof decoder (declared size checked before decoding, decoded size verified).
 
 The one-time texture of a model-based coder (paper Sec. II, Fig. 1; texture space of Sec. VI.A) and the scene
@@ -6,6 +6,7 @@ image around the face (Sec. VI.C).
 """
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 
@@ -15,12 +16,31 @@ import numpy as np
 from common.quality import psnr
 from common.texture_space import CURRENT_CONVENTION
 from common.warp import normaliser
-from protocol.messages import (CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS,
-                               AppearanceMessage, ProtocolError, SceneMessage, TextureMessage)
+from protocol.messages import (CODEC_AVIF, CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES,
+                               MAX_TEXTURE_PIXELS, AppearanceMessage, ProtocolError, SceneMessage, TextureMessage)
 
 TARGET_PSNR_DB = 38.0      # the texture's own PSNR (decoded vs original, over the mask)
 MAX_BYTES = 20_000         # size budget of the compressed texture
-_CODEC_IDS = {"webp": CODEC_WEBP, "jpeg": CODEC_JPEG, "jpg": CODEC_JPEG}
+_CODEC_IDS = {"webp": CODEC_WEBP, "jpeg": CODEC_JPEG, "jpg": CODEC_JPEG, "avif": CODEC_AVIF}
+PICTURE_CODECS = ("avif", "webp", "jpeg")
+# libavif's speed (0 slowest .. 10): at 6 an AVIF of the scene or the texture is 6-26 % smaller than a WebP of
+# the same PSNR over what the decoder shows (franck, 2026-12-23); at 8 and above it is no smaller than WebP
+AVIF_SPEED = 6
+
+
+@functools.cache
+def avif_available() -> bool:
+    """Whether this OpenCV writes and reads AVIF (opencv-python-headless 5.x wheels do, through libavif)."""
+    try:
+        ok, buf = cv2.imencode(".avif", np.full((16, 16, 3), 128, np.uint8), [cv2.IMWRITE_AVIF_QUALITY, 50])
+        return bool(ok) and cv2.imdecode(buf, cv2.IMREAD_COLOR) is not None
+    except (cv2.error, AttributeError):
+        return False
+
+
+def picture_codec() -> str:
+    """The codec the encoder's pictures (texture, scene) use: AVIF where this OpenCV has it, else WebP."""
+    return "avif" if avif_available() else "webp"
 
 
 @dataclass(frozen=True)
@@ -44,6 +64,8 @@ def _compress(rgb: np.ndarray, codec: str, quality: int) -> bytes:
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if codec == "webp":
         ok, buf = cv2.imencode(".webp", bgr, [cv2.IMWRITE_WEBP_QUALITY, int(quality)])
+    elif codec == "avif":
+        ok, buf = cv2.imencode(".avif", bgr, [cv2.IMWRITE_AVIF_QUALITY, int(quality), cv2.IMWRITE_AVIF_SPEED, AVIF_SPEED])
     else:
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
@@ -65,7 +87,7 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
     quality), or, when that passes `max_bytes`, the best quality within `max_bytes`."""
     codec = codec.lower()
     if codec not in _CODEC_IDS:
-        raise ValueError(f"unknown texture codec {codec!r} (webp or jpeg)")
+        raise ValueError(f"unknown texture codec {codec!r} (avif, webp or jpeg)")
     codec = "jpeg" if codec == "jpg" else codec
     cache = {}
 
@@ -98,22 +120,25 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
     return TextureChoice(codec, q, len(data), quality_db, data, quality_db >= target_psnr and len(data) <= max_bytes)
 
 
-def compress_picture(rgb: np.ndarray, codec: str = "webp", quality: int | None = None, mask: np.ndarray | None = None,
-                     target_psnr: float = TARGET_PSNR_DB, max_bytes: int = MAX_BYTES, what: str = "texture"):
-    """(codec id, bytes) of an RGB uint8 image: at `quality`, or (None) the quality `choose_quality` picks over
-    `mask` (None: the whole image)."""
+def compress_picture(rgb: np.ndarray, codec: str | None = None, quality: int | None = None,
+                     mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB, max_bytes: int = MAX_BYTES,
+                     what: str = "texture"):
+    """(codec id, bytes) of an RGB uint8 image in `codec` (None: `picture_codec()`): at `quality`, or (None) the
+    quality `choose_quality` picks over `mask` (None: the whole image)."""
     rgb = np.ascontiguousarray(rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"{what} must be RGB uint8 (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    codec = codec.lower()
+    codec = picture_codec() if codec is None else codec.lower()
     if codec not in _CODEC_IDS:
-        raise ValueError(f"unknown {what} codec {codec!r} (webp or jpeg)")
+        raise ValueError(f"unknown {what} codec {codec!r} (avif, webp or jpeg)")
+    if codec == "avif" and not avif_available():
+        raise ValueError(f"this OpenCV cannot write AVIF {what}s (use webp)")
     if quality is None:
         return _CODEC_IDS[codec], choose_quality(rgb, mask, codec, target_psnr, max_bytes).data
     return _CODEC_IDS[codec], _compress(rgb, "jpeg" if codec == "jpg" else codec, quality)
 
 
-def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: int | None = None,
+def encode_texture(rgb: np.ndarray, epoch: int, codec: str | None = None, quality: int | None = None,
                    mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
                    max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION) -> TextureMessage:
     """A TextureMessage of an RGB uint8 texture in the standard texture space of `convention`
@@ -126,7 +151,7 @@ def encode_texture(rgb: np.ndarray, epoch: int, codec: str = "webp", quality: in
     return TextureMessage(int(epoch), codec_id, w, h, data, int(convention))
 
 
-def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str = "webp", quality: int | None = None,
+def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str | None = None, quality: int | None = None,
                  mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
                  max_bytes: int = MAX_BYTES, first_seq: int = 0) -> SceneMessage:
     """A SceneMessage of a whole frame `rgb` in which the face had parameters `params`, drawn from frame
@@ -161,7 +186,62 @@ def image_dimensions(codec: int, data: bytes) -> tuple[int, int]:
         return _webp_dimensions(data)
     if codec == CODEC_JPEG:
         return _jpeg_dimensions(data)
+    if codec == CODEC_AVIF:
+        return _avif_dimensions(data)
     raise ProtocolError(f"unknown texture codec {codec}")
+
+
+def _boxes(d: bytes, start: int, end: int):
+    """The ISO-BMFF boxes (type, payload start, payload end) that exactly fill d[start:end]."""
+    i = start
+    while i < end:
+        if i + 8 > end:
+            raise ProtocolError("AVIF stream: a box header runs past its container (truncated)")
+        size, kind = struct.unpack_from(">I4s", d, i)
+        head = 8
+        if size == 1:
+            if i + 16 > end:
+                raise ProtocolError("AVIF stream: a large box header runs past its container")
+            (size,) = struct.unpack_from(">Q", d, i + 8)
+            head = 16
+        elif size == 0:
+            size = end - i
+        if size < head or i + size > end:
+            raise ProtocolError(f"AVIF stream: box {kind!r} of {size} bytes does not fit its container")
+        yield kind, i + head, i + size
+        i += size
+
+
+def _child(d: bytes, start: int, end: int, kind: bytes, full: bool = False):
+    """(payload start, end) of the first `kind` box in d[start:end] (a FullBox's 4 bytes of version and flags
+    skipped when `full`); ProtocolError when there is none."""
+    for k, a, b in _boxes(d, start, end):
+        if k == kind:
+            return (a + 4 if full else a), b
+    raise ProtocolError(f"AVIF stream without its {kind.decode()} box")
+
+
+def _avif_dimensions(d: bytes) -> tuple[int, int]:
+    """The primary image's size from its `ispe` property (ftyp, meta / iprp / ipco / ispe); the top-level boxes
+    must fill the stream exactly."""
+    if len(d) < 16 or d[4:8] != b"ftyp":
+        raise ProtocolError("texture is not an AVIF stream (no ftyp box first)")
+    boxes = list(_boxes(d, 0, len(d)))
+    if boxes[0][2] - boxes[0][1] < 8:
+        raise ProtocolError("texture is not an AVIF stream (no ftyp box first)")
+    a, b = boxes[0][1], boxes[0][2]
+    brands = {d[a:a + 4]} | {d[j:j + 4] for j in range(a + 8, b - 3, 4)}
+    if not brands & {b"avif", b"avis"}:
+        raise ProtocolError("texture is not an AVIF stream (no avif brand)")
+    meta = next(((a, b) for k, a, b in boxes if k == b"meta"), None)
+    if meta is None:
+        raise ProtocolError("AVIF stream without its meta box")
+    iprp = _child(d, meta[0] + 4, meta[1], b"iprp")
+    ipco = _child(d, *iprp, b"ipco")
+    a, b = _child(d, *ipco, b"ispe", full=True)
+    if b - a < 8:
+        raise ProtocolError("AVIF stream: ispe box too short")
+    return struct.unpack_from(">II", d, a)
 
 
 def _webp_dimensions(d: bytes) -> tuple[int, int]:

@@ -239,11 +239,11 @@ def test_frames_that_come_before_the_texture_wait_for_it_and_are_drawn_as_the_en
 def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_draws(bundle):
     """A lamp comes on in the corner at frame 30 and stays: once the change has lasted and settled (and the
     scenes' minimum interval has passed) the encoder sends a new scene; the decoder draws it and the picture
-    outside the face matches the source again. The scene is cut in a thread and goes out a fixed number of
-    frames later, whatever the machine's speed. With bundles the new scene goes out before the bundle that holds
+    outside the face matches the source again. The scene is cut in a thread and goes out once done, some
+    frames later (a fixed number at the earliest). With bundles the new scene goes out before the bundle that holds
     the last frames of the old one: the decoder still draws those with the old scene (the scene's first frame),
     so every whole-frame check the encoder made is the decoder's picture to the last bit."""
-    frames, truth = synthetic_sequence(150, SIZE, 3)
+    frames, truth = synthetic_sequence(170, SIZE, 3)    # room for the cut's patience (SCENE_CUT_PATIENCE)
     lit = [f.copy() for f in frames]
     for f in lit[30:]:
         f[8:60, 8:90] = (250, 230, 160)
@@ -265,11 +265,13 @@ def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_dr
     new = [reports[r.frame.seq].frame_psnr_db for r in after if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert old and new and min(new) > max(old) + 3          # the encoder's own check of the whole frame
     assert scenes[1].first_seq == enc.scene_refreshes[0] + 1
-    # it was cut in the background from the frame _scene_delay frames before it went out, at that frame's
-    # parameters, and the frames between were drawn and measured with the old scene
-    cut = enc.scene_refreshes[0] - enc._scene_delay
-    assert enc._scene_delay >= 1 and np.allclose(enc.scene.message.params, reports[cut].params, atol=1e-5)
-    assert not np.allclose(enc.scene.message.params, reports[enc.scene_refreshes[0]].params, atol=1e-5)
+    # it was cut in the background from a frame at least _scene_delay frames before it went out (at most
+    # SCENE_CUT_PATIENCE delays), at that frame's parameters; the frames between were drawn with the old scene
+    from encoder.scene_capture import SCENE_CUT_PATIENCE
+    cut = [s for s in reports if reports[s].params is not None
+           and np.allclose(enc.scene.message.params, reports[s].params, atol=1e-5)]
+    assert len(cut) == 1, cut
+    assert enc._scene_delay <= enc.scene_refreshes[0] - cut[0] <= SCENE_CUT_PATIENCE * enc._scene_delay
     checked = [r for r in rendered if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert len(checked) >= 20
     for r in checked:                                        # the decoder's picture is the one the encoder measured
@@ -361,8 +363,10 @@ def test_the_scene_motion_travels_and_the_decoder_draws_it_exactly():
                             borderMode=cv2.BORDER_REFLECT) for k, f in enumerate(frames)]
     results = {}
     for on in (True, False):
+        # WebP: the synthetic room is nearly plain, and AVIF at the scene's 36 dB smooths away the faint texture
+        # the block matching needs (real rooms keep their edges)
         config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=0,
-                               scene_refresh=False, scene_motion=on)
+                               scene_refresh=False, scene_motion=on, picture_codec="webp")
         with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
             reports, rendered, _, _ = run_pair(drift, enc, dec)
             for shown in rendered:

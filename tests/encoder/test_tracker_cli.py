@@ -101,18 +101,19 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
 
 
 def test_encoder_send_takes_a_step_scale_within_its_range():
-    """`encoder send --step-scale X`: into the encoder's config; outside 0.1..10 a one-line input error."""
+    """`encoder send --step-scale X` and `--picture-codec`: into the encoder's config; a step scale outside
+    0.1..10 is a one-line input error."""
     from common.errors import InputError
     from encoder.send_cli import build_parser, check_args, make_encoder
 
     class Source:
         size, fps, live = (64, 48), 25.0, False
     base = ["x.mp4", "--session", "s", "--listen", "tcp/127.0.0.1:1", "--no-analysis"]
-    args = build_parser().parse_args(base + ["--step-scale", "2.5"])
+    args = build_parser().parse_args(base + ["--step-scale", "2.5", "--picture-codec", "webp"])
     check_args(args)
     encoder = make_encoder(args, Source(), None)
     try:
-        assert encoder.config.step_scale == 2.5
+        assert encoder.config.step_scale == 2.5 and encoder.config.picture_codec == "webp"
     finally:
         encoder.close()
     for bad in ("0", "11", "nan"):

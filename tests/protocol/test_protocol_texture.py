@@ -7,9 +7,12 @@ import pytest
 from skimage import data
 
 from protocol import ProtocolError, decode_message, encode_message
-from protocol.messages import CODEC_JPEG, CODEC_WEBP, TextureMessage
+from protocol.messages import CODEC_AVIF, CODEC_JPEG, CODEC_WEBP, TextureMessage
 from common.quality import psnr
-from protocol.texture import choose_quality, decode_texture, encode_texture, image_dimensions, texture_mask
+from protocol.texture import (avif_available, choose_quality, decode_texture, encode_texture, image_dimensions,
+                              picture_codec, texture_mask)
+
+needs_avif = pytest.mark.skipif(not avif_available(), reason="this OpenCV writes no AVIF")
 
 
 @pytest.fixture(scope="module")
@@ -18,7 +21,7 @@ def face():
     return cv2.resize(data.astronaut()[30:250, 150:330], (256, 256), interpolation=cv2.INTER_AREA)
 
 
-@pytest.mark.parametrize("codec", ["webp", "jpeg"])
+@pytest.mark.parametrize("codec", ["webp", "jpeg", pytest.param("avif", marks=needs_avif)])
 def test_quality_choice_meets_targets(face, codec):
     mask = texture_mask(256, 256)
     c = choose_quality(face, mask, codec)
@@ -28,9 +31,12 @@ def test_quality_choice_meets_targets(face, codec):
     assert tight.size_bytes <= c.size_bytes and not tight.meets_target
 
 
-def test_encode_decode_round_trip(face):
-    msg = encode_texture(face, 42)
-    assert (msg.codec, msg.width, msg.height, msg.epoch) == (CODEC_WEBP, 256, 256, 42)
+@pytest.mark.parametrize("codec", [None, "webp", pytest.param("avif", marks=needs_avif)])
+def test_encode_decode_round_trip(face, codec):
+    msg = encode_texture(face, 42, codec)
+    expected = {"avif": CODEC_AVIF, "webp": CODEC_WEBP}[codec or picture_codec()]
+    assert (msg.codec, msg.width, msg.height, msg.epoch) == (expected, 256, 256, 42)
+    assert image_dimensions(msg.codec, msg.data) == (256, 256)
     back = decode_texture(decode_message(encode_message(msg)))
     assert back.shape == (256, 256, 3) and back.dtype == np.uint8
     assert psnr(face, back, texture_mask(256, 256)) >= 38.0
@@ -39,8 +45,51 @@ def test_encode_decode_round_trip(face):
     assert psnr(face, decode_texture(jpg)) > 30
 
 
+@needs_avif
+def test_avif_is_the_default_picture_and_smaller_than_webp_at_the_same_quality(face):
+    """Where OpenCV writes AVIF, the encoder's pictures are AVIF: at the texture's 38 dB over the mask it takes
+    fewer bytes than WebP (the reason for it)."""
+    mask = texture_mask(256, 256)
+    assert picture_codec() == "avif"
+    avif, webp = (choose_quality(face, mask, c) for c in ("avif", "webp"))
+    assert avif.meets_target and webp.meets_target and avif.size_bytes < webp.size_bytes
+
+
+@needs_avif
+def test_a_damaged_or_mislabelled_avif_is_refused_with_protocol_errors_only(face):
+    """AVIF's size comes from its own boxes (ftyp, meta/iprp/ipco/ispe), which must fill the stream exactly: a
+    truncated, padded, bit-flipped or mislabelled stream is a ProtocolError, never another exception; a large
+    AVIF declared small is refused before it is decoded."""
+    good = encode_texture(face, 1, "avif", quality=50)
+    assert image_dimensions(CODEC_AVIF, good.data) == (256, 256)
+    for bad in (good.data[:len(good.data) // 2], good.data + b"\0" * 3, b"", good.data[:7]):
+        with pytest.raises(ProtocolError):
+            image_dimensions(CODEC_AVIF, bad)
+    with pytest.raises(ProtocolError, match="not a WebP"):
+        decode_texture(TextureMessage(1, CODEC_WEBP, 256, 256, good.data))
+    with pytest.raises(ProtocolError, match="not an AVIF"):
+        decode_texture(TextureMessage(1, CODEC_AVIF, 256, 256, encode_texture(face, 1, "webp", quality=50).data))
+    big = cv2.imencode(".avif", np.zeros((2200, 2200, 3), np.uint8), [cv2.IMWRITE_AVIF_QUALITY, 10])[1].tobytes()
+    assert image_dimensions(CODEC_AVIF, big) == (2200, 2200)
+    with pytest.raises(ProtocolError, match="2200x2200"):
+        decode_texture(TextureMessage(1, CODEC_AVIF, 64, 64, big))
+    rng = np.random.default_rng(5)
+    outcomes = set()
+    for _ in range(300):                       # bytes flipped anywhere: a size, an error, or a picture
+        data = bytearray(good.data)
+        for i in rng.integers(0, len(data), rng.integers(1, 4)):
+            data[i] ^= int(rng.integers(1, 256))
+        try:
+            back = decode_texture(TextureMessage(1, CODEC_AVIF, 256, 256, bytes(data)))
+            assert back.shape == (256, 256, 3)
+            outcomes.add("decoded")
+        except ProtocolError:
+            outcomes.add("refused")
+    assert "refused" in outcomes
+
+
 def test_declared_size_must_match_the_stream(face):
-    small = encode_texture(face[:64, :48].copy(), 1, quality=70)
+    small = encode_texture(face[:64, :48].copy(), 1, "webp", quality=70)
     with pytest.raises(ProtocolError, match="stream is 48x64, the message declares 256x256"):
         decode_texture(TextureMessage(1, CODEC_WEBP, 256, 256, small.data))
     with pytest.raises(ProtocolError, match="not a JPEG"):
