@@ -333,14 +333,18 @@ class Encoder:
         self.setup_bytes["info"] = len(packets[0].data)
         if faces:
             best = min(faces, key=lambda f: abs(f.params[0]) + abs(f.params[1]) + abs(f.params[2]))
-            if cfg.scene:              # before the texture: a decoder draws once it has both
-                self._set_scene(capture_scene(best.image, best.params, shape, info.epoch, 0,
-                                              codec=cfg.picture_codec))
-                self._scene_seq = 0
-                packets.append(self.scene.packet)
-                self.setup_bytes["scene"] = len(self.scene.packet.data)
-            texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
-                                                     info.epoch, codec=cfg.picture_codec)
+            # the scene is cut in a thread while the texture is cut here: two image codings side by side (the
+            # session's start waits for both)
+            with futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut") as pool:
+                scene = pool.submit(capture_scene, best.image, best.params, shape, info.epoch, 0,
+                                    codec=cfg.picture_codec) if cfg.scene else None
+                texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
+                                                         info.epoch, codec=cfg.picture_codec)
+                if scene is not None:      # before the texture: a decoder draws once it has both
+                    self._set_scene(scene.result())
+                    self._scene_seq = 0
+                    packets.append(self.scene.packet)
+                    self.setup_bytes["scene"] = len(self.scene.packet.data)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
             if cfg.analysis:
