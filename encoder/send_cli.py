@@ -261,7 +261,7 @@ def main(argv=None) -> int:
                 zs, args.session, args.zenoh_timestamps, datagram_link(config), intra=encoder.request_intra) as pub:
             frames = frames_of(source, replay)
             if source is not None and not (live or args.as_fast_as_possible):
-                frames = ahead = ReadAhead(frames)   # a paced file: read while the loop waits (started unpinned)
+                frames = ahead = ReadAhead(frames, avoid_cpu=args.frame_cpu)   # a paced file: read while the loop waits
             pin_this_thread(args.frame_cpu)        # the frame loop only: Zenoh's threads, started first, run elsewhere
             totals = stream(args, encoder, frames, pub, live, stop, record, saver)
             pub.close(linger=args.linger)

@@ -184,15 +184,17 @@ class ReadAhead:
     """The items of `items` (a source's `timed()`) read `depth` ahead in a thread of its own, so that a paced
     file's next frame is decoded while the frame loop waits for its time and reading it adds nothing to the
     frame's latency, as a camera's frames arrive decoded (the embedded default's lossless 512x512 frames take
-    ~5 ms each to read here). What the reader raises is raised where the item would have come; `close()` stops
+    ~5 ms each to read here). `avoid_cpu`: the reader keeps off that CPU (the frame loop's own), where it would
+    take time from the loop. What the reader raises is raised where the item would have come; `close()` stops
     the reader (call it before closing the source it reads)."""
 
     class _End:
         def __init__(self, error: BaseException | None = None):
             self.error = error
 
-    def __init__(self, items, depth: int = 2):
+    def __init__(self, items, depth: int = 2, avoid_cpu: int | None = None):
         self._items = iter(items)
+        self._avoid_cpu = avoid_cpu
         self._queue: queue.Queue = queue.Queue(maxsize=max(1, int(depth)))
         self._stop = threading.Event()
         self._done = False
@@ -200,6 +202,13 @@ class ReadAhead:
         self._thread.start()
 
     def _read(self) -> None:
+        if self._avoid_cpu is not None:       # off the frame loop's own CPU (encoder send --frame-cpu)
+            try:
+                others = os.sched_getaffinity(0) - {int(self._avoid_cpu)}
+                if others:
+                    os.sched_setaffinity(0, others)
+            except (AttributeError, OSError):
+                pass
         try:
             for item in self._items:
                 if not self._offer(item):

@@ -1,4 +1,6 @@
 """Frame sources: image folders in sorted order, video files through OpenCV, RGB out, clear errors."""
+import os
+
 import cv2
 import numpy as np
 import pytest
@@ -78,3 +80,21 @@ def test_read_ahead_close_stops_a_reader_waiting_on_a_full_queue():
     ahead.close()
     assert not ahead._thread.is_alive()
     assert len(pulled) <= 3 + 2 + 1        # what was taken, the queue's depth and the one it held
+
+
+@pytest.mark.skipif(len(os.sched_getaffinity(0)) < 2, reason="needs two CPUs to keep one free")
+def test_read_ahead_keeps_off_the_frame_loops_cpu():
+    """With avoid_cpu (encoder send --frame-cpu N), the reader runs on the other CPUs: the source is read in
+    the reader's thread, so what it sees of its own placement is the reader's."""
+    cpu = min(os.sched_getaffinity(0))
+
+    def placements():
+        while True:
+            yield os.sched_getaffinity(0)
+
+    ahead = ReadAhead(placements(), depth=1, avoid_cpu=cpu)
+    try:
+        seen = next(ahead)
+    finally:
+        ahead.close()
+    assert cpu not in seen and seen and seen <= os.sched_getaffinity(0)
