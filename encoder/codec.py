@@ -35,8 +35,8 @@ from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX
                                         fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
-from encoder.scene_capture import (REFRESH_CODEC, SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE, CapturedScene,
-                                   SceneWatch, capture_scene, lower_priority)
+from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE, CapturedScene, SceneWatch,
+                                   capture_scene, lower_priority)
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
@@ -89,9 +89,8 @@ class EncoderConfig:
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
     step_scale: float = 1.0              # the quantiser's steps times this (protocol.quantiser; sent in info)
-    picture_codec: str | None = None     # the pictures' codec: avif, webp, jpeg (None: the texture and the first
-    #                                      scene AVIF where this OpenCV has it, else WebP, refreshes WebP; decoders
-    #                                      before 2026-12-23 read no AVIF)
+    picture_codec: str | None = None     # the texture's and the scenes' codec: avif, webp, jpeg (None: AVIF where
+    #                                      this OpenCV has it, else WebP; decoders before 2026-12-23 read no AVIF)
 
     def __post_init__(self):
         if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
@@ -498,11 +497,13 @@ class Encoder:
     def _check_scene(self, image, report: FrameReport) -> None:
         """The whole frame's analysis-by-synthesis; when the SceneWatch says the picture outside the face has
         stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread at the lowest
-        priority, while the frame loop goes on (choosing its quality costs ~0.1 s of WebP coding, which would hold
-        up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene). While
-        one is being cut the watch waits; the whole frame is still measured. Refreshes are WebP (REFRESH_CODEC)
-        unless the config names a codec: AVIF's ~0.3 s made them go out stale, so that the reference the watch
-        then learnt was low and the next refresh came late (franck: 2 refreshes in 30 s, frame PSNR -2 dB)."""
+        priority, while the frame loop goes on (choosing its quality costs ~0.1-0.2 s of image coding, which would
+        hold up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene).
+        While one is being cut the watch waits; the whole frame is still measured. A cut that takes long goes out
+        stale, the reference the watch then learns is low and the next refresh comes late (AVIF with a plain
+        bisection of its quality, ~0.3 s: 2 refreshes instead of 4 on franck's first 720 frames, frame PSNR -2 dB);
+        protocol.texture.choose_quality scouts AVIF's quality at its fastest speed for that reason.
+        """
         frame = self.analysis.compare_frame(image, report.params, report.appearance, report.scene_motion)
         report.frame_psnr_db = frame.psnr_db
         if self._scene_job is not None or not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
@@ -512,7 +513,7 @@ class Encoder:
             self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut", initializer=lower_priority)
         job = self._scene_pool.submit(capture_scene, image.copy(), np.array(report.params, np.float64),
                                       self.analysis.shape, self.info.epoch, number, 0,
-                                      self.scene_watch.refresh_target_db(), self.config.picture_codec or REFRESH_CODEC)
+                                      self.scene_watch.refresh_target_db(), self.config.picture_codec)
         self._scene_job = (job, (report.seq + self._scene_delay) & 0xFFFFFFFF)
 
     def _send_scene(self, report: FrameReport) -> list[Packet]:

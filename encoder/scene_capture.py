@@ -26,7 +26,6 @@ SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB a
 SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s, frames ~3.6, setup ~0.9
 SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows, or
 SCENE_CUT_PATIENCE = 4        # as soon after as the cut is done; past this many delays the frame loop waits for it
-REFRESH_CODEC = "webp"        # refreshes are cut fast (~0.1 s); the one-time pictures take AVIF's ~0.3 s
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
 
 

@@ -51,9 +51,8 @@ def build_parser() -> ArgumentParser:
                    help="the quantiser's steps times X (0.1..10; default 1: 0.11 degree, 0.1 px, 0.01 AU): coarser "
                         "steps, fewer bits, a coarser face")
     p.add_argument("--picture-codec", choices=PICTURE_CODECS, default=None,
-                   help="the texture's and the scenes' image codec (default: the texture and the first scene avif "
-                        "where this OpenCV writes it, else webp, scene refreshes webp; decoders older than "
-                        "2026-12-23 read webp and jpeg only)")
+                   help="the texture's and the scenes' image codec (default: avif where this OpenCV writes it, "
+                        "else webp; decoders older than 2026-12-23 read webp and jpeg only)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")

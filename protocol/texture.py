@@ -26,6 +26,8 @@ PICTURE_CODECS = ("avif", "webp", "jpeg")
 # libavif's speed (0 slowest .. 10): at 6 an AVIF of the scene or the texture is 6-26 % smaller than a WebP of
 # the same PSNR over what the decoder shows (franck, 2026-12-23); at 8 and above it is no smaller than WebP
 AVIF_SPEED = 6
+AVIF_SCOUT_SPEED = 9          # choose_quality's first, rough search
+AVIF_SCOUT_RANGE = 16         # qualities below the scout's answer the real search looks at
 
 
 @functools.cache
@@ -60,12 +62,13 @@ def texture_mask(width: int, height: int, convention=CURRENT_CONVENTION) -> np.n
     return normaliser((width, height), colour=True, convention=convention).mask
 
 
-def _compress(rgb: np.ndarray, codec: str, quality: int) -> bytes:
+def _compress(rgb: np.ndarray, codec: str, quality: int, speed: int | None = None) -> bytes:
     bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     if codec == "webp":
         ok, buf = cv2.imencode(".webp", bgr, [cv2.IMWRITE_WEBP_QUALITY, int(quality)])
     elif codec == "avif":
-        ok, buf = cv2.imencode(".avif", bgr, [cv2.IMWRITE_AVIF_QUALITY, int(quality), cv2.IMWRITE_AVIF_SPEED, AVIF_SPEED])
+        ok, buf = cv2.imencode(".avif", bgr, [cv2.IMWRITE_AVIF_QUALITY, int(quality), cv2.IMWRITE_AVIF_SPEED,
+                                              AVIF_SPEED if speed is None else int(speed)])
     else:
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:  # pragma: no cover - OpenCV always encodes a valid uint8 image
@@ -79,6 +82,19 @@ def _decompress(data: bytes) -> np.ndarray | None:
     except cv2.error:
         return None
     return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _smallest(passes, lo: int, hi: int) -> int:
+    """The smallest q in [lo, hi] with passes(q) (bisection; passes is monotone in q), or hi when none does."""
+    if not passes(hi):
+        return hi                     # even the best quality misses: take it (if it fits)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if passes(mid):
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
 
 
 def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str = "webp",
@@ -97,16 +113,28 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
             cache[q] = (data, psnr(rgb, _decompress(data), mask))
         return cache[q]
 
-    lo, hi = 1, 100
-    if trial(hi)[1] < target_psnr:
-        lo = hi                       # even the best quality misses: take it (if it fits)
-    while lo < hi:                    # smallest q with psnr >= target
-        mid = (lo + hi) // 2
-        if trial(mid)[1] >= target_psnr:
-            hi = mid
-        else:
-            lo = mid + 1
-    q = lo
+    def passes(q):
+        return trial(q)[1] >= target_psnr
+
+    if codec == "avif":
+        # libavif's fastest speed (~6 ms a coding, against ~40 ms at AVIF_SPEED) scouts the answer: at the same
+        # quality the slower speed codes at least as well (franck: +0.3 to +1 dB), so its answer lies at or below
+        # the scout's, and the real search looks only there (~0.1 s instead of ~0.3 s in all)
+        scout = {}
+
+        def scout_passes(q):
+            if q not in scout:
+                scout[q] = psnr(rgb, _decompress(_compress(rgb, codec, q, AVIF_SCOUT_SPEED)), mask) >= target_psnr
+            return scout[q]
+
+        bound = _smallest(scout_passes, 1, 100)
+        q = _smallest(passes, max(1, bound - AVIF_SCOUT_RANGE), bound)
+        if not passes(q):                                   # the slow speed did worse there after all
+            q = _smallest(passes, bound, 100)
+        elif q == max(1, bound - AVIF_SCOUT_RANGE) and q > 1:
+            q = _smallest(passes, 1, q)                     # the answer may lie further down
+    else:
+        q = _smallest(passes, 1, 100)
     if len(trial(q)[0]) > max_bytes:  # best quality within the budget
         lo, hi = 1, q
         while lo < hi:

@@ -266,12 +266,12 @@ def test_a_lasting_change_around_the_face_brings_a_new_scene_that_the_decoder_dr
     assert old and new and min(new) > max(old) + 3          # the encoder's own check of the whole frame
     assert scenes[1].first_seq == enc.scene_refreshes[0] + 1
     # it was cut in the background from a frame at least _scene_delay frames before it went out (at most
-    # SCENE_CUT_PATIENCE delays), at that frame's parameters; the frames between were drawn with the old scene
+    # SCENE_CUT_PATIENCE delays after that), at that frame's parameters; the frames between had the old scene
     from encoder.scene_capture import SCENE_CUT_PATIENCE
     cut = [s for s in reports if reports[s].params is not None
            and np.allclose(enc.scene.message.params, reports[s].params, atol=1e-5)]
     assert len(cut) == 1, cut
-    assert enc._scene_delay <= enc.scene_refreshes[0] - cut[0] <= SCENE_CUT_PATIENCE * enc._scene_delay
+    assert enc._scene_delay <= enc.scene_refreshes[0] - cut[0] <= (1 + SCENE_CUT_PATIENCE) * enc._scene_delay
     checked = [r for r in rendered if np.isfinite(reports[r.frame.seq].frame_psnr_db)]
     assert len(checked) >= 20
     for r in checked:                                        # the decoder's picture is the one the encoder measured
