@@ -25,7 +25,7 @@ from encoder.sources import ReadAhead, open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
 from protocol.session import EncoderPublisher, config_for, datagram_link, session_of
-from protocol.texture import PICTURE_CODECS, avif_available
+from protocol.texture import PICTURE_CODECS
 
 PROG = "python -m encoder send"
 STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
@@ -109,8 +109,6 @@ def check_args(args) -> None:
     parse_aus(args.aus)
     if not 0.1 <= args.step_scale <= 10.0:
         raise InputError("--step-scale must be in [0.1, 10]")
-    if args.picture_codec == "avif" and not avif_available():
-        raise InputError("--picture-codec avif: this OpenCV cannot write AVIF (use webp)")
     if args.enrol_seconds is not None and not (0 < args.enrol_seconds <= 60):
         raise InputError("--enrol-seconds must be in (0, 60]")
     if args.frame_cpu is not None and not 0 <= args.frame_cpu < (os.cpu_count() or 1):

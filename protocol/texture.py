@@ -128,11 +128,12 @@ def choose_quality(rgb: np.ndarray, mask: np.ndarray | None = None, codec: str =
             return scout[q]
 
         bound = _smallest(scout_passes, 1, 100)
-        q = _smallest(passes, max(1, bound - AVIF_SCOUT_RANGE), bound)
+        floor = max(1, bound - AVIF_SCOUT_RANGE)
+        q = _smallest(passes, floor, bound)
         if not passes(q):                                   # the slow speed did worse there after all
             q = _smallest(passes, bound, 100)
-        elif q == max(1, bound - AVIF_SCOUT_RANGE) and q > 1:
-            q = _smallest(passes, 1, q)                     # the answer may lie further down
+        elif q == floor > 1:
+            q = _smallest(passes, 1, floor)                 # the answer may lie further down
     else:
         q = _smallest(passes, 1, 100)
     if len(trial(q)[0]) > max_bytes:  # best quality within the budget
@@ -261,10 +262,7 @@ def _avif_dimensions(d: bytes) -> tuple[int, int]:
     brands = {d[a:a + 4]} | {d[j:j + 4] for j in range(a + 8, b - 3, 4)}
     if not brands & {b"avif", b"avis"}:
         raise ProtocolError("texture is not an AVIF stream (no avif brand)")
-    meta = next(((a, b) for k, a, b in boxes if k == b"meta"), None)
-    if meta is None:
-        raise ProtocolError("AVIF stream without its meta box")
-    iprp = _child(d, meta[0] + 4, meta[1], b"iprp")
+    iprp = _child(d, *_child(d, 0, len(d), b"meta", full=True), b"iprp")
     ipco = _child(d, *iprp, b"ipco")
     a, b = _child(d, *ipco, b"ispe", full=True)
     if b - a < 8:
