@@ -38,6 +38,7 @@ from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE, CapturedScene, SceneWatch,
                                    capture_scene, lower_priority)
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
+from encoder.texture_alignment import TextureAlignment
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, SCENE_MOTION_NAMES, InfoMessage, Packet,
@@ -89,6 +90,7 @@ class EncoderConfig:
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
     step_scale: float = 1.0              # the quantiser's steps times this (protocol.quantiser; sent in info)
+    align: bool = True                   # the parameters sent aligned to the decoder's texture (encoder.texture_alignment)
     picture_codec: str | None = None     # the texture's and the scenes' codec: avif, webp, jpeg (None: AVIF where
     #                                      this OpenCV has it, else WebP; decoders before 2026-12-23 read no AVIF)
 
@@ -141,6 +143,7 @@ class Encoder:
             self.feed = TrackedFeed(tracker, hold_before_face=not self.config.live, max_held=int(10 * self.fps) + 1)
         self.info: InfoMessage | None = None
         self.texture: CapturedTexture | None = None      # the texture the decoder has now
+        self._alignment: TextureAlignment | None = None  # the parameters sent aligned to it
         self.scene: CapturedScene | None = None          # the scene the decoder has now
         self._scene_motion: SceneMotion | None = None    # its motion's block matching (info scene_motion)
         self._shape: FaceShape | None = None
@@ -346,6 +349,8 @@ class Encoder:
                     self.setup_bytes["scene"] = len(self.scene.packet.data)
             packets.append(texture.packet)
             self.setup_bytes["texture"] = len(texture.packet.data)
+            if cfg.align and isinstance(feed, TrackedFeed):   # a replay sends its track as recorded
+                self._alignment = TextureAlignment(shape, self.frame_size, texture.decoded)
             if cfg.analysis:
                 # the encoder's copy of the decoder (Fig. 1) and the QualityLoop acting on its residual; the
                 # loop learns its threshold from the session's first second of frames
@@ -388,7 +393,7 @@ class Encoder:
         info = self.info
         quantiser, h, n, k = info.quantiser, self.config.hysteresis, info.n_params, info.appearance_modes
         x = np.zeros(info.n_coded)
-        x[:n] = f.params
+        x[:n] = f.params if self._alignment is None or f.image is None else self._alignment.refine(f.image, f.params)
         if self._q is not None:
             x[n:] = quantiser.dequantise(self._q)[n:]    # the extra values stay until known (the gate keeps them)
         gate = (lambda v: quantiser.quantise_hysteresis(v, self._q, h)) if h > 0 else quantiser.quantise
@@ -479,6 +484,8 @@ class Encoder:
         texture = self.texture = capture_texture(image, self.analysis.shape.project(report.params, w, h),
                                                  self.info.epoch, codec=self.config.picture_codec)
         self.analysis.set_texture(texture.decoded)
+        if self._alignment is not None:
+            self._alignment.set_texture(texture.decoded)
         self.refresh_bytes += len(texture.packet.data)
         self.refreshes.append(report.seq)
         report.refreshed = True

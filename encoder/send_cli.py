@@ -85,6 +85,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--texture-refresh", action="store_true",
                    help="send a new texture when the analysis-by-synthesis residual stays past its learnt "
                         "threshold while the tracker's fit is good (a lighting change); counted in the bit rate")
+    p.add_argument("--no-align", action="store_true",
+                   help="send the tracker's parameters as found, not aligned to the decoder's texture by the "
+                        "encoder's Gauss-Newton refinement (encoder.texture_alignment)")
     p.add_argument("--scene-motion", action="store_true",
                    help="frames also carry the scene's motion: the shifts of the scene mesh's head and outer rings "
                         "that block matching finds beyond what the face's pose moves (encoder.scene_motion; 4 "
@@ -145,7 +148,8 @@ def make_encoder(args, source, replay) -> Encoder:
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
                            appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion,
-                           step_scale=args.step_scale, picture_codec=args.picture_codec)
+                           step_scale=args.step_scale, picture_codec=args.picture_codec,
+                           align=not args.no_align)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 

@@ -397,3 +397,23 @@ def test_the_step_scale_coarsens_the_quantiser_the_info_declares_and_the_bits_fo
     assert coded[3.0] < coded[1.0]
     with pytest.raises(Exception, match="step scale"):
         EncoderConfig(step_scale=0.0)
+
+
+def test_aligning_the_parameters_to_the_texture_draws_the_face_closer_to_the_source():
+    """encoder.texture_alignment: the same tracked frames, sent with and without the Gauss-Newton alignment to
+    the decoder's texture; aligned, the vertices are nearer the truth and the analysis-by-synthesis (what the
+    decoder draws, over the face) measures a higher PSNR."""
+    frames, truth = synthetic_sequence(60, SIZE, 4)
+    measured = {}
+    for align in (False, True):
+        config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), align=align, scene=False, appearance_modes=0)
+        psnr, error = [], []
+        with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc:
+            for frame in frames:
+                for r in enc.process(frame).frames:
+                    psnr.append(r.psnr_db)
+                    error.append(np.abs(enc.analysis.shape.project(r.params, SIZE, SIZE)
+                                        - truth.vertices[r.source_index]).mean())
+        measured[align] = np.mean(psnr), np.mean(error)
+    assert measured[True][0] > measured[False][0] + 0.4
+    assert measured[True][1] < measured[False][1]

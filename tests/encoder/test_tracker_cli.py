@@ -101,8 +101,8 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
 
 
 def test_encoder_send_takes_a_step_scale_within_its_range():
-    """`encoder send --step-scale X` and `--picture-codec`: into the encoder's config; a step scale outside
-    0.1..10 is a one-line input error."""
+    """`encoder send --step-scale X`, `--picture-codec` and `--no-align`: into the encoder's config (aligned by
+    default); a step scale outside 0.1..10 is a one-line input error."""
     from common.errors import InputError
     from encoder.send_cli import build_parser, check_args, make_encoder
 
@@ -114,6 +114,12 @@ def test_encoder_send_takes_a_step_scale_within_its_range():
     encoder = make_encoder(args, Source(), None)
     try:
         assert encoder.config.step_scale == 2.5 and encoder.config.picture_codec == "webp"
+        assert encoder.config.align
+    finally:
+        encoder.close()
+    encoder = make_encoder(build_parser().parse_args(base + ["--no-align"]), Source(), None)
+    try:
+        assert not encoder.config.align
     finally:
         encoder.close()
     for bad in ("0", "11", "nan"):
