@@ -70,6 +70,29 @@ def track_sequence(frames, frame_size, fps, init=None, every=1, detector=None, *
     return np.array([r.params.vector() for r in results]), results, tracker
 
 
+def encode_sequence(frames, frame_size, fps, init=None, align: bool = True):
+    """The parameters `encoder.codec.Encoder` sends for `frames` (what a decoder draws: after the alignment to
+    the texture, `align`, and the quantiser's noise gate), (N, P) with NaN rows where no face went out, their
+    names, and the encoder's ms per frame (median). No scene: the face's parameters alone."""
+    from encoder.codec import Encoder, EncoderConfig
+    config = EncoderConfig(align=align, scene=False, appearance_in_background=False)
+    with Encoder(tuple(frame_size), fps, config, init=init) as enc:
+        est, ms = None, []
+        for i, frame in enumerate(frames):
+            out = enc.process(frame, int(i * 1e9 / fps))
+            if est is None and enc.info is not None:
+                est = np.full((len(frames), enc.info.n_params), np.nan)
+            for r in out.frames:
+                if r.params is not None:
+                    est[r.source_index] = r.params
+                ms.append(r.coded_ms)
+        for r in enc.flush().frames:
+            if r.params is not None:
+                est[r.source_index] = r.params
+        names = ["rx", "ry", "rz", "scale", "tx", "ty"] + list(enc.info.au_names)
+    return est, names, float(np.median(ms)) if ms else 0.0
+
+
 def pose_errors(est: np.ndarray, truth: np.ndarray, height: int, skip_first: bool) -> dict:
     """Mean absolute errors of the global parameters; translation also in pixels (f = H/4)."""
     d = np.abs(est[:, :6] - truth[:, :6])
@@ -174,7 +197,9 @@ def au_accuracy(quick: bool) -> dict:
     """Issue 15's evaluation: the tracked AUs and the pose against the truth, automatic start and truth start
     (frame 0), on gentle synthetic 512x512 sequences of the three faces (seed AU_SEED, with blinks; quick: two
     faces, 10 s; full: 20 s). Runs: the default tracker; the previous automatic enrolment (the model learnt
-    at the window's landmark fits, unbounded search); and the default set plus eyes_closed."""
+    at the window's landmark fits, unbounded search); the default set plus eyes_closed; and, from the automatic
+    start, the parameters the encoder sends (`encode_sequence`: aligned to the texture, quantised), and the same
+    without the alignment."""
     from common.params import PAPER_AUS
     from demo.synthetic import make_sequence
     n = 250 if quick else 500
@@ -197,6 +222,11 @@ def au_accuracy(quick: bool) -> dict:
             entry[label] = au_errors(est, tracker.names, truth.params, truth.names, from_truth)
             entry[label].update(lost=int(sum(r.lost for r in results)),
                                 ms_per_frame_median=float(np.median([r.ms for r in after])) if after else 0.0)
+        for label, align in (("auto, sent by the encoder", True), ("auto, sent, not aligned", False)):
+            est, names, ms = encode_sequence(frames, (512, 512), truth.fps, align=align)
+            sent = np.isfinite(est).all(1)
+            entry[label] = au_errors(est[sent], names, truth.params[sent], truth.names, False)
+            entry[label].update(lost=int(len(frames) - sent.sum()), ms_per_frame_median=ms)
         out["faces"][name] = entry
     return out
 
@@ -229,7 +259,10 @@ def au_markdown(acc: dict) -> list[str]:
                          f"{run['ms_per_frame_median']:.2f} |")
     lines.append("")
     lines.append("n/a: the truth hardly moves (std < 0.01). `auto, landmark-fit enrolment` is the automatic start "
-                 "before issue 15 (model learnt at the window's landmark fits, unbounded search).")
+                 "before issue 15 (model learnt at the window's landmark fits, unbounded search). `sent by the "
+                 "encoder`: what `encoder send` transmits from the automatic start (encoder.texture_alignment, then "
+                 "the quantiser and its noise gate; frames of the enrolment included; ms/frame: the encoder's "
+                 "tracking and coding); `not aligned`: the same with `--no-align`.")
     return lines
 
 
