@@ -96,7 +96,7 @@ class TextureAlignment:
         crop = np.ascontiguousarray(frame[r0:int(np.ceil(hi[1])), c0:int(np.ceil(hi[0])), :3])
         grey = cv2.cvtColor(crop, cv2.COLOR_RGB2GRAY)
         T, samples, jacobian = self._reference, self._samples, self._jacobian
-        p, vertices = p0.copy(), v[0] - (c0, r0)
+        p, vertices = p0.copy(), np.ascontiguousarray(v[0] - (c0, r0))
         a = b = None
         for _ in range(ITERATIONS):
             _luma_and_gradient(grey, self._corners, self._bary, vertices, samples)
@@ -122,7 +122,7 @@ class TextureAlignment:
                 return p0
             p = p + step[:k]
             a, b = a + step[k], b + step[k + 1]
-            vertices = self.shape.project(p, self.width, self.height) - (c0, r0)
+            vertices = np.ascontiguousarray(self.shape.project(p, self.width, self.height) - (c0, r0))
         moved = vertices + (c0, r0) - v[0]
         return p if float(np.abs(moved).max()) <= MAX_MOVE_PX else p0
 
@@ -136,7 +136,9 @@ def _gain_offset(t: np.ndarray, g: np.ndarray) -> tuple[float, float]:
     return a, gm - a * tm
 
 
-@njit(cache=True, nogil=True)
+# Compiled when this module is imported (explicit signatures; numba caches them beside it), not at the session's
+# first frame: a fresh checkout's first call would otherwise hold that frame up by a second or two.
+@njit("float64(uint8[:, ::1], float64, float64)", cache=True, nogil=True)
 def _bilinear(image, x, y) -> float:
     """`image` (h, w) bilinearly at continuous (x, y) (pixel centres at integers + 0.5), clamped into it."""
     h, w = image.shape
@@ -150,7 +152,7 @@ def _bilinear(image, x, y) -> float:
     return (1.0 - ay) * top + ay * bottom
 
 
-@njit(cache=True, nogil=True)
+@njit("void(uint8[:, ::1], int64[:, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1])", cache=True, nogil=True)
 def _luma_and_gradient(grey, corners, bary, v, out) -> None:
     """Eq. (7) at each alignment point i: its source position sum_k bary[i, k] v[corners[i, k]], and there the
     luma `grey` and its x and y derivatives (central differences one pixel apart) into out[i]."""
@@ -164,7 +166,8 @@ def _luma_and_gradient(grey, corners, bary, v, out) -> None:
         out[i, 2] = 0.5 * (_bilinear(grey, x, y + 1.0) - _bilinear(grey, x, y - 1.0))
 
 
-@njit(cache=True, nogil=True)
+@njit("void(float64[:, ::1], float64[::1], int64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1])",
+      cache=True, nogil=True)
 def _jacobian(samples, reference, corners, bary, dv, out) -> None:
     """Each point's row of the residual's Jacobian in (dp, da, db): the luma gradient times sum_c bary_ic
     dv[corner_ic] (the chain rule through the piecewise-affine warp; `dv` (113, 2, k) d vertices / d p),
