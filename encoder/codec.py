@@ -387,7 +387,8 @@ class Encoder:
 
     def _quantise(self, f: FeedFrame):
         """(q, the parameters p' sent, the appearance coefficients sent or None, the scene motion sent or None)
-        of a frame with a face: the parameters through the noise gate, then - at the geometry the decoder will
+        of a frame with a face: the parameters aligned to the decoder's texture (encoder.texture_alignment; a
+        tracked feed's, unless config.align is off) and through the noise gate, then - at the geometry the decoder will
         have - the face's coefficients of the appearance model in force (Eq. 8), zeros without one, and the
         scene's motion (encoder.scene_motion); the learning gets the face."""
         info = self.info

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from common.params import FaceParams
+from common.params import GLOBAL_NAMES, FaceParams
 from demo.benchmarks.progress import Steps
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 
@@ -77,20 +77,17 @@ def encode_sequence(frames, frame_size, fps, init=None, align: bool = True):
     from encoder.codec import Encoder, EncoderConfig
     config = EncoderConfig(align=align, scene=False, appearance_in_background=False)
     with Encoder(tuple(frame_size), fps, config, init=init) as enc:
-        est, ms = None, []
+        reports = []
         for i, frame in enumerate(frames):
-            out = enc.process(frame, int(i * 1e9 / fps))
-            if est is None and enc.info is not None:
-                est = np.full((len(frames), enc.info.n_params), np.nan)
-            for r in out.frames:
-                if r.params is not None:
-                    est[r.source_index] = r.params
-                ms.append(r.coded_ms)
-        for r in enc.flush().frames:
-            if r.params is not None:
-                est[r.source_index] = r.params
-        names = ["rx", "ry", "rz", "scale", "tx", "ty"] + list(enc.info.au_names)
-    return est, names, float(np.median(ms)) if ms else 0.0
+            reports += enc.process(frame, int(i * 1e9 / fps)).frames
+        reports += enc.flush().frames
+        info = enc.info
+    est = np.full((len(frames), info.n_params), np.nan)
+    for r in reports:
+        if r.params is not None:
+            est[r.source_index] = r.params
+    ms = [r.coded_ms for r in reports]
+    return est, list(GLOBAL_NAMES) + list(info.au_names), float(np.median(ms)) if ms else 0.0
 
 
 def pose_errors(est: np.ndarray, truth: np.ndarray, height: int, skip_first: bool) -> dict:
