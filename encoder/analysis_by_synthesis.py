@@ -190,11 +190,14 @@ class AnalysisBySynthesis:
 
     def compare_frame(self, source_rgb: np.ndarray, params, appearance=None, scene_motion=None) -> FrameResidual:
         """The whole frame the decoder draws for `params` against `source_rgb`: PSNR over the frame and outside
-        the face's outline (the scene's part), and how many of the scene mesh's triangles the face's motion has
-        folded over."""
+        the face's outline (the scene's part), how many of the scene mesh's triangles the face's motion has
+        folded over, and the face region's residual - `compare`'s figures, from the same render: a frame whose
+        whole picture is checked is drawn once (the face's box holds the mask and SSIM's margin, and its
+        pixels are the full render's, so the figures are the same)."""
         vertices, frame, face = self._draw(params, appearance, scene_motion)
         folded = self.scene_mesh.folded(vertices) if self.scene_mesh is not None else 0
-        return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face)
+        region = face_residual(source_rgb, frame, face, self.min_face_pixels, self.ssim_scale)
+        return FrameResidual(psnr(source_rgb, frame), psnr(source_rgb, frame, ~face), folded, face, region)
 
     def close(self) -> None:
         self.renderer.release()
@@ -203,12 +206,13 @@ class AnalysisBySynthesis:
 @dataclass(frozen=True)
 class FrameResidual:
     """The whole decoded frame against the source: PSNR over the frame, outside the face, folded scene triangles,
-    and the face's region (its filled outline) in it."""
+    the face's region (its filled outline) in it, and the residual over that region."""
 
     psnr_db: float
     background_psnr_db: float
     folded: int
     face: np.ndarray
+    face_residual: SynthesisResidual = NO_FACE     # over the face region (`compare`'s figures)
 
 
 # --------------------------------------------------------------------------------------- acting on it

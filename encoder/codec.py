@@ -29,7 +29,7 @@ import numpy as np
 from common.errors import InputError
 from common.param_file import ParamTrack
 from common.projection import FaceShape
-from encoder.analysis_by_synthesis import AnalysisBySynthesis, QualityLoop, Verdict
+from encoder.analysis_by_synthesis import AnalysisBySynthesis, FrameResidual, QualityLoop, Verdict
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
                                         AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningProcess,
                                         fit_coefficients, learn_elsewhere, withdrawal)
@@ -232,9 +232,15 @@ class Encoder:
             report.published_ms = (time.perf_counter() - report._t0) * 1e3
             t = time.perf_counter()
             image = report.image
+            frame = None                     # the whole frame's check, on the frames the scene's watch looks at
             if self.analysis is not None and report.params is not None and image is not None:
-                r = self.analysis.compare(image, report.params, report.appearance,   # what the decoder draws
-                                          report.scene_motion)
+                if self.scene_watch is not None and not report.lost and self.scene_watch.due(report.seq):
+                    frame = self.analysis.compare_frame(image, report.params, report.appearance,
+                                                        report.scene_motion)     # the face's figures too
+                    r = frame.face_residual
+                else:
+                    r = self.analysis.compare(image, report.params, report.appearance,   # what the decoder draws
+                                              report.scene_motion)
                 report.residual = r if r.valid else None
             report.analysis_ms = (time.perf_counter() - t) * 1e3
             if self.quality_loop is not None and self.analysis is not None:
@@ -246,9 +252,8 @@ class Encoder:
                 self.feed.reinitialise()
             elif report.verdict is Verdict.REFRESH or (report.relit and self.config.relight_refresh):
                 out.packets += self._refresh_texture(report.image, report)
-            if (self.scene_watch is not None and report.residual is not None and not report.lost
-                    and self.scene_watch.due(report.seq)):
-                self._check_scene(image, report)
+            if frame is not None and report.residual is not None:
+                self._check_scene(image, report, frame)
             if self._scene_job is not None:
                 out.packets += self._send_scene(report)
             self._stats_rows.append((report.seq, report.psnr_db if report.residual is not None else None,
@@ -502,9 +507,9 @@ class Encoder:
             self._learner.restart()
         return packets
 
-    def _check_scene(self, image, report: FrameReport) -> None:
-        """The whole frame's analysis-by-synthesis; when the SceneWatch says the picture outside the face has
-        stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread at the lowest
+    def _check_scene(self, image, report: FrameReport, frame: FrameResidual) -> None:
+        """The whole frame's analysis-by-synthesis (`frame`, AnalysisBySynthesis.compare_frame of `image`); when
+        the SceneWatch says the picture outside the face has stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread at the lowest
         priority, while the frame loop goes on (choosing its quality costs ~0.1-0.2 s of image coding, which would
         hold up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene).
         While one is being cut the watch waits; the whole frame is still measured. A cut that takes long goes out
@@ -512,7 +517,6 @@ class Encoder:
         bisection of its quality, ~0.3 s: 2 refreshes instead of 4 on franck's first 720 frames, frame PSNR -2 dB);
         protocol.texture.choose_quality scouts AVIF's quality at its fastest speed for that reason.
         """
-        frame = self.analysis.compare_frame(image, report.params, report.appearance, report.scene_motion)
         report.frame_psnr_db = frame.psnr_db
         if self._scene_job is not None or not self.scene_watch.observe(frame, image, report.seq - self._scene_seq):
             return

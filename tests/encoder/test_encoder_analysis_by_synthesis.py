@@ -88,6 +88,31 @@ def test_compare_at_512_measures_ssim_at_half_size_like_the_decoder_side():
         a.close()
 
 
+@pytest.mark.parametrize("size", [256, 512])
+def test_the_whole_frames_check_measures_the_face_as_compare_does(size):
+    """A frame whose whole picture is checked (the scene's watch) is drawn once: the face's figures from that
+    render are compare's, with the scene behind the face's feathered edge, at SSIM scale 1 and 2."""
+    from common.scene import SceneMesh
+    shape = FaceShape(au_names=PAPER_AUS)
+    a = AnalysisBySynthesis(size, size, shape, face_texture())
+    try:
+        rng = np.random.default_rng(size)
+        scene = cv2.GaussianBlur(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), (0, 0), 2.0)
+        a.set_scene(scene, SceneMesh.for_params(shape, pose(0.1, 0.2), (size, size)))
+        full, _ = a.synthesise(pose(0.15, 0.3))
+        source = np.clip(full.astype(int) + rng.integers(-25, 26, full.shape), 0, 255).astype(np.uint8)
+        for p in (pose(0.15, 0.3), pose(0.05, 0.1)):
+            region, frame = a.compare(source, p), a.compare_frame(source, p)
+            assert region.valid and frame.face_residual.valid
+            assert frame.face_residual.face_pixels == region.face_pixels == int(frame.face.sum())
+            assert frame.face_residual.energy == region.energy and frame.face_residual.psnr_db == region.psnr_db
+            assert frame.face_residual.ssim == pytest.approx(region.ssim, abs=1e-6)
+        moved = a.compare_frame(source, pose(0.05, 0.1))
+        assert moved.face_residual.psnr_db < a.compare_frame(source, pose(0.15, 0.3)).face_residual.psnr_db
+    finally:
+        a.close()
+
+
 def test_threshold_is_mean_minus_k_std_with_a_floor():
     t = ResidualThreshold.learn([30, 32, 34, 0, float("nan")])     # 0 = not measured, NaN ignored
     assert t.frames == 3 and t.mean_db == pytest.approx(32)
