@@ -1,4 +1,4 @@
-"""The analysis-by-synthesis residual in one compiled pass (paper Sec. II.A, Fig. 1; the measures of Sec. VIII).
+"""The analysis-by-synthesis residual in three calls (paper Sec. II.A, Fig. 1; the measures of Sec. VIII).
 
 `box_figures` gives, for a face box, what `common.quality` gives in about forty numpy/OpenCV calls: the squared
 error and pixel count over the face mask (`residual_energy`, hence PSNR) and the mask-averaged SSIM at a scale
@@ -6,8 +6,11 @@ error and pixel count over the face mask (`residual_energy`, hence PSNR) and the
 borders, population statistics, the blocks at least half covered by the mask). The encoder measures every
 frame with it, after the frame is published; a frame is 40 ms apart from the last, and at that spacing the
 cost of a computation grows with the number of separate library calls it makes far more than with its
-arithmetic, so one loop over the pixels beats the vectorised calls. `common.quality` stays the reference
-definition: tests/common/test_fused_quality.py checks that the two agree.
+arithmetic. So one compiled pass over the pixels gives the error and the five planes SSIM filters (the two
+lumas, their squares and product), OpenCV's separable filter applies the window to each (its vectorised
+filter beats a compiled loop by about 2x there), and a second compiled pass sums the SSIM map over the mask:
+360 x 288 franck's face box in ~0.85 ms, against ~1.15 ms for the whole in one compiled loop.
+`common.quality` stays the reference definition: tests/common/test_fused_quality.py checks that the two agree.
 
 Compiled with numba (cached on disk next to this module after the first run).
 """
@@ -24,123 +27,103 @@ _MID = 128.0     # the lumas are filtered less mid-grey, so the float32 (co)vari
 
 
 @njit(cache=True, nogil=True)
-def _reflect(p: int, n: int) -> int:
-    """OpenCV's BORDER_REFLECT index (fedcba|abcdefgh|hgfedcb), reflected as often as it takes."""
-    if n == 1:
-        return 0
-    while p < 0 or p >= n:
-        p = -p - 1 if p < 0 else 2 * n - p - 1
-    return p
-
-
-@njit(cache=True, nogil=True)
-def _figures(source, r0, c0, rendered, mask, alpha, f, g):
-    """(squared error summed over the masked pixels and channels, masked pixels, SSIM summed over the
-    compared blocks, compared blocks) of source[r0:r0+h, c0:c0+w] against rendered (h, w, >=3); the face
-    mask is `mask` (h, w), or with `alpha` rendered's fourth channel (`mask` is then not read)."""
+def _pixels(source, r0, c0, rendered, mask, alpha, f, planes, covered):
+    """The pixel pass: (squared error summed over the masked pixels and channels, masked pixels) of
+    source[r0:r0+h, c0:c0+w] against rendered (h, w, >=3), the face mask being `mask` (h, w) or, with `alpha`,
+    rendered's fourth channel (`mask` is then not read); and, per f x f block, into `planes` (5, H, W) the two
+    lumas of the block means less _MID (x, y) and x^2, y^2, xy, and into `covered` (H, W) its mask pixels.
+    (Indexed element by element, not through row views: numba then compiles it to about half the time.)"""
     h, w = rendered.shape[0], rendered.shape[1]
-    rad = len(g) // 2
     H, W = h // f, w // f
-    Hp, Wp = H + 2 * rad, W + 2 * rad
-    q = np.zeros((2, Hp, Wp), np.float32)     # x, y: the two lumas at 1/f, their borders reflected
-    covered = np.zeros((H, W), np.int32)      # mask pixels per f x f block
     sums = np.zeros((7, W), np.int32)          # per block of the current block row: R, G, B of each image, mask
     sse = 0
     n = 0
-    for i in range(h):
-        srow = source[r0 + i, c0:c0 + w]
-        rrow = rendered[i]
-        for j in range(w):
-            m = np.int32((rrow[j, 3] if alpha else mask[i, j]) != 0)
-            d0 = np.int32(srow[j, 0]) - np.int32(rrow[j, 0])
-            d1 = np.int32(srow[j, 1]) - np.int32(rrow[j, 1])
-            d2 = np.int32(srow[j, 2]) - np.int32(rrow[j, 2])
-            sse += (d0 * d0 + d1 * d1 + d2 * d2) * m
-            n += m
-        R = i // f
-        if R >= H:
-            continue
-        for C in range(W):                        # the block sums (integers, exact)
-            for j in range(C * f, C * f + f):
-                sums[0, C] += srow[j, 0]
-                sums[1, C] += srow[j, 1]
-                sums[2, C] += srow[j, 2]
-                sums[3, C] += rrow[j, 0]
-                sums[4, C] += rrow[j, 1]
-                sums[5, C] += rrow[j, 2]
-                sums[6, C] += (rrow[j, 3] if alpha else mask[i, j]) != 0
-        if i % f == f - 1:                        # the block row is complete: luma of the block means
-            for C in range(W):
-                q[0, R + rad, C + rad] = (np.float32(0.299) * sums[0, C] + np.float32(0.587) * sums[1, C]
-                                          + np.float32(0.114) * sums[2, C])
-                q[1, R + rad, C + rad] = (np.float32(0.299) * sums[3, C] + np.float32(0.587) * sums[4, C]
-                                          + np.float32(0.114) * sums[5, C])
-                covered[R, C] = sums[6, C]
-            sums[:] = 0
-    if H == 0 or W == 0:
-        return sse, n, 0.0, 0
     inv = np.float32(1.0 / (f * f))
     mid = np.float32(_MID)
-    for R in range(rad, rad + H):                 # block means, then the reflected columns
-        for C in range(rad, rad + W):
-            q[0, R, C] = q[0, R, C] * inv - mid
-            q[1, R, C] = q[1, R, C] * inv - mid
-        for t in range(rad):
-            q[0, R, t] = q[0, R, rad + _reflect(t - rad, W)]
-            q[1, R, t] = q[1, R, rad + _reflect(t - rad, W)]
-            q[0, R, rad + W + t] = q[0, R, rad + _reflect(W + t, W)]
-            q[1, R, rad + W + t] = q[1, R, rad + _reflect(W + t, W)]
-    for t in range(rad):                          # the reflected rows
-        q[0, t] = q[0, rad + _reflect(t - rad, H)]
-        q[1, t] = q[1, rad + _reflect(t - rad, H)]
-        q[0, rad + H + t] = q[0, rad + _reflect(H + t, H)]
-        q[1, rad + H + t] = q[1, rad + _reflect(H + t, H)]
-    # The separable window: along each padded row into a ring of the last K rows, then, once K rows are
-    # in, down the columns for the output row they centre on (a small working set: the two luma planes
-    # and K rows, instead of five full planes twice over).
-    K = 2 * rad + 1
-    prod = np.empty((3, Wp), np.float32)          # x^2, y^2, xy of the current padded row
-    ring = np.empty((5, K, W), np.float32)        # the row-filtered x, y, x^2, y^2, xy of the last K rows
-    win = np.empty((5, W), np.float32)
+    for i in range(h):
+        R = i // f
+        blocks = R < H
+        for j in range(w):
+            if alpha:
+                m = np.int32(rendered[i, j, 3] != 0)
+            else:
+                m = np.int32(mask[i, j] != 0)
+            s0 = np.int32(source[r0 + i, c0 + j, 0])
+            s1 = np.int32(source[r0 + i, c0 + j, 1])
+            s2 = np.int32(source[r0 + i, c0 + j, 2])
+            t0, t1, t2 = np.int32(rendered[i, j, 0]), np.int32(rendered[i, j, 1]), np.int32(rendered[i, j, 2])
+            sse += ((s0 - t0) * (s0 - t0) + (s1 - t1) * (s1 - t1) + (s2 - t2) * (s2 - t2)) * m
+            n += m
+            if f == 1:                            # a block is a pixel
+                if blocks:
+                    x = np.float32(0.299) * s0 + np.float32(0.587) * s1 + np.float32(0.114) * s2 - mid
+                    y = np.float32(0.299) * t0 + np.float32(0.587) * t1 + np.float32(0.114) * t2 - mid
+                    planes[0, i, j] = x
+                    planes[1, i, j] = y
+                    planes[2, i, j] = x * x
+                    planes[3, i, j] = y * y
+                    planes[4, i, j] = x * y
+                    covered[i, j] = m
+                continue
+            C = j // f
+            if blocks and C < W:                  # the block sums (integers, exact)
+                sums[0, C] += s0
+                sums[1, C] += s1
+                sums[2, C] += s2
+                sums[3, C] += t0
+                sums[4, C] += t1
+                sums[5, C] += t2
+                sums[6, C] += m
+        if f > 1 and blocks and i % f == f - 1:   # the block row is complete: luma of the block means
+            for C in range(W):
+                x = (np.float32(0.299) * sums[0, C] + np.float32(0.587) * sums[1, C]
+                     + np.float32(0.114) * sums[2, C]) * inv - mid
+                y = (np.float32(0.299) * sums[3, C] + np.float32(0.587) * sums[4, C]
+                     + np.float32(0.114) * sums[5, C]) * inv - mid
+                planes[0, R, C] = x
+                planes[1, R, C] = y
+                planes[2, R, C] = x * x
+                planes[3, R, C] = y * y
+                planes[4, R, C] = x * y
+                covered[R, C] = sums[6, C]
+            sums[:] = 0
+    return sse, n
+
+
+@njit(cache=True, nogil=True)
+def _ssim_sum(windowed, covered, need):
+    """(SSIM summed over the blocks with at least half their `need` pixels masked, those blocks) from the
+    window-filtered planes (5, H, W) of `_pixels` (local means less _MID, then the second moments)."""
+    H, W = covered.shape
     total = 0.0
     count = 0
-    need = f * f
-    for R in range(Hp):
-        xs, ys = q[0, R], q[1, R]
-        for C in range(Wp):
-            prod[0, C] = xs[C] * xs[C]
-            prod[1, C] = ys[C] * ys[C]
-            prod[2, C] = xs[C] * ys[C]
-        slot = R % K
-        for k in range(5):
-            src = xs if k == 0 else (ys if k == 1 else prod[k - 2])
-            out = ring[k, slot]
-            out[:] = 0.0
-            for t in range(K):
-                gt = g[t]
-                for C in range(W):
-                    out[C] += gt * src[C + t]
-        Ro = R - 2 * rad                          # the output row whose window has just been completed
-        if Ro < 0:
-            continue
-        win[:] = 0.0
-        for k in range(5):
-            out = win[k]
-            for t in range(K):
-                gt = g[t]
-                src = ring[k, (Ro + t) % K]
-                for C in range(W):
-                    out[C] += gt * src[C]
+    for R in range(H):
         for C in range(W):
-            if 2 * covered[Ro, C] >= need:
-                dx, dy = np.float64(win[0, C]), np.float64(win[1, C])     # local means less mid
+            if 2 * covered[R, C] >= need:
+                dx, dy = np.float64(windowed[0, R, C]), np.float64(windowed[1, R, C])     # local means less mid
                 mx, my = dx + _MID, dy + _MID
-                mxy = mx * my
-                m2 = mx * mx + my * my
-                num = (2 * mxy + SSIM_C1) * (2 * (win[4, C] - dx * dy) + SSIM_C2)
-                den = (m2 + SSIM_C1) * (win[2, C] + win[3, C] - dx * dx - dy * dy + SSIM_C2)
+                num = (2 * mx * my + SSIM_C1) * (2 * (windowed[4, R, C] - dx * dy) + SSIM_C2)
+                den = ((mx * mx + my * my + SSIM_C1)
+                       * (windowed[2, R, C] + windowed[3, R, C] - dx * dx - dy * dy + SSIM_C2))
                 total += num / den
                 count += 1
+    return total, count
+
+
+def _figures(source, r0, c0, rendered, mask, alpha, f):
+    """(squared error over the masked pixels and channels, masked pixels, SSIM summed over the compared blocks,
+    compared blocks): the pixel pass, the 11 x 11 window over the five planes (OpenCV's separable filter, its
+    borders reflected), the SSIM map."""
+    h, w = rendered.shape[:2]
+    H, W = h // f, w // f
+    planes = np.empty((5, max(H, 1), max(W, 1)), np.float32)
+    covered = np.zeros((max(H, 1), max(W, 1)), np.int32)
+    sse, n = _pixels(source, r0, c0, rendered, mask, alpha, f, planes, covered)
+    if H == 0 or W == 0:
+        return sse, n, 0.0, 0
+    for k in range(5):
+        planes[k] = cv2.sepFilter2D(planes[k], cv2.CV_32F, _GAUSS, _GAUSS, borderType=cv2.BORDER_REFLECT)
+    total, count = _ssim_sum(planes, covered, f * f)
     return sse, n, total, count
 
 
@@ -171,9 +154,9 @@ def box_figures(source: np.ndarray, box: tuple[slice, slice], rendered: np.ndarr
     else:
         mask, alpha = np.ascontiguousarray(mask.view(np.uint8) if mask.dtype == np.bool_ else mask, np.uint8), False
     f = max(1, int(scale))
-    sse, n, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, f, _GAUSS)
+    sse, n, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, f)
     if count == 0 and f > 1 and n > 0:       # a sliver of a face: no block of the scale is half covered
-        _, _, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, 1, _GAUSS)
+        _, _, total, count = _figures(source, rows.start, cols.start, rendered, mask, alpha, 1)
     return int(sse), int(n), (float(total) / count if count else float("nan"))
 
 
