@@ -27,6 +27,18 @@ _MID = 128.0     # the lumas are filtered less mid-grey, so the float32 (co)vari
 
 
 @njit(cache=True, nogil=True)
+def _block(planes, covered, R, C, x, y, m) -> None:
+    """Block (R, C)'s entries of the five planes SSIM filters - the lumas x, y (less _MID), x^2, y^2, xy - and its
+    masked pixels."""
+    planes[0, R, C] = x
+    planes[1, R, C] = y
+    planes[2, R, C] = x * x
+    planes[3, R, C] = y * y
+    planes[4, R, C] = x * y
+    covered[R, C] = m
+
+
+@njit(cache=True, nogil=True)
 def _pixels(source, r0, c0, rendered, mask, alpha, f, planes, covered):
     """The pixel pass: (squared error summed over the masked pixels and channels, masked pixels) of
     source[r0:r0+h, c0:c0+w] against rendered (h, w, >=3), the face mask being `mask` (h, w) or, with `alpha`,
@@ -58,12 +70,7 @@ def _pixels(source, r0, c0, rendered, mask, alpha, f, planes, covered):
                 if blocks:
                     x = np.float32(0.299) * s0 + np.float32(0.587) * s1 + np.float32(0.114) * s2 - mid
                     y = np.float32(0.299) * t0 + np.float32(0.587) * t1 + np.float32(0.114) * t2 - mid
-                    planes[0, i, j] = x
-                    planes[1, i, j] = y
-                    planes[2, i, j] = x * x
-                    planes[3, i, j] = y * y
-                    planes[4, i, j] = x * y
-                    covered[i, j] = m
+                    _block(planes, covered, i, j, x, y, m)
                 continue
             C = j // f
             if blocks and C < W:                  # the block sums (integers, exact)
@@ -80,12 +87,7 @@ def _pixels(source, r0, c0, rendered, mask, alpha, f, planes, covered):
                      + np.float32(0.114) * sums[2, C]) * inv - mid
                 y = (np.float32(0.299) * sums[3, C] + np.float32(0.587) * sums[4, C]
                      + np.float32(0.114) * sums[5, C]) * inv - mid
-                planes[0, R, C] = x
-                planes[1, R, C] = y
-                planes[2, R, C] = x * x
-                planes[3, R, C] = y * y
-                planes[4, R, C] = x * y
-                covered[R, C] = sums[6, C]
+                _block(planes, covered, R, C, x, y, sums[6, C])
             sums[:] = 0
     return sse, n
 

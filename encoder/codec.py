@@ -90,7 +90,8 @@ class EncoderConfig:
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
     step_scale: float = 1.0              # the quantiser's steps times this (protocol.quantiser; sent in info)
-    align: bool = True                   # the parameters sent aligned to the decoder's texture (encoder.texture_alignment)
+    align: bool = True                   # the parameters sent aligned to the decoder's texture
+    #                                      (encoder.texture_alignment)
     picture_codec: str | None = None     # the texture's and the scenes' codec: avif, webp, jpeg (None: AVIF where
     #                                      this OpenCV has it, else WebP; decoders before 2026-12-23 read no AVIF)
 
@@ -393,8 +394,8 @@ class Encoder:
     def _quantise(self, f: FeedFrame):
         """(q, the parameters p' sent, the appearance coefficients sent or None, the scene motion sent or None)
         of a frame with a face: the parameters aligned to the decoder's texture (encoder.texture_alignment; a
-        tracked feed's, unless config.align is off) and through the noise gate, then - at the geometry the decoder will
-        have - the face's coefficients of the appearance model in force (Eq. 8), zeros without one, and the
+        tracked feed's, unless config.align is off) and through the noise gate, then - at the geometry the decoder
+        will have - the face's coefficients of the appearance model in force (Eq. 8), zeros without one, and the
         scene's motion (encoder.scene_motion); the learning gets the face."""
         info = self.info
         quantiser, h, n, k = info.quantiser, self.config.hysteresis, info.n_params, info.appearance_modes
@@ -509,9 +510,9 @@ class Encoder:
 
     def _check_scene(self, image, report: FrameReport, frame: FrameResidual) -> None:
         """The whole frame's analysis-by-synthesis (`frame`, AnalysisBySynthesis.compare_frame of `image`); when
-        the SceneWatch says the picture outside the face has stayed wrong, a new scene is cut from `image` at the parameters just sent - in a thread at the lowest
-        priority, while the frame loop goes on (choosing its quality costs ~0.1-0.2 s of image coding, which would
-        hold up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene).
+        the SceneWatch says the picture outside the face has stayed wrong, a new scene is cut from `image` at the
+        parameters just sent - in a thread at the lowest priority, while the frame loop goes on (choosing its
+        quality costs ~0.1-0.2 s of image coding, which would hold up the next frames); it goes out once done, `_scene_delay` frames on at the earliest (_send_scene).
         While one is being cut the watch waits; the whole frame is still measured. A cut that takes long goes out
         stale, the reference the watch then learns is low and the next refresh comes late (AVIF with a plain
         bisection of its quality, ~0.3 s: 2 refreshes instead of 4 on franck's first 720 frames, frame PSNR -2 dB);

@@ -48,8 +48,8 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
         assert np.array_equal(shown.frame.params, sent.params)          # bit-identical dequantised parameters
         r = face_residual(frames[sent.source_index], shown.rgb, outline(enc, shown))
         assert sent.residual is not None and r.psnr_db == pytest.approx(sent.psnr_db, abs=1e-9)
-        assert r.ssim == pytest.approx(sent.ssim, abs=1e-6)   # float32 SSIM, its window filtered by OpenCV's
-        #                                                       vectorised filter, whose last bits follow the crop's place
+        # float32 SSIM, its window filtered by OpenCV's vectorised filter, whose last bits follow the crop's place
+        assert r.ssim == pytest.approx(sent.ssim, abs=1e-6)
         assert sent.verdict is Verdict.OK and sent.published_ms >= sent.coded_ms > 0
     # over the outline, mouth opening included (drawn on black, the synthetic source's opening is black; the
     # scene fills the decoder's with the scene frame's face)
