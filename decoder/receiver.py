@@ -20,6 +20,7 @@ from protocol.messages import (AppearanceMessage, FramesMessage, InfoMessage, Pr
                                StatsMessage, TextureMessage, check_info, decode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder
 from protocol.session import Delivery, Presence
+from protocol.scene_video import MAX_PENDING, SceneDecoder
 from protocol.texture import decode_texture
 
 log = logging.getLogger("decoder")
@@ -131,6 +132,7 @@ class Epoch:
         self.coder = ParameterDecoder(info)
         self.texture = None            # RGB image, once the texture message came
         self.scene = None              # the latest SceneArrived
+        self.scenes = SceneDecoder()   # its scenes decoded in the order they are predicted in
         self.appearance = None         # the latest AppearanceArrived
         self.last_params = None
         self.last_time = (0, info.first_capture_ns)    # (seq, capture ns) of the last frame whose time is known
@@ -245,7 +247,8 @@ class Receiver:
                  info.epoch, *info.image_size, info.fps, info.n_params, info.intra_period)
         pending = self._pending.pop(info.epoch, {})
         self._pending.clear()
-        for msg, fd in (pending.get(t) for t in (SceneMessage, TextureMessage, AppearanceMessage) if t in pending):
+        for msg, fd in [*pending.get(SceneMessage, []), *(pending[t] for t in (TextureMessage, AppearanceMessage)
+                                                          if t in pending)]:
             self._set_picture(msg, fd)
         if ((info.texture_size != (0, 0) and TextureMessage not in pending)
                 or (info.scene_size != (0, 0) and SceneMessage not in pending)):
@@ -258,7 +261,11 @@ class Receiver:
         """A texture, scene or appearance model: kept for its epoch's info when that has not come yet (newest of
         each kind)."""
         if self.epoch is None or msg.epoch != self.epoch.id:
-            self._pending.setdefault(msg.epoch, {})[type(msg)] = (msg, d)   # its info may still be on the way
+            held = self._pending.setdefault(msg.epoch, {})     # its info may still be on the way
+            if isinstance(msg, SceneMessage):                  # a chain's scenes, in the order they came
+                held[SceneMessage] = (held.get(SceneMessage, []) + [(msg, d)])[-MAX_PENDING:]
+            else:
+                held[type(msg)] = (msg, d)
             if len(self._pending) > 4:
                 self._pending.pop(next(iter(self._pending)))
             return
@@ -269,22 +276,35 @@ class Receiver:
         if isinstance(msg, AppearanceMessage):
             return self._set_appearance(msg, d)
         if isinstance(msg, SceneMessage):
-            if len(msg.params) != info.n_params:
-                return self._reject(d, f"a scene with {len(msg.params)} parameters for a session of {info.n_params}")
-            if self.epoch.scene is not None and _older(msg.number, self.epoch.scene.number):
-                return self._reject(d, f"scene {msg.number} is older than scene {self.epoch.scene.number}")
+            return self._set_scene(msg, d)
         try:
             image = decode_texture(msg)
         except ProtocolError as e:
             return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)
-        if isinstance(msg, SceneMessage):
-            self.epoch.scene = SceneArrived(image, np.asarray(msg.params, np.float64), msg.number, msg.first_seq)
+        self.epoch.texture = image
+        self._out.append(TextureArrived(image, msg.convention))
+
+    def _set_scene(self, msg: SceneMessage, d: Delivery) -> None:
+        """A scene: drawn from its first frame on once decoded; one predicted from scenes not yet here waits for
+        them, and the setup is asked for again (protocol.scene_video.SceneDecoder)."""
+        info = self.epoch.info
+        if len(msg.params) != info.n_params:
+            return self._reject(d, f"a scene with {len(msg.params)} parameters for a session of {info.n_params}")
+        try:
+            decoded = self.epoch.scenes.offer(msg)
+        except ProtocolError as e:
+            return self._reject(d, str(e))
+        self.report.setup_bytes += len(d.data)
+        for m, image in decoded:
+            self.epoch.scene = SceneArrived(image, np.asarray(m.params, np.float64), m.number, m.first_seq)
             self.report.scenes += 1
             self._out.append(self.epoch.scene)
-        else:
-            self.epoch.texture = image
-            self._out.append(TextureArrived(image, msg.convention))
+        if self.epoch.scenes.waiting:
+            log.info("scene %d waits for the scenes of its chain before it (key %d): asking for them", msg.number,
+                     msg.key)
+            self.report.scenes_waiting += 1
+            self._out.append(SetupNeeded(urgent=False))
 
     def _set_appearance(self, msg: AppearanceMessage, d: Delivery) -> None:
         info, last = self.epoch.info, self.epoch.appearance

@@ -35,8 +35,8 @@ from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX
                                         fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
-from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE, CapturedScene, SceneWatch,
-                                   capture_scene, lower_priority)
+from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CODECS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE,
+                                   CapturedScene, SceneCoder, SceneWatch, lower_priority)
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_alignment import TextureAlignment
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture
@@ -44,6 +44,7 @@ from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from protocol.messages import (MAX_APPEARANCE_MODES, MAX_BUNDLE, SCENE_MOTION_NAMES, InfoMessage, Packet,
                                ProtocolError, StatsMessage, encode_packet)
 from protocol.parameter_coder import FrameKind, ParameterEncoder
+from protocol.scene_video import available as scene_video_available
 from protocol.texture import PICTURE_CODECS, avif_available
 
 
@@ -94,6 +95,10 @@ class EncoderConfig:
     #                                      (encoder.texture_alignment)
     picture_codec: str | None = None     # the texture's and the scenes' codec: avif, webp, jpeg (None: AVIF where
     #                                      this OpenCV has it, else WebP; decoders before 2026-12-23 read no AVIF)
+    scene_codec: str | None = None       # the scenes': av1 (a key frame, then each refresh predicted from the
+    #                                      scenes before it) or a still picture codec (None: av1 where PyAV has
+    #                                      SVT-AV1 and dav1d, else the picture codec; decoders before 2026-12-24
+    #                                      read no av1)
 
     def __post_init__(self):
         if self.scene_budget_bps is not None and not self.scene_budget_bps > 0:
@@ -114,6 +119,12 @@ class EncoderConfig:
             raise EncoderError(f"unknown picture codec {self.picture_codec!r} ({', '.join(PICTURE_CODECS)})")
         if self.picture_codec == "avif" and not avif_available():
             raise EncoderError("this OpenCV cannot write AVIF pictures (picture codec webp)")
+        if self.scene_codec is not None and self.scene_codec not in SCENE_CODECS:
+            raise EncoderError(f"unknown scene codec {self.scene_codec!r} ({', '.join(SCENE_CODECS)})")
+        if self.scene_codec == "av1" and not scene_video_available():
+            raise EncoderError("this PyAV cannot code AV1 scenes (SVT-AV1 and dav1d; scene codec avif or webp)")
+        if self.scene_codec == "avif" and not avif_available():
+            raise EncoderError("this OpenCV cannot write AVIF pictures (scene codec webp)")
 
 
 class Encoder:
@@ -159,6 +170,7 @@ class Encoder:
         self._scene_seq = 0                  # the frame the current scene went out with
         self._scene_job = None               # (future, seq of the frame it goes out after) of a scene being cut
         self._scene_pool: futures.ThreadPoolExecutor | None = None   # where scenes are cut (one thread)
+        self._scenes = SceneCoder(self.config.scene_codec, self.config.picture_codec)   # and how
         self._scene_delay = max(1, int(round(SCENE_CUT_DELAY_S * self.fps)))   # frames from the cut to its sending
         self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
         self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
@@ -304,6 +316,7 @@ class Encoder:
         if self._scene_pool is not None:
             self._scene_pool.shutdown(wait=True, cancel_futures=True)
             self._scene_pool = None
+        self._scenes.close()
         if self._worker is not None:
             self._worker.shutdown(wait=True, cancel_futures=True)
             self._worker = None
@@ -344,8 +357,7 @@ class Encoder:
             # the scene is cut in a thread while the texture is cut here: two image codings side by side (the
             # session's start waits for both)
             with futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut") as pool:
-                scene = pool.submit(capture_scene, best.image, best.params, shape, info.epoch, 0,
-                                    codec=cfg.picture_codec) if cfg.scene else None
+                scene = pool.submit(self._scenes.cut, best.image, best.params, shape, info.epoch, 0) if cfg.scene else None
                 texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
                                                          info.epoch, codec=cfg.picture_codec)
                 if scene is not None:      # before the texture: a decoder draws once it has both
@@ -524,9 +536,9 @@ class Encoder:
         number = (self.scene.message.number + 1) & 0xFFFF
         if self._scene_pool is None:
             self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut", initializer=lower_priority)
-        job = self._scene_pool.submit(capture_scene, image.copy(), np.array(report.params, np.float64),
+        job = self._scene_pool.submit(self._scenes.cut, image.copy(), np.array(report.params, np.float64),
                                       self.analysis.shape, self.info.epoch, number, 0,
-                                      self.scene_watch.refresh_target_db(), self.config.picture_codec)
+                                      self.scene_watch.refresh_target_db())
         self._scene_job = (job, (report.seq + self._scene_delay) & 0xFFFFFFFF)
 
     def _send_scene(self, report: FrameReport) -> list[Packet]:

@@ -2,6 +2,9 @@
 of the head): a whole source frame cut into the scene message with the face's parameters in it, decoded again -
 what the decoder will draw behind the face - and SceneWatch, which asks for a new one when the picture outside the
 face stays wrong (someone walked in, the camera moved, the head went where the scene's mesh cannot follow).
+
+SceneCoder cuts an encoder's scenes: by default as one AV1 chain per epoch (protocol.scene_video: the first scene
+a key frame, each refresh an inter frame predicted from the scenes before it), else as still pictures.
 """
 from __future__ import annotations
 
@@ -16,8 +19,9 @@ import numpy as np
 from common.projection import FaceShape
 from common.quality import outline_mask
 from common.scene import SceneMesh
-from protocol.messages import Packet, SceneMessage, encode_packet
-from protocol.texture import decode_scene, encode_scene
+from protocol import scene_video
+from protocol.messages import CODEC_AV1, MAX_SCENE_CHAIN, Packet, SceneMessage, encode_packet
+from protocol.texture import PICTURE_CODECS, decode_scene, encode_scene
 
 SCENE_TARGET_PSNR_DB = 36.0   # the scene image's own PSNR over what the decoder shows of it (the first one)
 SCENE_REFRESH_MARGIN_DB = 3.0 # a refresh aims this far above what the last scene gave fresh (warp error included)
@@ -27,6 +31,9 @@ SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s
 SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows, or
 SCENE_CUT_PATIENCE = 4        # as soon after as the cut is done; past this many delays the frame loop waits for it
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
+SCENE_CODECS = ("av1",) + PICTURE_CODECS     # av1: a chain of inter-coded refreshes; the rest: still pictures
+CHAIN_RESTART = 2.0           # a new key once a chain's refreshes took this many times its key's bytes: a decoder
+#                               that joins or lost a refresh fetches the chain, key and refreshes, at most ~3 keys
 
 
 @dataclass(frozen=True)
@@ -50,24 +57,77 @@ class CapturedScene:
         return CapturedScene(message, encode_packet(message), self.decoded, self.mesh)
 
 
-def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int,
-                  first_seq: int = 0, target_psnr: float = SCENE_TARGET_PSNR_DB, codec: str | None = None) -> CapturedScene:
-    """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
-    `number` of encoder `epoch`, drawn from frame `first_seq` on, in picture `codec` (None: AVIF where OpenCV
-    has it, protocol.texture.picture_codec). Its quality is chosen over the part of the frame the decoder shows
-    from it (everything but the inside of the face's outline) to reach `target_psnr`."""
-    h, w = frame.shape[:2]
+def hidden_part(frame_size: tuple[int, int], params, shape: FaceShape) -> np.ndarray:
+    """(H, W) bool: the part of a frame of `frame_size` (W, H) that the face at `params` always covers (the
+    inside of its outline, SCENE_HIDDEN_MARGIN pixels in): the decoder never shows the scene there."""
+    w, h = frame_size
     vertices = shape.project(np.asarray(params, np.float64), w, h)
     inside = outline_mask(vertices, shape.model.used_vertices(), (h, w)).astype(np.uint8)
     k = 2 * SCENE_HIDDEN_MARGIN + 1
-    hidden = cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
+    return cv2.erode(inside, np.ones((k, k), np.uint8)) > 0
+
+
+def _captured(message: SceneMessage, decoded: np.ndarray, shape: FaceShape) -> CapturedScene:
+    # both ends place the mesh from the message's own (float32) parameters
+    return CapturedScene(message, encode_packet(message), decoded,
+                         SceneMesh.for_params(shape, message.params, (message.width, message.height)))
+
+
+def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int,
+                  first_seq: int = 0, target_psnr: float = SCENE_TARGET_PSNR_DB, codec: str | None = None) -> CapturedScene:
+    """Frame `frame` (RGB uint8) with the face at parameters `params` (the values sent: dequantised) as scene
+    `number` of encoder `epoch`, a still picture drawn from frame `first_seq` on, in picture `codec` (None: AVIF
+    where OpenCV has it, protocol.texture.picture_codec). Its quality is chosen over the part of the frame the
+    decoder shows from it (everything but the inside of the face's outline) to reach `target_psnr`."""
+    hidden = hidden_part(frame.shape[1::-1], params, shape)
     message = encode_scene(flatten_hidden(frame, hidden), epoch, number, params, codec, mask=~hidden,
                            target_psnr=target_psnr,
                            max_bytes=SCENE_MAX_BYTES, first_seq=first_seq)
-    decoded = decode_scene(message)
-    # both ends place the mesh from the message's own (float32) parameters
-    return CapturedScene(message, encode_packet(message), decoded,
-                         SceneMesh.for_params(shape, message.params, (w, h)))
+    return _captured(message, decode_scene(message), shape)
+
+
+class SceneCoder:
+    """An encoder's scenes in `codec` (None: "av1" where PyAV codes AV1 scenes, protocol.scene_video, else the
+    still picture codec `picture_codec`, None: protocol.texture.picture_codec). With "av1" each epoch's scenes
+    are one chain: the first a key frame at the quality `cut`'s `target_psnr` asks for (chosen by bisection, as
+    for a still), each refresh an inter frame at the chain's QP whose hidden part repeats the scene before it
+    (nothing to code there); a new key after CHAIN_RESTART keys' worth of refreshes, MAX_SCENE_CHAIN refreshes,
+    or a new epoch. Every scene cut must go out: the next is predicted from it. One thread at a time."""
+
+    def __init__(self, codec: str | None = None, picture_codec: str | None = None):
+        if codec is not None and codec not in SCENE_CODECS:
+            raise ValueError(f"unknown scene codec {codec!r} ({', '.join(SCENE_CODECS)})")
+        if codec == "av1" and not scene_video.available():
+            raise ValueError("this PyAV cannot code AV1 scenes (SVT-AV1 and dav1d)")
+        self.codec = codec or ("av1" if scene_video.available() else picture_codec)
+        self._chain = None        # (epoch, key number, key bytes, SceneChainEncoder, last decoded scene)
+
+    def cut(self, frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int, first_seq: int = 0,
+            target_psnr: float = SCENE_TARGET_PSNR_DB) -> CapturedScene:
+        """Scene `number` of `epoch` from `frame` (RGB uint8) with the face at `params` (capture_scene)."""
+        if self.codec != "av1":
+            return capture_scene(frame, params, shape, epoch, number, first_seq, target_psnr, self.codec)
+        hidden = hidden_part(frame.shape[1::-1], params, shape)
+        h, w = frame.shape[:2]
+        chain = self._chain
+        if (chain is None or chain[0] != epoch or chain[3].bytes - chain[2] > CHAIN_RESTART * chain[2]
+                or (number - chain[1]) & 0xFFFF > MAX_SCENE_CHAIN or chain[4].shape != frame.shape):
+            self.close()
+            coder, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, target_psnr,
+                                                           SCENE_MAX_BYTES)
+            chain = (epoch, number, len(data), coder, decoded)
+        else:
+            data, decoded = chain[3].encode(np.where(hidden[..., None], chain[4], frame))
+            chain = chain[:4] + (decoded,)
+        self._chain = chain
+        message = SceneMessage(int(epoch), int(number), CODEC_AV1, w, h, tuple(float(x) for x in params), data,
+                               int(first_seq), chain[1])
+        return _captured(message, decoded, shape)
+
+    def close(self) -> None:
+        if self._chain is not None:
+            self._chain[3].close()
+            self._chain = None
 
 
 def lower_priority() -> None:

@@ -21,6 +21,7 @@ from common.params import PAPER_AUS
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
+from encoder.scene_capture import SCENE_CODECS
 from encoder.sources import ReadAhead, open_source
 from encoder.tracker_config import TrackerConfig, load_initial_fit, parse_aus
 from protocol.messages import MAX_BUNDLE
@@ -53,6 +54,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--picture-codec", choices=PICTURE_CODECS, default=None,
                    help="the texture's and the scenes' image codec (default: avif where this OpenCV writes it, "
                         "else webp; decoders older than 2026-12-23 read webp and jpeg only)")
+    p.add_argument("--scene-codec", choices=SCENE_CODECS, default=None,
+                   help="the scenes' codec: av1 (the first scene an AV1 key frame, each refresh an inter frame "
+                        "predicted from the scenes before it) or a still picture codec (default: av1 where this "
+                        "PyAV has SVT-AV1 and dav1d, else the picture codec; decoders older than 2026-12-24 read "
+                        "no av1)")
     p.add_argument("--bundle", type=int, default=1, metavar="K",
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")
@@ -149,6 +155,7 @@ def make_encoder(args, source, replay) -> Encoder:
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,
                            appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion,
                            step_scale=args.step_scale, picture_codec=args.picture_codec,
+                           scene_codec=args.scene_codec,
                            align=not args.no_align)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)

@@ -74,6 +74,10 @@ CODEC_WEBP = 1
 CODEC_JPEG = 2
 CODEC_AVIF = 3        # AV1 still image in HEIF (AVIF), as libavif writes it through OpenCV
 CODEC_NAMES = {CODEC_WEBP: "webp", CODEC_JPEG: "jpeg", CODEC_AVIF: "avif"}
+CODEC_AV1 = 4         # scenes only: one temporal unit of an AV1 video whose frames are the epoch's scenes
+#                       (protocol.scene_video): a key frame starts a chain, the scenes after it are predicted
+SCENE_CODEC_NAMES = {**CODEC_NAMES, CODEC_AV1: "av1"}
+MAX_SCENE_CHAIN = 256   # scenes an AV1 chain may hold after its key (number - key)
 # (common.texture_space): 1 the frontal neutral s-bar, box + 2 % margin, the .wfm's faces (mouth a hole);
 # 2 (what encoders send) the frontal s-bar with the mouth open, the mouth triangles, the interior layered behind
 CONVENTION_NEUTRAL_FRONTAL_BOX = int(TextureConvention.NEUTRAL_FRONTAL_BOX)
@@ -311,7 +315,9 @@ class SceneMessage:
     sides place the scene's mesh (common.scene). `number` counts the epoch's scenes (0 first, then each
     refresh): a decoder keeps the newest. `first_seq`: the sequence number of the first frame drawn in front of
     it (the frames before it keep the previous scene, as the encoder predicted them, whatever order the keys'
-    messages arrive in)."""
+    messages arrive in). `key` (None: `number`): the scene whose AV1 key frame starts the chain this one is
+    predicted in (codec CODEC_AV1): it decodes only after scenes key .. number - 1, in order; a still picture
+    (WebP, JPEG, AVIF) stands alone and has key == number."""
 
     kind: ClassVar[MessageKind] = MessageKind.SCENE
     epoch: int
@@ -322,12 +328,20 @@ class SceneMessage:
     params: tuple                     # float32 values, one per parameter of the session (GLOBAL_NAMES + AUs)
     data: bytes
     first_seq: int = 0
+    key: int | None = None
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
         _set_u(self, "number", 16, "scene number")
         _set_u(self, "first_seq", 32, "scene's first frame")
-        _need(self.codec in CODEC_NAMES, f"unknown scene codec {self.codec}")
+        if self.key is None:
+            object.__setattr__(self, "key", self.number)
+        _set_u(self, "key", 16, "scene's chain key")
+        _need(self.codec in SCENE_CODEC_NAMES, f"unknown scene codec {self.codec}")
+        _need(self.codec == CODEC_AV1 or self.key == self.number,
+              f"a {SCENE_CODEC_NAMES[self.codec]} scene stands alone (key {self.key}, number {self.number})")
+        _need((self.number - self.key) & 0xFFFF <= MAX_SCENE_CHAIN,
+              f"scene {self.number} predicted from key {self.key}: more than {MAX_SCENE_CHAIN} after it")
         w, h = _picture_size((self.width, self.height), "scene size", False)
         object.__setattr__(self, "width", w)
         object.__setattr__(self, "height", h)
@@ -338,11 +352,16 @@ class SceneMessage:
 
     @property
     def codec_name(self) -> str:
-        return CODEC_NAMES[self.codec]
+        return SCENE_CODEC_NAMES[self.codec]
 
     @property
     def picture_size(self) -> tuple[int, int]:
         return self.width, self.height
+
+    @property
+    def is_key(self) -> bool:
+        """Whether it decodes on its own (a still picture, or the key frame of an AV1 chain)."""
+        return self.key == self.number
 
 
 @dataclass(frozen=True)
@@ -614,20 +633,20 @@ def _decode_texture(payload: bytes) -> TextureMessage:
     return TextureMessage(epoch, codec, w, h, r.rest(), convention)
 
 
-_SCENE_HEAD = struct.Struct("<IHIBHHB")    # epoch, number, first frame, codec, width, height, parameter count
+_SCENE_HEAD = struct.Struct("<IHHIBHHB")   # epoch, number, key, first frame, codec, width, height, parameter count
 
 
 def _encode_scene(m: SceneMessage) -> bytes:
-    return (_SCENE_HEAD.pack(m.epoch, m.number, m.first_seq, m.codec, m.width, m.height, len(m.params))
+    return (_SCENE_HEAD.pack(m.epoch, m.number, m.key, m.first_seq, m.codec, m.width, m.height, len(m.params))
             + np.asarray(m.params, "<f4").tobytes() + m.data)
 
 
 def _decode_scene(payload: bytes) -> SceneMessage:
     r = _Reader(payload, "scene")
-    epoch, number, first_seq, codec, w, h, n = r.unpack("IHIBHHB")
+    epoch, number, key, first_seq, codec, w, h, n = r.unpack("IHHIBHHB")
     with np.errstate(invalid="ignore"):      # a signalling NaN casts with a warning; SceneMessage refuses it
         params = np.frombuffer(r.take(4 * n), "<f4").astype(np.float64)
-    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq)
+    return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq, key)
 
 
 _APPEARANCE_HEAD = struct.Struct("<IHIBBHHB")   # epoch, number, first frame, convention, codec, width, height, K

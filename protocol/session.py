@@ -49,7 +49,7 @@ from common.cli import ZENOH_MODES, ZenohOptions
 from common.errors import InputError
 from protocol.feedback import FeedbackResponder, FrameHistory
 from protocol.keys import MessageKind, SessionKeys
-from protocol.messages import Packet, ProtocolError, decode_message
+from protocol.messages import Packet, ProtocolError, SceneMessage, decode_message
 from protocol.redeclare import Redeclarable
 
 FRAMES_QOS = dict(congestion_control=zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
@@ -263,6 +263,19 @@ def ntp_seconds(ts) -> float | None:
 
 # ---------------------------------------------------------------------------------------------------- encoder
 
+def _scene_chain(chain: list, data: bytes) -> list:
+    """The scenes a decoder needs once scene message `data` went out: an AV1 scene predicted from a key
+    continues the chain of that key (same epoch), anything else (a key, a still picture) starts afresh."""
+    try:
+        msg = decode_message(data)
+    except ProtocolError:                 # not a scene message (a test's bytes): served as it is
+        return [data]
+    if not isinstance(msg, SceneMessage) or msg.is_key or not chain:
+        return [data]
+    first = decode_message(chain[0])
+    return chain + [data] if (first.epoch, first.number) == (msg.epoch, msg.key) else [data]
+
+
 class EncoderPublisher:
     """The encoder's side of a session: publishes info/scene/texture (and serves them to late joiners), frames and
     stats; holds the liveliness token for its lifetime. Use in a `with` block (or call close()).
@@ -279,6 +292,8 @@ class EncoderPublisher:
         self.timestamps = bool(timestamps)   # a Zenoh timestamp on every frames put (~26 bytes more each)
         self._lock = threading.Lock()
         self._setup = {}          # MessageKind -> bytes, the latest info / scene / texture, served by the queryables
+        self._scene_chain = []    # the scenes from the latest AV1 key scene on (protocol.scene_video): a decoder
+        #                           needs them all, in order, so they are served and re-published together
         self.bytes_sent = {kind: 0 for kind in MessageKind}
         self.history = FrameHistory()
         spacing = DATAGRAM_SPACING_S if datagram else 0.0
@@ -313,8 +328,9 @@ class EncoderPublisher:
         def reply(query):
             with self._lock:
                 data = self._setup.get(kind)
-            if data is not None:
-                query.reply(self.keys.key(kind), data)   # a reply travels with the query's QoS
+                chain = list(self._scene_chain) if kind is MessageKind.SCENE else []
+            for part in chain or ([data] if data is not None else []):
+                query.reply(self.keys.key(kind), part)   # a reply travels with the query's QoS
             query.drop()
             if kind is MessageKind.INFO and data is not None and self.on_setup_query is not None:
                 self.on_setup_query()    # a decoder is joining: e.g. send an intra frame next
@@ -388,6 +404,8 @@ class EncoderPublisher:
                 except ProtocolError:             # not an info message (a test's bytes): nothing to answer for
                     self._epoch = None
             self._setup[kind] = bytes(data)
+            if kind is MessageKind.SCENE:
+                self._scene_chain = _scene_chain(self._scene_chain, bytes(data))
         self.pace["setup"].wait()
         self._setup_publishers[kind].put(data)
         self.bytes_sent[kind] += len(data)
@@ -418,10 +436,11 @@ class EncoderPublisher:
         """Put the setup (info, scene, texture) once more (a decoder lacks it and its queries do not get through)."""
         with self._lock:
             setup = dict(self._setup)
+            chain = list(self._scene_chain)
         for kind in kinds:
-            if kind in setup:
+            for part in (chain if kind is MessageKind.SCENE and chain else [setup[kind]] if kind in setup else []):
                 self.pace["setup"].wait()
-                self._setup_publishers[kind].put(setup[kind])
+                self._setup_publishers[kind].put(part)
 
     def send_stats(self, data: bytes) -> None:
         self._stats.put(data)
@@ -519,9 +538,11 @@ class DecoderSubscription:
         like samples with via_query=True. Returns how many replies came back."""
         n = 0
         for kind in SETUP_KINDS:
+            # no consolidation: the scene queryable answers with every scene of an AV1 chain, all on one key
             for reply in self.zsession.get(self.keys.key(kind), timeout=timeout,
                                            priority=SETUP_QOS["priority"],
-                                           congestion_control=SETUP_QOS["congestion_control"]):
+                                           congestion_control=SETUP_QOS["congestion_control"],
+                                           consolidation=zenoh.ConsolidationMode.NONE):
                 if reply.ok is not None:
                     s = reply.ok
                     self._deliver(Delivery(kind, s.payload.to_bytes(), None, time.time(), str(s.key_expr),

@@ -165,3 +165,35 @@ def test_scenes_are_checked_kept_for_their_info_and_only_newer_ones_replace_them
     reasons = " ".join(rx.report.rejected)
     assert "scene 2 is older than scene 3" in reasons and "a scene with 3 parameters for a session of 8" in reasons
     assert kinds(feed_all(rx, [d("scene", scene(0xFFFF)), d("scene", scene(1))])) == []   # wraps: 65535 is older
+
+
+def test_a_refresh_that_comes_before_its_key_waits_for_it_and_asks_for_the_chain():
+    """AV1 scenes (protocol.scene_video): a refresh whose key has not come is held and the setup asked for (the
+    encoder serves and re-publishes the chain from its key); when the key comes both are drawn, in order; the
+    chain again (a query's replies) changes nothing and is not counted as rejected."""
+    import pytest
+    from protocol import scene_video
+    if not scene_video.available():
+        pytest.skip("this PyAV has no SVT-AV1 encoder or dav1d decoder")
+    from protocol.messages import CODEC_AV1, SceneMessage
+    info, info_b, frames = session()
+    chain = scene_video.SceneChainEncoder(64, 48, 30)
+    room = np.full((48, 64, 3), 90, np.uint8)
+    scenes = []
+    for k in range(3):
+        room[10:30, 5 + 8 * k:25 + 8 * k] = (200, 40, 90)
+        data, decoded = chain.encode(room)
+        scenes.append((encode_message(SceneMessage(info.epoch, k, CODEC_AV1, 64, 48, (0.0,) * info.n_params, data,
+                                                   5 * k, 0)), decoded))
+    chain.close()
+    rx = Receiver(DecoderReport())
+    feed_all(rx, [d("info", info_b)])
+    assert kinds(feed_all(rx, [d("scene", scenes[1][0])])) == ["setup"] and rx.epoch.scene is None
+    assert rx.report.scenes_waiting == 1
+    out = feed_all(rx, [d("scene", scenes[0][0])])
+    assert kinds(out) == ["scene", "scene"] and [s.number for s in out] == [0, 1]
+    assert all(np.array_equal(s.image, scenes[k][1]) for k, s in enumerate(out))      # the encoder's own copies
+    assert [s.first_seq for s in out] == [0, 5]
+    assert feed_all(rx, [d("scene", scenes[0][0]), d("scene", scenes[1][0])]) == [] and not rx.report.rejected
+    out = feed_all(rx, [d("scene", scenes[2][0])])
+    assert kinds(out) == ["scene"] and rx.epoch.scene.number == 2 and rx.report.scenes == 3

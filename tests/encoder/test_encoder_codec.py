@@ -354,6 +354,41 @@ def test_the_scene_image_flattens_what_the_face_always_covers():
     assert len(after.data) < 0.9 * len(before.data)
 
 
+def test_the_scene_coder_keeps_one_av1_chain_an_epoch_and_starts_a_new_key_when_due(monkeypatch):
+    """encoder.scene_capture.SceneCoder: the epoch's first scene is an AV1 key frame at the quality asked for,
+    each refresh an inter frame of the same chain (far smaller than a still of the same frame, whose covered part
+    repeats the scene before it), a new epoch or CHAIN_RESTART keys' worth of refreshes start a new key, and a
+    still picture codec cuts stills."""
+    from encoder import scene_capture
+    from protocol import scene_video
+    from protocol.messages import CODEC_AV1, CODEC_WEBP
+    if not scene_video.available():
+        pytest.skip("this PyAV has no SVT-AV1 encoder or dav1d decoder")
+    frames, truth = synthetic_sequence(12, SIZE, 3)
+    with Encoder((SIZE, SIZE), truth.fps, EncoderConfig(analysis=False), replay=truth) as enc:
+        enc.process(frames[0])
+        shape = enc._shape
+    coder = scene_capture.SceneCoder()
+    assert coder.codec == "av1"
+    p = truth.params
+    cuts = [coder.cut(frames[k], p[k], shape, 7, k) for k in range(3)]
+    assert [c.message.codec for c in cuts] == [CODEC_AV1] * 3 and [c.message.key for c in cuts] == [0, 0, 0]
+    shown = ~scene_capture.hidden_part((SIZE, SIZE), p[0], shape)
+    assert psnr(frames[0], cuts[0].decoded, shown) >= scene_capture.SCENE_TARGET_PSNR_DB
+    still = scene_capture.capture_scene(frames[2], p[2], shape, 7, 2, codec="webp")
+    assert len(cuts[2].message.data) < len(still.message.data) / 2
+    assert coder.cut(frames[3], p[3], shape, 8, 0).message.is_key          # a new epoch: a new chain
+    monkeypatch.setattr(scene_capture, "CHAIN_RESTART", 0.0)
+    assert not coder.cut(frames[4], p[4], shape, 8, 1).message.is_key      # no refresh bytes yet
+    restarted = coder.cut(frames[5], p[5], shape, 8, 2).message
+    assert restarted.is_key and restarted.key == 2
+    coder.close()
+    webp = scene_capture.SceneCoder("webp").cut(frames[0], p[0], shape, 7, 4).message
+    assert webp.codec == CODEC_WEBP and webp.is_key
+    with pytest.raises(ValueError, match="unknown scene codec"):
+        scene_capture.SceneCoder("h264")
+
+
 def test_the_scene_motion_travels_and_the_decoder_draws_it_exactly():
     """The whole picture drifts (a camera that pans slowly): the face's pose moves the head ring, the block
     matching finds the rest (encoder.scene_motion); each frame carries it and the decoder draws the whole frame
@@ -364,10 +399,10 @@ def test_the_scene_motion_travels_and_the_decoder_draws_it_exactly():
                             borderMode=cv2.BORDER_REFLECT) for k, f in enumerate(frames)]
     results = {}
     for on in (True, False):
-        # WebP: the synthetic room is nearly plain, and AVIF at the scene's 36 dB smooths away the faint texture
-        # the block matching needs (real rooms keep their edges)
+        # WebP: the synthetic room is nearly plain, and AVIF or AV1 at the scene's 36 dB smooth away the faint
+        # texture the block matching needs (real rooms keep their edges)
         config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, appearance_modes=0,
-                               scene_refresh=False, scene_motion=on, picture_codec="webp")
+                               scene_refresh=False, scene_motion=on, picture_codec="webp", scene_codec="webp")
         with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc, Decoder() as dec:
             reports, rendered, _, _ = run_pair(drift, enc, dec)
             for shown in rendered:

@@ -15,7 +15,7 @@ sys.path[:0] = [os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "
                 os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")]
 
 from common.params import PAPER_AUS  # noqa: E402
-from protocol.messages import (CODEC_JPEG, VERSION, AppearanceMessage, InfoMessage, SceneMessage,  # noqa: E402
+from protocol.messages import (CODEC_AV1, CODEC_JPEG, VERSION, AppearanceMessage, InfoMessage, SceneMessage,  # noqa: E402
                                StatsMessage, TextureMessage, encode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder  # noqa: E402
 from protocol_material import nominal_ns  # noqa: E402
@@ -160,6 +160,18 @@ def main():
     texture = TextureMessage(info.epoch, CODEC_JPEG, 8, 8, jpeg, 2)
     scene = SceneMessage(info.epoch, 1, CODEC_JPEG, 8, 8, (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6, jpeg,
                          first_seq=250)
+    # an AV1 chain of two 16 x 16 scenes: key frame (scene 2) and a refresh predicted from it (scene 3)
+    from protocol.scene_video import SceneChainEncoder
+    first = np.zeros((16, 16, 3), np.uint8)
+    first[4:12, 4:12] = (255, 128, 0)
+    second = first.copy()
+    second[8:16, 0:8] = (0, 64, 255)
+    chain = SceneChainEncoder(16, 16, 30)
+    key_data, delta_data = chain.encode(first)[0], chain.encode(second)[0]
+    chain.close()
+    pose = (0.0, 0.25, -0.125, 0.5, -0.75, 0.0625) + (0.0,) * 6
+    chain_scenes = [SceneMessage(info.epoch, 2, CODEC_AV1, 16, 16, pose, key_data, 300, 2),
+                    SceneMessage(info.epoch, 3, CODEC_AV1, 16, 16, pose, delta_data, 400, 2)]
     tiles = np.zeros((8, 16, 3), np.uint8)          # a mean and one mode (128 + mode / gain)
     tiles[:, :8] = (200, 150, 120)
     tiles[:, 8:] = 128
@@ -189,7 +201,11 @@ def main():
         "scene": {"hex": encode_message(scene).hex(),
                   "fields": {"epoch": scene.epoch, "number": scene.number, "codec": scene.codec, "width": scene.width,
                              "height": scene.height, "params": list(scene.params), "data_hex": scene.data.hex(),
-                             "first_seq": scene.first_seq}},
+                             "first_seq": scene.first_seq, "key": scene.key}},
+        "scene_chain": [{"hex": encode_message(m).hex(),
+                         "fields": {"epoch": m.epoch, "number": m.number, "key": m.key, "codec": m.codec,
+                                    "width": m.width, "height": m.height, "params": list(m.params),
+                                    "data_hex": m.data.hex(), "first_seq": m.first_seq}} for m in chain_scenes],
         "appearance": {"hex": encode_message(appearance).hex(), "fields": appearance_fields(appearance)},
         "appearance_withdrawn": {"hex": encode_message(withdrawal).hex(), "fields": appearance_fields(withdrawal)},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},

@@ -11,6 +11,8 @@ from protocol import (VERSION, AppearanceMessage, FrameKind, FramesMessage, Info
                       ProtocolError, SceneMessage, StatsMessage, TextureMessage, check_info, decode_message,
                       encode_message)
 from protocol.quantiser import Quantiser, QuantiserEntry
+from protocol.messages import CODEC_AV1
+from protocol.scene_video import SceneDecoder, av1_dimensions
 from protocol.texture import decode_scene, decode_texture, image_dimensions
 from protocol_material import nominal_ns
 
@@ -59,10 +61,32 @@ def test_texture_both_ways(golden):
 def test_scene_both_ways(golden):
     g, f = golden["scene"], golden["scene"]["fields"]
     msg = SceneMessage(f["epoch"], f["number"], f["codec"], f["width"], f["height"], tuple(f["params"]),
-                       bytes.fromhex(f["data_hex"]), f["first_seq"])
+                       bytes.fromhex(f["data_hex"]), f["first_seq"], f["key"])
     assert encode_message(msg).hex() == g["hex"]
     back = decode_message(bytes.fromhex(g["hex"]))
-    assert back == msg and back.first_seq == 250 and decode_scene(back).shape == (f["height"], f["width"], 3)
+    assert back == msg and back.first_seq == 250 and back.is_key
+    assert decode_scene(back).shape == (f["height"], f["width"], 3)
+
+
+def test_scene_chain_both_ways(golden):
+    """An AV1 key scene and a refresh predicted from it: the bytes both ways, the key's sequence header declares
+    the message's size, the refresh decodes only after the key, and it shows the change."""
+    messages = []
+    for g in golden["scene_chain"]:
+        f = g["fields"]
+        msg = SceneMessage(f["epoch"], f["number"], f["codec"], f["width"], f["height"], tuple(f["params"]),
+                           bytes.fromhex(f["data_hex"]), f["first_seq"], f["key"])
+        assert encode_message(msg).hex() == g["hex"] and decode_message(bytes.fromhex(g["hex"])) == msg
+        messages.append(msg)
+    key, refresh = messages
+    assert key.codec == CODEC_AV1 and key.is_key and not refresh.is_key and refresh.key == key.number
+    assert av1_dimensions(key.data) == (16, 16) and av1_dimensions(refresh.data) is None
+    scenes = SceneDecoder()
+    assert scenes.offer(refresh) == [] and scenes.waiting
+    (m1, first), (m2, second) = scenes.offer(key)
+    assert (m1.number, m2.number) == (2, 3) and not scenes.waiting
+    assert first.shape == second.shape == (16, 16, 3)
+    assert first[12, 4, 2] < 100 < second[12, 4, 2]          # the refresh's blue square, not in the key
 
 
 @pytest.mark.parametrize("name", ["appearance", "appearance_withdrawn"])

@@ -357,16 +357,19 @@ def test_message_sizes():
 
 
 def test_scene_round_trip_layout_and_refusals():
-    from protocol.messages import SceneMessage, CODEC_WEBP
+    from protocol.messages import SceneMessage, CODEC_AV1, CODEC_WEBP
     m = SceneMessage(5, 7, CODEC_WEBP, 320, 240, (0.1, -0.25, 3.0), b"RIFF....", first_seq=0xFFFFFFF0)
     data = encode_message(m)
     assert data[5] == 3 and decode_message(data) == SceneMessage(5, 7, CODEC_WEBP, 320, 240,
                                                                  tuple(float(np.float32(x)) for x in m.params),
                                                                  b"RIFF....", 0xFFFFFFF0)
     p = data[HEADER.size:-4]
-    assert struct.unpack_from("<IHIBHHB", p) == (5, 7, 0xFFFFFFF0, CODEC_WEBP, 320, 240, 3)
-    assert np.frombuffer(p[16:28], "<f4").tolist() == [np.float32(0.1), -0.25, 3.0] and p[28:] == b"RIFF...."
+    assert struct.unpack_from("<IHHIBHHB", p) == (5, 7, 7, 0xFFFFFFF0, CODEC_WEBP, 320, 240, 3)
+    assert np.frombuffer(p[18:30], "<f4").tolist() == [np.float32(0.1), -0.25, 3.0] and p[30:] == b"RIFF...."
     for kwargs, reason in ((dict(codec=9), "unknown scene codec 9"), (dict(params=()), "0 scene parameters"),
+                           (dict(key=6), "a webp scene stands alone"),
+                           (dict(codec=CODEC_AV1, key=(7 - 257) & 0xFFFF), "more than 256 after it"),
+                           (dict(codec=CODEC_AV1, key=8), "more than 256 after it"),
                            (dict(params=(math.nan,)), "scene parameter is not finite"),
                            (dict(width=0), "scene size 0x240 outside"), (dict(number=70000), "scene number"),
                            (dict(first_seq=1 << 32), "scene's first frame"),
@@ -376,7 +379,9 @@ def test_scene_round_trip_layout_and_refusals():
         with pytest.raises(ProtocolError, match=reason):
             SceneMessage(**args)
     with pytest.raises(ProtocolError, match="truncated scene payload"):
-        decode_message(reseal(data[:HEADER.size + 18] + data[-4:]))
+        decode_message(reseal(data[:HEADER.size + 20] + data[-4:]))
+    chained = SceneMessage(5, 1, CODEC_AV1, 320, 240, (0.0,), b"x", key=0xFFFF)      # the key before 0, serially
+    assert decode_message(encode_message(chained)) == chained and not chained.is_key and chained.key == 0xFFFF
 
 
 def test_scene_motion_values_follow_the_appearance_coefficients():

@@ -141,3 +141,39 @@ def test_frames_setup_query_and_liveliness_over_loopback():
             wait_for(q, is_presence(False))       # the encoder closed: its token went away
             assert not sub.encoder_alive(timeout=0.5)
             assert sub.request_setup(timeout=0.5) == 0
+
+
+def test_a_late_joiner_gets_the_whole_scene_chain_in_order():
+    """AV1 scenes (protocol.scene_video) decode only after the scenes they are predicted from: the scene queryable
+    answers a late joiner with every scene from the chain's key on, in order (no reply consolidated away), and a
+    re-publication puts them all; a new key starts the chain afresh."""
+    from protocol.messages import CODEC_AV1, SceneMessage, decode_message, encode_message
+
+    def scene(number, key):
+        return encode_message(SceneMessage(9, number, CODEC_AV1, 64, 48, (0.0,) * 6, bytes([number]) * 5, 0, key))
+
+    ep = free_tcp_endpoint()
+    q = queue.Queue()
+    with open_session(build_config(listen=[ep])) as enc_z, open_session(build_config(connect=[ep])) as dec_z:
+        with EncoderPublisher(enc_z, "t3") as pub:
+            pub.announce(b"INFO")
+            for number in range(4):
+                pub.publish_setup(MessageKind.SCENE, scene(number, 0))
+            with DecoderSubscription(dec_z, "t3", q.put) as sub:
+                time.sleep(0.3)
+                assert sub.request_setup(timeout=2.0) == 1 + 4
+                got = []
+                while len(got) < 4:
+                    d, _ = wait_for(q, lambda d: getattr(d, "via_query", False) and d.kind is MessageKind.SCENE)
+                    got.append(decode_message(d.data).number)
+                assert got == [0, 1, 2, 3]
+                pub.republish_setup([MessageKind.SCENE])
+                again = []
+                while len(again) < 4:
+                    d, _ = wait_for(q, lambda d: not isinstance(d, Presence) and not d.via_query
+                                    and d.kind is MessageKind.SCENE)
+                    again.append(decode_message(d.data).number)
+                assert again == [0, 1, 2, 3]
+                pub.publish_setup(MessageKind.SCENE, scene(4, 4))          # a new key
+                pub.publish_setup(MessageKind.SCENE, scene(5, 4))
+                assert sub.request_setup(timeout=2.0) == 1 + 2
