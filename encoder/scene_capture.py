@@ -31,6 +31,7 @@ SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s
 SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows, or
 SCENE_CUT_PATIENCE = 4        # as soon after as the cut is done; past this many delays the frame loop waits for it
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
+SCENE_RIM = 12                # pixels past the hidden part where the face's edge fades into the scene (a key's rim)
 SCENE_CODECS = ("av1",) + PICTURE_CODECS     # av1: a chain of inter-coded refreshes; the rest: still pictures
 CHAIN_RESTART = 2.0           # a new key once a chain's refreshes took this many times its key's bytes: a decoder
 #                               that joins or lost a refresh fetches the chain, key and refreshes, at most ~3 keys
@@ -90,7 +91,7 @@ class SceneCoder:
     """An encoder's scenes in `codec` (None: "av1" where PyAV codes AV1 scenes, protocol.scene_video, else the
     still picture codec `picture_codec`, None: protocol.texture.picture_codec). With "av1" each epoch's scenes
     are one chain: the first a key frame at the quality `cut`'s `target_psnr` asks for (chosen by bisection, as
-    for a still), each refresh an inter frame at the chain's QP whose hidden part repeats the scene before it
+    for a still; finer where its rim, the SCENE_RIM pixels where the face fades into it, falls short), each refresh an inter frame at the chain's QP whose hidden part repeats the scene before it
     (nothing to code there); a new key after CHAIN_RESTART keys' worth of refreshes, MAX_SCENE_CHAIN refreshes,
     or a new epoch. Every scene cut must go out: the next is predicted from it. One thread at a time."""
 
@@ -113,8 +114,10 @@ class SceneCoder:
         if (chain is None or chain[0] != epoch or chain[3].bytes - chain[2] > CHAIN_RESTART * chain[2]
                 or (number - chain[1]) & 0xFFFF > MAX_SCENE_CHAIN or chain[4].shape != frame.shape):
             self.close()
+            k = 2 * SCENE_RIM + 1           # where the face fades into the scene: its edge needs the key's care
+            rim = (cv2.dilate(hidden.astype(np.uint8), np.ones((k, k), np.uint8)) > 0) & ~hidden
             coder, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, target_psnr,
-                                                           SCENE_MAX_BYTES)
+                                                           SCENE_MAX_BYTES, rim)
             chain = (epoch, number, len(data), coder, decoded)
         else:
             data, decoded = chain[3].encode(np.where(hidden[..., None], chain[4], frame))

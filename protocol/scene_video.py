@@ -35,6 +35,12 @@ MIN_QP, MAX_QP = 1, 63    # SVT-AV1's QP range (its qindex / 4)
 # (AVIF 1793 B at 36.2), the four refreshes 2139 B at 33.7 dB mean (AVIF 4726 B at 33.5); -60: key 2065 B, the
 # refreshes 2198 B at 33.8 dB
 KEY_QINDEX_OFFSET = -40
+MIN_KEY_QINDEX_OFFSET = -64
+# The key's rim (start_chain's `rim`: where the face fades into the scene) may lie this far below the target: a
+# key whose rim is coarser is made finer there (the embedded default: the key 490 -> 670 B, the face over its
+# outline 28.66 -> 28.91 dB; franck, whose hair makes the rim 4 dB worse than the rest: 1600 -> 1968 B, the face
+# unchanged within 0.02 dB)
+RIM_SLACK_DB = 3.0
 MAX_PENDING = 64          # scenes a decoder holds while it waits for the ones they are predicted from
 _OBU_SEQUENCE_HEADER = 1
 
@@ -168,7 +174,7 @@ def av1_dimensions(data: bytes) -> tuple[int, int] | None:
 
 
 # ---- encoder side -------------------------------------------------------------------------------
-def _svt(width: int, height: int, qp: int):
+def _svt(width: int, height: int, qp: int, key_offset: int = KEY_QINDEX_OFFSET):
     import av
     c = av.CodecContext.create("libsvtav1", "w")
     c.width, c.height, c.pix_fmt = int(width), int(height), "yuv420p"
@@ -177,7 +183,7 @@ def _svt(width: int, height: int, qp: int):
     # no temporal filtering or look-ahead, a single layer (no per-layer QP offsets), no key frame but the first
     c.options = {"preset": str(SVT_PRESET), "g": "100000",
                  "svtav1-params": f"pred-struct=1:rc=0:qp={int(qp)}:enable-tf=0:lookahead=0:hierarchical-levels=0"
-                                  f":use-fixed-qindex-offsets=1:key-frame-qindex-offset={KEY_QINDEX_OFFSET}"}
+                                  f":use-fixed-qindex-offsets=1:key-frame-qindex-offset={int(key_offset)}"}
     return c
 
 
@@ -185,9 +191,9 @@ class SceneChainEncoder:
     """One chain of scenes of (width, height) at `qp`: `encode(rgb)` -> (temporal unit bytes, the decoded RGB
     image, as every decoder will have it). The first frame is the key."""
 
-    def __init__(self, width: int, height: int, qp: int):
-        self.width, self.height, self.qp = int(width), int(height), int(qp)
-        self._svt = _svt(width, height, qp)
+    def __init__(self, width: int, height: int, qp: int, key_offset: int = KEY_QINDEX_OFFSET):
+        self.width, self.height, self.qp, self.key_offset = int(width), int(height), int(qp), int(key_offset)
+        self._svt = _svt(width, height, qp, key_offset)
         self._dav1d = _decoder()
         self.frames = 0
         self.bytes = 0
@@ -217,23 +223,26 @@ class SceneChainEncoder:
 
 
 def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
-                max_bytes: int = MAX_TEXTURE_BYTES) -> tuple[SceneChainEncoder, bytes, np.ndarray]:
+                max_bytes: int = MAX_TEXTURE_BYTES, rim: np.ndarray | None = None
+                ) -> tuple[SceneChainEncoder, bytes, np.ndarray]:
     """A new chain whose key frame is `rgb` at the largest QP (fewest bytes) whose PSNR over `mask` reaches
     `target_psnr` within `max_bytes` (bisection; each trial is a chain of its own, and the one chosen goes on):
     (the chain, the key's bytes, its decoded image). The refreshes that follow are coded at that QP, the key
-    KEY_QINDEX_OFFSET finer."""
+    KEY_QINDEX_OFFSET finer; where the PSNR over `rim` (None: no such part) stays more than RIM_SLACK_DB below
+    the target, the key alone is made finer still, in steps of 8 qindex down to the offset's limit (-64)."""
     h, w = rgb.shape[:2]
     trials = {}
+    rim = rim if rim is not None and rim.any() else None
 
-    def trial(qp):
-        if qp not in trials:
-            chain = SceneChainEncoder(w, h, qp)
+    def trial(qp, offset=KEY_QINDEX_OFFSET):
+        if (qp, offset) not in trials:
+            chain = SceneChainEncoder(w, h, qp, offset)
             data, decoded = chain.encode(rgb)
-            trials[qp] = (chain, data, decoded, psnr(rgb, decoded, mask))
-        return trials[qp]
+            trials[qp, offset] = (chain, data, decoded, psnr(rgb, decoded, mask))
+        return trials[qp, offset]
 
-    def good(qp):
-        _, data, _, quality = trial(qp)
+    def good(qp, offset=KEY_QINDEX_OFFSET):
+        _, data, _, quality = trial(qp, offset)
         return quality >= target_psnr and len(data) <= max_bytes
 
     lo, hi = MIN_QP, MAX_QP                  # the answer: the largest good QP (PSNR falls as the QP grows)
@@ -243,10 +252,16 @@ def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
             lo = mid
         else:
             hi = mid - 1
-    qp = lo
+    qp, offset = lo, KEY_QINDEX_OFFSET
     while qp < MAX_QP and not good(qp) and len(trial(qp)[1]) > max_bytes:   # out of reach: the best that fits
         qp = min(MAX_QP, qp + 4)
-    chain, data, decoded, _ = trials.pop(qp)
+    rim_target = target_psnr - RIM_SLACK_DB
+    while rim is not None and offset > MIN_KEY_QINDEX_OFFSET and psnr(rgb, trial(qp, offset)[2], rim) < rim_target:
+        finer = max(MIN_KEY_QINDEX_OFFSET, offset - 8)
+        if len(trial(qp, finer)[1]) > max_bytes:
+            break
+        offset = finer
+    chain, data, decoded, _ = trials.pop((qp, offset))
     for other, *_ in trials.values():
         other.close()
     return chain, data, decoded

@@ -147,3 +147,24 @@ def test_the_publisher_serves_the_chain_from_its_key():
     assert _scene_chain(chain, other_epoch) == [other_epoch]
     still = encode_message(encode_scene(room(1), 1, 4, POSE, "webp", quality=80))
     assert _scene_chain(chain, still) == [still]
+
+
+def test_a_coarse_rim_makes_the_key_alone_finer():
+    """start_chain's rim (where the face fades into the scene): when its PSNR lies more than RIM_SLACK_DB below the
+    target, the key alone gets a finer quantiser; the chain's QP, the refreshes', stays what the rest asked for."""
+    from protocol.scene_video import KEY_QINDEX_OFFSET, MIN_KEY_QINDEX_OFFSET, RIM_SLACK_DB
+    rng = np.random.default_rng(5)
+    img = room(0)
+    band = np.zeros((H, W), bool)
+    band[:, 70:86] = True
+    img[band] = np.repeat(np.repeat(rng.integers(0, 255, (H // 2, 8, 1)), 2, 0), 2, 1).reshape(-1, 1)
+    mask = np.ones((H, W), bool)
+    plain, _, plain_decoded = start_chain(img, mask, 33.0)
+    careful, _, decoded = start_chain(img, mask, 33.0, rim=band)
+    assert careful.qp == plain.qp and plain.key_offset == KEY_QINDEX_OFFSET
+    assert psnr(img, plain_decoded, band) < 33.0 - RIM_SLACK_DB           # the case the rim is for
+    assert careful.key_offset < KEY_QINDEX_OFFSET
+    assert psnr(img, decoded, band) > psnr(img, plain_decoded, band)
+    assert psnr(img, decoded, band) >= 33.0 - RIM_SLACK_DB or careful.key_offset == MIN_KEY_QINDEX_OFFSET
+    plain.close()
+    careful.close()
