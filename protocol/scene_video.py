@@ -37,10 +37,11 @@ MIN_QP, MAX_QP = 1, 63    # SVT-AV1's QP range (its qindex / 4)
 KEY_QINDEX_OFFSET = -40
 MIN_KEY_QINDEX_OFFSET = -64
 # The key's rim (start_chain's `rim`: where the face fades into the scene) may lie this far below the target: a
-# key whose rim is coarser is made finer there (the embedded default: the key 490 -> 670 B, the face over its
-# outline 28.66 -> 28.91 dB; franck, whose hair makes the rim 4 dB worse than the rest: 1600 -> 1968 B, the face
-# unchanged within 0.02 dB)
-RIM_SLACK_DB = 3.0
+# key whose rim is far coarser - the hard edge where the covered part was flattened, against a plain room - is made
+# finer there (the embedded default: rim 24.3 dB against 38.3 dB elsewhere; the key 490 -> 670 B, the face over
+# its outline 28.66 -> 28.91 dB). Detail alone leaves the rim a few dB worse (franck's hair: 32.1 against 36.0
+# dB), and making that finer bought nothing (1600 -> 1968 B at a 3 dB slack, the face within 0.02 dB)
+RIM_SLACK_DB = 6.0
 MAX_PENDING = 64          # scenes a decoder holds while it waits for the ones they are predicted from
 _OBU_SEQUENCE_HEADER = 1
 

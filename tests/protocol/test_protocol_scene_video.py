@@ -157,8 +157,8 @@ def test_a_coarse_rim_makes_the_key_alone_finer():
     img = room(0)
     band = np.zeros((H, W), bool)
     band[:, 70:86] = True
-    img[band] = np.repeat(np.repeat(rng.integers(0, 255, (H // 2, 8, 1)), 2, 0), 2, 1).reshape(-1, 1)
-    mask = np.ones((H, W), bool)
+    img[band] = rng.integers(0, 255, (H * 16, 3))                        # a hard edge of colour noise
+    mask = ~band                                                         # the rest sets the chain's QP
     plain, _, plain_decoded = start_chain(img, mask, 33.0)
     careful, _, decoded = start_chain(img, mask, 33.0, rim=band)
     assert careful.qp == plain.qp and plain.key_offset == KEY_QINDEX_OFFSET
