@@ -227,7 +227,8 @@ def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
                 max_bytes: int = MAX_TEXTURE_BYTES, rim: np.ndarray | None = None
                 ) -> tuple[SceneChainEncoder, bytes, np.ndarray]:
     """A new chain whose key frame is `rgb` at the largest QP (fewest bytes) whose PSNR over `mask` reaches
-    `target_psnr` within `max_bytes` (bisection; each trial is a chain of its own, and the one chosen goes on):
+    `target_psnr` within `max_bytes` (bisection; each trial is a chain of its own, closed at once, and the one
+    chosen is coded again as the chain that goes on):
     (the chain, the key's bytes, its decoded image). The refreshes that follow are coded at that QP, the key
     KEY_QINDEX_OFFSET finer; where the PSNR over `rim` (None: no such part) stays more than RIM_SLACK_DB below
     the target, the key alone is made finer still, in steps of 8 qindex down to the offset's limit (-64)."""
@@ -236,15 +237,16 @@ def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
     rim = rim if rim is not None and rim.any() else None
 
     def trial(qp, offset=KEY_QINDEX_OFFSET):
-        if (qp, offset) not in trials:
+        if (qp, offset) not in trials:         # a chain of its own, closed at once: one encoder alive at a time
             chain = SceneChainEncoder(w, h, qp, offset)
             data, decoded = chain.encode(rgb)
-            trials[qp, offset] = (chain, data, decoded, psnr(rgb, decoded, mask))
+            chain.close()
+            trials[qp, offset] = (len(data), decoded, psnr(rgb, decoded, mask))
         return trials[qp, offset]
 
     def good(qp, offset=KEY_QINDEX_OFFSET):
-        _, data, _, quality = trial(qp, offset)
-        return quality >= target_psnr and len(data) <= max_bytes
+        size, _, quality = trial(qp, offset)
+        return quality >= target_psnr and size <= max_bytes
 
     lo, hi = MIN_QP, MAX_QP                  # the answer: the largest good QP (PSNR falls as the QP grows)
     while lo < hi:
@@ -254,17 +256,16 @@ def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
         else:
             hi = mid - 1
     qp, offset = lo, KEY_QINDEX_OFFSET
-    while qp < MAX_QP and not good(qp) and len(trial(qp)[1]) > max_bytes:   # out of reach: the best that fits
+    while qp < MAX_QP and not good(qp) and trial(qp)[0] > max_bytes:   # out of reach: the best that fits
         qp = min(MAX_QP, qp + 4)
     rim_target = target_psnr - RIM_SLACK_DB
-    while rim is not None and offset > MIN_KEY_QINDEX_OFFSET and psnr(rgb, trial(qp, offset)[2], rim) < rim_target:
+    while rim is not None and offset > MIN_KEY_QINDEX_OFFSET and psnr(rgb, trial(qp, offset)[1], rim) < rim_target:
         finer = max(MIN_KEY_QINDEX_OFFSET, offset - 8)
-        if len(trial(qp, finer)[1]) > max_bytes:
+        if trial(qp, finer)[0] > max_bytes:
             break
         offset = finer
-    chain, data, decoded, _ = trials.pop((qp, offset))
-    for other, *_ in trials.values():
-        other.close()
+    chain = SceneChainEncoder(w, h, qp, offset)      # the choice, coded again as the chain that goes on
+    data, decoded = chain.encode(rgb)
     return chain, data, decoded
 
 
