@@ -357,7 +357,8 @@ class Encoder:
             # the scene is cut in a thread while the texture is cut here: two image codings side by side (the
             # session's start waits for both)
             with futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut") as pool:
-                scene = pool.submit(self._scenes.cut, best.image, best.params, shape, info.epoch, 0) if cfg.scene else None
+                scene = (pool.submit(self._scenes.cut, best.image, best.params, shape, info.epoch, 0)
+                         if cfg.scene else None)
                 texture = self.texture = capture_texture(best.image, shape.project(best.params, *self.frame_size),
                                                          info.epoch, codec=cfg.picture_codec)
                 if scene is not None:      # before the texture: a decoder draws once it has both
