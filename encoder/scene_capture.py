@@ -102,7 +102,8 @@ class SceneCoder:
         if codec == "av1" and not scene_video.available():
             raise ValueError("this PyAV cannot code AV1 scenes (SVT-AV1 and dav1d)")
         self.codec = codec or ("av1" if scene_video.available() else picture_codec)
-        self._chain = None        # (epoch, key number, key bytes, SceneChainEncoder, last decoded scene)
+        self._chain = None        # the current chain's SceneChainEncoder (its last scene, its key's bytes)
+        self._chain_of = None     # (epoch, key number) of that chain
 
     def cut(self, frame: np.ndarray, params, shape: FaceShape, epoch: int, number: int, first_seq: int = 0,
             target_psnr: float = SCENE_TARGET_PSNR_DB) -> CapturedScene:
@@ -112,26 +113,25 @@ class SceneCoder:
         hidden = hidden_part(frame.shape[1::-1], params, shape)
         h, w = frame.shape[:2]
         chain = self._chain
-        if (chain is None or chain[0] != epoch or chain[3].bytes - chain[2] > CHAIN_RESTART * chain[2]
-                or (number - chain[1]) & 0xFFFF > MAX_SCENE_CHAIN or chain[4].shape != frame.shape):
+        if (chain is None or self._chain_of[0] != epoch or (chain.width, chain.height) != (w, h)
+                or chain.bytes - chain.key_bytes > CHAIN_RESTART * chain.key_bytes
+                or (number - self._chain_of[1]) & 0xFFFF > MAX_SCENE_CHAIN):
             self.close()
             k = 2 * SCENE_RIM + 1           # where the face fades into the scene: its edge needs the key's care
             rim = (cv2.dilate(hidden.astype(np.uint8), np.ones((k, k), np.uint8)) > 0) & ~hidden
-            coder, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, target_psnr,
-                                                           SCENE_MAX_BYTES, rim)
-            chain = (epoch, number, len(data), coder, decoded)
+            self._chain, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, target_psnr,
+                                                                 SCENE_MAX_BYTES, rim)
+            self._chain_of = (epoch, number)
         else:
-            data, decoded = chain[3].encode(np.where(hidden[..., None], chain[4], frame))
-            chain = chain[:4] + (decoded,)
-        self._chain = chain
+            data, decoded = chain.encode(np.where(hidden[..., None], chain.last, frame))
         message = SceneMessage(int(epoch), int(number), CODEC_AV1, w, h, tuple(float(x) for x in params), data,
-                               int(first_seq), chain[1])
+                               int(first_seq), self._chain_of[1])
         return _captured(message, decoded, shape)
 
     def close(self) -> None:
         if self._chain is not None:
-            self._chain[3].close()
-            self._chain = None
+            self._chain.close()
+            self._chain = self._chain_of = None
 
 
 def lower_priority() -> None:

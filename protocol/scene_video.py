@@ -24,7 +24,7 @@ import os
 import numpy as np
 
 from common.quality import psnr
-from protocol.messages import CODEC_AV1, MAX_TEXTURE_BYTES, MAX_TEXTURE_PIXELS, ProtocolError, SceneMessage
+from protocol.messages import CODEC_AV1, MAX_TEXTURE_BYTES, ProtocolError, SceneMessage
 from protocol.texture import decode_texture
 
 os.environ.setdefault("SVT_LOG", "1")    # SVT-AV1 prints its whole configuration at its default log level
@@ -190,7 +190,7 @@ def _svt(width: int, height: int, qp: int, key_offset: int = KEY_QINDEX_OFFSET):
 
 class SceneChainEncoder:
     """One chain of scenes of (width, height) at `qp`: `encode(rgb)` -> (temporal unit bytes, the decoded RGB
-    image, as every decoder will have it). The first frame is the key."""
+    image, as every decoder will have it; also kept as `last`). The first frame is the key (`key_bytes`)."""
 
     def __init__(self, width: int, height: int, qp: int, key_offset: int = KEY_QINDEX_OFFSET):
         self.width, self.height, self.qp, self.key_offset = int(width), int(height), int(qp), int(key_offset)
@@ -198,6 +198,8 @@ class SceneChainEncoder:
         self._dav1d = _decoder()
         self.frames = 0
         self.bytes = 0
+        self.key_bytes = 0
+        self.last: np.ndarray | None = None
 
     def encode(self, rgb: np.ndarray) -> tuple[bytes, np.ndarray]:
         import av
@@ -208,7 +210,9 @@ class SceneChainEncoder:
             raise RuntimeError("SVT-AV1 held a scene back")
         self.frames += 1
         self.bytes += len(data)
-        return data, _decode_unit(self._dav1d, data, self.width, self.height)
+        self.key_bytes = self.key_bytes or len(data)
+        self.last = _decode_unit(self._dav1d, data, self.width, self.height)
+        return data, self.last
 
     def close(self) -> None:
         if self._svt is not None:
@@ -294,9 +298,7 @@ class SceneDecoder:
         return bool(self._pending)
 
     def offer(self, msg: SceneMessage) -> list[tuple[SceneMessage, np.ndarray]]:
-        width, height = msg.picture_size
-        if width * height > MAX_TEXTURE_PIXELS or len(msg.data) > MAX_TEXTURE_BYTES:
-            raise ProtocolError(f"scene {width}x{height} passes the caps")
+        width, height = msg.picture_size       # SceneMessage holds them (and its bytes) to the caps
         if self.current is not None and not _after(msg.number, self.current):
             if msg.number == self.current or (msg.codec == CODEC_AV1 and msg.key == self._key):
                 return []                       # a repeat, or an earlier part of the chain decoded
