@@ -35,7 +35,8 @@ def _appearance_line(choice) -> str:
         return f"{choice['declared']} coefficients declared, no learning finished in the run"
     if not choice["size"]:
         return "none sent: no candidate gained enough within the budget"
-    return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}: +{choice['gain_db']:.2f} dB measured on "
+    quality = f", picture quality {choice['quality']}" if "quality" in choice else ""
+    return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}{quality}: +{choice['gain_db']:.2f} dB measured on "
             f"the learning frames, ~{choice['rate_bps']:.0f} bit/s")
 
 

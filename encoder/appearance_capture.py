@@ -9,14 +9,16 @@ per frame. What it adds over the one-time texture: what geometry alone cannot sh
 the mouth's interior, eyelids, wrinkles).
 
 The choice (`Learning.run`, started by `AppearanceLearner.start` LEARN_AT_S into the call, then every
-RELEARN_EVERY_S while the budget has room): a sample of the call's textures so far, all but the last MEASURE_SPAN_S, trains a PCA at each
-candidate size; frames of that last span measure it - the mean squared error, over the face a viewer sees, of
-the frame the decoder would draw with each number of modes, against what it draws now (the one-time texture, or
-the model in force; the gain in dB), drawn by the analysis-by-synthesis itself - and the rate of each is what
-its picture compresses to plus the models sent before, amortised over the call (at least AMORTISE_S), plus the
-coefficients' bits per frame (their empirical entropy after the noise gate). The largest gain within the budget
-wins, if it passes MIN_GAIN_DB (a margin: the frames measured follow the training closely, so the gain measured
-is optimistic); the model sent is then learnt from the whole sample. Learning from a sample of the whole call
+RELEARN_EVERY_S while the budget has room): a sample of the call's textures so far, all but the last
+MEASURE_SPAN_S, trains a PCA at each candidate size (its modes low-passed: MODE_BLUR_TEXELS). Each candidate (size,
+number of modes, picture quality) is coded and decoded again, and frames of that last span measure it: the mean
+squared error, over the face a viewer sees, of the frame the decoder would draw with the decoded model
+(coefficients fitted against the decoded modes, in whole steps), against what it draws now (the one-time texture,
+or the model in force; the gain in dB), drawn by the analysis-by-synthesis itself. Its rate is its message plus the
+models sent before, amortised over the call (at least AMORTISE_S), plus the coefficients' bits per frame (their
+empirical entropy after the noise gate). The search is greedy: every size and number of modes at the codec's middle
+quality, then its other qualities for the best of those within the budget. The largest gain within the budget
+wins, if it passes MIN_GAIN_DB (a margin); the model sent is then learnt from the whole sample. Learning from a sample of the whole call
 is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2 learnt from the first
 4 s gains 0.6 dB over the one-time texture, one learnt from the first 20 s 2.0 dB (no scene, the outline).
 """
@@ -39,7 +41,7 @@ from common.texture_space import CURRENT_CONVENTION
 from common.warp import fill_around, normaliser
 from protocol.messages import MAX_APPEARANCE_MODES, AppearanceMessage, Packet, encode_packet
 from protocol.quantiser import APPEARANCE_LIMIT, APPEARANCE_STEPS_PER_SIGMA, Quantiser, QuantiserEntry
-from protocol.texture import compress_picture, decode_texture, encode_appearance
+from protocol.texture import decode_texture, encode_appearance, picture_codec
 
 SIZES = (48, 64, 96)          # candidate model sizes (square textures)
 LEARN_SIZE = max(SIZES)       # the learning textures' size (smaller ones are resized from it)
@@ -53,10 +55,18 @@ MEASURE_SPAN_S = 2.5          # the candidates are measured on frames of the las
 MAX_MODES = 8                 # coefficients a frame carries at most (info appearance_modes)
 BUDGET_BPS = 800.0            # the model (amortised) and its coefficients together
 AMORTISE_S = 60.0             # a model is worth this long (as the bench amortises the setup)
-MIN_GAIN_DB = 1.0             # less than this over what is drawn now is not worth sending: the frames measured
-#                               follow the training closely, so the gain measured is optimistic (a steady synthetic
-#                               face: +0.36 dB measured, -0.16 later)
-PICTURE_QUALITY = 80          # WebP quality of the model's picture (the candidates are sized at it too)
+MIN_GAIN_DB = 0.5             # less than this over what is drawn now is not worth sending (a margin for a measure on
+#                               frames that follow the training closely; measured as decoded, it errs low rather than
+#                               high: franck 30 s, the model chosen measures +1.01 dB and gains +2.1 over the call's
+#                               remaining 22 s; on the steady synthetic default every candidate measures below 0)
+# the model picture's candidate qualities, per codec: the picture is coded at each and the decoded model measured,
+# for its fidelity shows in the face (franck 30 s, 96^2, 2 modes: AVIF 50 / 60 / 70 at 2.4 / 3.3 / 4.4 KB give
+# 27.87 / 28.08 / 28.11 dB over the outline from 8 s on; WebP 80, the one quality before, 27.86 dB at 3.7 KB)
+PICTURE_QUALITIES = {"avif": (50, 60, 70), "webp": (70, 80, 90), "jpeg": (70, 80, 90)}
+MODE_BLUR_TEXELS = 0.7        # the modes' low-pass (Gaussian sigma in texels at LEARN_SIZE, scaled with the size): a
+#                               PCA of a few dozen textures puts noise into its modes' fine detail, which each frame's
+#                               coefficients would paint onto the face and the picture would pay for (franck 30 s,
+#                               96^2, 2 modes, AVIF 60: 3340 -> 2878 B and 28.08 -> 28.13 dB; sigma 1.2: 2524 B, 28.06)
 HYSTERESIS = 2.0              # the coefficients' noise gate, in steps (as the parameters')
 COEFFICIENTS = Quantiser([QuantiserEntry(1.0, APPEARANCE_LIMIT)] * MAX_APPEARANCE_MODES)   # info's rows for them
 
@@ -67,10 +77,11 @@ class AppearanceChoice:
 
     size: int
     n_modes: int
+    quality: int                  # the picture's (its codec's scale)
     gain_db: float                # over what was drawn (texture or model in force), on frames the training left out
     rate_bps: float               # estimated: the models sent, this one's picture included, amortised over the
     #                               call (at least AMORTISE_S), plus the coefficients
-    candidates: tuple             # (size, modes, gain dB, rate bit/s) of every candidate measured
+    candidates: tuple             # (size, modes, quality, gain dB, rate bit/s) of every candidate measured
 
 
 @dataclass(frozen=True)
@@ -143,8 +154,11 @@ class AppearanceLearner:
     has not seen). The budget's figures (models sent) survive a `restart`."""
 
     def __init__(self, fps: float, max_modes: int = MAX_MODES, budget_bps: float = BUDGET_BPS,
-                 convention=CURRENT_CONVENTION):
+                 convention=CURRENT_CONVENTION, codec: str | None = None):
         self.fps = float(fps)
+        self.codec = picture_codec() if codec is None else codec.lower().replace("jpg", "jpeg")
+        if self.codec not in PICTURE_QUALITIES:
+            raise ValueError(f"unknown appearance picture codec {codec!r} ({', '.join(PICTURE_QUALITIES)})")
         self.max_modes = int(max_modes)
         self.budget_bps = float(budget_bps)
         self.convention = convention
@@ -202,7 +216,7 @@ class AppearanceLearner:
         step = max(1, len(recent) // MEASURED_FRAMES)
         measured = tuple((f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES])
         return Learning(tuple(t for _, t in self._samples), n_train, measured, elapsed_s, self.models_bytes,
-                        self.max_modes, self.budget_bps, self.fps, self.convention)
+                        self.max_modes, self.budget_bps, self.fps, self.convention, self.codec)
 
     def sent(self, learned: "LearnedModel") -> None:
         """A model of this learner's went out: it counts against the budget from now on."""
@@ -238,22 +252,36 @@ class Learning:
     budget_bps: float
     fps: float
     convention: int
+    codec: str                    # the model picture's (avif, webp, jpeg)
 
     def _model(self, size: int, textures, n_modes: int) -> AppearanceModel:
-        """The PCA model of `textures` at `size` with `n_modes` modes, scaled to APPEARANCE_STEPS_PER_SIGMA
-        steps per standard deviation and filled around the face (common.warp.fill_around)."""
+        """The PCA model of `textures` at `size` with `n_modes` modes, low-passed (MODE_BLUR_TEXELS), scaled to
+        APPEARANCE_STEPS_PER_SIGMA steps per standard deviation and filled around the face
+        (common.warp.fill_around)."""
         mask = normaliser((size, size), convention=self.convention).mask
         X = np.stack([_resized(t, size)[mask].reshape(-1) for t in textures]).astype(np.float64)
         mean, modes, sigma = _pca(X, n_modes)
         modes = modes * (sigma / APPEARANCE_STEPS_PER_SIGMA)[:, None]
         fill = lambda v: fill_around(v.reshape(-1, 3).astype(np.float32), mask)   # noqa: E731
-        return AppearanceModel(fill(mean), np.stack([fill(m) for m in modes]) if len(modes)
+        blur = MODE_BLUR_TEXELS * size / LEARN_SIZE
+        smooth = lambda m: cv2.GaussianBlur(m, (0, 0), blur) if blur > 0 else m   # noqa: E731
+        return AppearanceModel(fill(mean), np.stack([smooth(fill(m)) for m in modes]) if len(modes)
                                else np.zeros((0, size, size, 3), np.float32), self.convention)
+
+    def _coded(self, model: AppearanceModel, quality: int) -> tuple[AppearanceMessage, AppearanceModel]:
+        """`model` as its message (picture at `quality`; epoch, number and first frame 0) and as the decoder will
+        decode it."""
+        gains = np.float32(model.gains())
+        message = encode_appearance(model.picture(gains), 0, 0, 0, gains, codec=self.codec, quality=quality,
+                                    convention=self.convention)
+        return message, AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
 
     def choose(self, current, measure, train, measured) -> AppearanceChoice:
         """The rate-distortion choice against what is drawn now (`current`: the one-time texture, decoded, or the
         model in force), measured by `measure(texture, frame, params)`; `train`: the training textures, `measured`:
-        as the field, both filled around the face."""
+        as the field, both filled around the face. Each candidate (size, modes, picture quality) is measured as the
+        decoder would draw it: its picture coded and decoded, the coefficients fitted against the decoded modes and
+        rounded to whole steps."""
         if isinstance(current, AppearanceModel):
             drawn = [current.texture(np.round(current.coefficients(_resized(t, current.size[0]))))
                      for _, _, t in measured]
@@ -261,26 +289,37 @@ class Learning:
             drawn = [current] * len(measured)
         now_mse = np.mean([measure(d, f, p) for d, (f, p, _) in zip(drawn, measured)])
         counts = sorted({k for k in MODE_COUNTS if k <= self.max_modes} | {self.max_modes})
-        candidates = []
+        qualities = PICTURE_QUALITIES[self.codec]
+        middle = qualities[len(qualities) // 2]
+        models, candidates = {}, []
+
+        def measured_candidate(size, k, quality):
+            sub = AppearanceModel(models[size].mean, models[size].modes[:k], self.convention)
+            message, decoded = self._coded(sub, quality)
+            coeffs = np.stack([decoded.coefficients(_resized(t, size)) for _, _, t in measured])
+            mse = np.mean([measure(decoded.texture(np.round(c)), f, p) for (f, p, _), c in zip(measured, coeffs)])
+            gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
+            bits = _entropy_bits(_gated(coeffs)) * k if k else 0.0
+            rate = 8.0 * (self.models_bytes + len(encode_packet(message).data)) / max(AMORTISE_S, self.elapsed_s)
+            candidates.append((size, k, quality, round(float(gain), 3), round(float(rate + bits * self.fps), 1)))
+
+        # greedy, as the tracker's search: each size and number of modes at the middle quality, then the other
+        # qualities for the best of them that fits the budget
         for size in SIZES:
-            model = self._model(size, train, self.max_modes)
-            picture = model.picture()          # the mean and each mode: what each tile compresses to, alone
-            tiles = [np.ascontiguousarray(picture[:, j * size:(j + 1) * size]) for j in range(model.n_modes + 1)]
-            tile_bytes = np.cumsum([len(compress_picture(t, "webp", PICTURE_QUALITY)[1]) for t in tiles])
-            coeffs = np.stack([model.coefficients(_resized(t, size)) for _, _, t in measured])
+            models[size] = self._model(size, train, self.max_modes)
             for k in counts:
-                sub = AppearanceModel(model.mean, model.modes[:k], self.convention)
-                mse = np.mean([measure(sub.texture(c[:k]), f, p) for (f, p, _), c in zip(measured, coeffs)])
-                gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
-                bits = _entropy_bits(_gated(coeffs[:, :k])) * k if k else 0.0
-                models = self.models_bytes + tile_bytes[min(k, model.n_modes)]
-                rate = 8.0 * models / max(AMORTISE_S, self.elapsed_s) + bits * self.fps
-                candidates.append((size, k, round(float(gain), 3), round(float(rate), 1)))
-        fits = [c for c in candidates if c[3] <= self.budget_bps and c[2] >= MIN_GAIN_DB]
+                if k <= models[size].n_modes:
+                    measured_candidate(size, k, middle)
+        fits = [c for c in candidates if c[4] <= self.budget_bps]
+        if fits:
+            size, k = max(fits, key=lambda c: (c[3], -c[4]))[:2]
+            for quality in qualities:
+                if quality != middle:
+                    measured_candidate(size, k, quality)
+        fits = [c for c in candidates if c[4] <= self.budget_bps and c[3] >= MIN_GAIN_DB]
         if not fits:
-            return AppearanceChoice(0, 0, 0.0, 0.0, tuple(candidates))
-        size, k, gain, rate = max(fits, key=lambda c: (c[2], -c[3]))
-        return AppearanceChoice(size, k, gain, rate, tuple(candidates))
+            return AppearanceChoice(0, 0, 0, 0.0, 0.0, tuple(candidates))
+        return AppearanceChoice(*max(fits, key=lambda c: (c[3], -c[4])), tuple(candidates))
 
     def run(self, current, measure) -> tuple[LearnedModel | None, AppearanceChoice]:
         """(the chosen model, learnt from the whole sample and compressed - None when no candidate beats what is
@@ -291,11 +330,7 @@ class Learning:
                              [(f, p, fill_around(v, mask)) for f, p, v in self.measured])
         if not choice.size:
             return None, choice
-        model = self._model(choice.size, textures, choice.n_modes)
-        gains = np.float32(model.gains())
-        message = encode_appearance(model.picture(gains), 0, 0, 0, gains, quality=PICTURE_QUALITY,
-                                    convention=self.convention)
-        decoded = AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
+        message, decoded = self._coded(self._model(choice.size, textures, choice.n_modes), choice.quality)
         return LearnedModel(message, decoded, choice), choice
 
 

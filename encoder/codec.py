@@ -375,7 +375,8 @@ class Encoder:
                 # loop learns its threshold from the session's first second of frames
                 self.analysis = AnalysisBySynthesis(*info.image_size, shape, texture.decoded)
                 if info.appearance_modes:       # a model is chosen by what the analysis-by-synthesis measures
-                    self._learner = AppearanceLearner(self.fps, info.appearance_modes, cfg.appearance_budget_bps)
+                    self._learner = AppearanceLearner(self.fps, info.appearance_modes, cfg.appearance_budget_bps,
+                                                      codec=cfg.picture_codec)
                 self.quality_loop = QualityLoop.for_session(self.fps, None, feed.threshold_info, cfg.texture_refresh,
                                                             can_reinitialise=feed.can_reinitialise)
                 if self.scene is not None:

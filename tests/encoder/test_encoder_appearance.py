@@ -9,11 +9,12 @@ from common.appearance import AppearanceModel
 from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
-from encoder.appearance_capture import LEARN_AT_S, RELEARN_EVERY_S, AppearanceLearner, _pca
+from encoder.appearance_capture import (LEARN_AT_S, PICTURE_QUALITIES, RELEARN_EVERY_S, SIZES, AppearanceLearner,
+                                       _pca)
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
-from protocol.messages import AppearanceMessage, decode_message
+from protocol.messages import CODEC_NAMES, AppearanceMessage, decode_message
 from synthetic_material import synthetic_sequence
 from codec_material import outline, run_pair, truth_start
 
@@ -71,6 +72,25 @@ def test_the_model_follows_a_changing_light_that_the_one_time_texture_cannot(fli
     c = enc.appearance_choice
     assert c.gain_db > 3.0 and c.rate_bps <= enc.config.appearance_budget_bps
     assert plain.info.appearance_modes == 0 and plain.appearance_choice is None
+
+
+def test_every_candidate_is_measured_coded_at_each_picture_quality(flicker):
+    frames, truth, (enc, reports, rendered, events, packets, worst), _ = flicker
+    model = next(decode_message(p.data) for p in packets if p.kind is MessageKind.APPEARANCE)
+    codec = CODEC_NAMES[model.codec]
+    c = enc.appearance_choice
+    assert codec == enc._learner.codec and c.quality in PICTURE_QUALITIES[codec]
+    assert (c.size, c.n_modes) == (model.width, model.n_modes)
+    qualities = PICTURE_QUALITIES[codec]
+    tried = {}
+    for size, k, quality, gain, rate in c.candidates:
+        tried.setdefault((size, k), []).append((quality, rate))
+    # every size and number of modes at the middle quality, every quality for the best of them
+    assert {s for s, _ in tried} == set(SIZES)
+    assert all([q for q, _ in v] == [qualities[len(qualities) // 2]] for key, v in tried.items() if key != (c.size, c.n_modes))
+    finest = sorted(tried[c.size, c.n_modes])
+    assert [q for q, _ in finest] == sorted(qualities)
+    assert finest[-1][1] > finest[0][1]          # each quality's picture coded: the finer costs more
 
 
 def test_a_model_learnt_in_the_background_is_drawn_exactly_as_measured(flicker):
