@@ -10,6 +10,7 @@ what the decoder draws. The rebuilt texture replaces the one-time texture while 
 """
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from common.texture_space import CURRENT_CONVENTION
@@ -73,30 +74,58 @@ class AppearanceModel:
         return self._fit
 
     # ---- as one picture --------------------------------------------------------------------------
-    def gains(self) -> np.ndarray:
-        """Per mode, the pixel value of one unit of its tile: the largest |mode| maps to 127."""
-        peak = np.abs(self._flat).max(axis=1) if self.n_modes else np.zeros(0)
+    def _sent_modes(self, scale: int) -> np.ndarray:
+        """The modes at the size they are sent: `scale` times smaller (area-averaged), or as they are."""
+        if scale == 1:
+            return self.modes
+        w, h = self.size
+        return np.stack([cv2.resize(m, (w // scale, h // scale), interpolation=cv2.INTER_AREA) for m in self.modes])
+
+    def gains(self, scale: int = 1) -> np.ndarray:
+        """Per mode, the pixel value of one unit of its tile (sent `scale` times smaller): the largest |mode|
+        maps to 127."""
+        if not self.n_modes:
+            return np.zeros(0, np.float32)
+        peak = np.abs(self._sent_modes(scale).reshape(self.n_modes, -1)).max(axis=1)
         return np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
 
-    def picture(self, gains=None) -> np.ndarray:
-        """The mean and the modes side by side, RGB uint8 (S_h, S_w (K + 1), 3): what the message compresses."""
-        gains = self.gains() if gains is None else np.asarray(gains, np.float32)
-        tiles = [np.clip(np.rint(self.mean), 0, 255)]
-        tiles += [np.clip(np.rint(MODE_OFFSET + m / g), 0, 255) for m, g in zip(self.modes, gains)]
-        return np.concatenate(tiles, axis=1).astype(np.uint8)
+    def picture(self, gains=None, scale: int = 1) -> np.ndarray:
+        """What the message compresses, RGB uint8: the mean, then blocks of its size side by side, each of scale x
+        scale mode tiles `scale` times smaller (row by row; the slots no mode fills are 128)."""
+        gains = self.gains(scale) if gains is None else np.asarray(gains, np.float32)
+        w, h = self.size
+        if w % scale or h % scale:
+            raise ValueError(f"a {w}x{h} appearance model does not split into tiles {scale} times smaller")
+        per_block = scale * scale
+        blocks = -(-self.n_modes // per_block)
+        out = np.full((h, w * (1 + blocks), 3), MODE_OFFSET, np.float32)
+        out[:, :w] = np.rint(self.mean)
+        tw, th = w // scale, h // scale
+        for m, (mode, g) in enumerate(zip(self._sent_modes(scale), gains)):
+            x, y = w * (1 + m // per_block) + tw * (m % scale), th * (m % per_block // scale)
+            out[y:y + th, x:x + tw] = np.rint(MODE_OFFSET + mode / g)
+        return np.clip(out, 0, 255).astype(np.uint8)
 
     @classmethod
-    def from_picture(cls, picture: np.ndarray, gains, convention=CURRENT_CONVENTION) -> "AppearanceModel":
-        """The model a decoded `picture` (S_h, S_w (K + 1), 3) and the K `gains` describe."""
+    def from_picture(cls, picture: np.ndarray, gains, convention=CURRENT_CONVENTION,
+                     scale: int = 1) -> "AppearanceModel":
+        """The model a decoded `picture` (`picture`'s layout) and the K `gains` describe: each mode (tile - 128)
+        x gain, upsampled bilinearly (float32, OpenCV INTER_LINEAR: pixel centres aligned) to the mean's size."""
         gains = np.asarray(gains, np.float32).reshape(-1)
         h, total = picture.shape[:2]
-        k = len(gains)
-        if total % (k + 1):
-            raise ValueError(f"appearance picture {total} wide does not hold {k + 1} tiles")
-        w = total // (k + 1)
-        tiles = np.asarray(picture, np.float32).reshape(h, k + 1, w, 3).transpose(1, 0, 2, 3)
-        modes = (tiles[1:] - MODE_OFFSET) * gains[:, None, None, None]
-        return cls(tiles[0], modes, convention)
+        k, per_block = len(gains), scale * scale
+        tiles = 1 + -(-k // per_block)
+        if total % tiles or (total // tiles) % scale or h % scale:
+            raise ValueError(f"appearance picture {total}x{h} does not hold {tiles} tiles of {scale}x{scale} modes")
+        w = total // tiles
+        pic = np.asarray(picture, np.float32)
+        tw, th = w // scale, h // scale
+        modes = np.empty((k, h, w, 3), np.float32)
+        for m in range(k):
+            x, y = w * (1 + m // per_block) + tw * (m % scale), th * (m % per_block // scale)
+            small = (pic[y:y + th, x:x + tw] - MODE_OFFSET) * gains[m]
+            modes[m] = small if scale == 1 else cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
+        return cls(pic[:, :w].copy(), modes, convention)
 
 
 class DrawnTexture:

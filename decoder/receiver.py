@@ -318,7 +318,7 @@ class Receiver:
         model = None
         if not msg.withdrawn:
             try:
-                model = AppearanceModel.from_picture(decode_texture(msg), msg.gains, msg.convention)
+                model = AppearanceModel.from_picture(decode_texture(msg), msg.gains, msg.convention, msg.mode_scale)
             except ProtocolError as e:
                 return self._reject(d, str(e))
         self.report.setup_bytes += len(d.data)

@@ -36,6 +36,9 @@ def _appearance_line(choice) -> str:
     if not choice["size"]:
         return "none sent: no candidate gained enough within the budget"
     quality = f", picture quality {choice['quality']}" if "quality" in choice else ""
+    if choice.get("mode_scale", 1) > 1 and choice["modes"]:
+        side = choice["size"] // choice["mode_scale"]
+        quality = f" (the modes at {side}x{side}){quality}"
     return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}{quality}: +{choice['gain_db']:.2f} dB measured on "
             f"the learning frames, ~{choice['rate_bps']:.0f} bit/s")
 

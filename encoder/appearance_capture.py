@@ -61,12 +61,17 @@ MIN_GAIN_DB = 0.5             # less than this over what is drawn now is not wor
 #                               remaining 22 s; on the steady synthetic default every candidate measures below 0)
 # the model picture's candidate qualities, per codec: the picture is coded at each and the decoded model measured,
 # for its fidelity shows in the face (franck 30 s, 96^2, 2 modes: AVIF 50 / 60 / 70 at 2.4 / 3.3 / 4.4 KB give
-# 27.87 / 28.08 / 28.11 dB over the outline from 8 s on; WebP 80, the one quality before, 27.86 dB at 3.7 KB)
+# 27.87 / 28.08 / 28.11 dB over the outline from 8 s on; WebP 80, the one quality before, 27.86 dB at 3.7 KB). AVIF
+# stops at 70: with 4 modes at 48^2, 80 bought 0.10 dB for 1 KB more (0.36 dB per kbit/s over a 30 s call)
 PICTURE_QUALITIES = {"avif": (50, 60, 70), "webp": (70, 80, 90), "jpeg": (70, 80, 90)}
 MODE_BLUR_TEXELS = 0.7        # the modes' low-pass (Gaussian sigma in texels at LEARN_SIZE, scaled with the size): a
 #                               PCA of a few dozen textures puts noise into its modes' fine detail, which each frame's
 #                               coefficients would paint onto the face and the picture would pay for (franck 30 s,
 #                               96^2, 2 modes, AVIF 60: 3340 -> 2878 B and 28.08 -> 28.13 dB; sigma 1.2: 2524 B, 28.06)
+MODE_SCALES = (1, 2, 3)       # candidate mode scales: the modes sent at the model's size or 2 or 3 times smaller
+MIN_MODE_TILE = 32            # ... but no smaller than this. Modes are smoother than the mean: franck 30 s, from 8 s
+#                               on, AVIF 70: 2 modes at 96^2, 3634 B, 28.16 dB; 4 modes at 48^2 beside a 96^2 mean,
+#                               3329 B, 28.35 dB; at 32^2, 2856 B, 28.24 dB
 HYSTERESIS = 2.0              # the coefficients' noise gate, in steps (as the parameters')
 COEFFICIENTS = Quantiser([QuantiserEntry(1.0, APPEARANCE_LIMIT)] * MAX_APPEARANCE_MODES)   # info's rows for them
 
@@ -77,11 +82,12 @@ class AppearanceChoice:
 
     size: int
     n_modes: int
+    mode_scale: int               # the modes are sent this many times smaller than the mean
     quality: int                  # the picture's (its codec's scale)
     gain_db: float                # over what was drawn (texture or model in force), on frames the training left out
     rate_bps: float               # estimated: the models sent, this one's picture included, amortised over the
     #                               call (at least AMORTISE_S), plus the coefficients
-    candidates: tuple             # (size, modes, quality, gain dB, rate bit/s) of every candidate measured
+    candidates: tuple             # (size, modes, mode scale, quality, gain dB, rate bit/s) of every candidate measured
 
 
 @dataclass(frozen=True)
@@ -268,13 +274,14 @@ class Learning:
         return AppearanceModel(fill(mean), np.stack([smooth(fill(m)) for m in modes]) if len(modes)
                                else np.zeros((0, size, size, 3), np.float32), self.convention)
 
-    def _coded(self, model: AppearanceModel, quality: int) -> tuple[AppearanceMessage, AppearanceModel]:
-        """`model` as its message (picture at `quality`; epoch, number and first frame 0) and as the decoder will
-        decode it."""
-        gains = np.float32(model.gains())
-        message = encode_appearance(model.picture(gains), 0, 0, 0, gains, codec=self.codec, quality=quality,
-                                    convention=self.convention)
-        return message, AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention)
+    def _coded(self, model: AppearanceModel, quality: int, scale: int) -> tuple[AppearanceMessage, AppearanceModel]:
+        """`model` as its message (picture at `quality`, modes `scale` times smaller; epoch, number and first frame
+        0) and as the decoder will decode it."""
+        gains = np.float32(model.gains(scale))
+        message = encode_appearance(model.picture(gains, scale), 0, 0, 0, gains, codec=self.codec, quality=quality,
+                                    convention=self.convention, mode_scale=scale)
+        decoded = AppearanceModel.from_picture(decode_texture(message), message.gains, self.convention, scale)
+        return message, decoded
 
     def choose(self, current, measure, train, measured) -> AppearanceChoice:
         """The rate-distortion choice against what is drawn now (`current`: the one-time texture, decoded, or the
@@ -293,33 +300,34 @@ class Learning:
         middle = qualities[len(qualities) // 2]
         models, candidates = {}, []
 
-        def measured_candidate(size, k, quality):
+        def measured_candidate(size, k, scale, quality):
             sub = AppearanceModel(models[size].mean, models[size].modes[:k], self.convention)
-            message, decoded = self._coded(sub, quality)
+            message, decoded = self._coded(sub, quality, scale)
             coeffs = np.stack([decoded.coefficients(_resized(t, size)) for _, _, t in measured])
             mse = np.mean([measure(decoded.texture(np.round(c)), f, p) for (f, p, _), c in zip(measured, coeffs)])
             gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
             bits = _entropy_bits(_gated(coeffs)) * k if k else 0.0
             rate = 8.0 * (self.models_bytes + len(encode_packet(message).data)) / max(AMORTISE_S, self.elapsed_s)
-            candidates.append((size, k, quality, round(float(gain), 3), round(float(rate + bits * self.fps), 1)))
+            candidates.append((size, k, scale, quality, round(float(gain), 3), round(float(rate + bits * self.fps), 1)))
 
-        # greedy, as the tracker's search: each size and number of modes at the middle quality, then the other
-        # qualities for the best of them that fits the budget
+        # greedy, as the tracker's search: each size, number of modes and mode scale at the middle quality, then
+        # the other qualities for the best of them that fits the budget
         for size in SIZES:
             models[size] = self._model(size, train, self.max_modes)
             for k in counts:
-                if k <= models[size].n_modes:
-                    measured_candidate(size, k, middle)
-        fits = [c for c in candidates if c[4] <= self.budget_bps]
+                for scale in (MODE_SCALES if k else (1,)):
+                    if k <= models[size].n_modes and size % scale == 0 and size // scale >= MIN_MODE_TILE:
+                        measured_candidate(size, k, scale, middle)
+        fits = [c for c in candidates if c[5] <= self.budget_bps]
         if fits:
-            size, k = max(fits, key=lambda c: (c[3], -c[4]))[:2]
+            size, k, scale = max(fits, key=lambda c: (c[4], -c[5]))[:3]
             for quality in qualities:
                 if quality != middle:
-                    measured_candidate(size, k, quality)
-        fits = [c for c in candidates if c[4] <= self.budget_bps and c[3] >= MIN_GAIN_DB]
+                    measured_candidate(size, k, scale, quality)
+        fits = [c for c in candidates if c[5] <= self.budget_bps and c[4] >= MIN_GAIN_DB]
         if not fits:
-            return AppearanceChoice(0, 0, 0, 0.0, 0.0, tuple(candidates))
-        return AppearanceChoice(*max(fits, key=lambda c: (c[3], -c[4])), tuple(candidates))
+            return AppearanceChoice(0, 0, 0, 0, 0.0, 0.0, tuple(candidates))
+        return AppearanceChoice(*max(fits, key=lambda c: (c[4], -c[5])), tuple(candidates))
 
     def run(self, current, measure) -> tuple[LearnedModel | None, AppearanceChoice]:
         """(the chosen model, learnt from the whole sample and compressed - None when no candidate beats what is
@@ -330,7 +338,8 @@ class Learning:
                              [(f, p, fill_around(v, mask)) for f, p, v in self.measured])
         if not choice.size:
             return None, choice
-        message, decoded = self._coded(self._model(choice.size, textures, choice.n_modes), choice.quality)
+        message, decoded = self._coded(self._model(choice.size, textures, choice.n_modes), choice.quality,
+                                       choice.mode_scale)
         return LearnedModel(message, decoded, choice), choice
 
 

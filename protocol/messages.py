@@ -61,6 +61,7 @@ MAX_SCENE_PARAM = 1e6                 # |p| of a scene's capture parameters (the
 MAX_AUS = 65
 MAX_SHAPE_UNITS = 64
 MAX_APPEARANCE_MODES = 16             # appearance coefficients a frame may carry
+MAX_MODE_SCALE = 4                    # an appearance model's modes are sent at most 4 x smaller than its mean
 SCENE_MOTION_NAMES = ("head_ring_dx", "head_ring_dy", "outer_ring_dx", "outer_ring_dy")   # pixels (common.scene)
 MAX_GAIN = 1000.0                     # an appearance mode's gain (pixel value of one unit of its tile)
 MAX_FPS = 1000.0
@@ -367,8 +368,10 @@ class SceneMessage:
 @dataclass(frozen=True)
 class AppearanceMessage:
     """The person's appearance model (`mbvp/<session>/appearance`; common.appearance, the PCA texture model of
-    Eq. 1): one compressed picture of width x height tiles side by side, the mean texture then K modes, each mode
-    stored as 128 + mode / gain_k, in standard texture space of `convention`. From frame `first_seq` on, each
+    Eq. 1): one compressed picture, in standard texture space of `convention`: the mean texture (width x height),
+    then blocks of that size side by side, each of mode_scale x mode_scale mode tiles (width / mode_scale x
+    height / mode_scale, row by row; unused ones 128), each mode stored as 128 + mode / gain_k at that size and
+    drawn upsampled (common.appearance). From frame `first_seq` on, each
     frame's first K appearance coefficients (info `appearance_modes`, after the parameters) weigh the modes and
     the texture they make is drawn instead of the one-time texture; the others are 0. `number` counts the
     epoch's models (0 first): a decoder keeps the newest. A model of size (0, 0) (no picture, K = 0) withdraws
@@ -384,10 +387,13 @@ class AppearanceMessage:
     gains: tuple                      # K float32 values, positive
     data: bytes = b""
     convention: int = int(CURRENT_CONVENTION)
+    mode_scale: int = 1               # the modes' tiles are this many times smaller than the mean (1 ... 4)
 
     def __post_init__(self):
         _set_u(self, "epoch", 32, "epoch")
         _set_u(self, "number", 16, "appearance number")
+        _set_u(self, "mode_scale", 8, "appearance mode scale")
+        _need(1 <= self.mode_scale <= MAX_MODE_SCALE, f"appearance mode scale {self.mode_scale} (1 ... {MAX_MODE_SCALE})")
         _set_u(self, "first_seq", 32, "appearance's first frame")
         _set_u(self, "convention", 8, "texture convention")
         _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention}")
@@ -399,10 +405,12 @@ class AppearanceMessage:
         object.__setattr__(self, "width", w)
         object.__setattr__(self, "height", h)
         if self.withdrawn:
-            _need(self.codec == 0 and not gains and self.data == b"",
-                  "an appearance of size 0x0 (a withdrawal) carries no codec, modes or picture")
+            _need(self.codec == 0 and not gains and self.data == b"" and self.mode_scale == 1,
+                  "an appearance of size 0x0 (a withdrawal) carries no codec, modes, mode scale or picture")
             return
         _need(self.codec in CODEC_NAMES, f"unknown appearance codec {self.codec}")
+        _need(w % self.mode_scale == 0 and h % self.mode_scale == 0,
+              f"an appearance of {w}x{h} does not split into mode tiles {self.mode_scale} times smaller")
         _picture_size(self.picture_size, "appearance picture", False)
         _set_image_data(self, "appearance")
 
@@ -417,8 +425,8 @@ class AppearanceMessage:
 
     @property
     def picture_size(self) -> tuple[int, int]:
-        """(w, h) of the compressed picture: K + 1 tiles side by side."""
-        return self.width * (self.n_modes + 1), self.height
+        """(w, h) of the compressed picture: the mean and ceil(K / mode_scale^2) blocks of modes side by side."""
+        return self.width * (1 + -(-self.n_modes // self.mode_scale ** 2)), self.height
 
 
 @dataclass(frozen=True)
@@ -649,20 +657,22 @@ def _decode_scene(payload: bytes) -> SceneMessage:
     return SceneMessage(epoch, number, codec, w, h, tuple(params.tolist()), r.rest(), first_seq, key)
 
 
-_APPEARANCE_HEAD = struct.Struct("<IHIBBHHB")   # epoch, number, first frame, convention, codec, width, height, K
+_APPEARANCE_HEAD = struct.Struct("<IHIBBHHBB")  # epoch, number, first frame, convention, codec, width, height, K,
+#                                                 mode scale
 
 
 def _encode_appearance(m: AppearanceMessage) -> bytes:
     return (_APPEARANCE_HEAD.pack(m.epoch, m.number, m.first_seq, m.convention, m.codec, m.width, m.height,
-                                  m.n_modes) + np.asarray(m.gains, "<f4").tobytes() + m.data)
+                                  m.n_modes, m.mode_scale) + np.asarray(m.gains, "<f4").tobytes() + m.data)
 
 
 def _decode_appearance(payload: bytes) -> AppearanceMessage:
     r = _Reader(payload, "appearance")
-    epoch, number, first_seq, convention, codec, w, h, k = r.unpack("IHIBBHHB")
+    epoch, number, first_seq, convention, codec, w, h, k, scale = r.unpack("IHIBBHHBB")
     _need(k <= MAX_APPEARANCE_MODES, f"appearance of {k} modes (at most {MAX_APPEARANCE_MODES})")
     gains = np.frombuffer(r.take(4 * k), "<f4").astype(np.float64)
-    return AppearanceMessage(epoch, number, first_seq, codec, w, h, tuple(gains.tolist()), r.rest(), convention)
+    return AppearanceMessage(epoch, number, first_seq, codec, w, h, tuple(gains.tolist()), r.rest(), convention,
+                             scale)
 
 
 _CODECS = {

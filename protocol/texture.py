@@ -194,17 +194,17 @@ def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str | 
 
 def encode_appearance(picture: np.ndarray, epoch: int, number: int, first_seq: int, gains, codec: str = "webp",
                       quality: int | None = None, mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
-                      max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION) -> AppearanceMessage:
-    """An AppearanceMessage of `picture` (common.appearance.AppearanceModel.picture: the mean and len(gains)
-    modes side by side) in force from frame `first_seq` on; the quality is chosen over `mask` (the picture's face
-    pixels) unless `quality` is given."""
+                      max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION, mode_scale: int = 1) -> AppearanceMessage:
+    """An AppearanceMessage of `picture` (common.appearance.AppearanceModel.picture: the mean, then len(gains)
+    modes in blocks of mode_scale x mode_scale tiles) in force from frame `first_seq` on; the quality is chosen
+    over `mask` (the picture's face pixels) unless `quality` is given."""
     h, w = np.shape(picture)[:2]
-    k = len(gains)
-    if w % (k + 1):
-        raise ValueError(f"an appearance picture {w} wide does not hold {k + 1} tiles")
+    tiles = 1 + -(-len(gains) // int(mode_scale) ** 2)
+    if w % tiles:
+        raise ValueError(f"an appearance picture {w} wide does not hold {tiles} tiles")
     codec_id, data = compress_picture(picture, codec, quality, mask, target_psnr, max_bytes, "appearance")
-    return AppearanceMessage(int(epoch), int(number), int(first_seq), codec_id, w // (k + 1), h,
-                             tuple(float(g) for g in gains), data, int(convention))
+    return AppearanceMessage(int(epoch), int(number), int(first_seq), codec_id, w // tiles, h,
+                             tuple(float(g) for g in gains), data, int(convention), int(mode_scale))
 
 
 # ---- bomb-proof decoding ------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 chosen by measured rate-distortion, sent once, its coefficients coded with every frame; the decoder draws exactly
 what the encoder's analysis-by-synthesis measured, and the face it shows follows what the one-time texture cannot
 (here a light that brightens and dims)."""
+import cv2
 import numpy as np
 import pytest
 
@@ -9,8 +10,8 @@ from common.appearance import AppearanceModel
 from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
-from encoder.appearance_capture import (LEARN_AT_S, PICTURE_QUALITIES, RELEARN_EVERY_S, SIZES, AppearanceLearner,
-                                       _pca)
+from encoder.appearance_capture import (LEARN_AT_S, MIN_MODE_TILE, MODE_SCALES, PICTURE_QUALITIES, RELEARN_EVERY_S, SIZES,
+                                       AppearanceLearner, _pca)
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
@@ -80,17 +81,36 @@ def test_every_candidate_is_measured_coded_at_each_picture_quality(flicker):
     codec = CODEC_NAMES[model.codec]
     c = enc.appearance_choice
     assert codec == enc._learner.codec and c.quality in PICTURE_QUALITIES[codec]
-    assert (c.size, c.n_modes) == (model.width, model.n_modes)
+    assert (c.size, c.n_modes, c.mode_scale) == (model.width, model.n_modes, model.mode_scale)
     qualities = PICTURE_QUALITIES[codec]
     tried = {}
-    for size, k, quality, gain, rate in c.candidates:
-        tried.setdefault((size, k), []).append((quality, rate))
-    # every size and number of modes at the middle quality, every quality for the best of them
-    assert {s for s, _ in tried} == set(SIZES)
-    assert all([q for q, _ in v] == [qualities[len(qualities) // 2]] for key, v in tried.items() if key != (c.size, c.n_modes))
-    finest = sorted(tried[c.size, c.n_modes])
-    assert [q for q, _ in finest] == sorted(qualities)
-    assert finest[-1][1] > finest[0][1]          # each quality's picture coded: the finer costs more
+    for size, k, scale, quality, gain, rate in c.candidates:
+        tried.setdefault((size, k, scale), []).append((quality, rate))
+    # every size, number of modes and mode scale (tiles of at least MIN_MODE_TILE) at the middle quality
+    assert {key[0] for key in tried} == set(SIZES)
+    assert {key for key in tried if key[1]} == {(size, k, scale) for size in SIZES for k in (2, 4) for scale in MODE_SCALES
+                                                if size % scale == 0 and size // scale >= MIN_MODE_TILE}
+    assert all([q for q, _ in v] == [qualities[len(qualities) // 2]] for key, v in tried.items()
+               if key != (c.size, c.n_modes, c.mode_scale))
+    # ... and every quality for the best of them, each picture coded: the finer costs more
+    finest = sorted(tried[c.size, c.n_modes, c.mode_scale])
+    assert [q for q, _ in finest] == sorted(qualities) and finest[-1][1] > finest[0][1]
+
+
+def test_modes_sent_smaller_come_back_at_the_mean_size_as_the_decoder_upsamples_them():
+    rng = np.random.default_rng(2)
+    mean = rng.uniform(60, 200, (24, 24, 3)).astype(np.float32)
+    modes = np.stack([cv2.resize(rng.normal(0, 3.0, (4, 4, 3)).astype(np.float32), (24, 24),
+                                 interpolation=cv2.INTER_LINEAR) for _ in range(5)])      # smooth modes
+    model = AppearanceModel(mean, modes)
+    picture = model.picture(scale=2)                  # the mean, then 2 blocks of 2 x 2 tiles of 12 x 12
+    assert picture.shape == (24, 72, 3) and np.all(picture[12:, 48:60] == 128) and np.all(picture[:, 60:] == 128)
+    back = AppearanceModel.from_picture(picture, model.gains(2), scale=2)
+    assert back.modes.shape == modes.shape and np.array_equal(back.mean, np.rint(mean))
+    err = np.abs(back.modes - modes)[:, 2:-2, 2:-2].max()       # smooth modes survive the round trip
+    assert err < 0.15 * np.abs(modes).max(), err
+    with pytest.raises(ValueError):
+        AppearanceModel.from_picture(picture[:, :70], model.gains(2), scale=2)     # not 3 tiles wide
 
 
 def test_a_model_learnt_in_the_background_is_drawn_exactly_as_measured(flicker):

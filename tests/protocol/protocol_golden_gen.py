@@ -105,7 +105,8 @@ def info_fields(m: InfoMessage) -> dict:
 
 def appearance_fields(m: AppearanceMessage) -> dict:
     return {"epoch": m.epoch, "number": m.number, "first_seq": m.first_seq, "convention": m.convention,
-            "codec": m.codec, "width": m.width, "height": m.height, "gains": list(m.gains), "data_hex": m.data.hex()}
+            "codec": m.codec, "width": m.width, "height": m.height, "gains": list(m.gains), "mode_scale": m.mode_scale,
+            "data_hex": m.data.hex()}
 
 
 def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
@@ -179,6 +180,13 @@ def main():
     tiles_jpeg = cv2.imencode(".jpg", tiles, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
     appearance = AppearanceMessage(info24.epoch, 0, 120, CODEC_JPEG, 8, 8, (0.25,), tiles_jpeg, 2)
     withdrawal = AppearanceMessage(info24.epoch, 1, 600, 0, 0, 0, ())
+    scaled_tiles = np.full((8, 16, 3), 128, np.uint8)   # a mean, then 3 modes of 4 x 4 in a block of 2 x 2 (one unused)
+    scaled_tiles[:, :8] = (90, 120, 200)
+    scaled_tiles[0:4, 8:12] = 160
+    scaled_tiles[0:4, 12:16] = 100
+    scaled_tiles[4:8, 8:12] = (140, 128, 116)
+    scaled_jpeg = cv2.imencode(".jpg", scaled_tiles, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    scaled = AppearanceMessage(info24.epoch, 2, 720, CODEC_JPEG, 8, 8, (0.5, 0.25, 0.125), scaled_jpeg, 2, 2)
     stats = StatsMessage(seq=24, frames=25, measured=23, lost=2, reinitialised=1, refreshed=0, psnr_mean_db=34.56,
                          psnr_min_db=29.1, ssim_mean=0.9375, encoder_ms_p50=3.25, encoder_ms_max=12.5,
                          iterations_mean=4.2).signed(info.epoch)
@@ -208,6 +216,7 @@ def main():
                                     "data_hex": m.data.hex(), "first_seq": m.first_seq}} for m in chain_scenes],
         "appearance": {"hex": encode_message(appearance).hex(), "fields": appearance_fields(appearance)},
         "appearance_withdrawn": {"hex": encode_message(withdrawal).hex(), "fields": appearance_fields(withdrawal)},
+        "appearance_scaled": {"hex": encode_message(scaled).hex(), "fields": appearance_fields(scaled)},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),

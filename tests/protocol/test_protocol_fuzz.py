@@ -111,12 +111,17 @@ def valid_messages(info, streams):
     other = make_info(aus=(), shape_names=("head_height",), shape=(0.25,))
     scene = encode_scene(tex, 77, 2, np.linspace(-0.5, 0.5, info.n_params), quality=60)
     with_appearance = make_info(appearance_modes=3)
-    appearance = [appearance_message(), AppearanceMessage(77, 3, 40, 0, 0, 0, ())]
+    appearance = [appearance_message(), appearance_message(mode_scale=2), AppearanceMessage(77, 3, 40, 0, 0, 0, ())]
     return textures, [info, other, with_appearance] + textures + [scene] + appearance + frames + [report]
 
 
-def appearance_message() -> AppearanceMessage:
-    """A 16x16 appearance model of 2 modes (a 48x16 picture)."""
+def appearance_message(mode_scale: int = 1) -> AppearanceMessage:
+    """A 16x16 appearance model of 2 modes (a 48x16 picture; with mode_scale 2, of 3 modes of 8x8: 32x16)."""
+    if mode_scale == 2:
+        picture = np.full((16, 32, 3), 128, np.uint8)
+        picture[:, :16] = (190, 140, 110)
+        picture[2:6, 18:22] = (150, 130, 120)
+        return encode_appearance(picture, 77, 1, 30, (0.5, 0.25, 0.75), quality=70, mode_scale=2)
     picture = np.full((16, 48, 3), 128, np.uint8)
     picture[:, :16] = (190, 140, 110)
     picture[4:12, 20:28] = (150, 130, 120)

@@ -7,6 +7,8 @@ import os
 import numpy as np
 import pytest
 
+from common.appearance import AppearanceModel
+
 from protocol import (VERSION, AppearanceMessage, FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder,
                       ProtocolError, SceneMessage, StatsMessage, TextureMessage, check_info, decode_message,
                       encode_message)
@@ -89,16 +91,21 @@ def test_scene_chain_both_ways(golden):
     assert first[12, 4, 2] < 100 < second[12, 4, 2]          # the refresh's blue square, not in the key
 
 
-@pytest.mark.parametrize("name", ["appearance", "appearance_withdrawn"])
+@pytest.mark.parametrize("name", ["appearance", "appearance_withdrawn", "appearance_scaled"])
 def test_appearance_both_ways(golden, name):
     g, f = golden[name], golden[name]["fields"]
     msg = AppearanceMessage(f["epoch"], f["number"], f["first_seq"], f["codec"], f["width"], f["height"],
-                            tuple(f["gains"]), bytes.fromhex(f["data_hex"]), f["convention"])
+                            tuple(f["gains"]), bytes.fromhex(f["data_hex"]), f["convention"], f["mode_scale"])
     assert encode_message(msg).hex() == g["hex"]
     back = decode_message(bytes.fromhex(g["hex"]))
     assert back == msg
     if name == "appearance":
         assert back.picture_size == (16, 8) and decode_texture(back).shape == (8, 16, 3)
+    elif name == "appearance_scaled":          # 3 modes of 4 x 4 in one block of 2 x 2 beside the 8 x 8 mean
+        assert back.mode_scale == 2 and back.picture_size == (16, 8)
+        model = AppearanceModel.from_picture(decode_texture(back), back.gains, back.convention, back.mode_scale)
+        assert model.modes.shape == (3, 8, 8, 3)
+        assert model.modes[0].mean() > 10 and model.modes[1].mean() < -2 and abs(model.modes[2].mean()) < 1.5
     else:
         assert back.withdrawn and back.n_modes == 0
 

@@ -10,12 +10,13 @@ import pytest
 from common.candide import default_model
 from common.cli import InputError
 from common.params import PAPER_AUS
-from protocol import (FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
+from protocol import (AppearanceMessage, FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
                       decode_message, encode_message, message_type, session_keys)
 from protocol.keys import MessageKind, SessionNameError
 from protocol.messages import (CODEC_JPEG, CODEC_WEBP, HEADER, MAX_CODED_BYTES, MAX_TEXTURE_PIXELS, OVERHEAD,
                                TYPE_INFO, TYPE_TEXTURE, crc8, crc16, new_epoch)
 from protocol.quantiser import Quantiser
+from protocol.texture import encode_appearance
 from protocol_material import reseal
 
 EPOCH = 0xDEADBEEF
@@ -400,3 +401,20 @@ def test_scene_motion_values_follow_the_appearance_coefficients():
             InfoMessage.create(["jaw_drop"], (320, 240), 25.0, scene_motion=bad)
     with pytest.raises(ProtocolError, match="scene motion values"):
         decode_message(_info_payload_edit(InfoMessage.create(["jaw_drop"], (320, 240), 25.0), 36, b"\x03"))
+
+
+def test_an_appearance_model_s_mode_scale_must_fit_its_tiles():
+    data = encode_appearance(np.full((16, 32, 3), 128, np.uint8), 7, 0, 1, (0.5, 0.5, 0.5), codec="jpeg", quality=90,
+                             mode_scale=2).data
+    ok = AppearanceMessage(7, 0, 1, CODEC_JPEG, 16, 16, (0.5, 0.5, 0.5), data, mode_scale=2)
+    assert ok.picture_size == (32, 16) and decode_message(encode_message(ok)) == ok
+    assert AppearanceMessage(7, 0, 1, CODEC_JPEG, 16, 16, (0.5,) * 5, data, mode_scale=2).picture_size == (48, 16)
+    for scale, w, match in ((0, 16, "mode scale 0"), (5, 20, "mode scale 5"), (3, 16, "3 times smaller")):
+        with pytest.raises(ProtocolError, match=match):
+            AppearanceMessage(7, 0, 1, CODEC_JPEG, w, 16, (0.5, 0.5, 0.5), data, mode_scale=scale)
+    with pytest.raises(ProtocolError, match="withdrawal"):
+        AppearanceMessage(7, 0, 1, 0, 0, 0, (), mode_scale=2)
+    raw = bytearray(encode_message(ok))
+    raw[HEADER.size + 17] = 9                        # the mode scale byte, after the K byte
+    with pytest.raises(ProtocolError, match="mode scale 9"):
+        decode_message(reseal(bytes(raw)))
