@@ -134,6 +134,7 @@ class Epoch:
         self.scene = None              # the latest SceneArrived
         self.scenes = SceneDecoder()   # its scenes decoded in the order they are predicted in
         self.appearance = None         # the latest AppearanceArrived
+        self.missing = None            # what the last stats announced that had not come (Receiver._announced)
         self.last_params = None
         self.last_time = (0, info.first_capture_ns)    # (seq, capture ns) of the last frame whose time is known
 
@@ -334,6 +335,26 @@ class Receiver:
         self.stats.append(msg)
         if len(self.stats) > 1024:
             del self.stats[:512]
+        self._announced(msg)
+
+    def _announced(self, msg: StatsMessage) -> None:
+        """On a datagram link a scene or appearance message can be lost with nothing after it to show the gap (a
+        refresh is noticed by the next one): the encoder's reports then announce the latest of each it sent. One
+        that has not come, announced by two reports running (not merely one still in flight: a report follows
+        its frames, not the setup), has the setup asked for again."""
+        e = self.epoch
+        missing = []
+        if msg.scene is not None and (e.scenes.current is None or _older(e.scenes.current, msg.scene)):
+            missing.append(f"scene {msg.scene}")
+        if msg.appearance is not None and (e.appearance is None or _older(e.appearance.number, msg.appearance)):
+            missing.append(f"appearance {msg.appearance}")
+        missing = tuple(missing) or None
+        if missing is not None and missing == e.missing:
+            log.info("the encoder announces %s, which has not come: asking for the setup", " and ".join(missing))
+            self.report.setup_missing += 1
+            self._out.append(SetupNeeded(urgent=False))
+            missing = None                              # asked: two more reports before asking again
+        e.missing = missing
 
     def _on_frames(self, msg: FramesMessage, d: Delivery) -> None:
         if self.epoch is None:

@@ -38,6 +38,7 @@ class DecoderReport:
         self.frames_drawn_before_texture = 0   # held TEXTURE_WAIT_S for the epoch's texture, then drawn without it
         self.scenes = 0                   # scene images received (the first of each epoch and its refreshes)
         self.scenes_waiting = 0           # scenes that came before a scene they are predicted from (asked again)
+        self.setup_missing = 0            # scenes or appearance models the encoder announced that had not come (asked)
         self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
         self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
         self.setup_bytes = 0              # info + texture messages accepted
@@ -113,6 +114,7 @@ class DecoderReport:
             "frames_drawn_before_texture": self.frames_drawn_before_texture,
             "scenes": self.scenes,
             "scenes_waiting": self.scenes_waiting,
+            "setup_missing": self.setup_missing,
             "fps": finite(fps),
             "bitrate_bps": finite(8.0 * self.coded_bytes / duration) if duration > 0 else 0.0,
             "wire_bitrate_bps": finite(8.0 * self.wire_bytes / duration) if duration > 0 else 0.0,

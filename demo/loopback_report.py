@@ -39,8 +39,8 @@ def _appearance_line(choice) -> str:
     if choice.get("mode_scale", 1) > 1 and choice["modes"]:
         side = choice["size"] // choice["mode_scale"]
         quality = f" (the modes at {side}x{side}){quality}"
-    return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}{quality}: +{choice['gain_db']:.2f} dB measured on "
-            f"the learning frames, ~{choice['rate_bps']:.0f} bit/s")
+    return (f"{choice['modes']} modes at {choice['size']}x{choice['size']}{quality}: +{choice['gain_db']:.2f} dB "
+            f"measured on the learning frames, ~{choice['rate_bps']:.0f} bit/s")
 
 
 REPORT_KEYS = ("frames_sent", "frames_received", "frames_lost", "fps", "bitrate_bps", "wire_bitrate_bps",

@@ -18,8 +18,8 @@ or the model in force; the gain in dB), drawn by the analysis-by-synthesis itsel
 models sent before, amortised over the call (at least AMORTISE_S), plus the coefficients' bits per frame (their
 empirical entropy after the noise gate). The search is greedy: every size and number of modes at the codec's middle
 quality, then its other qualities for the best of those within the budget. The largest gain within the budget
-wins, if it passes MIN_GAIN_DB (a margin); the model sent is then learnt from the whole sample. Learning from a sample of the whole call
-is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2 learnt from the first
+wins, if it passes MIN_GAIN_DB (a margin); the model sent is then learnt from the whole sample. Learning from a
+sample of the whole call is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2 learnt from the first
 4 s gains 0.6 dB over the one-time texture, one learnt from the first 20 s 2.0 dB (no scene, the outline).
 """
 from __future__ import annotations

@@ -87,6 +87,8 @@ class EncoderConfig:
     live: bool = False                   # a camera: frames before the first face are dropped, not held
     bundle: int = 1                      # frames per frames message (K - 1 frame periods of added latency)
     stats: StatsEvery = StatsEvery.SECOND
+    announce_setup: bool = False         # each stats message names the latest scene and appearance message sent, so
+    #                                      that a decoder notices one it lost (`encoder send` on a datagram link)
     scene_motion: bool = False           # each frame carries the scene's motion (encoder.scene_motion), with a
     #                                      scene (franck: +0.5-0.7 dB outside the face at the same refreshes, but
     #                                      under the refresh policy a wash at equal bits: off by default)
@@ -284,11 +286,19 @@ class Encoder:
         n = every[self.config.stats]
         while n and self._stats_rows and (len(self._stats_rows) >= n or self._finished):
             rows, self._stats_rows = self._stats_rows[:n], self._stats_rows[n:]
-            stats = StatsMessage.of([r[:7] for r in rows], refreshed=sum(r[7] for r in rows))
+            stats = StatsMessage.of([r[:7] for r in rows], refreshed=sum(r[7] for r in rows), **self._announced())
             out.packets.append(encode_packet(stats.signed(self.info.epoch)))
             if out.frames:
                 out.frames[-1].stats_bytes += len(out.packets[-1].data)
         return out
+
+    def _announced(self) -> dict:
+        """What a stats message announces (config.announce_setup): the numbers of the latest scene and appearance
+        message sent, those sent at all."""
+        if not self.config.announce_setup:
+            return {}
+        return {"scene": self.scene.message.number if self.scene is not None else None,
+                "appearance": (self._appearance_number - 1) & 0xFFFF if self.appearance_sent else None}
 
     def process(self, frame: np.ndarray | None, capture_ns: int | None = None) -> EncoderOutput:
         """`encode` then `analyse`: every packet of this frame in order (for offline use)."""

@@ -78,8 +78,8 @@ class SendRecord:
         extra["appearance_bytes"] = np.int64(encoder.appearance_bytes)
         if encoder.appearance_choice is not None:
             c = encoder.appearance_choice
-            extra["appearance_choice"] = np.array(json.dumps({"size": c.size, "modes": c.n_modes, "mode_scale": c.mode_scale,
-                                                              "quality": c.quality,
+            extra["appearance_choice"] = np.array(json.dumps({"size": c.size, "modes": c.n_modes,
+                                                              "mode_scale": c.mode_scale, "quality": c.quality,
                                                               "gain_db": c.gain_db,
                                                               "rate_bps": c.rate_bps,
                                                               "candidates": [list(x) for x in c.candidates]}))

@@ -144,7 +144,7 @@ def frames_of(source, replay):
     return itertools.islice(source.timed(), len(replay) if replay is not None else None)
 
 
-def make_encoder(args, source, replay) -> Encoder:
+def make_encoder(args, source, replay, datagram: bool = False) -> Encoder:
     size = tuple(source.size if source is not None else replay.image_size)
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     tracker = TrackerConfig(au_names=parse_aus(args.aus)) if args.enrol_seconds is None else \
@@ -156,7 +156,7 @@ def make_encoder(args, source, replay) -> Encoder:
                            appearance_budget_bps=args.appearance_budget, scene_motion=args.scene_motion,
                            step_scale=args.step_scale, picture_codec=args.picture_codec,
                            scene_codec=args.scene_codec,
-                           align=not args.no_align)
+                           align=not args.no_align, announce_setup=datagram)
     init = load_initial_fit(args.init_from, size) if args.init_from and replay is None else None
     return Encoder(size, fps, config, init=init, replay=replay)
 
@@ -261,7 +261,7 @@ def main(argv=None) -> int:
     stop_on_signals(stop)
     saver = ahead = None
     try:
-        encoder = make_encoder(args, source, replay)
+        encoder = make_encoder(args, source, replay, datagram_link(config))
         live = source is not None and source.live
         saver = SourceRecorder(args.save_source, encoder.frame_size) if args.save_source else None
         record = SendRecord() if args.record else None

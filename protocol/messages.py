@@ -40,6 +40,9 @@ TYPE_NAMES = {TYPE_INFO: "info", TYPE_TEXTURE: "texture", TYPE_SCENE: "scene", T
 # compact messages (frames, stats): the first byte has bit 7 set (an envelope starts with "M", 0x4D)
 COMPACT = 0x80
 COMPACT_STATS = 0x40          # bit 6: a stats message (else frames)
+STATS_SCENE = 0x20            # a stats head's bit 5: it announces the scene in force (u16 after the fixed part)
+STATS_APPEARANCE = 0x10       # ... bit 4: the appearance message in force (u16, after the scene's)
+STATS_RESERVED = 0x0F         # ... bits 3 ... 0: reserved, 0
 FRAMES_BUNDLE = 0x20          # frames, bit 5: a bundle (a count byte follows)
 SEQ_BITS = 5                  # frames, bits 4..0: the first frame's sequence number mod 32
 SEQ_MOD = 1 << SEQ_BITS
@@ -393,7 +396,8 @@ class AppearanceMessage:
         _set_u(self, "epoch", 32, "epoch")
         _set_u(self, "number", 16, "appearance number")
         _set_u(self, "mode_scale", 8, "appearance mode scale")
-        _need(1 <= self.mode_scale <= MAX_MODE_SCALE, f"appearance mode scale {self.mode_scale} (1 ... {MAX_MODE_SCALE})")
+        _need(1 <= self.mode_scale <= MAX_MODE_SCALE,
+              f"appearance mode scale {self.mode_scale} (1 ... {MAX_MODE_SCALE})")
         _set_u(self, "first_seq", 32, "appearance's first frame")
         _set_u(self, "convention", 8, "texture convention")
         _need(self.convention in TEXTURE_CONVENTIONS, f"unknown texture convention {self.convention}")
@@ -494,6 +498,8 @@ class StatsMessage:
     encoder_ms_max: float
     iterations_mean: float            # AAM iterations per tracked frame: 0.01 units
     check: int = 0                    # CRC-16 keyed by the epoch (`signed`, `matches`)
+    scene: int | None = None          # the number of the latest scene sent, when announced (on datagram links)
+    appearance: int | None = None     # ... of the latest appearance message sent (a model or a withdrawal)
 
     def __post_init__(self):
         _set_u(self, "seq", 32, "sequence number")
@@ -505,6 +511,9 @@ class StatsMessage:
             v = _finite(getattr(self, name), f"stats {name}", -math.inf, math.inf)
             object.__setattr__(self, name, round(min(max(v, lo), hi) / unit) * unit)
         _set_u(self, "check", 16, "stats check")
+        for name in ("scene", "appearance"):
+            if getattr(self, name) is not None:
+                _set_u(self, name, 16, f"stats {name} number")
 
     def signed(self, epoch: int) -> "StatsMessage":
         """This report with its check for encoder `epoch`."""
@@ -515,9 +524,11 @@ class StatsMessage:
         return crc16(_check_prefix(epoch, self.seq) + _stats_body(self)) == self.check
 
     @classmethod
-    def of(cls, reports, refreshed: int = 0) -> "StatsMessage":
+    def of(cls, reports, refreshed: int = 0, scene: int | None = None,
+           appearance: int | None = None) -> "StatsMessage":
         """Aggregate per-frame figures: `reports` is a non-empty sequence of (seq, psnr_db or None, ssim,
-        encoder_ms, iterations, lost, reinitialised); PSNR is clipped to [0, 200] (identical images: inf)."""
+        encoder_ms, iterations, lost, reinitialised); PSNR is clipped to [0, 200] (identical images: inf);
+        `scene`, `appearance`: the numbers announced, or None."""
         rows = list(reports)
         measured = [(p, s) for _, p, s, _, _, lost, _ in rows if p is not None and not math.isnan(p) and p > 0]
         ms = sorted(r[3] for r in rows)
@@ -527,7 +538,8 @@ class StatsMessage:
                    sum(bool(r[6]) for r in rows), refreshed,
                    float(np.mean(psnr)) if psnr else 0.0, float(min(psnr)) if psnr else 0.0,
                    float(np.mean([s for _, s in measured])) if measured else 0.0,
-                   ms[(len(ms) - 1) // 2], ms[-1], float(np.mean(tracked)) if tracked else 0.0)
+                   ms[(len(ms) - 1) // 2], ms[-1], float(np.mean(tracked)) if tracked else 0.0,
+                   scene=scene, appearance=appearance)
 
 
 # (field, unit, lowest, highest) of the stats' fixed-point values: u16 on the wire (SSIM: i16)
@@ -721,9 +733,13 @@ _STATS_CHECK = struct.Struct("<H")
 
 
 def _stats_body(m: StatsMessage) -> bytes:
-    return _STATS.pack(COMPACT | COMPACT_STATS, m.seq, m.frames, m.measured, m.lost, m.reinitialised, m.refreshed,
+    head = COMPACT | COMPACT_STATS | (STATS_SCENE if m.scene is not None else 0) | \
+        (STATS_APPEARANCE if m.appearance is not None else 0)
+    announced = b"".join(struct.pack("<H", v) for v in (m.scene, m.appearance) if v is not None)
+    return _STATS.pack(head, m.seq, m.frames, m.measured, m.lost, m.reinitialised, m.refreshed,
                        round(m.psnr_mean_db * 100), round(m.psnr_min_db * 100), round(m.ssim_mean * 32767),
-                       round(m.encoder_ms_p50 * 100), round(m.encoder_ms_max * 100), round(m.iterations_mean * 100))
+                       round(m.encoder_ms_p50 * 100), round(m.encoder_ms_max * 100),
+                       round(m.iterations_mean * 100)) + announced
 
 
 def _encode_compact(msg) -> bytes:
@@ -736,16 +752,19 @@ def _encode_compact(msg) -> bytes:
 def _decode_compact(data: bytes):
     head = data[0]
     if head & COMPACT_STATS:
-        _need(len(data) == _STATS.size + _STATS_CHECK.size,
-              f"stats message of {len(data)} bytes (a stats message has {_STATS.size + _STATS_CHECK.size})")
-        _need(head == COMPACT | COMPACT_STATS, f"reserved bits set in the stats head 0x{head:02x}")
+        _need(not head & STATS_RESERVED, f"reserved bits set in the stats head 0x{head:02x}")
+        announced = [bool(head & STATS_SCENE), bool(head & STATS_APPEARANCE)]
+        size = _STATS.size + 2 * sum(announced) + _STATS_CHECK.size
+        _need(len(data) == size, f"stats message of {len(data)} bytes (this head's has {size})")
         f = _STATS.unpack_from(data)
-        (check,) = _STATS_CHECK.unpack_from(data, _STATS.size)
+        values = iter(struct.unpack_from(f"<{sum(announced)}H", data, _STATS.size))
+        scene, appearance = (next(values) if a else None for a in announced)
+        (check,) = _STATS_CHECK.unpack_from(data, size - _STATS_CHECK.size)
         # values the fields would clamp are refused, so a decoded report encodes to the bytes it came from
         _need(max(f[7], f[8]) <= PSNR_MAX * 100, f"stats PSNR {f[7]}, {f[8]} (0.01 dB) past {PSNR_MAX} dB")
         _need(f[9] >= -32767, f"stats SSIM {f[9]} (1/32767) below -1")
         return StatsMessage(f[1], f[2], f[3], f[4], f[5], f[6], f[7] * 0.01, f[8] * 0.01, f[9] / 32767,
-                            f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check)
+                            f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check, scene, appearance)
     seq_low = head & (SEQ_MOD - 1)
     if head & FRAMES_BUNDLE:
         _need(len(data) >= 3, f"truncated frames bundle: {len(data)} bytes")

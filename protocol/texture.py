@@ -194,7 +194,8 @@ def encode_scene(rgb: np.ndarray, epoch: int, number: int, params, codec: str | 
 
 def encode_appearance(picture: np.ndarray, epoch: int, number: int, first_seq: int, gains, codec: str = "webp",
                       quality: int | None = None, mask: np.ndarray | None = None, target_psnr: float = TARGET_PSNR_DB,
-                      max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION, mode_scale: int = 1) -> AppearanceMessage:
+                      max_bytes: int = MAX_BYTES, convention=CURRENT_CONVENTION,
+                      mode_scale: int = 1) -> AppearanceMessage:
     """An AppearanceMessage of `picture` (common.appearance.AppearanceModel.picture: the mean, then len(gains)
     modes in blocks of mode_scale x mode_scale tiles) in force from frame `first_seq` on; the quality is chosen
     over `mask` (the picture's face pixels) unless `quality` is given."""

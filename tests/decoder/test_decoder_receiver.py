@@ -197,3 +197,34 @@ def test_a_refresh_that_comes_before_its_key_waits_for_it_and_asks_for_the_chain
     assert feed_all(rx, [d("scene", scenes[0][0]), d("scene", scenes[1][0])]) == [] and not rx.report.rejected
     out = feed_all(rx, [d("scene", scenes[2][0])])
     assert kinds(out) == ["scene"] and rx.epoch.scene.number == 2 and rx.report.scenes == 3
+
+
+def test_a_scene_the_encoder_announces_but_that_never_came_has_the_setup_asked_for():
+    """A datagram link may lose the last scene refresh (or appearance message) sent, with nothing behind it to
+    show the gap: the stats then announce the latest of each; one missing in two reports running has the setup
+    asked for (one report alone may have overtaken it), then not again until two more say so."""
+    from protocol.messages import StatsMessage
+    from protocol.texture import encode_scene
+    info, info_b, frames = session()
+    image = np.full((48, 64, 3), 80, np.uint8)
+
+    def scene(number):
+        return d("scene", encode_message(encode_scene(image, info.epoch, number, np.zeros(info.n_params), quality=90)))
+
+    def stats(seq, scene=None, appearance=None):
+        report = StatsMessage.of([(seq, 30.0, 0.9, 3.0, 4, False, False)], scene=scene, appearance=appearance)
+        return d("stats", encode_message(report.signed(info.epoch)))
+
+    rx = Receiver(DecoderReport())
+    feed_all(rx, [d("info", info_b), scene(0)])
+    assert kinds(feed_all(rx, [stats(1, scene=0), stats(2, scene=0)])) == []           # what it has: nothing asked
+    assert kinds(feed_all(rx, [stats(3, scene=1)])) == []                               # once: perhaps in flight
+    assert kinds(feed_all(rx, [scene(1), stats(4, scene=1)])) == ["scene"]              # ... it was: it came
+    assert kinds(feed_all(rx, [stats(5, scene=2)])) == [] and rx.report.setup_missing == 0
+    assert kinds(feed_all(rx, [stats(6, scene=2)])) == ["setup"] and rx.report.setup_missing == 1   # lost: ask
+    assert kinds(feed_all(rx, [stats(7, scene=2)])) == []                               # asked: wait two more
+    assert kinds(feed_all(rx, [stats(8, scene=2)])) == ["setup"]
+    # an appearance message announced (a model or a withdrawal, number 0 here) that never came
+    assert kinds(feed_all(rx, [scene(2), stats(9, scene=2, appearance=0), stats(10, scene=2, appearance=0)])) == \
+        ["scene", "setup"]
+    assert rx.report.setup_missing == 3 and not rx.report.rejected

@@ -10,8 +10,8 @@ from common.appearance import AppearanceModel
 from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
-from encoder.appearance_capture import (LEARN_AT_S, MIN_MODE_TILE, MODE_SCALES, PICTURE_QUALITIES, RELEARN_EVERY_S, SIZES,
-                                       AppearanceLearner, _pca)
+from encoder.appearance_capture import (LEARN_AT_S, MIN_MODE_TILE, MODE_SCALES, PICTURE_QUALITIES, RELEARN_EVERY_S,
+                                       SIZES, AppearanceLearner, _pca)
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
@@ -88,7 +88,8 @@ def test_every_candidate_is_measured_coded_at_each_picture_quality(flicker):
         tried.setdefault((size, k, scale), []).append((quality, rate))
     # every size, number of modes and mode scale (tiles of at least MIN_MODE_TILE) at the middle quality
     assert {key[0] for key in tried} == set(SIZES)
-    assert {key for key in tried if key[1]} == {(size, k, scale) for size in SIZES for k in (2, 4) for scale in MODE_SCALES
+    assert {key for key in tried if key[1]} == {(size, k, scale) for size in SIZES for k in (2, 4)
+                                                for scale in MODE_SCALES
                                                 if size % scale == 0 and size // scale >= MIN_MODE_TILE}
     assert all([q for q, _ in v] == [qualities[len(qualities) // 2]] for key, v in tried.items()
                if key != (c.size, c.n_modes, c.mode_scale))

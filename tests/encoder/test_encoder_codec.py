@@ -58,11 +58,24 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
     stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
     assert all(s.matches(enc.info.epoch) and not s.matches(enc.info.epoch ^ 1) for s in stats)
     assert [s.frames for s in stats] == [25] and stats[0].seq == 24 and stats[0].measured == 25
+    assert (stats[0].scene, stats[0].appearance) == (None, None)       # announced only when asked (datagram links)
     assert stats[0].psnr_mean_db == pytest.approx(np.mean([reports[k].psnr_db for k in range(25)]), abs=0.006)
     assert stats[0].psnr_min_db == pytest.approx(min(reports[k].psnr_db for k in range(25)), abs=0.006)
     ends = [p for p in enc.flush().packets if p.kind is MessageKind.STATS]        # the last 15 frames' report
     assert [decode_message(p.data).frames for p in ends] == [FRAMES - 25]
     assert dec.report.frames_received == len(rendered) and dec.frames_lost == 0
+
+
+def test_on_request_the_stats_announce_the_latest_scene_sent(tracked):
+    frames, truth, *_ = tracked
+    config = EncoderConfig(TrackerConfig(enrol_seconds=0.2), hysteresis=2.0, announce_setup=True)
+    with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc:
+        packets = [p for i, f in enumerate(frames) for p in enc.process(f, int(i * 4e7)).all_packets]
+        packets += enc.flush().all_packets
+    stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
+    assert len(stats) == 2 and all(s.matches(enc.info.epoch) for s in stats)
+    assert enc.scene_refreshes == []
+    assert [(s.scene, s.appearance) for s in stats] == [(enc.scene.message.number, None)] * 2
 
 
 def test_the_codec_objects_count_what_they_sent_and_received(tracked):

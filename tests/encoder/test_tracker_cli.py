@@ -98,6 +98,12 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
         assert encoder.config.tracker.au_names == ("jaw_drop", "eyes_closed") and encoder.config.scene_motion
     finally:
         encoder.close()
+    for datagram in (False, True):                   # a datagram link's stats announce the setup (protocol README)
+        encoder = make_encoder(args, Source(), None, datagram)
+        try:
+            assert encoder.config.announce_setup == datagram
+        finally:
+            encoder.close()
 
 
 def test_encoder_send_takes_a_step_scale_within_its_range():

@@ -4,6 +4,7 @@ Only do this deliberately, for a new protocol version: the file is the interoper
 implementation is checked against (test_protocol_golden.py verifies it both ways). Two coded sequences: one frame
 per message (25 fps) and bundles of 4 (24 fps); `SINGLE` and `BUNDLED` list what each frame is there to cover.
 """
+import dataclasses
 import json
 import os
 import sys
@@ -193,6 +194,9 @@ def main():
     stats_fields = {name: getattr(stats, name) for name in
                     ("seq", "frames", "measured", "lost", "reinitialised", "refreshed", "psnr_mean_db", "psnr_min_db",
                      "ssim_mean", "encoder_ms_p50", "encoder_ms_max", "iterations_mean", "check")}
+    # the same report announcing scene 3 and appearance message 1 (a datagram link's encoder)
+    announcing = dataclasses.replace(stats, scene=3, appearance=1).signed(info.epoch)
+    announcing_fields = {**{name: getattr(announcing, name) for name in stats_fields}, "scene": 3, "appearance": 1}
     single = coded_sequence(info, 1, [[row] for row in SINGLE], T0, 2024)
     bundled = coded_sequence(info24, 4, BUNDLED, T1, 2025)
     motion = coded_sequence(info_motion, 1, [[row] for row in MOTION], T2, 2026)
@@ -218,6 +222,7 @@ def main():
         "appearance_withdrawn": {"hex": encode_message(withdrawal).hex(), "fields": appearance_fields(withdrawal)},
         "appearance_scaled": {"hex": encode_message(scaled).hex(), "fields": appearance_fields(scaled)},
         "stats": {"hex": encode_message(stats).hex(), "epoch": info.epoch, "fields": stats_fields},
+        "stats_announcing": {"hex": encode_message(announcing).hex(), "epoch": info.epoch, "fields": announcing_fields},
         "v1_refused": {"hex": V1_STATS_HEX, "reason": "unknown protocol version 1"},
         "frame_sequence": dict(info="info", **single),
         "bundle_sequence": dict(info="info_24fps", **bundled),

@@ -110,13 +110,16 @@ def test_appearance_both_ways(golden, name):
         assert back.withdrawn and back.n_modes == 0
 
 
-def test_stats_both_ways(golden):
-    g, f = golden["stats"], golden["stats"]["fields"]
+@pytest.mark.parametrize("name", ["stats", "stats_announcing"])
+def test_stats_both_ways(golden, name):
+    g, f = golden[name], golden[name]["fields"]
     msg = StatsMessage(**{k: v for k, v in f.items() if k != "check"})
     assert msg.signed(g["epoch"]).check == f["check"]
     assert encode_message(msg.signed(g["epoch"])).hex() == g["hex"]
     back = decode_message(bytes.fromhex(g["hex"]))
     assert back == msg.signed(g["epoch"]) and back.matches(g["epoch"]) and not back.matches(g["epoch"] + 1)
+    assert len(bytes.fromhex(g["hex"])) == (28 if name == "stats_announcing" else 24)
+    assert (back.scene, back.appearance) == ((3, 1) if name == "stats_announcing" else (None, None))
 
 
 def test_v1_message_is_refused(golden):

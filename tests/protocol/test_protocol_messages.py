@@ -276,6 +276,25 @@ def test_stats_layout_and_check():
     assert decode_message(data).matches(EPOCH)
 
 
+def test_stats_may_announce_the_latest_scene_and_appearance_message():
+    plain = encode_message(stats().signed(EPOCH))
+    for scene, appearance, head, tail in ((7, None, 0xE0, struct.pack("<H", 7)), (None, 2, 0xD0, struct.pack("<H", 2)),
+                                          (65535, 0, 0xF0, struct.pack("<HH", 65535, 0))):
+        m = stats(scene=scene, appearance=appearance).signed(EPOCH)
+        data = encode_message(m)
+        assert data[0] == head and data[1:22] == plain[1:22] and data[22:-2] == tail
+        assert data[-2:] == struct.pack("<H", crc16(struct.pack("<II", EPOCH, 41) + data[:-2]))   # the check covers it
+        back = decode_message(data)
+        assert back == m and (back.scene, back.appearance) == (scene, appearance) and back.matches(EPOCH)
+    announcing = encode_message(stats(scene=7, appearance=2).signed(EPOCH))
+    with pytest.raises(ProtocolError, match="stats message of 26 bytes"):    # the head says 28
+        decode_message(announcing[:22] + announcing[24:])
+    with pytest.raises(ProtocolError, match="stats message of 28 bytes"):    # the head says 24
+        decode_message(b"\xc0" + announcing[1:])
+    with pytest.raises(ProtocolError, match="stats scene number 65536"):
+        stats(scene=65536)
+
+
 def test_stats_values_are_rounded_to_their_units_and_clamped():
     m = stats(psnr_mean_db=33.254, psnr_min_db=-3.0, ssim_mean=1.5, encoder_ms_p50=3.125, encoder_ms_max=700.0,
               iterations_mean=4.006)
