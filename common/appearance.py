@@ -19,6 +19,19 @@ from common.warp import normaliser
 MODE_OFFSET = 128.0           # a mode's tile stores 128 + mode / gain (uint8)
 
 
+# the picture's layout (protocol README, "appearance"; protocol.messages.appearance_tiles holds a message to the
+# same count): the w x h mean, then blocks of w x h side by side, each of scale x scale mode tiles, row by row
+def _picture_tiles(k: int, scale: int) -> int:
+    """Tiles of w x h in the picture of k modes `scale` times smaller: the mean and ceil(k / scale^2) blocks."""
+    return 1 + -(-k // (scale * scale))
+
+
+def _mode_slots(k: int, w: int, h: int, scale: int) -> list[tuple[int, int, int, int]]:
+    """Each mode's tile in that picture, (x, y, width, height): block m // scale^2, row by row within it."""
+    per_block, tw, th = scale * scale, w // scale, h // scale
+    return [(w * (1 + m // per_block) + tw * (m % scale), th * (m % per_block // scale), tw, th) for m in range(k)]
+
+
 class AppearanceModel:
     """Mean texture (S_h, S_w, 3) and K modes (K, S_h, S_w, 3), float32, in standard texture space of
     `convention`. `texture(c)` = clip(round(mean + sum_k c_k mode_k)) as RGB uint8 (Eq. 1); `coefficients`
@@ -96,13 +109,9 @@ class AppearanceModel:
         w, h = self.size
         if w % scale or h % scale:
             raise ValueError(f"a {w}x{h} appearance model does not split into tiles {scale} times smaller")
-        per_block = scale * scale
-        blocks = -(-self.n_modes // per_block)
-        out = np.full((h, w * (1 + blocks), 3), MODE_OFFSET, np.float32)
+        out = np.full((h, w * _picture_tiles(self.n_modes, scale), 3), MODE_OFFSET, np.float32)
         out[:, :w] = np.rint(self.mean)
-        tw, th = w // scale, h // scale
-        for m, (mode, g) in enumerate(zip(self._sent_modes(scale), gains)):
-            x, y = w * (1 + m // per_block) + tw * (m % scale), th * (m % per_block // scale)
+        for (x, y, tw, th), mode, g in zip(_mode_slots(self.n_modes, w, h, scale), self._sent_modes(scale), gains):
             out[y:y + th, x:x + tw] = np.rint(MODE_OFFSET + mode / g)
         return np.clip(out, 0, 255).astype(np.uint8)
 
@@ -113,16 +122,14 @@ class AppearanceModel:
         x gain, upsampled bilinearly (float32, OpenCV INTER_LINEAR: pixel centres aligned) to the mean's size."""
         gains = np.asarray(gains, np.float32).reshape(-1)
         h, total = picture.shape[:2]
-        k, per_block = len(gains), scale * scale
-        tiles = 1 + -(-k // per_block)
+        k = len(gains)
+        tiles = _picture_tiles(k, scale)
         if total % tiles or (total // tiles) % scale or h % scale:
             raise ValueError(f"appearance picture {total}x{h} does not hold {tiles} tiles of {scale}x{scale} modes")
         w = total // tiles
         pic = np.asarray(picture, np.float32)
-        tw, th = w // scale, h // scale
         modes = np.empty((k, h, w, 3), np.float32)
-        for m in range(k):
-            x, y = w * (1 + m // per_block) + tw * (m % scale), th * (m % per_block // scale)
+        for m, (x, y, tw, th) in enumerate(_mode_slots(k, w, h, scale)):
             small = (pic[y:y + th, x:x + tw] - MODE_OFFSET) * gains[m]
             modes[m] = small if scale == 1 else cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR)
         return cls(pic[:, :w].copy(), modes, convention)

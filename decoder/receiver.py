@@ -17,7 +17,7 @@ from common.appearance import AppearanceModel
 from common.candide import default_model
 from decoder.jitter_buffer import ReorderBuffer
 from protocol.messages import (AppearanceMessage, FramesMessage, InfoMessage, ProtocolError, SceneMessage,
-                               StatsMessage, TextureMessage, check_info, decode_message)
+                               StatsMessage, TextureMessage, check_info, decode_message, number_before)
 from protocol.parameter_coder import FrameKind, ParameterDecoder
 from protocol.session import Delivery, Presence
 from protocol.scene_video import MAX_PENDING, SceneDecoder
@@ -145,11 +145,6 @@ class Epoch:
             return coded
         s0, t0 = self.last_time
         return t0 + int(round(((seq - s0) & 0xFFFFFFFF) * self.info.frame_ns))
-
-
-def _older(number: int, than: int) -> bool:
-    """Whether u16 message number `number` (a scene's, an appearance model's) comes before `than` (serial order)."""
-    return ((number - than) & 0xFFFF) >= 0x8000
 
 
 class Receiver:
@@ -312,7 +307,7 @@ class Receiver:
         if msg.n_modes > info.appearance_modes:
             return self._reject(d, f"an appearance model of {msg.n_modes} modes for a session of "
                                    f"{info.appearance_modes} coefficients")
-        if last is not None and _older(msg.number, last.number):
+        if last is not None and number_before(msg.number, last.number):
             return self._reject(d, f"appearance {msg.number} is older than appearance {last.number}")
         if last is not None and msg.number == last.number:
             return                                      # the same again (a query reply, a re-publication)
@@ -344,9 +339,9 @@ class Receiver:
         its frames, not the setup), has the setup asked for again."""
         e = self.epoch
         missing = []
-        if msg.scene is not None and (e.scenes.current is None or _older(e.scenes.current, msg.scene)):
+        if msg.scene is not None and (e.scenes.current is None or number_before(e.scenes.current, msg.scene)):
             missing.append(f"scene {msg.scene}")
-        if msg.appearance is not None and (e.appearance is None or _older(e.appearance.number, msg.appearance)):
+        if msg.appearance is not None and (e.appearance is None or number_before(e.appearance.number, msg.appearance)):
             missing.append(f"appearance {msg.appearance}")
         missing = tuple(missing) or None
         if missing is not None and missing == e.missing:

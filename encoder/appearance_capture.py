@@ -19,8 +19,9 @@ models sent before, amortised over the call (at least AMORTISE_S), plus the coef
 empirical entropy after the noise gate). The search is greedy: every size and number of modes at the codec's middle
 quality, then its other qualities for the best of those within the budget. The largest gain within the budget
 wins, if it passes MIN_GAIN_DB (a margin); the model sent is then learnt from the whole sample. Learning from a
-sample of the whole call is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2 learnt from the first
-4 s gains 0.6 dB over the one-time texture, one learnt from the first 20 s 2.0 dB (no scene, the outline).
+sample of the whole call is what makes a later model better: on franck.mp4's 20-30 s, a model of 4 modes at 96^2
+learnt from the first 4 s gains 0.6 dB over the one-time texture, one learnt from the first 20 s 2.0 dB (no
+scene, the outline).
 """
 from __future__ import annotations
 
@@ -298,12 +299,12 @@ class Learning:
         counts = sorted({k for k in MODE_COUNTS if k <= self.max_modes} | {self.max_modes})
         qualities = PICTURE_QUALITIES[self.codec]
         middle = qualities[len(qualities) // 2]
-        models, candidates = {}, []
+        models, textures, candidates = {}, {}, []
 
         def measured_candidate(size, k, scale, quality):
             sub = AppearanceModel(models[size].mean, models[size].modes[:k], self.convention)
             message, decoded = self._coded(sub, quality, scale)
-            coeffs = np.stack([decoded.coefficients(_resized(t, size)) for _, _, t in measured])
+            coeffs = np.stack([decoded.coefficients(t) for t in textures[size]])
             mse = np.mean([measure(decoded.texture(np.round(c)), f, p) for (f, p, _), c in zip(measured, coeffs)])
             gain = 10.0 * np.log10(now_mse / max(mse, 1e-6))
             bits = _entropy_bits(_gated(coeffs)) * k if k else 0.0
@@ -314,6 +315,7 @@ class Learning:
         # the other qualities for the best of them that fits the budget
         for size in SIZES:
             models[size] = self._model(size, train, self.max_modes)
+            textures[size] = [_resized(t, size) for _, _, t in measured]
             for k in counts:
                 for scale in (MODE_SCALES if k else (1,)):
                     if k <= models[size].n_modes and size % scale == 0 and size // scale >= MIN_MODE_TILE:

@@ -430,7 +430,7 @@ class AppearanceMessage:
     @property
     def picture_size(self) -> tuple[int, int]:
         """(w, h) of the compressed picture: the mean and ceil(K / mode_scale^2) blocks of modes side by side."""
-        return self.width * (1 + -(-self.n_modes // self.mode_scale ** 2)), self.height
+        return self.width * appearance_tiles(self.n_modes, self.mode_scale), self.height
 
 
 @dataclass(frozen=True)
@@ -715,6 +715,22 @@ def crc8(data: bytes) -> int:
 def crc16(data: bytes) -> int:
     """CRC-16/XMODEM: polynomial 0x1021, register 0, no reflection, no final XOR."""
     return _crc(data, 0x1021, 16)
+
+
+def number_after(number: int, than: int) -> bool:
+    """Whether u16 message number `number` (a scene's, an appearance model's) comes after `than` (serial order)."""
+    return 0 < ((number - than) & 0xFFFF) < 0x8000
+
+
+def number_before(number: int, than: int) -> bool:
+    """Whether u16 message number `number` comes before `than` (serial order; half the circle away counts as
+    before)."""
+    return ((number - than) & 0xFFFF) >= 0x8000
+
+
+def appearance_tiles(modes: int, mode_scale: int) -> int:
+    """Tiles of an appearance picture, side by side: the mean, then ceil(modes / mode_scale^2) blocks of modes."""
+    return 1 + -(-int(modes) // int(mode_scale) ** 2)
 
 
 def _check_prefix(epoch: int, seq: int) -> bytes:

@@ -24,7 +24,7 @@ import os
 import numpy as np
 
 from common.quality import psnr
-from protocol.messages import CODEC_AV1, MAX_TEXTURE_BYTES, ProtocolError, SceneMessage
+from protocol.messages import CODEC_AV1, MAX_TEXTURE_BYTES, ProtocolError, SceneMessage, number_after
 from protocol.texture import decode_texture
 
 os.environ.setdefault("SVT_LOG", "1")    # SVT-AV1 prints its whole configuration at its default log level
@@ -274,11 +274,6 @@ def start_chain(rgb: np.ndarray, mask: np.ndarray | None, target_psnr: float,
 
 
 # ---- decoder side -------------------------------------------------------------------------------
-def _after(number: int, than: int) -> bool:
-    """Whether u16 number `number` comes after `than` (serial order)."""
-    return 0 < ((number - than) & 0xFFFF) < 0x8000
-
-
 class SceneDecoder:
     """An epoch's scenes, decoded in the order they are predicted in. `offer(message)` -> the scenes it makes
     decodable, [(message, RGB image)] in number order: none for a repeat of one decoded already or one that waits
@@ -299,7 +294,7 @@ class SceneDecoder:
 
     def offer(self, msg: SceneMessage) -> list[tuple[SceneMessage, np.ndarray]]:
         width, height = msg.picture_size       # SceneMessage holds them (and its bytes) to the caps
-        if self.current is not None and not _after(msg.number, self.current):
+        if self.current is not None and not number_after(msg.number, self.current):
             if msg.number == self.current or (msg.codec == CODEC_AV1 and msg.key == self._key):
                 return []                       # a repeat, or an earlier part of the chain decoded
             raise ProtocolError(f"scene {msg.number} is older than scene {self.current}")
@@ -324,7 +319,7 @@ class SceneDecoder:
         if keys:                                   # the newest key: what came before it is not needed
             newest = keys[0]
             for m in keys[1:]:
-                if _after(m.number, newest.number):
+                if number_after(m.number, newest.number):
                     newest = m
             del self._pending[newest.number]
             self._reset(None)
@@ -356,5 +351,5 @@ class SceneDecoder:
 
     def _drop_pending(self) -> None:
         if self.current is not None:
-            for n in [n for n in self._pending if not _after(n, self.current)]:
+            for n in [n for n in self._pending if not number_after(n, self.current)]:
                 del self._pending[n]

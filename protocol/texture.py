@@ -17,7 +17,8 @@ from common.quality import psnr
 from common.texture_space import CURRENT_CONVENTION
 from common.warp import normaliser
 from protocol.messages import (CODEC_AVIF, CODEC_JPEG, CODEC_NAMES, CODEC_WEBP, MAX_TEXTURE_BYTES,
-                               MAX_TEXTURE_PIXELS, AppearanceMessage, ProtocolError, SceneMessage, TextureMessage)
+                               MAX_TEXTURE_PIXELS, AppearanceMessage, ProtocolError, SceneMessage, TextureMessage,
+                               appearance_tiles)
 
 TARGET_PSNR_DB = 38.0      # the texture's own PSNR (decoded vs original, over the mask)
 MAX_BYTES = 20_000         # size budget of the compressed texture
@@ -200,7 +201,7 @@ def encode_appearance(picture: np.ndarray, epoch: int, number: int, first_seq: i
     modes in blocks of mode_scale x mode_scale tiles) in force from frame `first_seq` on; the quality is chosen
     over `mask` (the picture's face pixels) unless `quality` is given."""
     h, w = np.shape(picture)[:2]
-    tiles = 1 + -(-len(gains) // int(mode_scale) ** 2)
+    tiles = appearance_tiles(len(gains), mode_scale)
     if w % tiles:
         raise ValueError(f"an appearance picture {w} wide does not hold {tiles} tiles")
     codec_id, data = compress_picture(picture, codec, quality, mask, target_psnr, max_bytes, "appearance")
