@@ -158,8 +158,9 @@ def _loopback_report(result) -> dict:
 
 
 def _codec_inputs(results: dict) -> dict:
-    """Our figures for the codec comparison from the loopback (face PSNR, parameter bitrate + texture
-    over 60 s); {} when the loopback did not run, so codecs measures its own."""
+    """Our figures for the codec comparison from the loopback (face PSNR; the coded stream: parameters, texture and
+    scene refreshes, the one-time messages over 60 s); {} when the loopback did not run, so codecs measures its
+    own."""
     from demo.benchmarks.codecs import AMORTISE_S
     ours = {}
     for clip, report in _loopback_report(results.get("loopback")).items():
@@ -168,10 +169,14 @@ def _codec_inputs(results: dict) -> dict:
             setup = (report.get("texture_bytes", 0) + report.get("scene_bytes", 0)        # the one-time pictures
                      + report.get("appearance_bytes", 0))                              # and appearance models
             bps = float(report["bitrate_bps"]) + 8.0 * float(setup) / AMORTISE_S
+            refreshes_bps = float(report.get("refresh_bitrate_bps", 0.0))   # the texture and scene refreshes
+            if isinstance(report.get("coded_stream_bps"), (int, float)):   # all of it, the setup over 60 s
+                bps = float(report["coded_stream_bps"])
         except (KeyError, TypeError, ValueError):
             continue
         if math.isfinite(psnr) and math.isfinite(bps) and bps > 0:
             entry = {"psnr_db": psnr, "bitrate_bps": bps, "parameters_bps": float(report["bitrate_bps"]),
+                     "refreshes_bps": refreshes_bps, "setup_bytes": int(report.get("setup_bytes", 0)),
                      "texture_bytes": int(report.get("texture_bytes", 0)),
                      "scene_bytes": int(report.get("scene_bytes", 0)),
                      "appearance_bytes": int(report.get("appearance_bytes", 0)),

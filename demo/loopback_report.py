@@ -257,6 +257,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "scene_refreshes": int(sent["scene_refresh_seq"].size) if "scene_refresh_seq" in sent.files else 0,
         "scene_refresh_bytes": scene_refresh_bytes,
         "total_bitrate_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes),
+        "refresh_bitrate_bps": per_s(refresh_bytes + scene_refresh_bytes),
         "coded_stream_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes) + 8.0 * setup_bytes / AMORTISE_S,
         "reinitialisations": int(np.count_nonzero(flags & 0x02)),
         "quality_loop": loop,
@@ -271,8 +272,11 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     if getattr(files, "link", None) is not None and files.link.exists():
         counts = json.loads(files.link.read_text())
         report.update(socket_figures(counts, sent, report["startup_ms"], duration))
-        # the steady state with the one-time setup (info, texture, scene) spread over AMORTISE_S (issue 16)
-        report["socket_bitrate_amortised_bps"] = report["socket_bitrate_steady_bps"] + 8.0 * setup_bytes / AMORTISE_S
+        # issue 16's figure: the steady stream without the one-time messages it carried (the appearance models,
+        # learnt seconds into the call), and every one-time message (info, texture, scene, appearance models)
+        # spread over AMORTISE_S - each counted once, not once in the window and again in the setup
+        stream = report.get("socket_bitrate_stream_bps", report["socket_bitrate_steady_bps"])
+        report["socket_bitrate_amortised_bps"] = stream + 8.0 * setup_bytes / AMORTISE_S
         report["link_units"] = {d: {k: counts[d].get(k, 0) for k in ("units", "dropped", "duplicated", "reordered")}
                                 for d in ("up", "down")}
     truth_rows = None
@@ -329,6 +333,18 @@ def delivery_figures(sent_seq, sent_params, dec_seq, dec_params, dec_frozen, int
 STEADY_AFTER_S = 1.0       # the steady state starts this long after the first frame was drawn
 
 
+def one_time_bytes_in(sent, k0: int, k1: int) -> int:
+    """The bytes of the one-time messages - the appearance models (and withdrawals), the only ones sent after the
+    setup - that went out while frames k0 .. k1-1 did: a model in force from frame `first_seq` goes out right after
+    the frame before it. 0 for a record without their sizes."""
+    if "appearance_message_bytes" not in sent.files or "seq" not in sent.files:
+        return 0
+    seq = sent["seq"].astype(np.int64)
+    first, last = int(seq[k0]), int(seq[k1])
+    return int(sum(int(b) for s, b in zip(sent["appearance_seq"], sent["appearance_message_bytes"])
+                   if first < int(s) <= last))
+
+
 def socket_figures(link: dict, sent, startup_ms: float, duration: float) -> dict:
     """What the encoder-decoder connection carried (the relay's counts: TCP payload both ways, Zenoh's framing
     and keep-alives and the setup included, TCP/IP headers excluded): over the whole run (per second of
@@ -355,7 +371,11 @@ def socket_figures(link: dict, sent, startup_ms: float, duration: float) -> dict
     headers = float(sent["wire_bytes"][k0:k1].sum()) - coded
     stats = float(sent["stats_bytes"][k0:k1].sum()) if "stats_bytes" in sent.files else 0.0
     refreshes = float(sent["refreshes_after_bytes"][k0:k1].sum()) if "refreshes_after_bytes" in sent.files else 0.0
+    one_time = one_time_bytes_in(sent, k0, k1)
     out.update({"socket_bitrate_steady_bps": 8.0 * socket_bytes / (t1 - t0), "socket_steady_window_s": t1 - t0,
+                # the same window less the one-time messages in it (their Zenoh framing stays: a few bytes)
+                "socket_bitrate_stream_bps": 8.0 * (socket_bytes - one_time) / (t1 - t0),
+                "socket_one_time_bytes_in_window": one_time,
                 "socket_bytes_per_frame": {"coded_parameters": coded / n, "our_headers": headers / n,
                                            "stats": stats / n, "refreshes": refreshes / n,
                                            "zenoh": (socket_bytes - coded - headers - stats - refreshes) / n,
@@ -435,7 +455,10 @@ def summary_table(report: dict, title: str = "") -> str:
         ("bit rate, coded parameters", f"{r['bitrate_bps']:.0f} bit/s ({r['coded_bytes']} bytes in "
                                         f"{r['duration_s']:.2f} s; {r['wire_bitrate_bps']:.0f} with our headers)"),
         ("bit rate on the socket", f"{r.get('socket_bitrate_steady_bps', 0):.0f} bit/s steady ("
-                                   f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included)"),
+                                   f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included; "
+                                   f"{r.get('socket_bitrate_stream_bps', math.nan):.0f} without the appearance "
+                                   f"models, {r.get('socket_bitrate_amortised_bps', math.nan):.0f} with every "
+                                   f"one-time message over {AMORTISE_S:g} s)"),
         ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
                                                        f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}; "
                                                        f"appearance: {_appearance_line(r.get('appearance'))}"),

@@ -177,6 +177,7 @@ class Encoder:
         self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
         self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
+        self.appearance_sizes: list[int] = []    # ... and its bytes
         self.appearance_bytes = 0
         self._learner: AppearanceLearner | None = None
         self._learning: futures.Future | None = None    # the learning under way (or done, not yet sent)
@@ -495,6 +496,7 @@ class Encoder:
         self.analysis.set_appearance(captured.model)
         self.appearance_bytes += len(captured.packet.data)
         self.appearance_sent.append(captured.message.first_seq)
+        self.appearance_sizes.append(len(captured.packet.data))
         return [captured.packet]
 
     def _close_message(self) -> Packet:

@@ -75,6 +75,7 @@ class SendRecord:
             extra["scene_motion"] = np.array([none if m is None else m for m in self.scene_motion],
                                              float).reshape(-1, 2, 2)   # each frame's (head ring, outer ring) shift
         extra["appearance_seq"] = np.array(encoder.appearance_sent, np.int64)
+        extra["appearance_message_bytes"] = np.array(encoder.appearance_sizes, np.int64)
         extra["appearance_bytes"] = np.int64(encoder.appearance_bytes)
         if encoder.appearance_choice is not None:
             c = encoder.appearance_choice

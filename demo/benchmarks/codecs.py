@@ -435,9 +435,14 @@ def markdown(result: dict) -> str:
         sock = clip["ours_socket"]
         lines += [f"**{clip_name}**: {clip['description']}.", "",
                   f"Ours: {our['bitrate_bps']:.0f} bit/s (parameters {our.get('parameters_bps', float('nan')):.0f} "
-                  f"bit/s + texture {our.get('texture_bytes', 0)} B"
+                  + (f"bit/s + texture and scene refreshes {our['refreshes_bps']:.0f} " if our.get("refreshes_bps")
+                     else "")
+                  + (f"bit/s + the setup {our['setup_bytes']} B: texture" if our.get("setup_bytes") else
+                     "bit/s + texture")
+                  + f" {our.get('texture_bytes', 0)} B"
                   + (f" + scene {our['scene_bytes']} B" if our.get("scene_bytes") else "")
                   + (f" + appearance model {our['appearance_bytes']} B" if our.get("appearance_bytes") else "")
+                  + (" + info" if our.get("setup_bytes") else "")
                   + f" over {result['amortise_s']:.0f} s), "
                   f"face PSNR {our['psnr_db']:.2f} dB, SSIM {our['ssim']:.3f}"
                   + (f", whole frame PSNR {our['frame_psnr_db']:.2f} dB, SSIM {our.get('frame_ssim', math.nan):.3f}"

@@ -35,7 +35,8 @@ MEDIAN_FIGURES = ("fps", "bitrate_bps", "wire_bitrate_bps", "total_bitrate_bps",
                   ("encoder_ms_per_frame", "p99"), ("decoder_ms_per_frame", "p50"), ("decoder_ms_per_frame", "p99"),
                   ("encoder_track_ms_per_frame", "p50"), ("encoder_analysis_ms_per_frame", "p50"),
                   ("transport_ms", "p50"), ("transport_ms", "p99"), ("psnr_fidelity_db", "max_abs_diff"),
-                  ("frame_psnr_db", "mean"), ("frame_psnr_db", "min"), "frame_ssim", "socket_bitrate_amortised_bps")
+                  ("frame_psnr_db", "mean"), ("frame_psnr_db", "min"), "frame_ssim", "socket_bitrate_amortised_bps",
+                  "socket_bitrate_stream_bps", "refresh_bitrate_bps")
 
 
 def _get(d, key):

@@ -203,6 +203,10 @@ def test_bench_codecs_read_the_loopback_report():
     ours = bench_cli._codec_inputs({"loopback": full})["ours"]["synthetic"]
     assert ours["bitrate_bps"] == pytest.approx(600.0 + 8 * 18000 / 60.0)
     assert (ours["frame_psnr_db"], ours["frame_ssim"], ours["socket_bitrate_bps"]) == (27.5, 0.9, 5000.0)
+    # the coded stream, when the report has it: the texture and scene refreshes count too
+    refreshed = {**full, "refresh_bitrate_bps": 450.0, "coded_stream_bps": 600.0 + 450.0 + 8 * 18100 / 60.0}
+    ours = bench_cli._codec_inputs({"loopback": refreshed})["ours"]["synthetic"]
+    assert ours["bitrate_bps"] == pytest.approx(1050.0 + 8 * 18100 / 60.0) and ours["refreshes_bps"] == 450.0
 
 
 # ---- codecs -----------------------------------------------------------------------------------

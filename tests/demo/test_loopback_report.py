@@ -164,6 +164,37 @@ def test_socket_figures_split_the_steady_state_per_frame():
     per = r["socket_bytes_per_frame"]
     assert per["total"] == pytest.approx(20.0, rel=1e-3) and per["coded_parameters"] == 5 and per["our_headers"] == 2
     assert 0.85 < per["stats"] <= 1.0 and per["zenoh"] == pytest.approx(20.0 - 7.0 - per["stats"], rel=1e-3)
+    assert r["socket_bitrate_stream_bps"] == r["socket_bitrate_steady_bps"] and r["socket_one_time_bytes_in_window"] == 0
+
+
+def test_one_time_messages_in_the_window_are_counted_once():
+    """An appearance model sent inside the steady window is in the steady rate; the stream rate leaves it out (so
+    that issue 16's figure, the stream plus every one-time message over 60 s, does not count it twice), and a
+    model sent before the window is not subtracted from it."""
+    from demo.loopback_report import one_time_bytes_in, socket_figures
+    n, t0 = 250, 1000.0
+    capture = ((t0 + np.arange(n) / 25.0) * 1e9).astype(np.int64)
+    times = np.arange(0.0, 12.01, 0.1)
+    total = np.where(times < 1.0, 0.0, 3000.0 + 500.0 * (times - 1.0)) + np.where(times >= 6.0, 2500.0, 0.0)
+    link = {"series": [[t, int(b), 0] for t, b in zip(times, total)], "elapsed_s": 12.0,
+            "up": {"bytes": int(total[-1])}, "down": {"bytes": 0}, "total_bytes": int(total[-1]),
+            "connections": 1, "started_unix": t0 - 1.0}
+    seq = np.arange(n) + 7                                       # seq numbers need not start at 0
+    sent = {"capture_ns": capture, "coded_bytes": np.full(n, 5), "wire_bytes": np.full(n, 7), "seq": seq,
+            "appearance_seq": np.array([3, 7 + 125]), "appearance_message_bytes": np.array([900, 2500])}
+
+    class Sent(dict):
+        files = ("seq", "appearance_seq", "appearance_message_bytes")
+    r = socket_figures(link, Sent(sent), startup_ms=10.0, duration=n / 25.0)
+    window = r["socket_steady_window_s"]
+    assert r["socket_one_time_bytes_in_window"] == 2500                # the model at 5 s; not the one before
+    assert r["socket_bitrate_steady_bps"] == pytest.approx(4000.0 + 8 * 2500 / window, rel=1e-3)
+    assert r["socket_bitrate_stream_bps"] == pytest.approx(4000.0, rel=1e-3)
+    assert one_time_bytes_in(Sent(sent), 0, 100) == 0 and one_time_bytes_in(Sent(sent), 0, n - 1) == 2500
+
+    class Old(dict):                                                 # a record from before the sizes were kept
+        files = ("seq",)
+    assert one_time_bytes_in(Old(sent), 0, n - 1) == 0
 
 
 def test_delivery_figures_sort_the_sent_frames_by_fate():
