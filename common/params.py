@@ -8,9 +8,13 @@ from __future__ import annotations
 import numpy as np
 
 GLOBAL_NAMES = ("rx", "ry", "rz", "scale", "tx", "ty")
-# The six animation units of the paper (Sec. V.A): the default tracked and transmitted set, Np = 12.
+# The six animation units of the paper (Sec. V.A): the tracker's default set, Np = 12.
 PAPER_AUS = ("jaw_drop", "lip_stretcher", "lip_corner_depressor", "upper_lip_raiser", "brow_lowerer",
              "outer_brow_raiser")
+# What `encoder send` tracks and transmits by default: the paper's six and eye closure (issue 15 item 2), Np = 13.
+# On franck's first 720 frames through the yardstick: face 28.04 -> 28.11 dB, p5 24.16 -> 24.44, whole frame
+# 27.85 -> 28.01, for 33 bit/s more of coded parameters (protocol.quantiser's coarser step for it).
+SENT_AUS = PAPER_AUS + ("eyes_closed",)
 
 
 class FaceParams:

@@ -17,7 +17,7 @@ import time
 from common.cli import (ArgumentParser, InputError, add_zenoh_arguments, pin_this_thread, run, stop_on_signals,
                         zenoh_options)
 from common.param_file import load_track
-from common.params import PAPER_AUS
+from common.params import SENT_AUS
 from encoder.codec import Encoder, EncoderConfig, StatsEvery
 from encoder.analysis_by_synthesis import Verdict
 from encoder.recorders import SendRecord, SentTotals, SourceRecorder
@@ -98,9 +98,9 @@ def build_parser() -> ArgumentParser:
                    help="frames also carry the scene's motion: the shifts of the scene mesh's head and outer rings "
                         "that block matching finds beyond what the face's pose moves (encoder.scene_motion; 4 "
                         "values a frame); off by default: the scene follows the face's pose alone")
-    p.add_argument("--aus", default=",".join(PAPER_AUS), metavar="A,B,...",
-                   help="tracking: the action units tracked and sent (Candide-3's names; default: the paper's six; "
-                        "e.g. add eyes_closed)")
+    p.add_argument("--aus", default=",".join(SENT_AUS), metavar="A,B,...",
+                   help="tracking: the action units tracked and sent (Candide-3's names; default: the paper's six "
+                        "and eyes_closed)")
     p.add_argument("--enrol-seconds", type=float, default=None, metavar="S",
                    help="tracking: length of the enrolment window (default 1 s; shorter for short inputs)")
     p.add_argument("--frame-cpu", type=int, default=None, metavar="N",

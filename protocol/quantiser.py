@@ -16,6 +16,11 @@ ROTATION_STEP = 0.002        # rad (~0.11 degree)
 SCALE_STEP = 0.001           # relative size
 TRANSLATION_STEP_PX = 0.1    # pixels in the session's image: step = 0.1 / f model units, f = H/4 (Eq. 3)
 AU_STEP = 0.01               # per animation unit (Candide AU displacements are ~0.1-0.3 model units at 1.0)
+# ... except where a unit's steps would be far finer than the others' in the image, or than what it shows: eye
+# closure moves the lids 0.063 model units at 1.0 (the paper's six: 0.09-0.28) over a 0-1 range a blink spans,
+# and at 0.01 its tracking jitter alone cost ~135 bit/s on the (blinkless) synthetic default; at 0.05 a step is
+# ~0.4 px of lid on a face 250 px tall
+AU_STEPS = {"eyes_closed": 0.05}
 
 # Default magnitude limits (|q| <= limit), for robustness: a decoder rejects values beyond them.
 ROTATION_LIMIT = np.pi       # rad
@@ -81,8 +86,8 @@ class Quantiser:
             else:
                 step, limit, order = translation_step(h, t_px), TRANSLATION_LIMIT_PX * max(w, h) * 4.0 / h, 7
             rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(limit / step))), predictor, order))
-        for _ in au_names:
-            step = AU_STEP * k
+        for name in au_names:
+            step = AU_STEPS.get(name, AU_STEP) * k
             rows.append(QuantiserEntry(step, min(MAX_LIMIT, int(np.ceil(AU_LIMIT / step))), predictor, 3))
         rows += [QuantiserEntry(1.0, APPEARANCE_LIMIT, predictor, 3)] * int(appearance_modes)
         rows += [QuantiserEntry(SCENE_MOTION_STEP_PX, SCENE_MOTION_LIMIT, predictor, 3)] * int(scene_motion)

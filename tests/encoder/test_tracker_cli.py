@@ -82,6 +82,7 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
     are one-line input errors."""
     from common.errors import InputError
     from encoder.send_cli import build_parser, make_encoder
+    from common.params import PAPER_AUS
     from encoder.tracker_config import parse_aus
 
     assert parse_aus("jaw_drop, eyes_closed") == ("jaw_drop", "eyes_closed")
@@ -98,6 +99,12 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
         assert encoder.config.tracker.au_names == ("jaw_drop", "eyes_closed") and encoder.config.scene_motion
     finally:
         encoder.close()
+    default = make_encoder(build_parser().parse_args(["x.mp4", "--session", "s", "--listen", "tcp/127.0.0.1:1",
+                                                      "--no-analysis"]), Source(), None)
+    try:                                         # by default the paper's six and eye closure (issue 15 item 2)
+        assert default.config.tracker.au_names == PAPER_AUS + ("eyes_closed",)
+    finally:
+        default.close()
     for datagram in (False, True):                   # a datagram link's stats announce the setup (protocol README)
         encoder = make_encoder(args, Source(), None, datagram)
         try:

@@ -63,6 +63,9 @@ def test_quantiser_defaults_and_error_bound():
     assert np.all(q.quantise(np.full(12, 1e9)) == q.limits)
     with pytest.raises(ValueError, match="non-finite"):
         q.quantise(np.full(12, np.nan))
+    # eye closure, whose lids move least of the AUs, gets a coarser step; its limit still covers +-4 AU
+    eyes = Quantiser.default(PAPER_AUS + ("eyes_closed",), (640, 512), step_scale=2.0)
+    assert list(eyes.steps[6:]) == [0.02] * 6 + [0.1] and eyes.limits[-1] == 40
 
 
 def test_dequantise_is_integer_times_float64_step():
