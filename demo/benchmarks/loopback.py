@@ -14,6 +14,7 @@ per run.
 from __future__ import annotations
 
 import copy
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -132,7 +133,8 @@ def markdown(result: dict) -> str:
             cells.append("—" if c is None else f"{c['value']:.2f} {'met' if c['met'] else '**not met**'}")
             limit = c["target"] if c is not None else limit
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {limit} |")
-    lines += ["", "| run | frames sent/received/lost | coded bit/s | socket bit/s steady (whole run) | bytes/frame: "
+    lines += ["", "| run | frames sent/received/lost | coded bit/s | socket bit/s steady (whole run; without the "
+                  "appearance models) | bytes/frame: "
                   "coded / headers / stats / Zenoh | start-up ms | latency p50/p99 ms | face PSNR mean/min dB, SSIM | "
                   "encoder ms p50 (track / A-b-S) |", "|---|---|---|---|---|---|---|---|---|"]
     for k, title in runs:
@@ -141,7 +143,8 @@ def markdown(result: dict) -> str:
         split = " / ".join(f"{per.get(x, 0.0):.2f}" for x in ("coded_parameters", "our_headers", "stats", "zenoh"))
         lines.append(
             f"| {title} | {r['frames_sent']}/{r['frames_received']}/{r['frames_lost']} | {r['bitrate_bps']:.0f} | "
-            f"{r.get('socket_bitrate_steady_bps', 0):.0f} ({r.get('socket_bitrate_bps', 0):.0f}) | {split} | "
+            f"{r.get('socket_bitrate_steady_bps', 0):.0f} ({r.get('socket_bitrate_bps', 0):.0f}; "
+            f"{r.get('socket_bitrate_stream_bps', math.nan):.0f}) | {split} | "
             f"{r.get('startup_ms', 0):.0f} | {r['latency_ms']['p50']:.2f} / {r['latency_ms']['p99']:.2f} | "
             f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f}, {r['ssim']:.3f} | "
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
@@ -159,6 +162,7 @@ def markdown(result: dict) -> str:
                       f"{a['latency_p50_ms']:.2f} ms."]
     lines += ["", "Socket: every byte of the encoder-decoder TCP connection both ways (Zenoh's framing and keep-alives "
                   "included, TCP/IP headers excluded), counted by demo.link_relay between the two processes; steady "
-                  "state from 1 s after the first frame was drawn. Face PSNR/SSIM over the decoded model's filled outline "
+                  "state from 1 s after the first frame was drawn (the appearance models sent in it included; the figure "
+                  "without them, plus every one-time message over 60 s, is 'socket + setup/60 s'). Face PSNR/SSIM over the decoded model's filled outline "
                   "(mouth opening and eyes included). Latency and encoder time are wall-clock on a shared 2-core machine."]
     return "\n".join(lines)
