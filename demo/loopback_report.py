@@ -334,9 +334,9 @@ STEADY_AFTER_S = 1.0       # the steady state starts this long after the first f
 
 
 def one_time_bytes_in(sent, k0: int, k1: int) -> int:
-    """The bytes of the one-time messages - the appearance models (and withdrawals), the only ones sent after the
-    setup - that went out while frames k0 .. k1-1 did: a model in force from frame `first_seq` goes out right after
-    the frame before it. 0 for a record without their sizes."""
+    """The bytes of the one-time messages that go out after the setup - the appearance models (and withdrawals);
+    texture and scene refreshes recur and belong to the stream - sent while frames k0 .. k1-1 were: a model in
+    force from frame `first_seq` goes out right after the frame before it. 0 for a record without their sizes."""
     if "appearance_message_bytes" not in sent.files or "seq" not in sent.files:
         return 0
     seq = sent["seq"].astype(np.int64)
