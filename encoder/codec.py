@@ -178,7 +178,6 @@ class Encoder:
         self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
         self.appearance_sizes: list[int] = []    # ... and its bytes
-        self.appearance_bytes = 0
         self._learner: AppearanceLearner | None = None
         self._learning: futures.Future | None = None    # the learning under way (or done, not yet sent)
         self._worker: LearningProcess | None = None     # where learnings run in the background
@@ -196,6 +195,11 @@ class Encoder:
     @property
     def started(self) -> bool:
         return self.info is not None
+
+    @property
+    def appearance_bytes(self) -> int:
+        """The bytes of every appearance message sent (models and withdrawals)."""
+        return sum(self.appearance_sizes)
 
     @property
     def tracker(self) -> AamTracker | None:
@@ -494,7 +498,6 @@ class Encoder:
         self._appearance_number = (self._appearance_number + 1) & 0xFFFF
         self.appearance = captured if captured.model is not None else None
         self.analysis.set_appearance(captured.model)
-        self.appearance_bytes += len(captured.packet.data)
         self.appearance_sent.append(captured.message.first_seq)
         self.appearance_sizes.append(len(captured.packet.data))
         return [captured.packet]
