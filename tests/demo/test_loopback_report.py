@@ -164,7 +164,8 @@ def test_socket_figures_split_the_steady_state_per_frame():
     per = r["socket_bytes_per_frame"]
     assert per["total"] == pytest.approx(20.0, rel=1e-3) and per["coded_parameters"] == 5 and per["our_headers"] == 2
     assert 0.85 < per["stats"] <= 1.0 and per["zenoh"] == pytest.approx(20.0 - 7.0 - per["stats"], rel=1e-3)
-    assert r["socket_bitrate_stream_bps"] == r["socket_bitrate_steady_bps"] and r["socket_one_time_bytes_in_window"] == 0
+    assert r["socket_bitrate_stream_bps"] == r["socket_bitrate_steady_bps"]
+    assert r["socket_one_time_bytes_in_window"] == 0
 
 
 def test_one_time_messages_in_the_window_are_counted_once():

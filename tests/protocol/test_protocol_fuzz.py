@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from common.params import PAPER_AUS
-from protocol import (AppearanceMessage, FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage, decode_message,
-                      encode_message)
+from protocol import (AppearanceMessage, FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage,
+                      decode_message, encode_message)
 from protocol.texture import decode_texture, encode_appearance, encode_scene, encode_texture
 from protocol_material import code, make_info, reseal, walk
 

@@ -10,8 +10,8 @@ import pytest
 from common.candide import default_model
 from common.cli import InputError
 from common.params import PAPER_AUS
-from protocol import (AppearanceMessage, FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage, check_info,
-                      decode_message, encode_message, message_type, session_keys)
+from protocol import (AppearanceMessage, FramesMessage, InfoMessage, ProtocolError, StatsMessage, TextureMessage,
+                      check_info, decode_message, encode_message, message_type, session_keys)
 from protocol.keys import MessageKind, SessionNameError
 from protocol.messages import (CODEC_JPEG, CODEC_WEBP, HEADER, MAX_CODED_BYTES, MAX_TEXTURE_PIXELS, OVERHEAD,
                                TYPE_INFO, TYPE_TEXTURE, crc8, crc16, new_epoch)
