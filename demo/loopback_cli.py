@@ -4,7 +4,8 @@ Zenoh on 127.0.0.1, then the numbers: bit rate, latency, decoded face quality vs
 The whole of Fig. 1 (Sec. II) on one machine. With no INPUT it runs the embedded default, a synthetic talking
 head (Sec. VIII) made from scikit-image's astronaut photo: DIR/video.avi + DIR/truth.npz, 10 s at 25 fps.
 Writes DIR/report.json (ARCHITECTURE.md's keys and extras), DIR/side_by_side.mp4 (source | decoded |
-residual), DIR/parameters.png (Fig. 12 style), latency.png, bits.png, psnr.png; prints a summary table.
+residual), DIR/parameters.png (Fig. 12 style), latency.png, bits.png, psnr.png, with `--stills N` DIR/stills.jpg
+(the video's panels of N frames spread evenly over the run); prints a summary table.
 `--link udp` runs the pair over Zenoh's UDP link, `--impair SPEC` has the relay between them impair it (delay,
 jitter, loss ...: demo.link_relay); the report then says how the sent frames fared (rendered with their own
 parameters, frozen, never rendered, the frozen stretches against the intra period).
@@ -33,6 +34,7 @@ DEFAULT_SECONDS = 10.0
 DEFAULT_SIZE = 512
 DEFAULT_FPS = 25.0
 DEFAULT_HYSTERESIS = EncoderConfig.hysteresis   # the encoder's own default noise gate
+MAX_STILLS = 16             # --stills: rows in the one picture
 FACE_PROBE_SECONDS = 2.0     # a face must show within this much of the input (checked before the run)
 
 
@@ -67,6 +69,9 @@ def build_parser() -> ArgumentParser:
                    help="the encoder's appearance coefficients per frame (encoder send --appearance-modes; 0: the "
                         f"one-time texture throughout; default {EncoderConfig.appearance_modes})")
     p.add_argument("--no-video", action="store_true", help="no side-by-side video")
+    p.add_argument("--stills", type=int, default=0, metavar="N",
+                   help="also DIR/stills.jpg: the side-by-side video's panels of N frames spread evenly over the run "
+                        "(the middle of N equal spans), one above the other")
     p.add_argument("--keep-frames", action="store_true", help="keep the decoder's lossless frames (DIR/work/)")
     p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="give up after S seconds (default: 4x the input's length + 3 minutes; none for cameras)")
@@ -173,7 +178,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
              keep_frames: bool = False, timeout: float | None = None, progress: bool = True,
              stop: threading.Event | None = None, hysteresis: float = DEFAULT_HYSTERESIS,
              record_source: bool | None = None, pin: bool = True, bundle: int = 1, link: str = "tcp",
-             impair: str | None = None, appearance_modes: int = EncoderConfig.appearance_modes) -> LoopbackResult:
+             impair: str | None = None, appearance_modes: int = EncoderConfig.appearance_modes,
+             stills: int = 0) -> LoopbackResult:
     """Run the pair on `input` (None: the embedded default) and measure it; the CLI and the benchmark's entry.
     `record_source` (default: for a camera) has the encoder save the frames it sent, which are then compared
     with the decoder's instead of reading the input again."""
@@ -188,6 +194,8 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         raise InputError(f"--bundle must be in 1..{MAX_BUNDLE}")
     if not 0 <= appearance_modes <= MAX_APPEARANCE_MODES:
         raise InputError(f"--appearance-modes must be in 0..{MAX_APPEARANCE_MODES}")
+    if not 0 <= stills <= MAX_STILLS:
+        raise InputError(f"--stills must be in 0..{MAX_STILLS}")
     impairment = parse_impairment(impair)          # LinkSpecError (an InputError) before anything is made
     impairment.check_link(link)
     out_dir = prepare_out(out)
@@ -238,7 +246,7 @@ def loopback(input: str | None = None, out: str = DEFAULT_OUT, report_path: str 
         if bar:
             bar.close()
     return measure_run(files, input, fps, track, out_dir, report_path, camera, video, plots, keep_frames,
-                       "truth frame 0 (--init-from)" if init_from else "automatic (dlib landmarks)", opts)
+                       "truth frame 0 (--init-from)" if init_from else "automatic (dlib landmarks)", opts, stills)
 
 
 class _Bar:
@@ -265,15 +273,23 @@ def _progress_bar(total, enabled: bool):
 
 
 def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, video, plots, keep_frames,
-                initialisation: str, opts) -> LoopbackResult:
-    from demo.loopback_media import SideBySide, write_plots
+                initialisation: str, opts, stills: int = 0) -> LoopbackResult:
+    from demo.loopback_media import SideBySide, Stills, write_plots
     from demo.loopback_report import TARGETS, RecordedSource, measure
     from encoder.sources import open_source
     paths = {"work": str(files.work)}
-    side = None
+    writers = []
     if video:
         paths["video"] = str(out_dir / "side_by_side.mp4")
-        side = SideBySide(paths["video"], fps)
+        writers.append(SideBySide(paths["video"], fps))
+    if stills:
+        # the frames the comparison will see: those decoded that were sent
+        compared = np.isin(np.load(files.decoded)["seq"], np.load(files.sent)["seq"]).sum()
+        writers.append(Stills(str(out_dir / "stills.jpg"), int(compared), stills))
+
+    def on_frame(source_rgb, decoded_rgb, mask):
+        for writer in writers:
+            writer.write(source_rgb, decoded_rgb, mask)
     try:
         if opts.save_source:             # what the encoder saw (a camera cannot be read twice)
             sent = np.load(files.sent)
@@ -282,13 +298,14 @@ def measure_run(files, input, fps, track, out_dir: Path, report_path, camera, vi
         else:
             source = open_source(input)
         try:
-            report, series = measure(files, source, track, side.write if side else None, live=camera,
+            report, series = measure(files, source, track, on_frame if writers else None, live=camera,
                                      initialisation=initialisation)
         finally:
             source.close()
     finally:
-        if side is not None:
-            side.close()
+        for writer in writers:
+            if writer.close() and isinstance(writer, Stills):
+                paths["stills"] = writer.path
     made = Path(input).parent / "synthetic.json"
     report["input"] = (f"embedded default (synthetic astronaut, {json.loads(made.read_text())['frames']} frames)"
                        if Path(input).name == "video.avi" and made.exists() else str(input))
@@ -319,7 +336,8 @@ def main(argv=None) -> int:
         result = loopback(args.input, args.out, args.report, args.seconds, args.frames, args.truth, args.auto_init,
                           args.texture_refresh, not args.no_video, True, args.keep_frames, args.timeout,
                           not args.quiet, stop, args.hysteresis, pin=not args.no_pin, bundle=args.bundle,
-                          link=args.link, impair=args.impair, appearance_modes=args.appearance_modes)
+                          link=args.link, impair=args.impair, appearance_modes=args.appearance_modes,
+                          stills=args.stills)
     except Interrupted as e:
         print(f"{PROG}: {e}", file=sys.stderr)
         return 130
@@ -330,7 +348,8 @@ def main(argv=None) -> int:
     r = result.report
     print(summary_table(r, f"{PROG}: {r['input']}, {r['image_size'][0]}x{r['image_size'][1]} at "
                            f"{r['nominal_fps']:g} fps"))
-    shown = [result.paths["report"]] + [v for k, v in result.paths.items() if k == "video" or k.startswith("plot_")]
+    shown = [result.paths["report"]] + [v for k, v in result.paths.items()
+                                        if k in ("video", "stills") or k.startswith("plot_")]
     print(f"  written: {', '.join(shown)}")
     return 0
 

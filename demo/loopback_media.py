@@ -1,5 +1,6 @@
-"""What the loopback shows: a side-by-side video (source | decoded | residual) and PNG plots - parameter
-tracks against the truth like the paper's Fig. 12, the latency histogram, bits per frame, PSNR per frame.
+"""What the loopback shows: a side-by-side video (source | decoded | residual), the same panels for a few frames
+spread evenly over the run as one still picture, and PNG plots - parameter tracks against the truth like the
+paper's Fig. 12, the latency histogram, bits per frame, PSNR per frame.
 
 The residual panel is |source - decoded| over the whole frame (the scene around the face is part of the
 picture, issue 16), amplified RESIDUAL_GAIN times (black: equal), the face region's outline in grey; the decoded
@@ -33,6 +34,18 @@ def _label(panel: np.ndarray, text: str) -> None:
                 max(1, int(round(2 * scale))), cv2.LINE_AA)
 
 
+def side_by_side(source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """One frame's source | decoded | residual, labelled with the frame's PSNR, whole and over the face
+    region `mask` (RGB uint8, three frames wide)."""
+    panels = [source.copy(), decoded.copy(), residual_image(source, decoded, mask)]
+    quality = f"decoded: frame {min(psnr(source, decoded), 99.0):.1f} dB"
+    if mask.any():
+        quality += f", face {min(psnr(source, decoded, mask), 99.0):.1f} dB"
+    for p, text in zip(panels, ("source", quality, f"residual x{RESIDUAL_GAIN}")):
+        _label(p, text)
+    return np.concatenate(panels, axis=1)
+
+
 class SideBySide:
     """Writes source | decoded | residual frames to a video; an .mp4 is H.264 (decoder.sink.VideoFile:
     yuv420p, faststart), which plays everywhere."""
@@ -42,16 +55,38 @@ class SideBySide:
         self._video = VideoFile(self.path, fps)
 
     def write(self, source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> None:
-        panels = [source.copy(), decoded.copy(), residual_image(source, decoded, mask)]
-        quality = f"decoded: frame {min(psnr(source, decoded), 99.0):.1f} dB"
-        if mask.any():
-            quality += f", face {min(psnr(source, decoded, mask), 99.0):.1f} dB"
-        for p, text in zip(panels, ("source", quality, f"residual x{RESIDUAL_GAIN}")):
-            _label(p, text)
-        self._video.write(np.concatenate(panels, axis=1))
+        self._video.write(side_by_side(source, decoded, mask))
 
     def close(self) -> None:
         self._video.close()
+
+
+class Stills:
+    """`count` of the `total` frames a run compares, spread evenly and chosen before any is seen (the middle
+    of each of `count` equal spans: no picking of good or bad ones), as the side-by-side video's panels
+    stacked in one picture (`close` writes it; JPEG or PNG by the name)."""
+
+    def __init__(self, path: str, total: int, count: int):
+        if count < 1:
+            raise ValueError(f"need at least one still, got {count}")
+        self.path = str(path)
+        self.chosen = sorted({min(total - 1, int((k + 0.5) * total / count)) for k in range(count)}) if total > 0 else []
+        self._seen = 0
+        self._rows: list[np.ndarray] = []
+
+    def write(self, source: np.ndarray, decoded: np.ndarray, mask: np.ndarray) -> None:
+        if self._seen in self.chosen:
+            self._rows.append(side_by_side(source, decoded, mask))
+        self._seen += 1
+
+    def close(self) -> bool:
+        """Writes the picture; False when no chosen frame came (nothing written)."""
+        if not self._rows:
+            return False
+        image = cv2.cvtColor(np.concatenate(self._rows, axis=0), cv2.COLOR_RGB2BGR)
+        if not cv2.imwrite(self.path, image, [cv2.IMWRITE_JPEG_QUALITY, 90]):
+            raise OSError(f"cannot write {self.path}")
+        return True
 
 
 # ------------------------------------------------------------------------------------------------ plots

@@ -76,12 +76,13 @@ def check_report(r: dict) -> None:
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("default")
-    p = loopback("--seconds", 3.5, "--out", out)
+    p = loopback("--seconds", 3.5, "--out", out, "--stills", 2)
     assert p.returncode == 0, p.stderr
     return out, p
 
 
 def test_default_loopback_reports_every_frame_and_the_predicted_quality(default_run):
+    import cv2
     out, p = default_run
     r = json.loads((out / "report.json").read_text())
     check_report(r)
@@ -93,6 +94,8 @@ def test_default_loopback_reports_every_frame_and_the_predicted_quality(default_
                  "video.avi", "truth.npz"):
         assert (out / name).stat().st_size > 0, name
     assert not (out / "work" / "decoded_frames.rgb").exists()                 # the big lossless frames are gone
+    stills = cv2.imread(str(out / "stills.jpg"))                               # --stills 2: two rows of three
+    assert stills.shape == (2 * 512, 3 * 512, 3) and r["outputs"]["stills"] == str(out / "stills.jpg")
     assert "frames sent / received / lost" in p.stdout and "targets" in p.stdout
     assert wait_gone(str(out)) == []
 

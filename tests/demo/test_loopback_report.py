@@ -233,3 +233,30 @@ def test_the_side_by_side_shows_the_whole_frame_residual_and_names_both_psnrs(tm
     with av.open(str(tmp_path / "sbs.mp4")) as c:
         frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
     assert len(frames) == 3 and frames[0].shape == (64, 192, 3)
+
+
+def test_the_stills_are_frames_spread_evenly_over_the_run_and_chosen_before_any_is_seen(tmp_path):
+    """`demo loopback --stills N`: the middle frame of each of N equal spans of the compared frames, each as the
+    side-by-side video's three panels, one row per still, in the run's order; what the frames show does not
+    change which are taken."""
+    import cv2
+    from demo.loopback_media import Stills, side_by_side
+    mask = np.zeros((32, 40), bool)
+    mask[8:24, 10:30] = True
+    stills = Stills(str(tmp_path / "stills.png"), 20, 4)
+    assert stills.chosen == [2, 7, 12, 17]
+    rows = []
+    for k in range(20):
+        source = np.full((32, 40, 3), 10 * k, np.uint8)
+        decoded = np.full((32, 40, 3), 200 - 5 * k, np.uint8)       # the worst frames are the first ones
+        if k in stills.chosen:
+            rows.append(side_by_side(source, decoded, mask))
+        stills.write(source, decoded, mask)
+    assert stills.close()
+    picture = cv2.cvtColor(cv2.imread(str(tmp_path / "stills.png")), cv2.COLOR_BGR2RGB)
+    assert picture.shape == (4 * 32, 3 * 40, 3)
+    assert np.array_equal(picture, np.concatenate(rows, 0))            # PNG: lossless
+    assert Stills(str(tmp_path / "one.png"), 5, 1).chosen == [2]
+    assert Stills(str(tmp_path / "all.png"), 3, 8).chosen == [0, 1, 2]          # fewer frames than stills
+    empty = Stills(str(tmp_path / "none.png"), 0, 3)
+    assert empty.chosen == [] and not empty.close() and not (tmp_path / "none.png").exists()
