@@ -73,8 +73,8 @@ class LightingWatch:
             return False
         light = self.light(j)
         self._recent.append((light, np.asarray(j, np.float32)))     # (a search's j is its own array)
-        if len(self._recent) < self.settle:
-            return False
+        if len(self._recent) < self.settle or not np.abs(light - self._reference).max() > self.limit:
+            return False                                # (this frame has not moved: no stretch ends in it)
         lights = np.array([x for x, _ in self._recent])
         moved = np.abs(lights - self._reference).max(1) > self.limit      # every frame of the stretch moved
         settled = (lights.max(0) - lights.min(0)).max() < SETTLED

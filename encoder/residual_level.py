@@ -9,6 +9,7 @@ stays out of the level, so the hold lasts as long as the occlusion, up to `hold_
 from __future__ import annotations
 
 import collections
+import statistics
 
 import numpy as np
 
@@ -26,7 +27,7 @@ class ResidualLevel:
         """e far above its recent median (`ratio` times; and above `floor` x the lost `threshold`)."""
         if self.ratio <= 0 or len(self.recent) < 5 or e <= self.floor * threshold:
             return False
-        return e > self.ratio * max(float(np.median(self.recent)), e_good_median)
+        return e > self.ratio * max(statistics.median(self.recent), e_good_median)   # (numpy's costs 0.1 ms here)
 
     def add(self, e: float) -> None:
         """An accepted fit's e joins the level; a hold ends."""
