@@ -90,8 +90,8 @@ def capture_scene(frame: np.ndarray, params, shape: FaceShape, epoch: int, numbe
 class SceneCoder:
     """An encoder's scenes in `codec` (None: "av1" where PyAV codes AV1 scenes, protocol.scene_video, else the
     still picture codec `picture_codec`, None: protocol.texture.picture_codec). With "av1" each epoch's scenes
-    are one chain: the first a key frame at the quality `cut`'s `target_psnr` asks for (chosen by bisection, as
-    for a still; finer where its rim, the SCENE_RIM pixels where the face fades into it, falls short), each
+    are one chain: the first a key frame at the quality `cut`'s `target_psnr` asks for, and at least
+    SCENE_TARGET_PSNR_DB (chosen by bisection, as for a still; finer where its rim, the SCENE_RIM pixels where the face fades into it, falls short), each
     refresh an inter frame at the chain's QP whose hidden part repeats the scene before it (nothing to code
     there); a new key after CHAIN_RESTART keys' worth of refreshes, MAX_SCENE_CHAIN refreshes,
     or a new epoch. Every scene cut must go out: the next is predicted from it. One thread at a time."""
@@ -119,7 +119,12 @@ class SceneCoder:
             self.close()
             k = 2 * SCENE_RIM + 1           # where the face fades into the scene: its edge needs the key's care
             rim = (cv2.dilate(hidden.astype(np.uint8), np.ones((k, k), np.uint8)) > 0) & ~hidden
-            self._chain, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, target_psnr,
+            # a key sets the QP of every refresh in its chain (they are coded ~10 QP coarser than the key, whatever
+            # their own target asks): so it aims at least at the first scene's target, not at the lower one a
+            # refresh asks for after a stale stretch - a chain keyed low stays low until its next key (franck.mp4
+            # over its 200 s: keyed at 30 dB, every refresh after 76 s at 24-26 dB, the whole frame at 22-24)
+            key_target = max(float(target_psnr), SCENE_TARGET_PSNR_DB)
+            self._chain, data, decoded = scene_video.start_chain(flatten_hidden(frame, hidden), ~hidden, key_target,
                                                                  SCENE_MAX_BYTES, rim)
             self._chain_of = (epoch, number)
         else:

@@ -368,8 +368,8 @@ def test_the_scene_image_flattens_what_the_face_always_covers():
 
 
 def test_the_scene_coder_keeps_one_av1_chain_an_epoch_and_starts_a_new_key_when_due(monkeypatch):
-    """encoder.scene_capture.SceneCoder: the epoch's first scene is an AV1 key frame at the quality asked for,
-    each refresh an inter frame of the same chain (far smaller than a still of the same frame, whose covered part
+    """encoder.scene_capture.SceneCoder: the epoch's first scene is an AV1 key frame at the quality asked for (a
+    key at least at SCENE_TARGET_PSNR_DB, whatever a refresh asks), each refresh an inter frame of the same chain (far smaller than a still of the same frame, whose covered part
     repeats the scene before it), a new epoch or CHAIN_RESTART keys' worth of refreshes start a new key, and a
     still picture codec cuts stills."""
     from encoder import scene_capture
@@ -395,6 +395,12 @@ def test_the_scene_coder_keeps_one_av1_chain_an_epoch_and_starts_a_new_key_when_
     assert not coder.cut(frames[4], p[4], shape, 8, 1).message.is_key      # no refresh bytes yet
     restarted = coder.cut(frames[5], p[5], shape, 8, 2).message
     assert restarted.is_key and restarted.key == 2
+    # a key asked for at a lower target (a refresh's, after a stale stretch) still aims at the first scene's:
+    # every refresh of its chain is coded at the QP it sets
+    low = coder.cut(frames[6], p[6], shape, 9, 0, target_psnr=26.0)
+    assert low.message.is_key
+    assert psnr(frames[6], low.decoded, ~scene_capture.hidden_part((SIZE, SIZE), p[6], shape)) >= \
+        scene_capture.SCENE_TARGET_PSNR_DB
     coder.close()
     webp = scene_capture.SceneCoder("webp").cut(frames[0], p[0], shape, 7, 4).message
     assert webp.codec == CODEC_WEBP and webp.is_key
