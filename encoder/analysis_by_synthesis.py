@@ -19,7 +19,12 @@ How the loop decides (per frame, after the frame is published):
     fit_margin = 0.1, i.e. a tenth of the way from good to wrong; without tracker figures (a replay) the
     fit counts as good.
   * PSNR < T and the fit is not good -> re-initialise the tracker on the next frame (detector + fit + AAM
-    search, the tracker's recovery path), at most once per `reinit_cooldown` frames (one second).
+    search, the tracker's recovery path), at most once per `reinit_cooldown` frames (one second). A
+    re-initialisation that did not help - the next fit's e not at least REINIT_HELPED of the way down - doubles
+    that wait, up to REINIT_BACKOFF times; one that helped, or a picture back at T, brings it back to a second.
+    The face that stays far from its enrolled look (a long call's light and expressions) is then not searched
+    for again every second for nothing: each search is a detection, ~30 ms of the frame loop, a latency spike
+    (franck.mp4's 200 s: 43 of them, most of the frames over 20 ms of latency).
   * PSNR < T while the fit is good for `refresh_after` consecutive frames (N = 10, 0.4 s at 25 fps): the
     model fits but the texture no longer matches (lighting) -> a texture refresh when enabled
     (`--texture-refresh`), at most once per `refresh_cooldown` frames (two seconds); otherwise counted.
@@ -50,6 +55,8 @@ DEFAULT_K = 3.0
 DEFAULT_MIN_MARGIN_DB = 3.0
 DEFAULT_FIT_MARGIN = 0.1
 DEFAULT_REFRESH_AFTER = 10
+REINIT_HELPED = 0.1           # a re-initialisation helped when the next fit's e is this fraction lower, at least
+REINIT_BACKOFF = 8            # ... else the wait before the next one doubles, up to this many times the first
 
 
 @dataclass(frozen=True)
@@ -282,9 +289,12 @@ class QualityLoop:
     reinitialisations: int = 0
     refreshes: int = 0
     mismatch_frames: int = 0          # below T with a good fit (texture mismatch), refreshed or not
+    futile_reinitialisations: int = 0     # re-initialisations the next fit did not better
     _run: int = 0
     _since_reinit: int = 10 ** 9
     _since_refresh: int = 10 ** 9
+    _wait: int = 0                    # the frames due before the next re-initialisation (reinit_cooldown, doubled)
+    _reinit_error: float | None = None    # e that the last re-initialisation was asked at, until its fit is seen
     _learning: list = field(default_factory=list)
 
     @classmethod
@@ -320,6 +330,11 @@ class QualityLoop:
         if lost or not measured:
             self._run = 0
             return Verdict.OK
+        if self._reinit_error is not None and math.isfinite(error):      # the fit after a re-initialisation
+            helped = error <= (1.0 - REINIT_HELPED) * self._reinit_error
+            self._wait = self.reinit_cooldown if helped else min(2 * self._wait, REINIT_BACKOFF * self.reinit_cooldown)
+            self.futile_reinitialisations += not helped
+            self._reinit_error = None
         if self.threshold is None:
             if self.learn_frames > 0:
                 self._learning.append(float(psnr_db))
@@ -328,13 +343,16 @@ class QualityLoop:
             return Verdict.OK
         if psnr_db >= self.threshold.psnr_db:
             self._run = 0
+            self._wait = self.reinit_cooldown
             return Verdict.OK
         self.below += 1
         fit_good = not (math.isfinite(error) and error > self.good_error)
         if not fit_good:
             self._run = 0
-            if self.can_reinitialise and self._since_reinit >= self.reinit_cooldown:
+            if self.can_reinitialise and self._since_reinit >= max(self._wait, self.reinit_cooldown):
                 self._since_reinit = 0
+                self._wait = max(self._wait, self.reinit_cooldown)
+                self._reinit_error = float(error)
                 self.reinitialisations += 1
                 return Verdict.REINITIALISE
             return Verdict.BELOW
@@ -353,4 +371,5 @@ class QualityLoop:
                 "good_error": self.good_error if math.isfinite(self.good_error) else None,
                 "texture_refresh": self.texture_refresh, "refresh_after": self.refresh_after,
                 "frames": self.frames, "below": self.below, "reinitialisations": self.reinitialisations,
+                "futile_reinitialisations": self.futile_reinitialisations,
                 "refreshes": self.refreshes, "mismatch_frames": self.mismatch_frames}

@@ -133,11 +133,24 @@ def test_bad_fit_below_threshold_reinitialises_once_per_cooldown():
     assert loop.threshold.psnr_db == pytest.approx(27.0)
     assert loop.observe(29.0, 0.5) == Verdict.OK                       # above T: fine whatever the fit
     assert loop.observe(20.0, 0.5) == Verdict.REINITIALISE             # below T, fit bad
-    assert [loop.observe(20.0, 0.5) for _ in range(24)] == [Verdict.BELOW] * 24    # one second of cooldown
-    assert loop.observe(20.0, 0.5) == Verdict.REINITIALISE
-    assert loop.observe(20.0, 0.5, lost=True) == Verdict.OK            # the tracker's own lost path handles it
-    assert loop.observe(0.0, 0.5) == Verdict.OK                        # not measured
-    assert loop.reinitialisations == 2
+    assert loop.observe(20.0, 0.3) == Verdict.BELOW                    # the re-initialised fit: better, it helped
+    assert [loop.observe(20.0, 0.3) for _ in range(23)] == [Verdict.BELOW] * 23    # one second of cooldown
+    assert loop.observe(20.0, 0.3) == Verdict.REINITIALISE
+    assert loop.observe(20.0, 0.3, lost=True) == Verdict.OK            # the tracker's own lost path handles it
+    assert loop.observe(0.0, 0.3) == Verdict.OK                        # not measured
+    assert loop.reinitialisations == 2 and loop.futile_reinitialisations == 0
+
+
+def test_a_reinitialisation_that_does_not_help_waits_twice_as_long_for_the_next():
+    """A face that stays far from its enrolled look: each re-initialisation finds the same fit, so the wait
+    before the next doubles (2, 4, 8 s, then 8 s); a picture back at the threshold brings it back to 1 s."""
+    loop = QualityLoop.for_session(25, [30.0] * 25, {"e_good_max": 0.01, "e_bad_p10": 0.51})
+    verdicts = [loop.observe(20.0, 0.5) for _ in range(25 * 30)]
+    starts = [i for i, v in enumerate(verdicts) if v == Verdict.REINITIALISE]
+    assert np.diff(starts).tolist() == [50, 100, 200, 200]             # 2, 4, 8 s, then 8 s again
+    assert loop.futile_reinitialisations == len(starts) == loop.as_dict()["futile_reinitialisations"]
+    assert loop.observe(29.0, 0.5) == Verdict.OK                       # the picture is back
+    assert [loop.observe(20.0, 0.5) for _ in range(25)].count(Verdict.REINITIALISE) == 1   # at the 1-s pace again
 
 
 def test_lasting_mismatch_with_a_good_fit_refreshes_the_texture_only_when_enabled():
