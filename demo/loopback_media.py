@@ -70,7 +70,8 @@ class Stills:
         if count < 1:
             raise ValueError(f"need at least one still, got {count}")
         self.path = str(path)
-        self.chosen = sorted({min(total - 1, int((k + 0.5) * total / count)) for k in range(count)}) if total > 0 else []
+        self.chosen = sorted({min(total - 1, int((k + 0.5) * total / count)) for k in range(count)}) \
+            if total > 0 else []
         self._seen = 0
         self._rows: list[np.ndarray] = []
 

@@ -91,10 +91,11 @@ class SceneCoder:
     """An encoder's scenes in `codec` (None: "av1" where PyAV codes AV1 scenes, protocol.scene_video, else the
     still picture codec `picture_codec`, None: protocol.texture.picture_codec). With "av1" each epoch's scenes
     are one chain: the first a key frame at the quality `cut`'s `target_psnr` asks for, and at least
-    SCENE_TARGET_PSNR_DB (chosen by bisection, as for a still; finer where its rim, the SCENE_RIM pixels where the face fades into it, falls short), each
-    refresh an inter frame at the chain's QP whose hidden part repeats the scene before it (nothing to code
-    there); a new key after CHAIN_RESTART keys' worth of refreshes, MAX_SCENE_CHAIN refreshes,
-    or a new epoch. Every scene cut must go out: the next is predicted from it. One thread at a time."""
+    SCENE_TARGET_PSNR_DB (chosen by bisection, as for a still; finer where its rim, the SCENE_RIM pixels where
+    the face fades into it, falls short), each refresh an inter frame at the chain's QP whose hidden part repeats
+    the scene before it (nothing to code there); a new key after CHAIN_RESTART keys' worth of refreshes,
+    MAX_SCENE_CHAIN refreshes, or a new epoch. Every scene cut must go out: the next is predicted from it. One
+    thread at a time."""
 
     def __init__(self, codec: str | None = None, picture_codec: str | None = None):
         if codec is not None and codec not in SCENE_CODECS:

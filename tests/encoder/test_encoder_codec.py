@@ -369,9 +369,9 @@ def test_the_scene_image_flattens_what_the_face_always_covers():
 
 def test_the_scene_coder_keeps_one_av1_chain_an_epoch_and_starts_a_new_key_when_due(monkeypatch):
     """encoder.scene_capture.SceneCoder: the epoch's first scene is an AV1 key frame at the quality asked for (a
-    key at least at SCENE_TARGET_PSNR_DB, whatever a refresh asks), each refresh an inter frame of the same chain (far smaller than a still of the same frame, whose covered part
-    repeats the scene before it), a new epoch or CHAIN_RESTART keys' worth of refreshes start a new key, and a
-    still picture codec cuts stills."""
+    key at least at SCENE_TARGET_PSNR_DB, whatever a refresh asks), each refresh an inter frame of the same chain
+    (far smaller than a still of the same frame, whose covered part repeats the scene before it), a new epoch or
+    CHAIN_RESTART keys' worth of refreshes start a new key, and a still picture codec cuts stills."""
     from encoder import scene_capture
     from protocol import scene_video
     from protocol.messages import CODEC_AV1, CODEC_WEBP
