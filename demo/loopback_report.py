@@ -60,7 +60,9 @@ TARGETS = {"latency_p50_ms": 8.0,             # 6, one frame per message
            "socket_amortised_bps": 6000.0,    # 16, steady state + the setup (scene included) over 60 s
            "socket_amortised_bundle4_bps": 4000.0}
 OWN_FRACTION = 0.90       # 17, an impaired link: sent frames rendered with their own parameters
-AMORTISE_S = 60.0          # one-time bytes (info, texture, scene) spread over a 60 s call
+AMORTISE_S = 60.0          # one-time bytes (info, texture, scene, appearance models) spread over a 60 s call, or
+#                            over the run when it is longer (then they are its own: a long call's relearnt models
+#                            recur, and the run's rate is what it paid)
 FIDELITY_DB = 0.1          # decoder PSNR = encoder prediction within this (same renderer, parameters, texture)
 
 
@@ -208,6 +210,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     appearance_bytes = int(sent["appearance_bytes"]) if "appearance_bytes" in sent.files else 0
     # the one-time messages, amortised: info, texture, scene and the appearance model(s)
     setup_bytes = int(sent["info_bytes"]) + int(sent["texture_bytes"]) + scene_bytes + appearance_bytes
+    spread_s = max(AMORTISE_S, duration)     # over a 60 s call, or over the run when it is longer
     tracked = ~sent["lost"].astype(bool)
     loop = json.loads(str(sent["quality_loop"])) if "quality_loop" in sent.files else None
     flags = sent["flags"].astype(np.int64)
@@ -258,7 +261,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "scene_refresh_bytes": scene_refresh_bytes,
         "total_bitrate_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes),
         "refresh_bitrate_bps": per_s(refresh_bytes + scene_refresh_bytes),
-        "coded_stream_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes) + 8.0 * setup_bytes / AMORTISE_S,
+        "coded_stream_bps": per_s(coded_bytes + refresh_bytes + scene_refresh_bytes) + 8.0 * setup_bytes / spread_s,
+        "amortised_over_s": spread_s,
         "reinitialisations": int(np.count_nonzero(flags & 0x02)),
         "quality_loop": loop,
         "initialisation": initialisation,
@@ -276,7 +280,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         # learnt seconds into the call), and every one-time message (info, texture, scene, appearance models)
         # spread over AMORTISE_S - each counted once, not once in the window and again in the setup
         stream = report.get("socket_bitrate_stream_bps", report["socket_bitrate_steady_bps"])
-        report["socket_bitrate_amortised_bps"] = stream + 8.0 * setup_bytes / AMORTISE_S
+        report["socket_bitrate_amortised_bps"] = stream + 8.0 * setup_bytes / spread_s
         report["link_units"] = {d: {k: counts[d].get(k, 0) for k in ("units", "dropped", "duplicated", "reordered")}
                                 for d in ("up", "down")}
     truth_rows = None
@@ -430,7 +434,9 @@ def target_checks(report: dict) -> dict:
                                          report["frame_psnr_db"]["mean"] >= TARGETS["frame_psnr_db"])
         rows["whole frame SSIM"] = (report["frame_ssim"], f">= {TARGETS['frame_ssim']:g}",
                                     report["frame_ssim"] >= TARGETS["frame_ssim"])
-        rows["socket + setup/60 s (bit/s)"] = (amortised, f"<= {amortised_limit:g}", amortised <= amortised_limit)
+        spread = report.get("amortised_over_s", AMORTISE_S)
+        rows[f"socket + setup/{spread:.0f} s (bit/s)"] = (amortised, f"<= {amortised_limit:g}",
+                                                          amortised <= amortised_limit)
     if single:
         rows["latency p50 (ms)"] = (lat["p50"], f"<= {TARGETS['latency_p50_ms']:g}", lat["p50"] <= TARGETS["latency_p50_ms"])
         rows["latency p99 (ms)"] = (lat["p99"], f"<= {TARGETS['latency_p99_ms']:g}", lat["p99"] <= TARGETS["latency_p99_ms"])
@@ -458,7 +464,7 @@ def summary_table(report: dict, title: str = "") -> str:
                                    f"{r.get('socket_bitrate_bps', 0):.0f} over the whole run, setup included; "
                                    f"{r.get('socket_bitrate_stream_bps', math.nan):.0f} without the appearance "
                                    f"models, {r.get('socket_bitrate_amortised_bps', math.nan):.0f} with every "
-                                   f"one-time message over {AMORTISE_S:g} s)"),
+                                   f"one-time message over {r.get('amortised_over_s', AMORTISE_S):.0f} s)"),
         ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
                                                        f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}; "
                                                        f"appearance: {_appearance_line(r.get('appearance'))}"),

@@ -30,7 +30,7 @@ class ListSource:
         pass
 
 
-def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=10):
+def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=10, fps=FPS):
     """Five frames sent from source frames 3..7; the decoder rendered `decoded_seqs`; the source is the
     render plus `offset` grey levels everywhere, so the face PSNR is 10 log10(255^2 / offset^2)."""
     files = PairFiles(tmp_path)
@@ -49,9 +49,9 @@ def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=
         source[first + k] = (rendered[k].astype(int) + offset).clip(0, 255).astype(np.uint8)
     t0 = 1_700_000_000_000_000_000
     sent = dict(names=np.array(NAMES), params=params, shape_names=np.array([], str), shape=np.zeros(0),
-                vertices=np.zeros((n, 113, 2)), image_size=np.array([W, H]), fps=np.float64(FPS),
+                vertices=np.zeros((n, 113, 2)), image_size=np.array([W, H]), fps=np.float64(fps),
                 seq=np.arange(n), lost=np.zeros(n, bool), source_index=np.arange(first, first + n),
-                capture_ns=t0 + (np.arange(n) * 1e9 / FPS).astype(np.int64), coded_bytes=np.array([12, 5, 5, 6, 5]),
+                capture_ns=t0 + (np.arange(n) * 1e9 / fps).astype(np.int64), coded_bytes=np.array([12, 5, 5, 6, 5]),
                 wire_bytes=np.array([40, 33, 33, 34, 33]), psnr_db=np.full(n, 20 * math.log10(255 / offset)),
                 ssim=np.full(n, 0.9), energy=np.full(n, offset ** 2.0), analysis_ms=np.full(n, 2.0),
                 total_ms=np.array([4.0, 5, 6, 7, 8]), encode_ms=np.full(n, 2.0), iterations=np.array([3, 4, 5, 6, 7]),
@@ -94,11 +94,23 @@ def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_fac
     assert report["bitrate_bps"] == pytest.approx(8 * 33 / (5 / FPS))
     assert report["wire_bitrate_bps"] == pytest.approx(8 * 173 / (5 / FPS))
     assert report["setup_bytes"] == 3600 and report["texture_bytes"] == 3000
+    # the one-time messages over a 60 s call (this run is far shorter)
+    assert report["amortised_over_s"] == 60.0
+    assert report["coded_stream_bps"] == pytest.approx(8 * 33 / (5 / FPS) + 8 * 3600 / 60.0)
     assert report["socket_bytes"] == 1500 and report["socket_bitrate_bps"] == pytest.approx(8 * 1500 / (5 / FPS))
     assert report["socket_bitrate_steady_bps"] == report["socket_bitrate_bps"]      # too short for a steady state
     assert report["encoder_ms_per_frame"]["p50"] == pytest.approx(6.0)
     assert report["iterations_per_frame"] == pytest.approx(5.0)
     assert series.threshold_db == 25.0
+
+
+def test_a_run_longer_than_a_minute_spreads_its_one_time_messages_over_its_own_length(tmp_path):
+    """A long call pays its one-time messages (and the relearnt models among them) over its own length, not over
+    60 s each: five frames at 0.02 fps are 250 s."""
+    files, source = write_run(tmp_path, fps=0.02)
+    report, _ = measure(files, ListSource(source))
+    assert report["duration_s"] == pytest.approx(250.0) and report["amortised_over_s"] == pytest.approx(250.0)
+    assert report["coded_stream_bps"] == pytest.approx(8 * 33 / 250.0 + 8 * 3600 / 250.0)
 
 
 def test_a_recorded_source_replays_the_sent_frames_at_their_indices(tmp_path):
