@@ -20,7 +20,7 @@ How the loop decides (per frame, after the frame is published):
     fit counts as good.
   * PSNR < T and the fit is not good -> re-initialise the tracker on the next frame (detector + fit + AAM
     search, the tracker's recovery path), at most once per `reinit_cooldown` frames (one second). A
-    re-initialisation that did not help - the next fit's e not at least REINIT_HELPED of the way down - doubles
+    re-initialisation that did not help - the next fit's e not at least REINIT_HELPED (10 %) lower - doubles
     that wait, up to REINIT_BACKOFF times; one that helped, or a picture back at T, brings it back to a second.
     The face that stays far from its enrolled look (a long call's light and expressions) is then not searched
     for again every second for nothing: each search is a detection, ~30 ms of the frame loop, a latency spike
