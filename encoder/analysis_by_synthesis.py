@@ -297,6 +297,9 @@ class QualityLoop:
     _reinit_error: float | None = None    # e that the last re-initialisation was asked at, until its fit is seen
     _learning: list = field(default_factory=list)
 
+    def __post_init__(self):
+        self._wait = self.reinit_cooldown
+
     @classmethod
     def for_session(cls, fps: float, enrolment_psnrs=None, threshold_info=None, texture_refresh: bool = False,
                     can_reinitialise: bool = True) -> "QualityLoop":
@@ -349,9 +352,8 @@ class QualityLoop:
         fit_good = not (math.isfinite(error) and error > self.good_error)
         if not fit_good:
             self._run = 0
-            if self.can_reinitialise and self._since_reinit >= max(self._wait, self.reinit_cooldown):
+            if self.can_reinitialise and self._since_reinit >= self._wait:
                 self._since_reinit = 0
-                self._wait = max(self._wait, self.reinit_cooldown)
                 self._reinit_error = float(error)
                 self.reinitialisations += 1
                 return Verdict.REINITIALISE

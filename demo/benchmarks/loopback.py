@@ -164,5 +164,6 @@ def markdown(result: dict) -> str:
                   "included, TCP/IP headers excluded), counted by demo.link_relay between the two processes; steady "
                   "state from 1 s after the first frame was drawn (the appearance models sent in it included; the "
                   "figure without them, plus every one-time message over 60 s, is 'socket + setup/60 s'). Face "
-                  "PSNR/SSIM over the decoded model's filled outline (mouth opening and eyes included). Latency and encoder time are wall-clock on a shared 2-core machine."]
+                  "PSNR/SSIM over the decoded model's filled outline (mouth opening and eyes included). Latency and "
+                  "encoder time are wall-clock on a shared 2-core machine."]
     return "\n".join(lines)
