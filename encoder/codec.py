@@ -33,10 +33,11 @@ from encoder.analysis_by_synthesis import AnalysisBySynthesis, FrameResidual, Qu
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
                                         AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningProcess,
                                         fit_coefficients, learn_elsewhere, withdrawal)
+from encoder.background import lower_priority
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CODECS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE,
-                                   CapturedScene, SceneCoder, SceneWatch, lower_priority)
+                                   CapturedScene, SceneCoder, SceneWatch)
 from encoder.scene_motion import EVERY as MOTION_EVERY, SceneMotion
 from encoder.texture_alignment import TextureAlignment
 from encoder.texture_capture import TEXTURE_SIZE, CapturedTexture, capture_texture

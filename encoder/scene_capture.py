@@ -9,8 +9,6 @@ a key frame, each refresh an inter frame predicted from the scenes before it), e
 from __future__ import annotations
 
 import math
-import os
-import threading
 from dataclasses import dataclass, field, replace
 
 import cv2
@@ -138,15 +136,6 @@ class SceneCoder:
         if self._chain is not None:
             self._chain.close()
             self._chain = self._chain_of = None
-
-
-def lower_priority() -> None:
-    """The calling thread at the lowest CPU priority (Linux: a thread's own nice value), so that work done beside
-    the frame loop takes only the time the loop leaves; elsewhere nothing changes."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), 19)
-    except (OSError, AttributeError):
-        pass
 
 
 def flatten_hidden(frame: np.ndarray, hidden: np.ndarray) -> np.ndarray:

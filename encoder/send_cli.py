@@ -30,6 +30,10 @@ from protocol.texture import PICTURE_CODECS
 
 PROG = "python -m encoder send"
 STALL_FRAMES = 3         # a file's schedule restarts when the loop is this many frames behind it
+ENROL_ASIDE_S = 2.0      # the tracker's final model is learnt beside the frame loop and takes over this long after
+#                          the enrolment window (TrackerConfig.enrol_aside_seconds): in the loop it froze the call
+#                          for ~0.9 s a second in (franck.mp4 here); aside, the first learning takes ~0.9-1.3 s of
+#                          a core that the decoder and the scene cuts share
 
 
 def build_parser() -> ArgumentParser:
@@ -147,8 +151,8 @@ def frames_of(source, replay):
 def make_encoder(args, source, replay, datagram: bool = False) -> Encoder:
     size = tuple(source.size if source is not None else replay.image_size)
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
-    tracker = TrackerConfig(au_names=parse_aus(args.aus)) if args.enrol_seconds is None else \
-        TrackerConfig(au_names=parse_aus(args.aus), enrol_seconds=float(args.enrol_seconds))
+    enrol = {} if args.enrol_seconds is None else {"enrol_seconds": float(args.enrol_seconds)}
+    tracker = TrackerConfig(au_names=parse_aus(args.aus), enrol_aside_seconds=ENROL_ASIDE_S, **enrol)
     config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from common.params import FaceParams
 from common.projection import FaceShape, vertex_bounds
 from common.warp import normaliser
 from encoder.aam import SearchResult
+from encoder.background import aside
 from encoder.block_matcher import BlockMatcher
 from encoder.enrolment import Enrolment, EnrolmentResult, PersonModel
 from encoder.landmarks import LandmarkDetector
@@ -39,7 +41,10 @@ class AamTracker:
     are fitted with that sigma and encoder.enrolment learns the model there. The window's final results are
     `enrolment_results`. With `init` (frame 0's p' and sigma, e.g.
     `--init-from`), a first model is learnt on frame 0 alone, the rest of the window is tracked with it
-    (bootstrapping), and the model is then learnt again on the window at the tracker's own fits.
+    (bootstrapping), and the model is then learnt again on the window at the tracker's own fits: in the frame loop,
+    or (`config.enrol_aside_seconds` > 0) in a thread beside it while the first model tracks on, the final one taking
+    over that long after the window's end, at a frame fixed in advance (so the results do not depend on how long
+    the learning took).
     """
 
     def __init__(self, config: TrackerConfig | None = None, frame_size=None, fps: float = 25.0,
@@ -69,6 +74,7 @@ class AamTracker:
         self._resolved: list[tuple[int, FrameResult]] = []
         self._window_start = 0                  # frame number of the enrolment window's first frame
         self._landmark_fits: dict = {}          # automatic bootstrap: frame number -> its landmark fit
+        self._aside: tuple[Future, int] | None = None   # the final model learnt aside, the frame it takes over at
         self.schedule = DetectionSchedule(self.fps)  # detection while lost (encoder.reacquisition)
         self.lighting: LightingWatch | None = None   # the light on the face, once the model is final
 
@@ -147,7 +153,11 @@ class AamTracker:
             self._reinitialise_requested = True
 
     def finish(self) -> None:
-        """End of input: if the enrolment window never filled (a short video), enrol on what it holds."""
+        """End of input: if the enrolment window never filled (a short video), enrol on what it holds; a final
+        model being learnt aside takes over."""
+        if self._aside is not None:
+            self._take_over(None)
+            return
         if self.final or self._enrolment is None or not self._enrolment.window:
             return
         if self.model is None:
@@ -174,7 +184,10 @@ class AamTracker:
             result = self._bootstrap_window(frame, self._bootstrap(frame))
         else:
             result = self._step(frame)
-            if self._enrolment is not None:
+            if self._aside is not None:
+                if self._frame_index >= self._aside[1]:
+                    self._take_over(frame)
+            elif self._enrolment is not None:
                 result = self._bootstrap_window(frame, result)
         result.ms = (time.perf_counter() - t0) * 1e3
         return result
@@ -361,6 +374,12 @@ class AamTracker:
             self._enrolment = None
             return result
         self._enrolment.anchor(self._landmark_fits)
+        if self.config.enrol_aside_seconds > 0:
+            # the first model goes on tracking; the window is the worker's from here (nothing else touches it)
+            later = max(1, int(round(self.config.enrol_aside_seconds * self.fps)))
+            self._aside = (aside("enrolment", self._enrolment.from_tracked, self.model.shape,
+                                 dict(self.model.threshold_info)), self._frame_index + later)
+            return result
         self._start_tracking(self._enrolment.from_tracked(self.model.shape, self.model.threshold_info))
         if self.enrolment_indices and self.enrolment_indices[-1] == self._frame_index:
             final = self.enrolment_results[-1]
@@ -373,9 +392,18 @@ class AamTracker:
         self._used = model.shape.model.used_vertices()
         self.training_seconds += model.seconds
 
-    def _start_tracking(self, enrolled: EnrolmentResult) -> None:
+    def _take_over(self, frame: np.ndarray | None) -> None:
+        """The final model learnt aside takes over (waiting for the rest of its learning, if any) from the
+        state the first model reached at `frame` (None: the end of input)."""
+        enrolled = self._aside[0].result()
+        self._aside = None
+        self._start_tracking(enrolled, reached=True, now=frame)
+
+    def _start_tracking(self, enrolled: EnrolmentResult, reached: bool = False, now: np.ndarray | None = None) -> None:
         """End of the enrolment window: the final model, the window's final fits, the texture frame, and
-        the state to track from (the last fit, the block matcher's reference)."""
+        the state to track from: the last fit and the block matcher's reference at the window's last frame; or,
+        for a model learnt aside (`reached`), the state the first model reached, at frame `now` (None: at the end
+        of input)."""
         self._set_model(enrolled.model)
         self._enrolment = None
         model = enrolled.model
@@ -386,6 +414,11 @@ class AamTracker:
         if self.config.relight:
             self.lighting = LightingWatch(self.normaliser, self.fps)
             self.lighting.reference(enrolled.textures)
+        if reached:
+            self._matcher = BlockMatcher.for_face(model.face_height(self._p), base=model.factor)
+            if self.config.motion_estimation and now is not None and self.state is TrackerState.TRACKING:
+                self._matcher.set_reference(now, BETWEEN_EYES @ model.projection.frame_vertices(self._p))
+            return
         last = enrolled.fits[-1]
         self._matcher = BlockMatcher.for_face(model.face_height(last), base=model.factor)
         self._p = last.copy()

@@ -41,6 +41,11 @@ class TrackerConfig:
     shape_seconds: float = 0.4               # automatic start: sigma from this much of it (then fixed)
     max_enrol_frames: int = 30
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
+    # the final model (learnt at the window's end: ~0.9 s of work on franck.mp4 here) is learnt beside the frame
+    # loop, in a thread at the lowest priority, and takes over this many seconds after the window's end, the
+    # first model tracking until then (a live encoder: no freeze a second into the call). 0: learnt in the frame
+    # loop, at once (offline tracking). Either way the results depend only on the frames, not on the timing.
+    enrol_aside_seconds: float = 0.0
     work_ratio: float = 3.0                  # face height in working pixels / normalised height (anti-alias)
     lost_margin: float = 0.5                 # threshold = e_good + lost_margin * (e_bad - e_good)
     reacquire_margin: float = 0.25           # a lost track is taken up again at e <= e_good + this * (e_bad - e_good)

@@ -1,8 +1,13 @@
-"""AamTracker end to end on a synthetic sequence: tracking, a blank frame flagged lost, recovery."""
+"""AamTracker end to end on a synthetic sequence: tracking, a blank frame flagged lost, recovery, the final model
+learnt beside the frame loop."""
+import threading
+import time
+
 import numpy as np
 import pytest
 
 from common.params import FaceParams
+from encoder.enrolment import Enrolment
 from encoder.tracker import AamTracker, InitialFit, TrackerConfig
 from synthetic_material import synthetic_sequence
 
@@ -102,3 +107,40 @@ def test_a_jump_the_search_cannot_follow_is_caught_by_the_detector():
     expected[4] += shift / (SIZE / 4)
     err = np.abs(r.params.vector()[:6] - expected[:6])
     assert np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.0)
+
+
+def test_a_final_model_learnt_aside_takes_over_at_its_frame_however_long_the_learning_takes(monkeypatch):
+    frames, truth = sequence()
+    learn, threads, tracks = Enrolment.from_tracked, [], []
+    later = round(0.2 * truth.fps)                     # frames from the window's end (frame 4) to the take-over
+    for delay in (0.0, 0.5):
+        def slow(self, *args, delay=delay):            # the real learning, in no hurry
+            threads.append(threading.get_ident())
+            time.sleep(delay)
+            return learn(self, *args)
+        monkeypatch.setattr(Enrolment, "from_tracked", slow)
+        tracker = tracker_from_truth(truth, enrol_aside_seconds=0.2)
+        results, final = [], []
+        for f in frames:
+            results.append(tracker.track(f))
+            final.append(tracker.final)
+        assert final == [False] * (4 + later) + [True] * (len(frames) - 4 - later)
+        assert tracker.enrolment_indices == [0, 1, 2, 3, 4] and not any(r.lost for r in results)
+        tracks.append(np.array([r.params.vector() for r in results]))
+    assert len(threads) == 2 and threading.get_ident() not in threads
+    assert np.array_equal(tracks[0], tracks[1])          # the results depend on the frames, not on the timing
+    err = np.abs(tracks[0] - truth.params)[1:]
+    assert err[:, :3].mean() < 0.02 and (err[:, 4:6] * SIZE / 4).mean() < 1.0
+
+
+def test_the_end_of_input_hands_a_model_still_learnt_aside_over():
+    frames, truth = sequence()
+    tracker = tracker_from_truth(truth, enrol_aside_seconds=2.0)
+    for f in frames[:7]:
+        tracker.track(f)
+    assert tracker.enrolled and not tracker.final
+    tracker.finish()
+    assert tracker.final and len(tracker.enrolment_results) == 5
+    r = tracker.track(frames[7])
+    err = np.abs(r.params.vector()[:6] - truth.params[7, :6])
+    assert not r.lost and np.all(err[:3] < 0.03) and np.all(err[4:6] * SIZE / 4 < 1.0)
