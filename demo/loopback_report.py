@@ -27,6 +27,13 @@ def _appearance_of(sent) -> dict | None:
     return {"declared": int(sent["appearance"].shape[1]), **choice}
 
 
+def _behind_line(r: dict) -> str:
+    """The summary's note on the file's schedule restarts (empty when there were none)."""
+    behind = r.get("schedule_behind_s") or []
+    return (f"; the file's schedule restarted {len(behind)} times, {1e3 * sum(behind):.0f} ms behind it in all "
+            f"(not in these figures)") if behind else ""
+
+
 def _appearance_line(choice) -> str:
     """What the encoder's rate-distortion choice of the appearance model measured (report.json 'appearance')."""
     if not choice:
@@ -229,6 +236,10 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "appearance": _appearance_of(sent),
         "latency_ms": dict(drep["latency_ms"]),
         "startup_ms": float(drep.get("startup_ms", 0.0)),
+        # a paced file's schedule restarts (the encoder fell behind it): seconds behind, each time; the frames'
+        # latency does not count that time (a camera's frames would have waited it)
+        "schedule_behind_s": [float(x) for x in sent["schedule_behind_s"]] if "schedule_behind_s" in sent.files
+        else [],
         "psnr_db": _stat(decoder_psnr),
         "frame_psnr_db": _stat(frame_psnr),
         "frame_ssim": float(np.nanmean(frame_ssim)) if np.isfinite(frame_ssim).any() else 0.0,
@@ -474,7 +485,7 @@ def summary_table(report: dict, title: str = "") -> str:
         ("start-up: first frame's latency (ms)", f"{r['startup_ms']:.1f} (frame {r['first_source_index']} of the "
                                                 f"source; {r['frames_startup']} frames held for the start)"),
         ("latency capture->rendered (ms)", f"p50 {lat['p50']:.2f}  p95 {lat['p95']:.2f}  p99 {lat['p99']:.2f}  "
-                                          f"max {lat['max']:.2f} (steady state)"),
+                                          f"max {lat['max']:.2f} (steady state){_behind_line(r)}"),
         ("face PSNR, decoder (dB)", f"mean {r['psnr_db']['mean']:.2f}  min {r['psnr_db']['min']:.2f}  "
                                     f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
         ("whole frame PSNR, decoder (dB)", f"mean {r['frame_psnr_db']['mean']:.2f}  min "

@@ -48,7 +48,7 @@ class SendRecord:
                      ("frame_psnr_db", report.frame_psnr_db), ("refreshes_after_bytes", report.refresh_bytes)):
             self.rows[k].append(v)
 
-    def save(self, path, encoder: Encoder) -> None:
+    def save(self, path, encoder: Encoder, totals: SentTotals | None = None) -> None:
         info = encoder.info
         shape = FaceShape(au_names=info.au_names, su_names=info.shape_names, sigma=info.shape)
         w, h = info.image_size
@@ -85,6 +85,8 @@ class SendRecord:
                                                               "rate_bps": c.rate_bps,
                                                               "candidates": [list(x) for x in c.candidates]}))
         extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # the calling (loop's) thread
+        if totals is not None:
+            extra["schedule_behind_s"] = np.array(totals.behind_s, float)     # each restart of a file's schedule
         if encoder.quality_loop is not None:
             extra["quality_loop"] = np.array(json.dumps(encoder.quality_loop.as_dict()))
         if encoder.scene_watch is not None:
@@ -101,6 +103,7 @@ class SentTotals:
         self.frames = self.coded_bytes = self.wire_bytes = 0
         self.first_capture = self.last_capture = None
         self.ms_sum = 0.0
+        self.behind_s: list[float] = []   # a paced file's schedule restarts: how far behind it the loop was each time
 
     def add(self, report: FrameReport) -> None:
         self.frames += 1
@@ -124,6 +127,9 @@ class SentTotals:
             m = encoder.appearance.model
             text += (f", an appearance model of {m.n_modes} modes at {m.size[0]}x{m.size[1]} ({encoder.appearance_bytes}"
                      f" bytes)")
+        if self.behind_s:
+            text += (f", the file's schedule restarted {len(self.behind_s)} times ({sum(self.behind_s):.2f} s behind "
+                     f"it in all: no frame's latency counts that time)")
         if encoder.scene_refreshes:
             text += (f", {len(encoder.scene_refreshes)} new scenes ({encoder.scene_refresh_bytes} bytes, "
                      f"{rate(encoder.scene_refresh_bytes):.0f} bit/s)")

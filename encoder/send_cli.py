@@ -221,8 +221,9 @@ def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, st
     """The frame loop: pace, capture, encode, publish, analyse, publish its stats. A file is paced at its
     frame rate, each frame captured at its time on that schedule (read ahead by main's ReadAhead while the loop
     waits, as a camera's frames arrive decoded; a frame read late is late from then on);
-    when the encoder fell behind by more than STALL_FRAMES frames (the enrolment's learning), the schedule
-    restarts: a file's frames are not owed for that time. A camera's frames carry the time they were taken."""
+    when the encoder fell behind by more than STALL_FRAMES frames, the schedule restarts: a file's frames are not
+    owed for that time (a camera's would have waited it: `totals.behind_s` keeps each restart, the summary line
+    and the record say so). A camera's frames carry the time they were taken."""
     totals = SentTotals()
     fps = encoder.fps
     paced = not (live or args.as_fast_as_possible)
@@ -233,6 +234,7 @@ def stream(args, encoder: Encoder, frames, pub: EncoderPublisher, live: bool, st
         if t0 is not None and paced:
             delay = t0 + i / fps - time.monotonic()
             if delay < -STALL_FRAMES / fps:
+                totals.behind_s.append(-delay)
                 t0 -= delay
             elif delay > 0 and stop.wait(delay):
                 break
@@ -292,7 +294,7 @@ def main(argv=None) -> int:
     print(f"{PROG}: {totals.summary(encoder)}", file=sys.stderr, flush=True)
     say(args, pub.feedback.describe())
     if record is not None:
-        record.save(args.record, encoder)
+        record.save(args.record, encoder, totals)
     return 0
 
 

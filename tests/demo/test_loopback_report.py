@@ -30,7 +30,7 @@ class ListSource:
         pass
 
 
-def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=10, fps=FPS):
+def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=10, fps=FPS, behind=None):
     """Five frames sent from source frames 3..7; the decoder rendered `decoded_seqs`; the source is the
     render plus `offset` grey levels everywhere, so the face PSNR is 10 log10(255^2 / offset^2)."""
     files = PairFiles(tmp_path)
@@ -59,6 +59,8 @@ def write_run(tmp_path, n_source=10, first=3, decoded_seqs=(0, 1, 3, 4), offset=
                 verdict=np.array(["ok"] * n), refresh_seq=np.zeros(0, np.int64), info_bytes=np.int64(600),
                 texture_bytes=np.int64(3000), refresh_bytes=np.int64(0), epoch=np.int64(7),
                 quality_loop=np.array(json.dumps({"threshold": {"psnr_db": 25.0}})))
+    if behind is not None:
+        sent["schedule_behind_s"] = np.array(behind, float)
     np.savez(files.sent, **sent)
     rows = list(decoded_seqs)
     np.savez(files.decoded, names=np.array(NAMES), params=params[rows], seq=np.array(rows),
@@ -152,6 +154,17 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     md = markdown(result)
     assert "| latency p50 (ms) | 6.50 met | <= 8 |" in md
     assert "| face PSNR (dB) | 28.13 **not met** | >= 31 |" in md
+
+
+def test_a_restart_of_the_files_schedule_is_reported_beside_the_latency_it_is_not_in(tmp_path):
+    runs = ((None, None), ((), None), ((0.93, 0.2), "restarted 2 times, 1130 ms behind it in all"))
+    for k, (behind, line) in enumerate(runs):           # None: a record from before the restarts were kept
+        (tmp_path / str(k)).mkdir()
+        files, source = write_run(tmp_path / str(k), behind=behind)
+        report, _ = measure(files, ListSource(source))
+        assert report["schedule_behind_s"] == pytest.approx(list(behind or ()))
+        latency = [row for row in summary_table(report).splitlines() if row.strip().startswith("latency")][0]
+        assert (line in latency) if line else ("restarted" not in latency)
 
 
 def test_socket_figures_split_the_steady_state_per_frame():
