@@ -34,13 +34,17 @@ def _behind_line(r: dict) -> str:
             f"(not in these figures)") if behind else ""
 
 
-def _appearance_line(choice) -> str:
-    """What the encoder's rate-distortion choice of the appearance model measured (report.json 'appearance')."""
+def _appearance_line(choice, messages: int = 0) -> str:
+    """What the encoder's latest rate-distortion choice of the appearance model measured (report.json
+    'appearance'), after `messages` appearance messages went out in the run."""
     if not choice:
         return "none declared"
     if "size" not in choice:
         return f"{choice['declared']} coefficients declared, no learning finished in the run"
     if not choice["size"]:
+        if messages:
+            return (f"{messages} sent; the last learning sent none (no candidate gained enough over the model in "
+                    f"force within the budget)")
         return "none sent: no candidate gained enough within the budget"
     quality = f", picture quality {choice['quality']}" if "quality" in choice else ""
     if choice.get("mode_scale", 1) > 1 and choice["modes"]:
@@ -234,12 +238,14 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "scene_bytes": scene_bytes,
         "appearance_bytes": appearance_bytes,
         "appearance": _appearance_of(sent),
+        "appearance_messages": int(len(sent["appearance_seq"])) if "appearance_seq" in sent.files else 0,
         "latency_ms": dict(drep["latency_ms"]),
         "startup_ms": float(drep.get("startup_ms", 0.0)),
         # a paced file's schedule restarts (the encoder fell behind it): seconds behind, each time; the frames'
         # latency does not count that time (a camera's frames would have waited it)
         "schedule_behind_s": [float(x) for x in sent["schedule_behind_s"]] if "schedule_behind_s" in sent.files
         else [],
+        "schedule_restarts": int(len(sent["schedule_behind_s"])) if "schedule_behind_s" in sent.files else 0,
         "psnr_db": _stat(decoder_psnr),
         "frame_psnr_db": _stat(frame_psnr),
         "frame_ssim": float(np.nanmean(frame_ssim)) if np.isfinite(frame_ssim).any() else 0.0,
@@ -466,6 +472,7 @@ def summary_table(report: dict, title: str = "") -> str:
     r = report
     lat, enc, dec = r["latency_ms"], r["encoder_ms_per_frame"], r["decoder_ms_per_frame"]
     fid = r["psnr_fidelity_db"]
+    n_app = r.get("appearance_messages", 0)
     rows = [
         ("frames sent / received / lost", f"{r['frames_sent']} / {r['frames_received']} / {r['frames_lost']}"),
         ("frame rate (fps)", f"{r['fps']:.2f} received, {r['nominal_fps']:g} nominal"),
@@ -478,7 +485,7 @@ def summary_table(report: dict, title: str = "") -> str:
                                    f"one-time message over {r.get('amortised_over_s', AMORTISE_S):.0f} s)"),
         ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
                                                        f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}; "
-                                                       f"appearance: {_appearance_line(r.get('appearance'))}"),
+                                                       f"appearance: {_appearance_line(r.get('appearance'), n_app)}"),
         ("texture / scene refreshes", f"{r['texture_refreshes']} / {r.get('scene_refreshes', 0)} ("
                                       f"{r['texture_refresh_bytes'] + r.get('scene_refresh_bytes', 0)} bytes; "
                                       f"params + refreshes {r['total_bitrate_bps']:.0f} bit/s)"),

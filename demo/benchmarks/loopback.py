@@ -37,7 +37,7 @@ MEDIAN_FIGURES = ("fps", "bitrate_bps", "wire_bitrate_bps", "total_bitrate_bps",
                   ("encoder_track_ms_per_frame", "p50"), ("encoder_analysis_ms_per_frame", "p50"),
                   ("transport_ms", "p50"), ("transport_ms", "p99"), ("psnr_fidelity_db", "max_abs_diff"),
                   ("frame_psnr_db", "mean"), ("frame_psnr_db", "min"), "frame_ssim", "socket_bitrate_amortised_bps",
-                  "socket_bitrate_stream_bps", "refresh_bitrate_bps")
+                  "socket_bitrate_stream_bps", "refresh_bitrate_bps", "schedule_restarts")
 
 
 def _get(d, key):
@@ -135,7 +135,8 @@ def markdown(result: dict) -> str:
         lines.append(f"| {name} | " + " | ".join(cells) + f" | {limit} |")
     lines += ["", "| run | frames sent/received/lost | coded bit/s | socket bit/s steady (whole run; without the "
                   "appearance models) | bytes/frame: "
-                  "coded / headers / stats / Zenoh | start-up ms | latency p50/p99 ms | face PSNR mean/min dB, SSIM | "
+                  "coded / headers / stats / Zenoh | start-up ms | latency p50/p99/max ms (the file's schedule "
+                  "restarts) | face PSNR mean/min dB, SSIM | "
                   "encoder ms p50 (track / A-b-S) |", "|---|---|---|---|---|---|---|---|---|"]
     for k, title in runs:
         r = result[k]
@@ -145,7 +146,8 @@ def markdown(result: dict) -> str:
             f"| {title} | {r['frames_sent']}/{r['frames_received']}/{r['frames_lost']} | {r['bitrate_bps']:.0f} | "
             f"{r.get('socket_bitrate_steady_bps', 0):.0f} ({r.get('socket_bitrate_bps', 0):.0f}; "
             f"{r.get('socket_bitrate_stream_bps', math.nan):.0f}) | {split} | "
-            f"{r.get('startup_ms', 0):.0f} | {r['latency_ms']['p50']:.2f} / {r['latency_ms']['p99']:.2f} | "
+            f"{r.get('startup_ms', 0):.0f} | {r['latency_ms']['p50']:.2f} / {r['latency_ms']['p99']:.2f} / "
+            f"{r['latency_ms']['max']:.1f} ({r.get('schedule_restarts', 0):g}) | "
             f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f}, {r['ssim']:.3f} | "
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
             f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) |")
@@ -165,5 +167,7 @@ def markdown(result: dict) -> str:
                   "state from 1 s after the first frame was drawn (the appearance models sent in it included; the "
                   "figure without them, plus every one-time message over 60 s, is 'socket + setup/60 s'). Face "
                   "PSNR/SSIM over the decoded model's filled outline (mouth opening and eyes included). Latency and "
-                  "encoder time are wall-clock on a shared 2-core machine."]
+                  "encoder time are wall-clock on a shared 2-core machine. A paced file's schedule restarts when the "
+                  "encoder falls more than 3 frames behind it (its frames are not owed for that time, so no latency "
+                  "counts it): the number of restarts is beside the latency."]
     return "\n".join(lines)

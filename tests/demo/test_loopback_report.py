@@ -165,6 +165,18 @@ def test_a_restart_of_the_files_schedule_is_reported_beside_the_latency_it_is_no
         assert report["schedule_behind_s"] == pytest.approx(list(behind or ()))
         latency = [row for row in summary_table(report).splitlines() if row.strip().startswith("latency")][0]
         assert (line in latency) if line else ("restarted" not in latency)
+        assert report["schedule_restarts"] == len(behind or ())
+    from demo.benchmarks.loopback import checks as bench_checks
+    md = markdown({"fps": FPS, "seconds": 4.0, "runs": 1, "synthetic": report,
+                   "targets": {"synthetic": bench_checks(report)}})
+    assert "| 4.50 / 8.90 / 9.0 (2) |" in md                # latency p50 / p99 / max (restarts)
+
+
+def test_the_appearance_line_names_the_models_sent_before_a_last_learning_that_sent_none():
+    from demo.loopback_report import _appearance_line
+    none = {"declared": 8, "size": 0}
+    assert _appearance_line(none) == "none sent: no candidate gained enough within the budget"
+    assert _appearance_line(none, 3).startswith("3 sent; the last learning sent none")
 
 
 def test_socket_figures_split_the_steady_state_per_frame():
