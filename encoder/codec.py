@@ -33,7 +33,7 @@ from encoder.analysis_by_synthesis import AnalysisBySynthesis, FrameResidual, Qu
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
                                         AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningProcess,
                                         fit_coefficients, learn_elsewhere, withdrawal)
-from encoder.background import lower_priority
+from encoder.background import to_the_background
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
 from encoder.scene_capture import (SCENE_BUDGET_BPS, SCENE_CODECS, SCENE_CUT_DELAY_S, SCENE_CUT_PATIENCE,
@@ -553,7 +553,8 @@ class Encoder:
             return
         number = (self.scene.message.number + 1) & 0xFFFF
         if self._scene_pool is None:
-            self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut", initializer=lower_priority)
+            self._scene_pool = futures.ThreadPoolExecutor(1, thread_name_prefix="scene-cut",
+                                                          initializer=to_the_background)
         job = self._scene_pool.submit(self._scenes.cut, image.copy(), np.array(report.params, np.float64),
                                       self.analysis.shape, self.info.epoch, number, 0,
                                       self.scene_watch.refresh_target_db())
