@@ -30,8 +30,9 @@ def _appearance_of(sent) -> dict | None:
 def _behind_line(r: dict) -> str:
     """The summary's note on the file's schedule restarts (empty when there were none)."""
     behind = r.get("schedule_behind_s") or []
-    return (f"; the file's schedule restarted {len(behind)} times, {1e3 * sum(behind):.0f} ms behind it in all "
-            f"(not in these figures)") if behind else ""
+    n = len(behind)
+    return (f"; the file's schedule restarted {n} time{'s' * (n != 1)}, {1e3 * sum(behind):.0f} ms behind it in "
+            f"all (not in these figures)") if behind else ""
 
 
 def _appearance_line(choice, messages: int = 0) -> str:

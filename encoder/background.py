@@ -1,6 +1,6 @@
 """Work done beside the encoder's frame loop (scene cuts, the tracker's final enrolment): in a thread at the
-lowest CPU priority, free to run on any CPU, so that it takes only the time the loop and the rest leave (paper
-Sec. II.A's real-time coder: a frame must not wait for work that can finish later)."""
+lowest CPU priority, free to run on any CPU, so that it takes only the time the loop and the rest leave and no
+frame waits for work that can finish later. (Not in the paper, whose coder did all its work frame by frame.)"""
 from __future__ import annotations
 
 import os

@@ -128,7 +128,8 @@ class SentTotals:
             text += (f", an appearance model of {m.n_modes} modes at {m.size[0]}x{m.size[1]} ({encoder.appearance_bytes}"
                      f" bytes)")
         if self.behind_s:
-            text += (f", the file's schedule restarted {len(self.behind_s)} times ({sum(self.behind_s):.2f} s behind "
+            n = len(self.behind_s)
+            text += (f", the file's schedule restarted {n} time{'s' * (n != 1)} ({sum(self.behind_s):.2f} s behind "
                      f"it in all: no frame's latency counts that time)")
         if encoder.scene_refreshes:
             text += (f", {len(encoder.scene_refreshes)} new scenes ({encoder.scene_refresh_bytes} bytes, "

@@ -41,8 +41,8 @@ class TrackerConfig:
     shape_seconds: float = 0.4               # automatic start: sigma from this much of it (then fixed)
     max_enrol_frames: int = 30
     refine_rounds: int = 1                   # AAM refinements of the enrolment fits before the final model
-    # the final model (learnt at the window's end: ~0.9 s of work on franck.mp4 here) is learnt beside the frame
-    # loop, in a thread at the lowest priority, and takes over this many seconds after the window's end, the
+    # > 0: the final model (learnt at the window's end: ~0.9 s of work on franck.mp4 here) is learnt beside the
+    # frame loop, in a thread at the lowest priority, and takes over this many seconds after the window's end, the
     # first model tracking until then (a live encoder: no freeze a second into the call). 0: learnt in the frame
     # loop, at once (offline tracking). Either way the results depend only on the frames, not on the timing.
     enrol_aside_seconds: float = 0.0
