@@ -226,6 +226,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     tracked = ~sent["lost"].astype(bool)
     loop = json.loads(str(sent["quality_loop"])) if "quality_loop" in sent.files else None
     flags = sent["flags"].astype(np.int64)
+    behind = [float(x) for x in sent["schedule_behind_s"]] if "schedule_behind_s" in sent.files else []
 
     report = {
         "frames_sent": n_sent,
@@ -244,9 +245,8 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "startup_ms": float(drep.get("startup_ms", 0.0)),
         # a paced file's schedule restarts (the encoder fell behind it): seconds behind, each time; the frames'
         # latency does not count that time (a camera's frames would have waited it)
-        "schedule_behind_s": [float(x) for x in sent["schedule_behind_s"]] if "schedule_behind_s" in sent.files
-        else [],
-        "schedule_restarts": int(len(sent["schedule_behind_s"])) if "schedule_behind_s" in sent.files else 0,
+        "schedule_behind_s": behind,
+        "schedule_restarts": len(behind),
         "psnr_db": _stat(decoder_psnr),
         "frame_psnr_db": _stat(frame_psnr),
         "frame_ssim": float(np.nanmean(frame_ssim)) if np.isfinite(frame_ssim).any() else 0.0,

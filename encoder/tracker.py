@@ -414,15 +414,11 @@ class AamTracker:
         if self.config.relight:
             self.lighting = LightingWatch(self.normaliser, self.fps)
             self.lighting.reference(enrolled.textures)
-        if reached:
-            self._matcher = BlockMatcher.for_face(model.face_height(self._p), base=model.factor)
-            if self.config.motion_estimation and now is not None and self.state is TrackerState.TRACKING:
-                self._matcher.set_reference(now, BETWEEN_EYES @ model.projection.frame_vertices(self._p))
-            return
-        last = enrolled.fits[-1]
-        self._matcher = BlockMatcher.for_face(model.face_height(last), base=model.factor)
-        self._p = last.copy()
-        self._last_good = self._p.copy()
-        self.state = TrackerState.TRACKING
-        if self.config.motion_estimation:
-            self._matcher.set_reference(enrolled.last_frame, BETWEEN_EYES @ model.projection.frame_vertices(self._p))
+        if not reached:                  # from the window's last fit, at its last frame
+            self._p = enrolled.fits[-1].copy()
+            self._last_good = self._p.copy()
+            self.state = TrackerState.TRACKING
+            now = enrolled.last_frame
+        self._matcher = BlockMatcher.for_face(model.face_height(self._p), base=model.factor)
+        if self.config.motion_estimation and now is not None and self.state is TrackerState.TRACKING:
+            self._matcher.set_reference(now, BETWEEN_EYES @ model.projection.frame_vertices(self._p))
