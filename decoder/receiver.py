@@ -326,6 +326,11 @@ class Receiver:
             return                                      # whose report it is, only an info can tell
         if not msg.matches(self.epoch.id):
             return self._reject(d, "a stats message whose check fails (another encoder epoch's, or damaged)")
+        self._on_report(msg)
+
+    def _on_report(self, msg: StatsMessage) -> None:
+        """The encoder's report: a stats message of its own, or one a frames message carried (its check is the
+        message's)."""
         self.report.encoder_stats(msg)
         self.stats.append(msg)
         if len(self.stats) > 1024:
@@ -432,6 +437,8 @@ class Receiver:
             except ProtocolError as e:
                 self._reject(d, str(e))
                 entries = [None] * msg.count
+            if ep.coder.report is not None:
+                self._on_report(ep.coder.report)
             for j, entry in enumerate(entries):
                 seq = (r.seq + j) & 0xFFFFFFFF
                 params = ep.coder.dequantise(entry) if entry is not None else None     # then the coefficients

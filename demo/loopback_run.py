@@ -3,7 +3,7 @@ monitor for the progress bar (the whole of Fig. 1 on one machine: encoder, chann
 
 The decoder listens on a free port and the encoder connects to it through a counting LinkRelay (Zenoh's TCP link,
 or its UDP link; impaired when asked: `PairOptions.link`, `.impairment`); the monitor (this process) listens on a
-second free port the encoder also connects to, so it sees the encoder's per-frame `stats`. Children run in
+second free port the encoder also connects to, so it sees the encoder's reports. Children run in
 their own session and get SIGTERM if this process dies; `run_pair` ends whatever still runs when it returns.
 
 CPUs (`cpu_plan`): with two or more CPUs the encoder's frame loop (its main thread: capture, tracking,
@@ -27,7 +27,9 @@ from pathlib import Path
 from common.cli import InputError
 from demo.link_relay import Impairment, LinkRelay, free_port
 from protocol.keys import SessionKeys
-from protocol.messages import ProtocolError, StatsMessage, decode_message
+from protocol.messages import (FramesMessage, InfoMessage, MessageKind, ProtocolError, StatsMessage,
+                               decode_message)
+from protocol.parameter_coder import ParameterDecoder
 from protocol.session import build_config, free_tcp_endpoint, open_session
 
 PY = sys.executable
@@ -103,26 +105,64 @@ class Child:
 
 
 class StatsMonitor:
-    """Subscribes to the session's `stats` (a third Zenoh peer, listening on its own port): frames reported
-    so far and the latest residual PSNR, for the progress bar. Never on the encoder -> decoder path."""
+    """Follows the encoder's reports (a third Zenoh peer, listening on its own port): those its frames messages
+    carry - decoded with the session's info (protocol.parameter_coder) - and any stats message of its own; frames
+    reported so far and the latest residual PSNR, for the progress bar. Never on the encoder -> decoder path."""
 
     def __init__(self, session: str, endpoint: str):
         self.frames = 0
         self.psnr_db = 0.0
         self._lock = threading.Lock()
+        self._keys = SessionKeys.of(session)
+        self._coder: ParameterDecoder | None = None
+        self._asked = 0.0
         self._z = open_session(build_config(listen=[endpoint]))
-        self._sub = self._z.declare_subscriber(SessionKeys.of(session).stats, self._on_sample)
+        self._subs = [self._z.declare_subscriber(self._keys.key(kind), self._on_sample)
+                      for kind in (MessageKind.INFO, MessageKind.FRAMES, MessageKind.STATS)]
 
     def _on_sample(self, sample) -> None:
         try:
             msg = decode_message(sample.payload.to_bytes())
         except ProtocolError:
             return
-        if isinstance(msg, StatsMessage):
-            with self._lock:
-                self.frames = max(self.frames, msg.seq + 1)
-                if msg.measured:
-                    self.psnr_db = float(msg.psnr_mean_db)
+        with self._lock:
+            if isinstance(msg, InfoMessage):
+                if self._coder is None or self._coder.info.epoch != msg.epoch:
+                    self._coder = ParameterDecoder(msg)
+            elif isinstance(msg, FramesMessage):
+                self._on_frames(msg)
+            elif isinstance(msg, StatsMessage):
+                self._on_report(msg)
+
+    def _on_frames(self, msg: FramesMessage) -> None:
+        if self._coder is None:
+            if time.monotonic() - self._asked > 1.0:         # joined after the info went out: ask for it
+                self._asked = time.monotonic()
+                threading.Thread(target=self._ask_info, daemon=True).start()
+            return
+        seq = self._coder.resolve(msg, time.monotonic())
+        if seq is None:
+            return
+        try:
+            self._coder.decode(msg, seq)
+        except ProtocolError:
+            return
+        self.frames = max(self.frames, seq + msg.count)
+        if self._coder.report is not None:
+            self._on_report(self._coder.report)
+
+    def _on_report(self, msg: StatsMessage) -> None:
+        self.frames = max(self.frames, msg.seq + 1)
+        if msg.measured:
+            self.psnr_db = float(msg.psnr_mean_db)
+
+    def _ask_info(self) -> None:
+        try:
+            for reply in self._z.get(self._keys.key(MessageKind.INFO), timeout=2.0):
+                if reply.ok is not None:
+                    self._on_sample(reply.ok)
+        except Exception:                                     # a closing session: the next frames ask again
+            pass
 
     def snapshot(self) -> tuple[int, float]:
         with self._lock:
@@ -130,7 +170,8 @@ class StatsMonitor:
 
     def close(self) -> None:
         try:
-            self._sub.undeclare()
+            for sub in self._subs:
+                sub.undeclare()
         finally:
             self._z.close()
 

@@ -57,10 +57,11 @@ class EncoderError(InputError):
 
 
 class StatsEvery(enum.Enum):
-    """How often the encoder reports its analysis-by-synthesis (a stats message)."""
+    """How often the encoder reports its analysis-by-synthesis."""
 
-    FRAME = "frame"                  # one per frame
-    SECOND = "second"                # one per second of frames, aggregated (the default)
+    FRAME = "frame"                  # one per frame, each a stats message of its own
+    SECOND = "second"                # one per second of frames, aggregated (the default), in the stream of the
+    #                                  next frames message (a stats message of its own when none follows)
     OFF = "off"                      # none
 
 
@@ -188,6 +189,7 @@ class Encoder:
         self._q = None                       # the last frame's quantised vector (the noise gate's reference)
         self._open: list[FrameReport] = []   # frames coded into the frames message not yet closed
         self._stats_rows: list[tuple] = []   # analysed frames not yet reported
+        self._report: StatsMessage | None = None   # a report waiting for the next frames message to carry it
         self._finished = False
         self._to_analyse: list[FrameReport] = []
         self._captured: dict[int, tuple[int, float]] = {}   # source index -> (capture ns, perf time), until coded
@@ -293,10 +295,21 @@ class Encoder:
         while n and self._stats_rows and (len(self._stats_rows) >= n or self._finished):
             rows, self._stats_rows = self._stats_rows[:n], self._stats_rows[n:]
             stats = StatsMessage.of([r[:7] for r in rows], refreshed=sum(r[7] for r in rows), **self._announced())
-            out.packets.append(encode_packet(stats.signed(self.info.epoch)))
-            if out.frames:
-                out.frames[-1].stats_bytes += len(out.packets[-1].data)
+            if self._report is not None:                 # the one before found no message to carry it
+                self._send_report(out)
+            self._report = stats
+            if self.config.stats is StatsEvery.FRAME:
+                self._send_report(out)
+        if self._finished and self._report is not None:  # no frames message follows the last one
+            self._send_report(out)
         return out
+
+    def _send_report(self, out: EncoderOutput) -> None:
+        """The waiting report as a stats message of its own."""
+        out.packets.append(encode_packet(self._report.signed(self.info.epoch)))
+        self._report = None
+        if out.frames:
+            out.frames[-1].stats_bytes += len(out.packets[-1].data)
 
     def _announced(self) -> dict:
         """What a stats message announces (config.announce_setup): the numbers of the latest scene and appearance
@@ -504,11 +517,15 @@ class Encoder:
         return [captured.packet]
 
     def _close_message(self) -> Packet:
-        """The open frames message, its bytes counted on the frame that closed it."""
-        msg = self._coder.flush()
+        """The open frames message, carrying the waiting report; its bytes counted on the frame that closed it:
+        the parameters' stream, the message, and apart from both what the report added."""
+        msg = self._coder.flush(self._report)
+        self._report = None
         packet = encode_packet(msg)
         last = self._open[-1]
-        last.coded_bytes, last.wire_bytes = len(msg.coded), len(packet.data)
+        extra = self._coder.report_bytes
+        last.coded_bytes, last.wire_bytes = len(msg.coded) - extra, len(packet.data) - extra
+        last.stats_bytes += extra
         self._open = []
         return packet
 

@@ -38,7 +38,8 @@ class FrameReport:
     frame_psnr_db: float = math.nan      # the whole frame's analysis-by-synthesis PSNR (NaN: not checked)
     scene_refreshed: bool = False        # a new scene went out after this frame
     refresh_bytes: int = 0               # bytes of the texture, scene and appearance messages that went out after it
-    stats_bytes: int = 0                 # a stats message went out after this frame: its bytes
+    stats_bytes: int = 0                 # the encoder's report: the bytes it added to the frames message this
+    #                                      frame closed, or those of a stats message of its own after it
     relit: bool = False                  # the tracker learnt its texture modes again under a new light here
     appearance: np.ndarray | None = None     # the appearance coefficients sent (dequantised; None: none declared)
     scene_motion: np.ndarray | None = None   # the scene motion sent, (2, 2) pixels (None: none declared)

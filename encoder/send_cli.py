@@ -67,8 +67,8 @@ def build_parser() -> ArgumentParser:
                    help=f"K consecutive frames in one frames message (1..{MAX_BUNDLE}): fewer bytes on the socket "
                         "for K - 1 frame periods of added latency (at 25 fps, K = 4 adds 120 ms)")
     p.add_argument("--stats", choices=[e.value for e in StatsEvery], default=StatsEvery.SECOND.value,
-                   help="how often the analysis-by-synthesis report goes out: every frame, aggregated over each "
-                        "second (default), or never")
+                   help="how often the analysis-by-synthesis report goes out: every frame (a stats message each), "
+                        "aggregated over each second (default: in the next frames message, ~12 bytes), or never")
     p.add_argument("--zenoh-timestamps", action="store_true", help="a Zenoh timestamp on each frames message (~26 B)")
     p.add_argument("--no-texture", action="store_true", help="send no texture (decoders draw a grey face)")
     p.add_argument("--scene", choices=("refresh", "once", "off"), default="refresh", help="the picture around the "

@@ -748,14 +748,29 @@ _STATS = struct.Struct("<BIBBBBBHHhHHH")
 _STATS_CHECK = struct.Struct("<H")
 
 
+def stats_fields(m: StatsMessage) -> tuple[int, ...]:
+    """A report's values as they travel: seq, frames, measured, lost, re-initialised, refreshed, then PSNR mean
+    and min (0.01 dB), SSIM mean (1/32767), encoder time p50 and max (0.01 ms) and AAM iterations (0.01), as
+    integers - the `stats` message's fields, and those of a report in a frames message's stream."""
+    return (m.seq, m.frames, m.measured, m.lost, m.reinitialised, m.refreshed,
+            round(m.psnr_mean_db * 100), round(m.psnr_min_db * 100), round(m.ssim_mean * 32767),
+            round(m.encoder_ms_p50 * 100), round(m.encoder_ms_max * 100), round(m.iterations_mean * 100))
+
+
+def stats_of_fields(f, check: int = 0, scene: int | None = None, appearance: int | None = None) -> StatsMessage:
+    """The report whose `stats_fields` are `f`; values the fields would clamp are refused (ProtocolError), so a
+    decoded report encodes to the fields it came from."""
+    _need(max(f[6], f[7]) <= PSNR_MAX * 100, f"stats PSNR {f[6]}, {f[7]} (0.01 dB) past {PSNR_MAX} dB")
+    _need(-32767 <= f[8] <= 32767, f"stats SSIM {f[8]} (1/32767) outside -1 ... 1")
+    return StatsMessage(f[0], f[1], f[2], f[3], f[4], f[5], f[6] * 0.01, f[7] * 0.01, f[8] / 32767,
+                        f[9] * 0.01, f[10] * 0.01, f[11] * 0.01, check, scene, appearance)
+
+
 def _stats_body(m: StatsMessage) -> bytes:
     head = COMPACT | COMPACT_STATS | (STATS_SCENE if m.scene is not None else 0) | \
         (STATS_APPEARANCE if m.appearance is not None else 0)
     announced = b"".join(struct.pack("<H", v) for v in (m.scene, m.appearance) if v is not None)
-    return _STATS.pack(head, m.seq, m.frames, m.measured, m.lost, m.reinitialised, m.refreshed,
-                       round(m.psnr_mean_db * 100), round(m.psnr_min_db * 100), round(m.ssim_mean * 32767),
-                       round(m.encoder_ms_p50 * 100), round(m.encoder_ms_max * 100),
-                       round(m.iterations_mean * 100)) + announced
+    return _STATS.pack(head, *stats_fields(m)) + announced
 
 
 def _encode_compact(msg) -> bytes:
@@ -776,11 +791,7 @@ def _decode_compact(data: bytes):
         values = iter(struct.unpack_from(f"<{sum(announced)}H", data, _STATS.size))
         scene, appearance = (next(values) if a else None for a in announced)
         (check,) = _STATS_CHECK.unpack_from(data, size - _STATS_CHECK.size)
-        # values the fields would clamp are refused, so a decoded report encodes to the bytes it came from
-        _need(max(f[7], f[8]) <= PSNR_MAX * 100, f"stats PSNR {f[7]}, {f[8]} (0.01 dB) past {PSNR_MAX} dB")
-        _need(f[9] >= -32767, f"stats SSIM {f[9]} (1/32767) below -1")
-        return StatsMessage(f[1], f[2], f[3], f[4], f[5], f[6], f[7] * 0.01, f[8] * 0.01, f[9] / 32767,
-                            f[10] * 0.01, f[11] * 0.01, f[12] * 0.01, check, scene, appearance)
+        return stats_of_fields(f[1:], check, scene, appearance)
     seq_low = head & (SEQ_MOD - 1)
     if head & FRAMES_BUNDLE:
         _need(len(data) >= 3, f"truncated frames bundle: {len(data)} bytes")

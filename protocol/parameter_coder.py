@@ -8,6 +8,7 @@ time (a deviation from the nominal frame time, in ms) travel in the same stream.
 """
 from __future__ import annotations
 
+import copy
 import enum
 import math
 from collections import deque
@@ -16,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.entropy import MAX_EG_PREFIX, CodingError, RangeDecoder, RangeEncoder, unzigzag, zigzag
-from protocol.messages import MAX_BUNDLE, SEQ_MOD, FramesMessage, InfoMessage, ProtocolError
+from protocol.messages import (MAX_BUNDLE, SEQ_MOD, FramesMessage, InfoMessage, ProtocolError, StatsMessage,
+                               stats_fields, stats_of_fields)
 
 MASK32 = 0xFFFFFFFF
 RECENT_ANCHORS = 4       # a message failing near the newest end is tried near the ends of this many last ones
@@ -39,6 +41,11 @@ ON_TIME_INIT = 3900                               # bit 0 = "captured at the nom
 LATE_INIT = 2048                                  # bit 0 = "later than nominal"
 STATED_INIT = 2048                                # bit 0 = "a face-lost first frame does not state its number"
 RESTATE = 32                                      # ... it does when the number was last stated this long ago
+REPORT_INIT = 4000                                # bit 0 = "no encoder report follows the message's frames"
+# Exp-Golomb orders of a report's fields in the stream (README "The encoder's report"), each of the value its
+# typical size is: seq back from the message's last frame, frames - 1, the four counts' complements, PSNR mean -
+# min (0.01 dB), encoder time p50 and max - p50 (0.01 ms), AAM iterations (0.01)
+REPORT_ORDERS = dict(back=0, frames=3, count=0, psnr_spread=6, time=8, iterations=6)
 TIME_ORDER = 2                                    # Exp-Golomb order of |deviation| - 1 (ms)
 TIME_TOLERANCE_MS = 2                             # the encoder sends no deviation within this: the decoder's
 #                                                   capture times are within 2 ms (0.5 ms past it)
@@ -175,11 +182,11 @@ class _SessionCoding:
 class _MessageContexts:
     """The per-message adaptive probabilities: fresh at the start of every frames message."""
 
-    __slots__ = ("lost", "intra", "on_time", "late", "stated")
+    __slots__ = ("lost", "intra", "on_time", "late", "stated", "report")
 
     def __init__(self):
         self.lost, self.intra, self.on_time, self.late = [LOST_INIT], [INTRA_INIT], [ON_TIME_INIT], [LATE_INIT]
-        self.stated = [STATED_INIT]
+        self.stated, self.report = [STATED_INIT], [REPORT_INIT]
 
 
 def _encode_time(enc: RangeEncoder, ctx: _MessageContexts, deviation_ms: int) -> None:
@@ -195,6 +202,59 @@ def _decode_time(dec: RangeDecoder, ctx: _MessageContexts) -> int:
     early = dec.decode_bit(ctx.late, 0)
     m = dec.decode_exp_golomb(TIME_ORDER) + 1
     return -m if early else m
+
+
+def _encode_report(enc: RangeEncoder, ctx: _MessageContexts, report: StatsMessage | None, last_seq: int) -> None:
+    """After a message's last frame (`last_seq`): whether the encoder's report follows, and its fields (README
+    "The encoder's report"); the message's CRC-8 covers it, so it has no check of its own."""
+    enc.encode_bit(ctx.report, 0, report is not None)
+    if report is None:
+        return
+    o = REPORT_ORDERS
+    seq, frames, measured, lost, reinit, refreshed, p_mean, p_min, ssim, t50, tmax, iters = stats_fields(report)
+    back = (last_seq - seq) & MASK32
+    if back >= 1 << 31:
+        raise ValueError(f"a report of frames up to {seq} cannot ride in a message ending at frame {last_seq}")
+    enc.encode_exp_golomb(back, o["back"])
+    enc.encode_exp_golomb(frames - 1, o["frames"])
+    for n in (frames - measured, lost, reinit, refreshed):
+        enc.encode_exp_golomb(n, o["count"])
+    enc.encode_direct(p_mean, 15)
+    enc.encode_exp_golomb(p_mean - p_min, o["psnr_spread"])
+    enc.encode_direct(ssim + 32767, 16)
+    enc.encode_exp_golomb(t50, o["time"])
+    enc.encode_exp_golomb(tmax - t50, o["time"])
+    enc.encode_exp_golomb(iters, o["iterations"])
+    for number in (report.scene, report.appearance):
+        enc.encode_direct(number is not None, 1)
+        if number is not None:
+            enc.encode_direct(number, 16)
+
+
+def _decode_report(dec: RangeDecoder, ctx: _MessageContexts, last_seq: int) -> StatsMessage | None:
+    """`_encode_report`'s report, or None; a value no encoder sends raises ProtocolError."""
+    if not dec.decode_bit(ctx.report, 0):
+        return None
+    o = REPORT_ORDERS
+    back = dec.decode_exp_golomb(o["back"])
+    if back >= 1 << 31:
+        raise ProtocolError(f"a report {back} frames back")
+    frames = dec.decode_exp_golomb(o["frames"]) + 1
+    unmeasured, lost, reinit, refreshed = (dec.decode_exp_golomb(o["count"]) for _ in range(4))
+    if frames > 255 or max(unmeasured, lost, reinit, refreshed) > frames:
+        raise ProtocolError(f"a report of {frames} frames counting {unmeasured}, {lost}, {reinit}, {refreshed}")
+    p_mean = dec.decode_direct(15)
+    p_min = p_mean - dec.decode_exp_golomb(o["psnr_spread"])
+    ssim = dec.decode_direct(16) - 32767
+    t50 = dec.decode_exp_golomb(o["time"])
+    tmax = t50 + dec.decode_exp_golomb(o["time"])
+    iters = dec.decode_exp_golomb(o["iterations"])
+    if p_min < 0 or max(t50, tmax, iters) > 0xFFFF:
+        raise ProtocolError(f"a report's PSNR min {p_min}, times {t50}, {tmax} or iterations {iters} out of range")
+    scene, appearance = (dec.decode_direct(16) if dec.decode_direct(1) else None for _ in range(2))
+    fields = ((last_seq - back) & MASK32, frames, frames - unmeasured, lost, reinit, refreshed,
+              p_mean, p_min, ssim, t50, tmax, iters)
+    return stats_of_fields(fields, 0, scene, appearance)
 
 
 def _decode_kind(dec: RangeDecoder, ctx: _MessageContexts) -> FrameKind:
@@ -245,6 +305,7 @@ class ParameterEncoder(_SessionCoding):
         self._last_ns = None         # the previous frame's capture time as the decoder reconstructs it
         self._stated = None          # the sequence number last stated in a message
         self._last_lost = False
+        self.report_bytes = 0        # the bytes the report added to the message flushed last
 
     def request_intra(self) -> None:
         """The next message starts with an intra frame (e.g. a new decoder asked for one)."""
@@ -315,11 +376,20 @@ class ParameterEncoder(_SessionCoding):
         self.seq = (seq + 1) & MASK32
         return CodedFrame(seq, kind, self._last_ns)
 
-    def flush(self) -> FramesMessage | None:
-        """The message of the frames added since the last flush (None when there are none)."""
+    def flush(self, report: StatsMessage | None = None) -> FramesMessage | None:
+        """The message of the frames added since the last flush (None when there are none), carrying the
+        encoder's `report` after them when one is given (its frames up to the message's last one at most)."""
         if self._enc is None:
             return None
-        msg = FramesMessage.make(self.info.epoch, self._first, self._count, self._enc.finish())
+        self.report_bytes = 0
+        if report is not None:            # what the report adds: the stream's length without it, from a copy
+            bare = copy.deepcopy(self._enc)
+            _encode_report(bare, _MessageContexts(), None, 0)
+            self.report_bytes = -len(bare.finish())
+        _encode_report(self._enc, self._ctx, report, (self.seq - 1) & MASK32)
+        coded = self._enc.finish()
+        self.report_bytes += len(coded) if report is not None else 0
+        msg = FramesMessage.make(self.info.epoch, self._first, self._count, coded)
         self._enc, self._ctx, self._count = None, None, 0
         return msg
 
@@ -386,6 +456,7 @@ class ParameterDecoder(_SessionCoding):
         self._pos = 0
         self._model = None
         self._last_ns: int | None = None    # the previous frame's capture time, when it was decoded
+        self.report: StatsMessage | None = None   # the encoder's report in the message decoded last
 
     # ---- where a message belongs ------------------------------------------------------------------
     @property
@@ -443,7 +514,10 @@ class ParameterDecoder(_SessionCoding):
     # ---- decoding ---------------------------------------------------------------------------------
     def decode(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
         """The frames of `msg` (whose first frame is `seq`, from `resolve`), in order; [] for a duplicate or a
-        late message. Raises ProtocolError for a corrupt one (its frames are then lost; wait for intra)."""
+        late message. Raises ProtocolError for a corrupt one (its frames are then lost; wait for intra).
+        `report` is then the encoder's report the message carried, or None (none, or not decodable: it follows
+        the frames)."""
+        self.report = None
         if self.expected is not None:
             d = (seq - self.expected) & MASK32
             if d >= 1 << 31:
@@ -459,6 +533,7 @@ class ParameterDecoder(_SessionCoding):
         except (CodingError, ProtocolError) as e:
             self.waiting_for_intra = True
             self._model, self._last_ns = None, None
+            self.report = None
             raise ProtocolError(f"frames {seq}..{seq + msg.count - 1}: {e}") from None
 
     def _decode_stream(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
@@ -500,6 +575,7 @@ class ParameterDecoder(_SessionCoding):
                 self.frames_decoded += 1
                 self.last_q = np.array(q, dtype=np.int64)
             out.append(DecodedEntry(s, kind, None if q is None else np.array(q, dtype=np.int64), capture))
+        self.report = _decode_report(dec, ctx, (seq + msg.count - 1) & MASK32)
         dec.check_consumed()
         return out
 

@@ -9,7 +9,8 @@ priority other than the default, `express`, a wildcard subscription, a timestamp
            instead of stalling the encoder (the decoder sees a gap, freezes the face until the next intra frame).
            Zenoh sends a lone message at once whether express or not (measured: the same latency).
            Best-effort instead on a datagram link (`datagram_link`: a UDP endpoint), see below.
-  stats    CongestionControl.DROP, the same priority as the frames: the encoder's report, in order with them.
+  stats    CongestionControl.DROP, the same priority as the frames: the encoder's reports that no frames message
+           carries (the last of an epoch, `--stats frame`), in order with them.
   info, texture, scene, appearance  CongestionControl.BLOCK, Priority.DATA_HIGH, reliable: sent once per encoder
            epoch (a texture, scene or appearance model again on a refresh), ahead of any frame queued behind them, and a decoder cannot render
            without them, so they wait for room rather than vanish; also served by a queryable (late joiners fetch

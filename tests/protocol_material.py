@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.params import PAPER_AUS
-from protocol.messages import HEADER, FramesMessage, InfoMessage, encode_message
+from protocol.messages import HEADER, FramesMessage, InfoMessage, StatsMessage, encode_message
 from protocol.parameter_coder import CodedFrame, DecodedEntry, FrameKind, ParameterDecoder, ParameterEncoder
 
 T0 = 1_700_000_000_000_000_000           # the sessions' first capture time (Unix ns)
@@ -50,6 +50,7 @@ class Stream:
     capture_in: list = field(default_factory=list)
     coded: list[CodedFrame] = field(default_factory=list)
     starts: list = field(default_factory=list)      # each message's first frame index
+    reports: list = field(default_factory=list)     # the encoder's report each message carries (None: none)
 
     def frames_of(self, i: int) -> range:
         """The frame indices (into q, coded) of message i."""
@@ -64,10 +65,12 @@ class Stream:
 
 
 def code(info: InfoMessage, qs, bundle: int = 1, capture=None, flush_after=(), requests=(),
-         encoder: ParameterEncoder | None = None) -> Stream:
+         encoder: ParameterEncoder | None = None, reports=None) -> Stream:
     """Code the rows `qs` (None: face lost) at capture times `capture` (default: on time from info's first
     capture time), flushing every `bundle` frames and after the frame indices in `flush_after`, asking for
-    an intra frame before the indices in `requests`; the last message is flushed too."""
+    an intra frame before the indices in `requests`; the last message is flushed too. `reports`: {frame index:
+    the encoder's report the message that frame closes carries} (a frame that closes none: the next one)."""
+    reports, waiting = dict(reports or {}), None
     enc = encoder or ParameterEncoder(info, bundle)
     out = Stream(info)
     flush_after, requests = set(flush_after), set(requests)
@@ -78,8 +81,11 @@ def code(info: InfoMessage, qs, bundle: int = 1, capture=None, flush_after=(), r
         out.coded.append(enc.add(q, t))
         out.q.append(None if q is None else np.asarray(q, np.int64))
         out.capture_in.append(t)
+        waiting = reports.pop(k, waiting)
         if enc.full or k in flush_after or k == len(qs) - 1:
-            out.messages.append(enc.flush())
+            out.messages.append(enc.flush(waiting))
+            out.reports.append(waiting)
+            waiting = None
             out.starts.append(len(out.coded) - out.messages[-1].count)
     return out
 
@@ -90,6 +96,24 @@ def nominal_ns(info: InfoMessage, seq: int, kind: FrameKind, previous_ns: int | 
     if kind is FrameKind.INTRA or seq == 0:
         return info.first_capture_ns + round(seq * (1e9 / info.fps))
     return None if previous_ns is None else previous_ns + round(1e9 / info.fps)
+
+
+def a_report(seq: int, **values) -> StatsMessage:
+    """An encoder's report of the frames up to `seq`: a second of them, all measured, unless `values` say
+    otherwise."""
+    fields = dict(seq=seq, frames=25, measured=25, lost=0, reinitialised=0, refreshed=0, psnr_mean_db=28.47,
+                  psnr_min_db=24.91, ssim_mean=0.843, encoder_ms_p50=7.61, encoder_ms_max=19.52, iterations_mean=1.28)
+    return StatsMessage(**{**fields, **values})
+
+
+REPORT_FIELDS = ("seq", "frames", "measured", "lost", "reinitialised", "refreshed", "psnr_mean_db", "psnr_min_db",
+                 "ssim_mean", "encoder_ms_p50", "encoder_ms_max", "iterations_mean", "scene", "appearance")
+
+
+def report_fields(m) -> dict | None:
+    """An encoder's report as the golden vectors list one a frames message carries (no check of its own: the
+    message's covers it), or None."""
+    return None if m is None else {name: getattr(m, name) for name in REPORT_FIELDS}
 
 
 def place_and_decode(dec: ParameterDecoder, msg: FramesMessage, now: float | None = None) -> list[DecodedEntry] | None:

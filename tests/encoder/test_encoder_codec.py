@@ -16,6 +16,7 @@ from encoder.analysis_by_synthesis import Verdict, face_residual
 from encoder.tracker import TrackerConfig
 from protocol.keys import MessageKind
 from protocol.messages import FramesMessage, StatsMessage, decode_message
+from protocol.parameter_coder import ParameterDecoder
 from protocol.session import Presence
 from codec_material import outline, run_pair, truth_start
 from synthetic_material import synthetic_sequence
@@ -54,15 +55,18 @@ def test_the_decoder_draws_exactly_what_the_encoder_predicted(tracked):
     # over the outline, mouth opening included (drawn on black, the synthetic source's opening is black; the
     # scene fills the decoder's with the scene frame's face)
     assert np.mean([r.psnr_db for r in reports.values()]) > 22.0
-    # the stats carry the same residual, one report per second of frames; the decoder counts every frame
-    stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
-    assert all(s.matches(enc.info.epoch) and not s.matches(enc.info.epoch ^ 1) for s in stats)
+    # the reports carry the same residual, one per second of frames, in the next frames message's stream (frame
+    # 25's, its bytes counted there); the last frames' report, with no message after it, goes as a stats message
+    assert not [p for p in packets if p.kind is MessageKind.STATS]
+    stats = dec.receiver.stats
     assert [s.frames for s in stats] == [25] and stats[0].seq == 24 and stats[0].measured == 25
     assert (stats[0].scene, stats[0].appearance) == (None, None)       # announced only when asked (datagram links)
     assert stats[0].psnr_mean_db == pytest.approx(np.mean([reports[k].psnr_db for k in range(25)]), abs=0.006)
     assert stats[0].psnr_min_db == pytest.approx(min(reports[k].psnr_db for k in range(25)), abs=0.006)
+    assert [k for k, r in reports.items() if r.stats_bytes] == [25] and 8 <= reports[25].stats_bytes <= 16
     ends = [p for p in enc.flush().packets if p.kind is MessageKind.STATS]        # the last 15 frames' report
     assert [decode_message(p.data).frames for p in ends] == [FRAMES - 25]
+    assert all(decode_message(p.data).matches(enc.info.epoch) for p in ends)
     assert dec.report.frames_received == len(rendered) and dec.frames_lost == 0
 
 
@@ -72,18 +76,53 @@ def test_on_request_the_stats_announce_the_latest_scene_sent(tracked):
     with Encoder((SIZE, SIZE), truth.fps, config, init=truth_start(truth)) as enc:
         packets = [p for i, f in enumerate(frames) for p in enc.process(f, int(i * 4e7)).all_packets]
         packets += enc.flush().all_packets
-    stats = [decode_message(p.data) for p in packets if p.kind is MessageKind.STATS]
-    assert len(stats) == 2 and all(s.matches(enc.info.epoch) for s in stats)
-    assert enc.scene_refreshes == []
+    stats = reports_sent(enc.info, packets)
+    assert len(stats) == 2 and enc.scene_refreshes == []
     assert [(s.scene, s.appearance) for s in stats] == [(enc.scene.message.number, None)] * 2
+
+
+def reports_sent(info, packets) -> list:
+    """The encoder's reports in `packets`: those the frames messages carry, and stats messages of their own."""
+    coder, out = ParameterDecoder(info), []
+    for p in packets:
+        msg = decode_message(p.data)
+        if isinstance(msg, FramesMessage):
+            coder.decode(msg, coder.resolve(msg))
+            out += [coder.report] if coder.report is not None else []
+        elif isinstance(msg, StatsMessage):
+            assert msg.matches(info.epoch) and not msg.matches(info.epoch ^ 1)
+            out.append(msg)
+    return out
+
+
+@pytest.mark.parametrize("every, bundle", [(StatsEvery.SECOND, 8), (StatsEvery.FRAME, 1)])
+def test_no_report_is_lost_when_reports_come_faster_than_messages(every, bundle):
+    """At 5 fps a second's report comes every 5 frames, a bundle of 8 every 8: a report that finds no message
+    to carry it before the next one is made goes as a stats message of its own; so do all of `--stats frame`'s."""
+    frames, truth = synthetic_sequence(FRAMES, SIZE, 4)
+    config = EncoderConfig(analysis=False, stats=every, bundle=bundle)
+    with Encoder((SIZE, SIZE), 5.0, config, replay=truth) as enc:
+        packets = [p for i, f in enumerate(frames) for p in enc.process(f, int(i * 2e8)).all_packets]
+        packets += enc.flush().all_packets
+    reports = reports_sent(enc.info, packets)
+    standalone = [p for p in packets if p.kind is MessageKind.STATS]
+    assert sum(r.frames for r in reports) == FRAMES and [r.seq for r in reports] == sorted(r.seq for r in reports)
+    assert {r.frames for r in reports[:-1]} == {5 if every is StatsEvery.SECOND else 1}
+    if every is StatsEvery.SECOND:
+        assert 0 < len(standalone) < len(reports)          # some rode in frames messages, some could not
+    else:
+        assert len(standalone) == len(reports) == FRAMES
 
 
 def test_the_codec_objects_count_what_they_sent_and_received(tracked):
     _, _, enc, dec, (reports, rendered, _, packets) = tracked
     frame_bytes = [p.data for p in packets if p.kind is MessageKind.FRAMES]
-    assert sum(r.wire_bytes for r in reports.values()) == sum(map(len, frame_bytes))
-    assert sum(r.coded_bytes for r in reports.values()) == sum(len(decode_message(b).coded) for b in frame_bytes)
-    assert dec.report.coded_bytes == sum(r.coded_bytes for r in reports.values())
+    report_bytes = sum(r.stats_bytes for r in reports.values())        # the report in frame 25's message
+    assert report_bytes > 0
+    assert sum(r.wire_bytes for r in reports.values()) + report_bytes == sum(map(len, frame_bytes))
+    coded = sum(r.coded_bytes for r in reports.values())
+    assert coded + report_bytes == sum(len(decode_message(b).coded) for b in frame_bytes)
+    assert dec.report.coded_bytes == coded + report_bytes              # the decoder counts the whole stream
     assert [enc.setup_bytes[k] for k in ("info", "scene", "texture")] == [len(p.data) for p in packets[:3]]
     assert reports[0].intra and sum(r.intra for r in reports.values()) == 1 + (len(reports) - 1) // enc.info.intra_period
 

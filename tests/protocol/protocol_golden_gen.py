@@ -19,7 +19,7 @@ from common.params import PAPER_AUS  # noqa: E402
 from protocol.messages import (CODEC_AV1, CODEC_JPEG, VERSION, AppearanceMessage, InfoMessage, SceneMessage,  # noqa: E402
                                StatsMessage, TextureMessage, encode_message)
 from protocol.parameter_coder import FrameKind, ParameterDecoder, ParameterEncoder  # noqa: E402
-from protocol_material import nominal_ns  # noqa: E402
+from protocol_material import nominal_ns, report_fields  # noqa: E402
 
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
 T0 = 1_700_000_000_000_000_000           # info's first capture time (Unix ns) of the single-frame sequence
@@ -110,8 +110,10 @@ def appearance_fields(m: AppearanceMessage) -> dict:
             "data_hex": m.data.hex()}
 
 
-def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int) -> dict:
-    """Code `messages` (lists of frame rows as in SINGLE/BUNDLED) and decode them back; the vectors of each."""
+def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int, reports=None) -> dict:
+    """Code `messages` (lists of frame rows as in SINGLE/BUNDLED) and decode them back; the vectors of each.
+    `reports`: {message index: the encoder's report that message carries}."""
+    reports = reports or {}
     rng = np.random.default_rng(seed)
     start = [0.05, -0.1, 0.02, 0.01, 0.2, -0.1, 0.3, 0.1, 0.0, 0.05, -0.02, 0.1, 12.0, -7.0, 1.5, -0.5, 3.0, 0.0]
     q = info.quantiser.quantise(start[:info.n_coded])
@@ -135,15 +137,17 @@ def coded_sequence(info: InfoMessage, bundle: int, messages, t0: int, seed: int)
                            "params": None if lost else [float(x) for x in info.quantiser.dequantise(q)],
                            "capture_ns_in": capture_in, "capture_ns": coded.capture_ns})
             k += 1
-        msg = enc.flush()
+        report = reports.get(len(out))
+        msg = enc.flush(report)
         seq = dec.resolve(msg)
         entries = dec.decode(msg, seq)
         for f, e in zip(frames[first:], entries):
             assert e.kind.value == f["kind"] and e.capture_ns == f["capture_ns"]
             assert (e.q is None) == (f["q"] is None) and (e.q is None or e.q.tolist() == f["q"])
+        assert dec.report == report
         out.append({"hex": encode_message(msg).hex(), "seq": seq, "count": msg.count, "seq_low": msg.seq_low,
                     "check": msg.check, "coded_hex": msg.coded.hex(), "states_seq": dec.states_seq(msg),
-                    "frames": frames[first:]})
+                    "frames": frames[first:], "report": report_fields(report)})
     assert dec.frames_missing == dec.frames_skipped == 0
     return {"bundle": bundle, "messages": out}
 
@@ -197,8 +201,13 @@ def main():
     # the same report announcing scene 3 and appearance message 1 (a datagram link's encoder)
     announcing = dataclasses.replace(stats, scene=3, appearance=1).signed(info.epoch)
     announcing_fields = {**{name: getattr(announcing, name) for name in stats_fields}, "scene": 3, "appearance": 1}
-    single = coded_sequence(info, 1, [[row] for row in SINGLE], T0, 2024)
-    bundled = coded_sequence(info24, 4, BUNDLED, T1, 2025)
+    # reports in the stream: frames 0 ... 8 reported in frame 9's message; in the bundles, frames 0 ... 15 in
+    # the message of frames 16 ... 19, announcing scene 3 and appearance message 1
+    in_single = dataclasses.replace(stats, seq=8, frames=9, measured=7, lost=2, reinitialised=0, check=0)
+    in_bundle = dataclasses.replace(stats, seq=15, frames=16, measured=15, lost=1, reinitialised=0, refreshed=1,
+                                    check=0, scene=3, appearance=1)
+    single = coded_sequence(info, 1, [[row] for row in SINGLE], T0, 2024, {9: in_single})
+    bundled = coded_sequence(info24, 4, BUNDLED, T1, 2025, {4: in_bundle})
     motion = coded_sequence(info_motion, 1, [[row] for row in MOTION], T2, 2026)
     doc = {
         "about": "mbvp wire protocol version 2 golden vectors (protocol/README.md); regenerate only deliberately "

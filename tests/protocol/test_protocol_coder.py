@@ -11,10 +11,11 @@ from hypothesis import strategies as st
 from common.params import PAPER_AUS
 from protocol import FrameKind, FramesMessage, InfoMessage, ParameterDecoder, ParameterEncoder, ProtocolError
 from protocol.entropy import CodingError, RangeDecoder, RangeEncoder, unzigzag, zigzag
-from protocol.messages import MAX_BUNDLE, crc8, decode_message, encode_message
+from protocol import parameter_coder
+from protocol.messages import MAX_BUNDLE, StatsMessage, crc8, decode_message, encode_message, stats_fields
 from protocol.parameter_coder import MAX_DEVIATION_MS, MS, RESTATE, TIME_TOLERANCE_MS
 from protocol.quantiser import Quantiser, QuantiserEntry, translation_step
-from protocol_material import FRAME_NS, T0, code, make_info, nominal_ns, place_and_decode, walk
+from protocol_material import FRAME_NS, T0, a_report, code, make_info, nominal_ns, place_and_decode, walk
 
 
 def decode_all(dec, stream, skip=(), now=None):
@@ -505,3 +506,69 @@ def test_a_foreign_message_passing_ahead_does_not_shut_out_the_real_stream():
             break
     assert dec.resolve(fake) == 25                     # taken, as the check cannot tell
     assert [dec.resolve(m) for m in stream.messages[10:40]] == list(range(10, 40))
+
+
+# ---- the encoder's report in the stream ---------------------------------------------------------
+EXTREME_REPORTS = [
+    dict(frames=255, measured=0, lost=255, reinitialised=255, refreshed=255, psnr_mean_db=0.0, psnr_min_db=0.0,
+         ssim_mean=-1.0, encoder_ms_p50=655.35, encoder_ms_max=655.35, iterations_mean=655.35, scene=65535,
+         appearance=0),
+    dict(frames=1, measured=1, psnr_mean_db=200.0, psnr_min_db=0.0, ssim_mean=1.0, encoder_ms_p50=0.0,
+         encoder_ms_max=0.0, iterations_mean=0.0, scene=None, appearance=65535),
+]
+
+
+@pytest.mark.parametrize("bundle", [1, 4])
+def test_a_report_rides_after_the_frames_and_leaves_them_as_they_were(bundle):
+    info = make_info(period=12)
+    qs = walk(np.random.default_rng(31), 48, info, scale=4)
+    # frame k's message carries the report of the frames before it (what the encoder has analysed by then)
+    reports = {11: a_report(10), 23: a_report(22, **EXTREME_REPORTS[0]), 35: a_report(31, **EXTREME_REPORTS[1])}
+    plain, carrying = code(info, qs, bundle), code(info, qs, bundle, reports=reports)
+    dec = ParameterDecoder(info)
+    for i, m in enumerate(carrying.messages):
+        entries = place_and_decode(dec, decode_message(encode_message(m)))
+        for k, e in zip(carrying.frames_of(i), entries):
+            assert_exact(e, plain, k)                              # the frames as they are without reports
+        assert dec.report == carrying.reports[i]
+        assert (dec.report is None) == (m.coded == plain.messages[i].coded or len(m.coded) == len(
+            plain.messages[i].coded) + 1)                          # no report: at most a byte of the flag's flush
+    assert [r.seq for r in carrying.reports if r is not None] == [10, 22, 31]
+    typical = [i for i, r in enumerate(carrying.reports) if r == reports[11]][0]
+    assert 9 <= len(carrying.messages[typical].coded) - len(plain.messages[typical].coded) <= 13   # vs 24 + 8
+    assert all(stats_fields(r) == stats_fields(reports[k]) for k, r in reports.items())
+
+
+def test_the_encoder_reports_only_frames_it_has_coded():
+    info = make_info()
+    enc = ParameterEncoder(info)
+    enc.add(np.zeros(12, np.int64), T0)
+    with pytest.raises(ValueError, match="cannot ride in a message ending at frame 0"):
+        enc.flush(a_report(1))
+
+
+def test_a_report_after_a_frame_the_decoder_cannot_decode_is_not_read():
+    info = make_info(period=12)
+    stream = code(info, walk(np.random.default_rng(32), 6, info), 1, reports={3: a_report(2)})
+    dec = ParameterDecoder(info)
+    place_and_decode(dec, stream.messages[0])
+    assert place_and_decode(dec, stream.messages[3])[0].kind is None and dec.report is None   # after a gap
+
+
+@pytest.mark.parametrize("field, value, reason", [
+    (1, 256, "a report of 256 frames"), (2, 26, "a report of 25 frames counting 26"),
+    (3, 26, "counting 0, 26"), (6, 20001, "PSNR 20001"), (7, -100, "PSNR min -100"), (8, 32768, "SSIM 32768"),
+    (9, 65536, "times 65536"), (10, 65536, "times 759, 65536"), (11, 65536, "iterations 65536")])
+def test_a_report_no_encoder_sends_is_refused(monkeypatch, field, value, reason):
+    info = make_info()
+    report = a_report(0, encoder_ms_p50=7.59)
+    fields = list(stats_fields(report))
+    if field == 2:                                    # measured: sent as frames - measured
+        value = fields[1] - value
+    fields[field] = value
+    monkeypatch.setattr(parameter_coder, "stats_fields", lambda m: tuple(fields))
+    enc = ParameterEncoder(info)
+    enc.add(np.zeros(12, np.int64), T0)
+    msg = enc.flush(report)
+    with pytest.raises(ProtocolError, match=reason):
+        place_and_decode(ParameterDecoder(info), msg)

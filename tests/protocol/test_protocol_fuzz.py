@@ -12,7 +12,7 @@ from common.params import PAPER_AUS
 from protocol import (AppearanceMessage, FrameKind, FramesMessage, ParameterDecoder, ProtocolError, StatsMessage,
                       decode_message, encode_message)
 from protocol.texture import decode_texture, encode_appearance, encode_scene, encode_texture
-from protocol_material import code, make_info, reseal, walk
+from protocol_material import a_report, code, make_info, reseal, walk
 
 N_MESSAGES = 60_000        # decode_message on mutated messages of every kind
 N_RANDOM = 10_000          # decode_message on random bytes
@@ -55,7 +55,8 @@ def sessions():
     single = code(info, walk(rng, 600, info, 8.0, jumps=0.02), 1)
     qs = walk(rng, 600, info, 8.0, jumps=0.02)
     qs = [None if 60 <= k % 97 < 66 else q for k, q in enumerate(qs)]
-    return info, (single, code(info, qs, 4))
+    reports = {k: a_report(k - 1) for k in range(25, 600, 25)}      # the encoder's report once a second
+    return info, (single, code(info, qs, 4, reports=reports))
 
 
 class Walker:
@@ -246,7 +247,9 @@ def test_random_payloads_with_a_valid_check_rarely_pass_as_parameters():
           "per length:", (passed["in step"][1:, 0] / passed["in step"][1:, 1]).round(3).tolist())
     assert rate["waiting"] == (0.0, 0.0)                     # a predicted frame without its model: never
     assert 0.85 < rate["in step"][0] < 0.95                  # README: 90 % of 1-8 bytes
-    assert 0.1 < rate["in step"][1] < 0.3 and passed["in step"][14:, 0].sum() == 0    # 20 %, none from 14 on
+    assert 0.1 < rate["in step"][1] < 0.3                    # 20 %
+    late = passed["in step"][14:]                            # ... a few in a thousand from 14 on (what an
+    assert late[:, 0].sum() <= 0.01 * late[:, 1].sum()       # encoder's report after the frames can take up)
 
 
 def test_texture_decoder_raises_only_protocol_error():

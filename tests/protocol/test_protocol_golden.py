@@ -16,7 +16,7 @@ from protocol.quantiser import Quantiser, QuantiserEntry
 from protocol.messages import CODEC_AV1
 from protocol.scene_video import SceneDecoder, av1_dimensions
 from protocol.texture import decode_scene, decode_texture, image_dimensions
-from protocol_material import nominal_ns
+from protocol_material import nominal_ns, report_fields
 
 GOLDEN = os.path.join(os.path.dirname(os.path.abspath(__file__)), "golden_vectors.json")
 SEQUENCES = ("frame_sequence", "bundle_sequence", "motion_sequence")
@@ -166,7 +166,13 @@ def test_coded_sequence_decodes_to_the_listed_values(golden, name):
             else:
                 assert e.q.tolist() == f["q"]
                 assert dec.dequantise(e).tolist() == f["params"]          # bit-identical float64
+            assert report_fields(dec.report) == m["report"]
     assert dec.frames_missing == dec.frames_skipped == dec.frames_stale == 0
+
+
+def report_of(fields: dict | None):
+    """The report a message of the vectors carries, made from its listed values."""
+    return None if fields is None else StatsMessage(**fields)
 
 
 @pytest.mark.parametrize("name", SEQUENCES)
@@ -180,4 +186,4 @@ def test_listed_values_encode_to_the_same_bytes(golden, name):
                 enc.request_intra()
             coded = enc.add(None if f["q"] is None else np.array(f["q"], np.int64), f["capture_ns_in"])
             assert (coded.seq, coded.kind.value, coded.capture_ns) == (f["seq"], f["kind"], f["capture_ns"])
-        assert encode_message(enc.flush()).hex() == m["hex"]
+        assert encode_message(enc.flush(report_of(m["report"]))).hex() == m["hex"]
