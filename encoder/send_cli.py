@@ -34,6 +34,10 @@ ENROL_ASIDE_S = 2.0      # the tracker's final model is learnt beside the frame 
 #                          the enrolment window (TrackerConfig.enrol_aside_seconds): in the loop it froze the call
 #                          for ~0.9 s a second in (franck.mp4 here); aside, the first learning takes ~0.9-1.3 s of
 #                          a core that the decoder and the scene cuts share
+INTRA_PERIOD_S = 10.0    # an intra frame at least this often: the decoders ask for one sooner over the back channel
+#                          (a gap, a damaged message; a late joiner's setup query), so the periodic one serves only
+#                          a decoder that has none (--no-feedback); franck.mp4's first 30 s code 782 bit/s at 2 s,
+#                          706 at 10 s (the contexts adapt for longer), the same picture
 
 
 def build_parser() -> ArgumentParser:
@@ -49,7 +53,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--as-fast-as-possible", action="store_true", help="do not pace files (cameras pace themselves)")
     p.add_argument("--fps", type=float, default=None, help="override the source frame rate")
     p.add_argument("--frames", type=int, default=None, metavar="N", help="send the first N source frames")
-    p.add_argument("--intra-period", type=int, default=None, metavar="N", help="an intra frame every N (default 2 s)")
+    p.add_argument("--intra-period", type=int, default=None, metavar="N",
+                   help=f"an intra frame at least every N frames (default {INTRA_PERIOD_S:g} s of them; a decoder "
+                        "asks for one sooner when it needs one)")
     p.add_argument("--hysteresis", type=float, default=EncoderConfig.hysteresis, metavar="STEPS",
                    help=f"quantiser noise gate in steps (default {EncoderConfig.hysteresis:g}; 0 = plain rounding)")
     p.add_argument("--step-scale", type=float, default=EncoderConfig.step_scale, metavar="X",
@@ -153,7 +159,8 @@ def make_encoder(args, source, replay, datagram: bool = False) -> Encoder:
     fps = float(args.fps or (source.fps if source is not None else replay.fps))
     enrol = {} if args.enrol_seconds is None else {"enrol_seconds": float(args.enrol_seconds)}
     tracker = TrackerConfig(au_names=parse_aus(args.aus), enrol_aside_seconds=ENROL_ASIDE_S, **enrol)
-    config = EncoderConfig(tracker, args.intra_period, args.hysteresis, not args.no_texture, not args.no_analysis,
+    period = args.intra_period if args.intra_period is not None else max(1, round(INTRA_PERIOD_S * fps))
+    config = EncoderConfig(tracker, period, args.hysteresis, not args.no_texture, not args.no_analysis,
                            args.texture_refresh, args.scene != "off", args.scene == "refresh",
                            live=source is not None and source.live, bundle=args.bundle, stats=StatsEvery(args.stats),
                            scene_budget_bps=args.scene_budget, appearance_modes=args.appearance_modes,

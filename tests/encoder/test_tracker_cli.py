@@ -103,8 +103,15 @@ def test_the_tracked_action_units_are_chosen_on_the_command_line():
                                                       "--no-analysis"]), Source(), None)
     try:                                         # by default the paper's six and eye closure (issue 15 item 2)
         assert default.config.tracker.au_names == PAPER_AUS + ("eyes_closed",)
+        assert default.config.intra_period == 250     # 10 s of frames: decoders ask for intra frames sooner
     finally:
         default.close()
+    given = make_encoder(build_parser().parse_args(["x.mp4", "--session", "s", "--listen", "tcp/127.0.0.1:1",
+                                                    "--no-analysis", "--intra-period", "12"]), Source(), None)
+    try:
+        assert given.config.intra_period == 12
+    finally:
+        given.close()
     for datagram in (False, True):                   # a datagram link's stats announce the setup (protocol README)
         encoder = make_encoder(args, Source(), None, datagram)
         try:

@@ -19,7 +19,8 @@ from pair_material import make_track, make_video
 pytestmark = pytest.mark.slow
 
 FPS = 25.0
-PERIOD = 50                 # the encoder's default intra period: 2 s of frames
+PERIOD = 50                 # 2 s of frames: a frozen stretch ends sooner (resends, intra frames asked for; the
+#                             encoder's own periodic intra frame is 10 s apart)
 UDP_FRAMES = 500                # 20 s: a start that needs a second session costs a few per cent of it
 SPIKE_HOLD_MS, DELAY_MS = 300, 20
 
