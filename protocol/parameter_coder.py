@@ -42,7 +42,7 @@ LATE_INIT = 2048                                  # bit 0 = "later than nominal"
 STATED_INIT = 2048                                # bit 0 = "a face-lost first frame does not state its number"
 RESTATE = 32                                      # ... it does when the number was last stated this long ago
 REPORT_INIT = 4000                                # bit 0 = "no encoder report follows the message's frames"
-# Exp-Golomb orders of a report's fields in the stream (README "The encoder's report"), each of the value its
+# Exp-Golomb orders of a report's fields (README "The encoder's report in the stream"), each of the value its
 # typical size is: seq back from the message's last frame, frames - 1, the four counts' complements, PSNR mean -
 # min (0.01 dB), encoder time p50 and max - p50 (0.01 ms), AAM iterations (0.01)
 REPORT_ORDERS = dict(back=0, frames=3, count=0, psnr_spread=6, time=8, iterations=6)
@@ -206,7 +206,7 @@ def _decode_time(dec: RangeDecoder, ctx: _MessageContexts) -> int:
 
 def _encode_report(enc: RangeEncoder, ctx: _MessageContexts, report: StatsMessage | None, last_seq: int) -> None:
     """After a message's last frame (`last_seq`): whether the encoder's report follows, and its fields (README
-    "The encoder's report"); the message's CRC-8 covers it, so it has no check of its own."""
+    "The encoder's report in the stream"); the message's CRC-8 covers it, so it has no check of its own."""
     enc.encode_bit(ctx.report, 0, report is not None)
     if report is None:
         return
