@@ -127,12 +127,13 @@ def markdown(result: dict) -> str:
              "|---|" + "---|" * (len(runs) + 1)]
     names = list(dict.fromkeys(n for k, _ in runs for n in result["targets"][k]))
     for name in names:
-        cells, limit = [], ""
+        cells, limits = [], []
         for k, _ in runs:
             c = result["targets"][k].get(name)
             cells.append("—" if c is None else f"{c['value']:.2f} {'met' if c['met'] else '**not met**'}")
-            limit = c["target"] if c is not None else limit
-        lines.append(f"| {name} | " + " | ".join(cells) + f" | {limit} |")
+            if c is not None and c["target"] not in limits:
+                limits.append(c["target"])           # each run's own (one frame per message, bundled)
+        lines.append(f"| {name} | " + " | ".join(cells) + f" | {' / '.join(limits)} |")
     lines += ["", "| run | frames sent/received/lost | coded bit/s | socket bit/s steady (whole run; without the "
                   "appearance models) | bytes/frame: "
                   "coded / headers / stats / Zenoh | start-up ms | latency p50/p99/max ms (the file's schedule "

@@ -154,6 +154,11 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     md = markdown(result)
     assert "| latency p50 (ms) | 6.50 met | <= 8 |" in md
     assert "| face PSNR (dB) | 28.13 **not met** | >= 31 |" in md
+    bundled = {**med, "bundle": 4}                       # the socket's limit is the run's own: 4000, or 2000 bundled
+    md = markdown({**result, "synthetic_bundle4": bundled,
+                   "targets": {"synthetic": bench_checks(med), "synthetic_bundle4": bench_checks(bundled)}})
+    socket = [row for row in md.splitlines() if row.startswith("| socket steady")][0]
+    assert socket.endswith("| <= 4000 / <= 2000 |"), socket
 
 
 def test_a_restart_of_the_files_schedule_is_reported_beside_the_latency_it_is_not_in(tmp_path):
