@@ -438,6 +438,7 @@ class Receiver:
                 self._reject(d, str(e))
                 entries = [None] * msg.count
             if ep.coder.report is not None:
+                self.report.carried_report(ep.coder.report_bytes)
                 self._on_report(ep.coder.report)
             for j, entry in enumerate(entries):
                 seq = (r.seq + j) & 0xFFFFFFFF

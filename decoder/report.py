@@ -40,7 +40,8 @@ class DecoderReport:
         self.scenes_waiting = 0           # scenes that came before a scene they are predicted from (asked again)
         self.setup_missing = 0            # scenes or appearance models the encoder announced that had not come (asked)
         self.coded_bytes = 0              # entropy-coded parameters only (`bitrate_bps`)
-        self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`)
+        self.wire_bytes = 0               # whole frame messages (`wire_bitrate_bps`), but for ...
+        self.report_bytes = 0             # ... the encoder's reports they carry (`carried_report`)
         self.setup_bytes = 0              # info + texture messages accepted
         self.latency_ms: list[float] = []     # capture -> frame rendered, steady state (see `rendered`)
         self.startup_ms: float | None = None  # the first frame's capture -> rendered (its start-up delay)
@@ -67,6 +68,13 @@ class DecoderReport:
     def reject(self, reason: str) -> None:
         key = reason.split(":")[0][:60]
         self.rejected[key] = self.rejected.get(key, 0) + 1
+
+    def carried_report(self, nbytes: int) -> None:
+        """A frames message counted by `message` carried the encoder's report in `nbytes` of its stream: those
+        count as the report's, not the parameters' or the message's (as the encoder counts them)."""
+        self.coded_bytes -= nbytes
+        self.wire_bytes -= nbytes
+        self.report_bytes += nbytes
 
     def message(self, frames: int, coded: int, wire: int, transport_ms: float | None) -> None:
         """A frames message of the followed epoch arrived: `frames` frames, its coded and total bytes."""
@@ -125,6 +133,7 @@ class DecoderReport:
             "transport_ms": percentiles(self.transport_ms),
             "decoder_ms_per_frame": {k: v for k, v in percentiles(self.decode_ms).items() if k in ("p50", "p99")},
             "stats_received": self.stats_received,
+            "report_bytes": self.report_bytes,     # the encoder's reports in the frames messages
             "encoder_residual_psnr_db": self._encoder_psnr(),
             "epochs": self.epochs,
             "encoder_left": self.encoder_left,

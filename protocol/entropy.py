@@ -47,6 +47,12 @@ class RangeEncoder:
         self._cache_size += 1
         self.low = (low & 0x00FFFFFF) << 8
 
+    @property
+    def position(self) -> int:
+        """How many bytes a decoder has read on reaching this point of the stream: the 4 it starts with, one per
+        renormalisation since (each of which shifts one byte out of `low` here; RangeDecoder.position)."""
+        return len(self._out) + self._cache_size + 3
+
     def encode_bit(self, probs: list, ctx: int, bit: int) -> None:
         p = probs[ctx]
         bound = (self.range >> PROB_BITS) * p
@@ -112,6 +118,12 @@ class RangeDecoder:
         if code >= self.range:
             raise CodingError("corrupt coded payload: initial code out of range")
         self.code = code
+
+    @property
+    def position(self) -> int:
+        """How many bytes this decoder has read (zeros past the end included): RangeEncoder.position at the same
+        point of the stream."""
+        return self._pos
 
     def _next(self) -> int:
         pos = self._pos

@@ -8,7 +8,6 @@ time (a deviation from the nominal frame time, in ms) travel in the same stream.
 """
 from __future__ import annotations
 
-import copy
 import enum
 import math
 from collections import deque
@@ -305,7 +304,8 @@ class ParameterEncoder(_SessionCoding):
         self._last_ns = None         # the previous frame's capture time as the decoder reconstructs it
         self._stated = None          # the sequence number last stated in a message
         self._last_lost = False
-        self.report_bytes = 0        # the bytes the report added to the message flushed last
+        self.report_bytes = 0        # the report's bytes in the message flushed last: those a decoder reads while
+        #                              it decodes the report (RangeEncoder.position before and after)
 
     def request_intra(self) -> None:
         """The next message starts with an intra frame (e.g. a new decoder asked for one)."""
@@ -381,15 +381,10 @@ class ParameterEncoder(_SessionCoding):
         encoder's `report` after them when one is given (its frames up to the message's last one at most)."""
         if self._enc is None:
             return None
-        self.report_bytes = 0
-        if report is not None:            # what the report adds: the stream's length without it, from a copy
-            bare = copy.deepcopy(self._enc)
-            _encode_report(bare, _MessageContexts(), None, 0)
-            self.report_bytes = -len(bare.finish())
+        start = self._enc.position
         _encode_report(self._enc, self._ctx, report, (self.seq - 1) & MASK32)
-        coded = self._enc.finish()
-        self.report_bytes += len(coded) if report is not None else 0
-        msg = FramesMessage.make(self.info.epoch, self._first, self._count, coded)
+        self.report_bytes = self._enc.position - start if report is not None else 0
+        msg = FramesMessage.make(self.info.epoch, self._first, self._count, self._enc.finish())
         self._enc, self._ctx, self._count = None, None, 0
         return msg
 
@@ -457,6 +452,7 @@ class ParameterDecoder(_SessionCoding):
         self._model = None
         self._last_ns: int | None = None    # the previous frame's capture time, when it was decoded
         self.report: StatsMessage | None = None   # the encoder's report in the message decoded last
+        self.report_bytes = 0               # ... its bytes in that message, as the encoder counted them
 
     # ---- where a message belongs ------------------------------------------------------------------
     @property
@@ -516,8 +512,8 @@ class ParameterDecoder(_SessionCoding):
         """The frames of `msg` (whose first frame is `seq`, from `resolve`), in order; [] for a duplicate or a
         late message. Raises ProtocolError for a corrupt one (its frames are then lost; wait for intra).
         `report` is then the encoder's report the message carried, or None (none, or not decodable: it follows
-        the frames)."""
-        self.report = None
+        the frames), and `report_bytes` its bytes in the message."""
+        self.report, self.report_bytes = None, 0
         if self.expected is not None:
             d = (seq - self.expected) & MASK32
             if d >= 1 << 31:
@@ -533,7 +529,7 @@ class ParameterDecoder(_SessionCoding):
         except (CodingError, ProtocolError) as e:
             self.waiting_for_intra = True
             self._model, self._last_ns = None, None
-            self.report = None
+            self.report, self.report_bytes = None, 0
             raise ProtocolError(f"frames {seq}..{seq + msg.count - 1}: {e}") from None
 
     def _decode_stream(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
@@ -575,7 +571,9 @@ class ParameterDecoder(_SessionCoding):
                 self.frames_decoded += 1
                 self.last_q = np.array(q, dtype=np.int64)
             out.append(DecodedEntry(s, kind, None if q is None else np.array(q, dtype=np.int64), capture))
+        start = dec.position
         self.report = _decode_report(dec, ctx, (seq + msg.count - 1) & MASK32)
+        self.report_bytes = dec.position - start if self.report is not None else 0
         dec.check_consumed()
         return out
 

@@ -51,6 +51,7 @@ class Stream:
     coded: list[CodedFrame] = field(default_factory=list)
     starts: list = field(default_factory=list)      # each message's first frame index
     reports: list = field(default_factory=list)     # the encoder's report each message carries (None: none)
+    report_bytes: list = field(default_factory=list)   # ... its bytes there, as the encoder counts them
 
     def frames_of(self, i: int) -> range:
         """The frame indices (into q, coded) of message i."""
@@ -85,6 +86,7 @@ def code(info: InfoMessage, qs, bundle: int = 1, capture=None, flush_after=(), r
         if enc.full or k in flush_after or k == len(qs) - 1:
             out.messages.append(enc.flush(waiting))
             out.reports.append(waiting)
+            out.report_bytes.append(enc.report_bytes)
             waiting = None
             out.starts.append(len(out.coded) - out.messages[-1].count)
     return out

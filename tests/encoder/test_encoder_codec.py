@@ -122,7 +122,7 @@ def test_the_codec_objects_count_what_they_sent_and_received(tracked):
     assert sum(r.wire_bytes for r in reports.values()) + report_bytes == sum(map(len, frame_bytes))
     coded = sum(r.coded_bytes for r in reports.values())
     assert coded + report_bytes == sum(len(decode_message(b).coded) for b in frame_bytes)
-    assert dec.report.coded_bytes == coded + report_bytes              # the decoder counts the whole stream
+    assert dec.report.coded_bytes == coded and dec.report.report_bytes == report_bytes   # split as the encoder
     assert [enc.setup_bytes[k] for k in ("info", "scene", "texture")] == [len(p.data) for p in packets[:3]]
     assert reports[0].intra and sum(r.intra for r in reports.values()) == 1 + (len(reports) - 1) // enc.info.intra_period
 

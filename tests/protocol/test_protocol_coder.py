@@ -105,6 +105,22 @@ def test_range_coder_round_trip(bits, values):
     dec.check_consumed()
 
 
+@settings(max_examples=60)
+@given(st.lists(st.tuples(st.booleans(), st.integers(0, 3), st.integers(0, 1)), min_size=1, max_size=300))
+def test_the_coders_agree_on_the_bytes_read_at_every_symbol(bits):
+    """RangeEncoder.position after each symbol is RangeDecoder.position after decoding it: how both ends count a
+    part of the stream's bytes (the encoder's report)."""
+    enc, probs, at = RangeEncoder(), [100, 2048, 4000, 3000], []
+    for adaptive, ctx, bit in bits:
+        enc.encode_bit(probs, ctx, bit) if adaptive else enc.encode_direct(bit, 1)
+        at.append(enc.position)
+    dec, probs = RangeDecoder(enc.finish()), [100, 2048, 4000, 3000]
+    assert dec.position == 4
+    for (adaptive, ctx, _), position in zip(bits, at):
+        dec.decode_bit(probs, ctx) if adaptive else dec.decode_direct(1)
+        assert dec.position == position
+
+
 def test_range_coder_edge_cases():
     assert RangeEncoder().finish() == b""                     # nothing coded: nothing sent
     with pytest.raises(CodingError, match="zero byte"):
@@ -531,6 +547,7 @@ def test_a_report_rides_after_the_frames_and_leaves_them_as_they_were(bundle):
         for k, e in zip(carrying.frames_of(i), entries):
             assert_exact(e, plain, k)                              # the frames as they are without reports
         assert dec.report == carrying.reports[i]
+        assert dec.report_bytes == carrying.report_bytes[i] and (dec.report_bytes > 0) == (dec.report is not None)
         assert (dec.report is None) == (m.coded == plain.messages[i].coded or len(m.coded) == len(
             plain.messages[i].coded) + 1)                          # no report: at most a byte of the flag's flush
     assert [r.seq for r in carrying.reports if r is not None] == [10, 22, 31]
