@@ -20,11 +20,23 @@ from encoder.analysis_by_synthesis import face_residual
 
 def _appearance_of(sent) -> dict | None:
     """report.json 'appearance': the encoder's latest rate-distortion choice of the appearance model, with the
-    coefficients each frame carried ('declared'); None when the session declared none."""
+    coefficients each frame carried ('declared') and what each learning that came due did ('learnings'); None
+    when the session declared none."""
     if "appearance" not in sent.files:
         return None
     choice = json.loads(str(sent["appearance_choice"])) if "appearance_choice" in sent.files else {}
-    return {"declared": int(sent["appearance"].shape[1]), **choice}
+    learnings = json.loads(str(sent["appearance_learnings"])) if "appearance_learnings" in sent.files else []
+    return {"declared": int(sent["appearance"].shape[1]), **choice, "learnings": learnings}
+
+
+def _learnings_line(choice) -> str:
+    """The summary's note on what each appearance learning did (empty when none came due)."""
+    learnings = (choice or {}).get("learnings") or []
+    if not learnings:
+        return ""
+    return "; learnings due at " + ", ".join(f"{x['at_s']:.0f} s: {x['outcome']}" + (f" ({x['bytes']} B)"
+                                                                                    if x["bytes"] else "")
+                                             for x in learnings)
 
 
 def _behind_line(r: dict) -> str:
@@ -486,7 +498,8 @@ def summary_table(report: dict, title: str = "") -> str:
                                    f"one-time message over {r.get('amortised_over_s', AMORTISE_S):.0f} s)"),
         ("texture / scene / appearance / setup bytes", f"{r['texture_bytes']} / {r.get('scene_bytes', 0)} / "
                                                        f"{r.get('appearance_bytes', 0)} / {r['setup_bytes']}; "
-                                                       f"appearance: {_appearance_line(r.get('appearance'), n_app)}"),
+                                                       f"appearance: {_appearance_line(r.get('appearance'), n_app)}"
+                                                       f"{_learnings_line(r.get('appearance'))}"),
         ("texture / scene refreshes", f"{r['texture_refreshes']} / {r.get('scene_refreshes', 0)} ("
                                       f"{r['texture_refresh_bytes'] + r.get('scene_refresh_bytes', 0)} bytes; "
                                       f"params + refreshes {r['total_bitrate_bps']:.0f} bit/s)"),

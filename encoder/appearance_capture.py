@@ -33,6 +33,7 @@ import sys
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -89,6 +90,49 @@ class AppearanceChoice:
     rate_bps: float               # estimated: the models sent, this one's picture included, amortised over the
     #                               call (at least AMORTISE_S), plus the coefficients
     candidates: tuple             # (size, modes, mode scale, quality, gain dB, rate bit/s) of every candidate measured
+
+
+@dataclass(frozen=True)
+class LearningOutcome:
+    """What one learning that came due did: its time in the call, the frame coded when it ended, what came of it
+    (`outcome`: SENT, NONE_WORTH_IT, NO_ROOM, TOO_FEW_FRAMES, FAILED), the choice it measured (None when it did
+    not run) and the bytes of the model sent (0: none)."""
+
+    SENT: ClassVar[str] = "sent"
+    NONE_WORTH_IT: ClassVar[str] = "none worth its bits"      # no candidate gained MIN_GAIN_DB within the budget
+    NO_ROOM: ClassVar[str] = "no room in the budget"           # not run: the models sent use the budget
+    TOO_FEW_FRAMES: ClassVar[str] = "too few frames"           # not run: the sample is too small
+    FAILED: ClassVar[str] = "failed"                           # its process failed (logged)
+
+    at_s: float
+    seq: int
+    outcome: str
+    choice: "AppearanceChoice | None" = None
+    message_bytes: int = 0
+
+    def as_dict(self) -> dict:
+        """The outcome for a report (JSON): the choice's size, modes, scale, quality, gain and rate, if it ran."""
+        d = {"at_s": round(self.at_s, 2), "seq": self.seq, "outcome": self.outcome, "bytes": self.message_bytes}
+        if self.choice is not None:
+            c = self.choice
+            best = max(c.candidates, key=lambda x: (x[4], -x[5])) if c.candidates else None
+            d.update(size=c.size, modes=c.n_modes, mode_scale=c.mode_scale, quality=c.quality, gain_db=c.gain_db,
+                     rate_bps=c.rate_bps, best_candidate=list(best) if best else None)
+        return d
+
+    def describe(self) -> str:
+        """One line about it (the encoder's progress)."""
+        text = f"appearance learning due at {self.at_s:.1f} s: {self.outcome}"
+        c = self.choice
+        if self.outcome == self.SENT and c is not None:
+            smaller = c.size // c.mode_scale
+            modes = f" (the modes at {smaller}x{smaller})" if c.mode_scale > 1 and c.n_modes else ""
+            text += (f", {c.n_modes} modes at {c.size}x{c.size}{modes} ({self.message_bytes} bytes), "
+                     f"+{c.gain_db:.2f} dB measured, ~{c.rate_bps:.0f} bit/s")
+        elif c is not None and c.candidates:
+            size, k, _, _, gain, rate = max(c.candidates, key=lambda x: (x[4], -x[5]))
+            text += f" (the best candidate: {k} modes at {size}x{size}, {gain:+.2f} dB for ~{rate:.0f} bit/s)"
+        return text
 
 
 @dataclass(frozen=True)
@@ -171,6 +215,7 @@ class AppearanceLearner:
         self.convention = convention
         self.models_bytes = 0                               # of the models sent so far (for the budget)
         self.models_sent = 0
+        self.refused: str | None = None                     # why the last `start` gave no learning
         self.restart()
 
     def restart(self) -> None:
@@ -209,16 +254,19 @@ class AppearanceLearner:
     def start(self) -> "Learning | None":
         """The learning that is due, as a snapshot another thread may run (`Learning.run`), or None when the
         budget has no room for another model (about half the average size of those sent) or the sample is too
-        small; the next learning is scheduled RELEARN_EVERY_S later either way."""
+        small (`refused` says which); the next learning is scheduled RELEARN_EVERY_S later either way."""
         self.skip()
         elapsed_s = self.frames_seen / self.fps
         if self.models_bytes and (8.0 * self.models_bytes * (1.0 + 0.5 / self.models_sent)
                                   / max(AMORTISE_S, elapsed_s)) > self.budget_bps:
+            self.refused = LearningOutcome.NO_ROOM
             return None
         first = self._recent[0][0]
         n_train = sum(n < first for n, _ in self._samples)     # the sample is in time order: the training is its start
         if n_train < 2 * MEASURED_FRAMES:
+            self.refused = LearningOutcome.TOO_FEW_FRAMES
             return None
+        self.refused = None
         recent = list(self._recent)
         step = max(1, len(recent) // MEASURED_FRAMES)
         measured = tuple((f, p, t) for _, f, p, t in recent[::step][:MEASURED_FRAMES])

@@ -31,8 +31,8 @@ from common.param_file import ParamTrack
 from common.projection import FaceShape
 from encoder.analysis_by_synthesis import AnalysisBySynthesis, FrameResidual, QualityLoop, Verdict
 from encoder.appearance_capture import (BUDGET_BPS as APPEARANCE_BUDGET_BPS, MAX_MODES as APPEARANCE_MODES,
-                                        AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningProcess,
-                                        fit_coefficients, learn_elsewhere, withdrawal)
+                                        AppearanceChoice, AppearanceLearner, CapturedAppearance, LearningOutcome,
+                                        LearningProcess, fit_coefficients, learn_elsewhere, withdrawal)
 from encoder.background import to_the_background
 from encoder.feeds import FeedFrame, ReplayFeed, TrackedFeed
 from encoder.frame_report import EncoderOutput, FrameReport
@@ -178,6 +178,8 @@ class Encoder:
         self._scene_delay = max(1, int(round(SCENE_CUT_DELAY_S * self.fps)))   # frames from the cut to its sending
         self.appearance: CapturedAppearance | None = None    # the appearance model in force (None: the texture)
         self.appearance_choice: AppearanceChoice | None = None   # what the latest learning measured
+        self.appearance_learnings: list[LearningOutcome] = []    # what each learning that came due did
+        self._learning_at_s = 0.0            # when the learning under way came due (the call's time)
         self.appearance_sent: list[int] = []     # first frame of each appearance message (models, withdrawals)
         self.appearance_sizes: list[int] = []    # ... and its bytes
         self._learner: AppearanceLearner | None = None
@@ -484,8 +486,11 @@ class Encoder:
         lowest priority unless `config.appearance_in_background` is off - and, once its result is in, the model
         sent, in force from the next frame coded (here and at the decoder); nothing when none is worth its bits."""
         if self._learning is None and self._learner.due:
+            self._learning_at_s = self._learner.frames_seen / self._learner.fps
             learning = self._learner.start()
-            if learning is not None:
+            if learning is None:
+                self._learnt(self._learner.refused)
+            else:
                 current = self.appearance.model if self.appearance is not None else self.texture.decoded
                 if self.config.appearance_in_background:
                     self._worker = self._worker or LearningProcess()
@@ -502,11 +507,20 @@ class Encoder:
             learned, self.appearance_choice = done.result()
         except Exception as e:               # the learning's process failed: logged, the session goes on as it was
             log.warning("appearance model not learnt: %s", e)
+            self._learnt(LearningOutcome.FAILED)
             return []
         if learned is None:
+            self._learnt(LearningOutcome.NONE_WORTH_IT, self.appearance_choice)
             return []
         self._learner.sent(learned)
-        return self._send_appearance(learned.captured(self.info.epoch, self._appearance_number, self._coder.seq))
+        packets = self._send_appearance(learned.captured(self.info.epoch, self._appearance_number, self._coder.seq))
+        self._learnt(LearningOutcome.SENT, self.appearance_choice, len(packets[0].data))
+        return packets
+
+    def _learnt(self, outcome: str, choice: AppearanceChoice | None = None, message_bytes: int = 0) -> None:
+        """What the learning that came due did (`appearance_learnings`)."""
+        self.appearance_learnings.append(LearningOutcome(self._learning_at_s, self._coder.seq, outcome, choice,
+                                                         message_bytes))
 
     def _send_appearance(self, captured: CapturedAppearance) -> list[Packet]:
         self._appearance_number = (self._appearance_number + 1) & 0xFFFF

@@ -84,6 +84,7 @@ class SendRecord:
                                                               "gain_db": c.gain_db,
                                                               "rate_bps": c.rate_bps,
                                                               "candidates": [list(x) for x in c.candidates]}))
+        extra["appearance_learnings"] = np.array(json.dumps([x.as_dict() for x in encoder.appearance_learnings]))
         extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # the calling (loop's) thread
         if totals is not None:
             extra["schedule_behind_s"] = np.array(totals.behind_s, float)     # each restart of a file's schedule

@@ -207,9 +207,12 @@ def publish(args, encoder: Encoder, pub: EncoderPublisher, out, stop: threading.
 
 def analyse(args, encoder: Encoder, pub: EncoderPublisher, totals: SentTotals, record, saver) -> None:
     """The analysis-by-synthesis of the frames just published, its stats (and any refresh) on the wire."""
+    learnt = len(encoder.appearance_learnings)
     done = encoder.analyse()
     for packet in done.packets:
         pub.publish(packet)
+    for outcome in encoder.appearance_learnings[learnt:]:
+        say(args, outcome.describe())
     for report in done.frames:
         if report.verdict is Verdict.REFRESH and encoder.refreshes and encoder.refreshes[-1] == report.seq:
             say(args, f"texture refresh after frame {report.seq} ({len(encoder.texture.packet.data)} bytes): "

@@ -302,3 +302,12 @@ def test_the_stills_are_frames_spread_evenly_over_the_run_and_chosen_before_any_
     assert Stills(str(tmp_path / "all.png"), 3, 8).chosen == [0, 1, 2]          # fewer frames than stills
     empty = Stills(str(tmp_path / "none.png"), 0, 3)
     assert empty.chosen == [] and not empty.close() and not (tmp_path / "none.png").exists()
+
+
+def test_the_summary_names_what_each_appearance_learning_did():
+    from demo.loopback_report import _learnings_line
+    assert _learnings_line(None) == "" and _learnings_line({"declared": 8, "learnings": []}) == ""
+    learnings = [{"at_s": 8.0, "seq": 235, "outcome": "sent", "bytes": 3629},
+                 {"at_s": 38.04, "seq": 913, "outcome": "no room in the budget", "bytes": 0}]
+    assert (_learnings_line({"declared": 8, "learnings": learnings})
+            == "; learnings due at 8 s: sent (3629 B), 38 s: no room in the budget")

@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 
 from common.appearance import AppearanceModel
+from common.params import PAPER_AUS
+from common.projection import FaceShape
 from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
 from encoder.appearance_capture import (LEARN_AT_S, MIN_MODE_TILE, MODE_SCALES, PICTURE_QUALITIES, RELEARN_EVERY_S,
-                                       SIZES, AppearanceLearner, _pca)
+                                       SIZES, AppearanceLearner, LearningOutcome, _pca)
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
@@ -62,6 +64,12 @@ def test_the_model_is_sent_once_learnt_and_the_decoder_draws_what_the_encoder_me
     assert np.mean([np.any(coeffs[s][:model.n_modes]) for s in coeffs if s >= model.first_seq]) > 0.8
     assert all(np.array_equal(coeffs[s], reports[s].appearance) for s in coeffs)
     assert worst == 0.0
+    # the learning that came due is on record, with the model it sent
+    [learning] = enc.appearance_learnings
+    assert learning.outcome == LearningOutcome.SENT and learning.message_bytes == len(
+        next(p for p in packets if p.kind is MessageKind.APPEARANCE).data)
+    assert learning.at_s == pytest.approx(learnt_at / truth.fps) and learning.choice == enc.appearance_choice
+    assert learning.as_dict()["modes"] == model.n_modes and "sent, " in learning.describe()
 
 
 def test_the_model_follows_a_changing_light_that_the_one_time_texture_cannot(flicker):
@@ -137,6 +145,9 @@ def test_a_steady_face_the_texture_already_shows_gets_no_model():
     frames, truth = synthetic_sequence(230, SIZE, 4)          # rendered from one texture: nothing to add
     enc, reports, rendered, events, packets, worst = pair(frames, truth, 4)
     assert enc.appearance_choice is not None and enc.appearance_choice.size == 0    # measured, not worth it
+    [learning] = enc.appearance_learnings
+    assert learning.outcome == LearningOutcome.NONE_WORTH_IT and learning.message_bytes == 0
+    assert "the best candidate" in learning.describe()
     assert not [p for p in packets if p.kind is MessageKind.APPEARANCE] and enc.appearance is None
     assert all(not np.any(r.frame.appearance) for r in rendered) and worst == 0.0
 
@@ -176,3 +187,20 @@ def test_the_model_survives_its_picture_and_fits_what_it_made():
     c = np.array([3.0, -2.0, 5.0])
     fitted = back.coefficients(back.texture(c))
     assert np.allclose(fitted, c, atol=0.3)
+
+
+def test_a_learning_the_budget_or_the_sample_refuses_says_why():
+    shape = FaceShape(au_names=PAPER_AUS)
+    p = np.zeros(6 + len(PAPER_AUS))
+    p[3] = 0.8
+    vertices = shape.project(p, 96, 96)
+    learner = AppearanceLearner(25.0, 4, budget_bps=600.0, codec="webp")
+    for i in range(220):
+        learner.add(np.full((96, 96, 3), i % 200, np.uint8), vertices, p)
+    assert learner.due and learner.start() is not None and learner.refused is None
+    learner.models_bytes, learner.models_sent = 6000, 1          # 1200 bit/s over 60 s: no room
+    assert learner.start() is None and learner.refused == LearningOutcome.NO_ROOM
+    small = AppearanceLearner(25.0, 4, codec="webp")
+    for i in range(8):
+        small.add(np.full((96, 96, 3), 100, np.uint8), vertices, p)
+    assert small.start() is None and small.refused == LearningOutcome.TOO_FEW_FRAMES
