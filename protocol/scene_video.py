@@ -24,6 +24,7 @@ import os
 import numpy as np
 
 from common.quality import psnr
+from common.scheduling import no_realtime
 from protocol.messages import CODEC_AV1, MAX_TEXTURE_BYTES, ProtocolError, SceneMessage, number_after
 from protocol.texture import decode_texture
 
@@ -185,6 +186,8 @@ def _svt(width: int, height: int, qp: int, key_offset: int = KEY_QINDEX_OFFSET):
     c.options = {"preset": str(SVT_PRESET), "g": "100000",
                  "svtav1-params": f"pred-struct=1:rc=0:qp={int(qp)}:enable-tf=0:lookahead=0:hierarchical-levels=0"
                                   f":use-fixed-qindex-offsets=1:key-frame-qindex-offset={int(key_offset)}"}
+    with no_realtime():                  # SVT-AV1 as root makes its threads and the caller real-time
+        c.open()
     return c
 
 

@@ -31,6 +31,7 @@ from fractions import Fraction
 
 import numpy as np
 
+from common.scheduling import no_realtime
 from demo.benchmarks import codec_transport
 from demo.benchmarks.progress import Steps
 
@@ -131,6 +132,8 @@ def encode_decode(frames, fps: float, encoder: str, decoder: str, options: dict,
     enc.max_b_frames = 0
     enc.thread_count = 2
     enc.options = dict(options)
+    with no_realtime():                  # SVT-AV1 as root makes its threads and the caller real-time
+        enc.open()
     dec = av.CodecContext.create(decoder, "r")
     dec.thread_count = 2
     sizes, out = [], []
