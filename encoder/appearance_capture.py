@@ -91,6 +91,22 @@ class AppearanceChoice:
     #                               call (at least AMORTISE_S), plus the coefficients
     candidates: tuple             # (size, modes, mode scale, quality, gain dB, rate bit/s) of every candidate measured
 
+    def as_dict(self) -> dict:
+        """The choice for a report (JSON), its candidates apart."""
+        return {"size": self.size, "modes": self.n_modes, "mode_scale": self.mode_scale, "quality": self.quality,
+                "gain_db": self.gain_db, "rate_bps": self.rate_bps}
+
+    @property
+    def best_candidate(self) -> tuple | None:
+        """The candidate of the largest gain measured, budget or not (None: none measured)."""
+        return best(self.candidates) if self.candidates else None
+
+
+def best(candidates):
+    """Of candidate tuples (size, modes, scale, quality, gain dB, rate bit/s): the largest gain, the lower rate of
+    equal ones."""
+    return max(candidates, key=lambda c: (c[4], -c[5]))
+
 
 @dataclass(frozen=True)
 class LearningOutcome:
@@ -114,10 +130,8 @@ class LearningOutcome:
         """The outcome for a report (JSON): the choice's size, modes, scale, quality, gain and rate, if it ran."""
         d = {"at_s": round(self.at_s, 2), "seq": self.seq, "outcome": self.outcome, "bytes": self.message_bytes}
         if self.choice is not None:
-            c = self.choice
-            best = max(c.candidates, key=lambda x: (x[4], -x[5])) if c.candidates else None
-            d.update(size=c.size, modes=c.n_modes, mode_scale=c.mode_scale, quality=c.quality, gain_db=c.gain_db,
-                     rate_bps=c.rate_bps, best_candidate=list(best) if best else None)
+            top = self.choice.best_candidate
+            d.update(self.choice.as_dict(), best_candidate=list(top) if top else None)
         return d
 
     def describe(self) -> str:
@@ -130,7 +144,7 @@ class LearningOutcome:
             text += (f", {c.n_modes} modes at {c.size}x{c.size}{modes} ({self.message_bytes} bytes), "
                      f"+{c.gain_db:.2f} dB measured, ~{c.rate_bps:.0f} bit/s")
         elif c is not None and c.candidates:
-            size, k, _, _, gain, rate = max(c.candidates, key=lambda x: (x[4], -x[5]))
+            size, k, _, _, gain, rate = c.best_candidate
             text += f" (the best candidate: {k} modes at {size}x{size}, {gain:+.2f} dB for ~{rate:.0f} bit/s)"
         return text
 
@@ -370,14 +384,14 @@ class Learning:
                         measured_candidate(size, k, scale, middle)
         fits = [c for c in candidates if c[5] <= self.budget_bps]
         if fits:
-            size, k, scale = max(fits, key=lambda c: (c[4], -c[5]))[:3]
+            size, k, scale = best(fits)[:3]
             for quality in qualities:
                 if quality != middle:
                     measured_candidate(size, k, scale, quality)
         fits = [c for c in candidates if c[5] <= self.budget_bps and c[4] >= MIN_GAIN_DB]
         if not fits:
             return AppearanceChoice(0, 0, 0, 0, 0.0, 0.0, tuple(candidates))
-        return AppearanceChoice(*max(fits, key=lambda c: (c[4], -c[5])), tuple(candidates))
+        return AppearanceChoice(*best(fits), tuple(candidates))
 
     def run(self, current, measure) -> tuple[LearnedModel | None, AppearanceChoice]:
         """(the chosen model, learnt from the whole sample and compressed - None when no candidate beats what is

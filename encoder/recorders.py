@@ -79,10 +79,7 @@ class SendRecord:
         extra["appearance_bytes"] = np.int64(encoder.appearance_bytes)
         if encoder.appearance_choice is not None:
             c = encoder.appearance_choice
-            extra["appearance_choice"] = np.array(json.dumps({"size": c.size, "modes": c.n_modes,
-                                                              "mode_scale": c.mode_scale, "quality": c.quality,
-                                                              "gain_db": c.gain_db,
-                                                              "rate_bps": c.rate_bps,
+            extra["appearance_choice"] = np.array(json.dumps({**c.as_dict(),
                                                               "candidates": [list(x) for x in c.candidates]}))
         extra["appearance_learnings"] = np.array(json.dumps([x.as_dict() for x in encoder.appearance_learnings]))
         extra["frame_loop_cpus"] = np.array(sorted(os.sched_getaffinity(0)), np.int64)   # the calling (loop's) thread
