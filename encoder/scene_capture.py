@@ -26,15 +26,6 @@ SCENE_REFRESH_MARGIN_DB = 3.0 # a refresh aims this far above what the last scen
 SCENE_REFRESH_MIN_DB = 30.0   # ... but not below this
 SCENE_MAX_BYTES = 16_000      # its size budget (a 360 x 288 frame takes ~4 KB at the target, 512 x 512 ~6-10 KB)
 SCENE_BUDGET_BPS = 1500.0     # refreshes' long-run rate: of issue 16's 6 kbit/s, frames ~3.6, setup ~0.9
-SCENE_DROP_DB = 1.0           # a refresh is due when the picture outside the face stays this far below what the
-#                               scene gave fresh ...
-SCENE_LASTING_S = 1.0         # ... for this long, once the source is still there ...
-SCENE_MIN_INTERVAL_S = 1.0    # ... and at most this often; the budget bounds the long-run rate. Refreshing early is
-#                               cheap (an inter frame of a small change) and the warp's error grows within seconds:
-#                               franck.mp4's 200 s, against 3 dB and 4 s before, refreshes 26 -> 47 (582 -> 953
-#                               bit/s), whole frame 27.64 -> 28.31 dB. Spending less: 1 dB and 2 s, 28.21 dB at
-#                               924 bit/s; 1 dB with a budget of 750 bit/s, 27.35 dB (the credit goes on small
-#                               drops); a drop threshold rising to 3 dB as the credit runs low, 27.88 dB at 940
 SCENE_CUT_DELAY_S = 0.25      # a refresh is cut in a thread and goes out this long after the frame it shows, or
 SCENE_CUT_PATIENCE = 4        # as soon after as the cut is done; past this many delays the frame loop waits for it
 SCENE_HIDDEN_MARGIN = 6       # pixels inside the face's outline that the face always covers (past the feather)
@@ -194,11 +185,9 @@ class SceneWatch:
 
     @classmethod
     def for_session(cls, fps: float, budget_bps: float | None = None) -> "SceneWatch":
-        """Five checks a second (every 5th frame at 25 fps), a lasting change SCENE_LASTING_S long and
-        SCENE_DROP_DB deep, SCENE_MIN_INTERVAL_S between scenes."""
+        """Five checks a second (every 5th frame at 25 fps), a lasting change 1 s long, 4 s between scenes."""
         every = max(1, int(round(fps / 5.0)))
-        return cls(every, max(2, int(round(SCENE_LASTING_S * fps / every))),
-                   max(1, int(round(SCENE_MIN_INTERVAL_S * fps))), drop_db=SCENE_DROP_DB, budget_bps=budget_bps,
+        return cls(every, max(2, int(round(fps / every))), max(1, int(round(4.0 * fps))), budget_bps=budget_bps,
                    fps=float(fps))
 
     def sent(self, nbytes: int) -> None:

@@ -357,30 +357,6 @@ def test_the_scene_watch_waits_for_a_change_to_last_and_settle():
     assert not any(check(40.0, base, folded=2) for _ in range(3))        # but not within the minimum interval
 
 
-def test_a_sessions_scene_watch_refreshes_a_small_lasting_drop_within_a_second_or_so():
-    """The session's watch (five checks a second): the picture outside the face 1.5 dB below what the scene gave
-    fresh, the source still, brings a new scene within about 2 s (once the drop has lasted SCENE_LASTING_S, and
-    SCENE_MIN_INTERVAL_S since the scene); a drop of 0.5 dB never does."""
-    from encoder.analysis_by_synthesis import FrameResidual
-    from encoder.scene_capture import SCENE_LASTING_S, SCENE_MIN_INTERVAL_S, SceneWatch
-    base = np.random.default_rng(2).integers(0, 255, (64, 64, 3)).astype(np.uint8)
-    face = np.zeros((64, 64), bool)
-    fps = 25.0
-
-    def frames_to_refresh(drop_db, limit=250):
-        w = SceneWatch.for_session(fps)
-        for frame in range(0, limit, w.every):
-            psnr_db = 36.0 if frame < 3 * w.every else 36.0 - drop_db
-            if w.observe(FrameResidual(psnr_db + 5, psnr_db, 0, face), base, frame):
-                return frame
-        return None
-
-    at = frames_to_refresh(1.5)
-    assert at is not None and SCENE_MIN_INTERVAL_S * fps <= at <= 2.0 * fps
-    assert at >= 3 * 5 + SCENE_LASTING_S * fps - 5        # three checks learn the reference, then it lasts
-    assert frames_to_refresh(0.5) is None
-
-
 def test_scene_refreshes_stay_within_their_budget_and_aim_at_what_the_warp_can_show():
     """With a budget, a lasting settled change waits until the credit (budget_bps over the frames checked, from
     one scene's worth at the start) covers the last scene's size; a folded mesh does not wait. A refresh aims a
