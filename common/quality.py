@@ -75,6 +75,29 @@ def residual_energy(a, b, mask=None) -> float:
     return float(np.mean(d * d))
 
 
+AROUND_FACE_FRACTION = 0.125    # the band around the face (frame_regions): this fraction of the face's width
+
+
+def frame_regions(a, b, face: np.ndarray, width: int | None = None) -> np.ndarray:
+    """Where a whole frame's error is (issue 16): the squared error of `b` against `a` (RGB, summed over the
+    channels) and the pixel count of three regions, (3, 2) float64 rows face / around / rest: the face mask
+    `face` (bool, the filled outline); a band `width` pixels wide around it (None: AROUND_FACE_FRACTION of the
+    face's width, at least 1) - hair, ears, neck and the background at the head's edge, where the scene's warp
+    misses as the head moves; the rest of the frame (the body, the room). No face: everything is the rest."""
+    err = np.square(np.asarray(a, np.float64) - np.asarray(b, np.float64))
+    err = err.sum(axis=2) if err.ndim == 3 else err
+    face = np.asarray(face, bool)
+    cols = np.flatnonzero(face.any(axis=0))
+    if not len(cols):
+        around = face
+    else:
+        r = max(1, int(round(AROUND_FACE_FRACTION * (cols[-1] - cols[0] + 1)))) if width is None else int(width)
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        around = cv2.dilate(face.view(np.uint8), kernel).view(bool) & ~face
+    rest = ~(face | around)
+    return np.array([[err[m].sum(), m.sum()] for m in (face, around, rest)], np.float64)
+
+
 def psnr(a, b, mask=None) -> float:
     """Peak signal-to-noise ratio in dB over the masked pixels, all channels, peak 255; inf when equal."""
     return psnr_from_mse(residual_energy(a, b, mask))

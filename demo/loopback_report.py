@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import outline_mask, psnr, ssim
+from common.quality import frame_regions, outline_mask, psnr, psnr_from_mse, ssim
 from decoder.report import percentiles
 from encoder.analysis_by_synthesis import face_residual
 
@@ -110,6 +110,31 @@ class Series:
     refresh_seq: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
+def _regions(regions: np.ndarray) -> dict:
+    """report.json 'frame_regions': where the whole frame's error is, over the frames with a face drawn - per
+    region (the face's outline, the band around it, the rest), the PSNR of its mean squared error, its share of
+    the frame's squared error and of its pixels."""
+    sse, n = regions[:, 0], regions[:, 1]
+    out = {}
+    for name, e, k in zip(("face", "around_face", "rest"), sse, n):
+        out[name] = {"psnr_db": min(psnr_from_mse(e / (3 * k)), 200.0) if k else None,
+                     "error_share": float(e / sse.sum()) if sse.sum() > 0 else 0.0,
+                     "area_share": float(k / n.sum()) if n.sum() else 0.0}
+    return out
+
+
+def _regions_line(regions) -> str:
+    """The whole frame's PSNR by region and each region's share of its error, for the summary."""
+    if not regions or regions["face"]["area_share"] == 0:
+        return "no face drawn"
+
+    def db(v):
+        return "-" if v is None else f"{v:.2f}"
+    return "by region " + ", ".join(
+        f"{label} {db(regions[k]['psnr_db'])} ({100 * regions[k]['error_share']:.0f} %)"
+        for k, label in (("face", "face"), ("around_face", "around it"), ("rest", "the rest")))
+
+
 def _stat(values) -> dict:
     v = np.asarray(values, float)
     v = v[np.isfinite(v)]
@@ -180,6 +205,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     decoder_ssim = np.full(n_sent, np.nan)
     frame_psnr = np.full(n_sent, np.nan)      # the whole picture (issue 16), every decoded frame
     frame_ssim = np.full(n_sent, np.nan)
+    regions = np.zeros((3, 2))                # the whole picture's error by region, summed over the frames
     decoded_params = np.full((n_sent, len(names)), np.nan)
     order = sorted(range(len(dseq)), key=lambda k: src_of.get(int(dseq[k]), -1))
     outline = shape.model.used_vertices()
@@ -205,6 +231,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
                 on_frame(image, decoded, np.zeros((h, w), bool))
             continue
         mask = outline_mask(shape.project(dparams[k], w, h), outline, (h, w))   # the face a viewer sees
+        regions += frame_regions(image, decoded, mask)
         r = face_residual(image, decoded, mask)
         if r.valid:
             decoder_psnr[row_of[s]] = min(r.psnr_db, 200.0)
@@ -262,6 +289,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         "psnr_db": _stat(decoder_psnr),
         "frame_psnr_db": _stat(frame_psnr),
         "frame_ssim": float(np.nanmean(frame_ssim)) if np.isfinite(frame_ssim).any() else 0.0,
+        "frame_regions": _regions(regions),
         "encoder_residual_psnr_db": _stat(enc_psnr),
         "encoder_ms_per_frame": _p50_p99(sent["total_ms"]),
         "decoder_ms_per_frame": dict(drep["decoder_ms_per_frame"]),
@@ -510,7 +538,8 @@ def summary_table(report: dict, title: str = "") -> str:
         ("face PSNR, decoder (dB)", f"mean {r['psnr_db']['mean']:.2f}  min {r['psnr_db']['min']:.2f}  "
                                     f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
         ("whole frame PSNR, decoder (dB)", f"mean {r['frame_psnr_db']['mean']:.2f}  min "
-                                           f"{r['frame_psnr_db']['min']:.2f}  (SSIM {r['frame_ssim']:.3f})"),
+                                           f"{r['frame_psnr_db']['min']:.2f}  (SSIM {r['frame_ssim']:.3f}); "
+                                           f"{_regions_line(r.get('frame_regions'))}"),
         ("face PSNR, encoder predicted (dB)", f"mean {r['encoder_residual_psnr_db']['mean']:.2f}  "
                                               f"min {r['encoder_residual_psnr_db']['min']:.2f}; decoder - prediction "
                                               f"max |diff| {fid['max_abs_diff']:.4f} over {fid['frames']} frames"),

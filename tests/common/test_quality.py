@@ -110,3 +110,24 @@ def test_outline_mask_is_the_filled_convex_hull_of_the_vertices_at_pixel_centres
     assert shifted[0, 0] and shifted.sum() <= m.sum()
     square[1, 0] = np.nan
     assert not outline_mask(square, [0, 1, 2, 3], (12, 14)).any()
+
+
+def test_frame_regions_put_each_pixels_error_in_the_face_the_band_around_it_or_the_rest():
+    from common.quality import AROUND_FACE_FRACTION, frame_regions
+    a = np.zeros((100, 120, 3))
+    face = np.zeros((100, 120), bool)
+    face[30:70, 40:80] = True                               # 40 px wide: the band is 0.125 x 40 = 5 px
+    width = int(round(AROUND_FACE_FRACTION * 40))
+    b = a.copy()
+    b[face] = 2.0                                           # 3 channels x 4 = 12 per face pixel
+    b[30:70, 80:80 + width] = 10.0                          # right beside the face: in the band
+    b[0:5, 0:5] = 20.0                                      # a corner: the rest
+    r = frame_regions(a, b, face)
+    assert r.shape == (3, 2) and r[:, 1].sum() == 100 * 120
+    assert r[0].tolist() == [12.0 * 1600, 1600]
+    assert r[1, 0] == 300.0 * 40 * width and r[2, 0] == 1200.0 * 25
+    assert 40 * width < r[1, 1] < (40 + 2 * width) ** 2 - 1600      # a rounded band all round, no more
+    wide = frame_regions(a, b, face, width=60)              # a band 60 px wide reaches the corner (~43 px away)
+    assert wide[1, 0] == r[1, 0] + r[2, 0] and wide[2].tolist() == [0.0, 0.0]
+    none = frame_regions(a, b, np.zeros_like(face))         # no face: everything is the rest
+    assert none[0, 1] == none[1, 1] == 0 and none[2, 0] == pytest.approx(((a - b) ** 2).sum())

@@ -90,6 +90,11 @@ def test_decoded_frames_are_matched_by_sequence_number_and_measured_over_the_fac
     assert report["frames_compared"] == 4 and len(seen) == 4 and min(seen) > 100
     # the whole picture: the source is the render plus 10 grey levels everywhere, background included
     assert report["frame_psnr_db"]["mean"] == pytest.approx(expected) and 0 < report["frame_ssim"] < 1
+    regions = report["frame_regions"]                # the same error everywhere: each region's share its area's
+    assert sum(r["area_share"] for r in regions.values()) == pytest.approx(1.0)
+    for r in regions.values():
+        assert r["psnr_db"] == pytest.approx(expected) and r["error_share"] == pytest.approx(r["area_share"])
+    assert 0 < regions["around_face"]["area_share"] < regions["rest"]["area_share"]
     assert np.isnan(series.decoder_psnr[2]) and np.isnan(series.decoded_params[2]).all()    # seq 2 never drawn
     assert report["psnr_fidelity_db"]["max_abs_diff"] == pytest.approx(0.0, abs=1e-9)
     assert report["duration_s"] == pytest.approx(5 / FPS)
@@ -139,6 +144,7 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     report, _ = measure(files, ListSource(source), initialisation="automatic (dlib landmarks)")
     text = summary_table(report, "title")
     assert text.startswith("title") and "5 / 4 / 1" in text
+    assert f"face {20 * math.log10(255 / 10):.2f} (" in text and "around it" in text and "the rest" in text
     assert len(text.splitlines()) < 30                                       # one screen
     checks = target_checks(report)
     assert checks["latency p50 (ms)"][2] and checks["latency p99 (ms)"][2]
