@@ -123,9 +123,11 @@ def _regions(regions: np.ndarray) -> dict:
     return out
 
 
-def _regions_line(regions) -> str:
+def regions_line(regions) -> str:
     """The whole frame's PSNR by region and each region's share of its error, for the summary."""
-    if not regions or regions["face"]["area_share"] == 0:
+    if not regions:
+        return "not measured"
+    if regions["face"]["area_share"] == 0:
         return "no face drawn"
 
     def db(v):
@@ -539,7 +541,7 @@ def summary_table(report: dict, title: str = "") -> str:
                                     f"(SSIM {r['ssim']:.3f}, {r['frames_compared']} frames)"),
         ("whole frame PSNR, decoder (dB)", f"mean {r['frame_psnr_db']['mean']:.2f}  min "
                                            f"{r['frame_psnr_db']['min']:.2f}  (SSIM {r['frame_ssim']:.3f}); "
-                                           f"{_regions_line(r.get('frame_regions'))}"),
+                                           f"{regions_line(r.get('frame_regions'))}"),
         ("face PSNR, encoder predicted (dB)", f"mean {r['encoder_residual_psnr_db']['mean']:.2f}  "
                                               f"min {r['encoder_residual_psnr_db']['min']:.2f}; decoder - prediction "
                                               f"max |diff| {fid['max_abs_diff']:.4f} over {fid['frames']} frames"),

@@ -23,7 +23,7 @@ import numpy as np
 
 from demo.benchmarks.progress import Steps
 from demo.loopback_cli import embedded_default, loopback
-from demo.loopback_report import target_checks
+from demo.loopback_report import regions_line, target_checks
 
 REPO = Path(__file__).resolve().parents[2]
 FRANCK = REPO.parent / "shared" / "data" / "franck.mp4"
@@ -152,6 +152,9 @@ def markdown(result: dict) -> str:
             f"{r['psnr_db']['mean']:.2f} / {r['psnr_db']['min']:.2f}, {r['ssim']:.3f} | "
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
             f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) |")
+    lines += ["", "Whole frame by region (PSNR of each region's mean squared error, dB; its share of the frame's "
+                  "error; around the face: a band 1/8 of the face's width): "
+              + "; ".join(f"{title}: {regions_line(result[k].get('frame_regions'))}" for k, title in runs) + "."]
     lines += ["", "Encoder ms/frame p50 of each run: " + ", ".join(f"{r['encoder_ms_p50']:.2f}"
                                                             for r in result.get("synthetic_runs", []))
               + (f"; CPUs left to the scheduler (--no-pin): {result['synthetic_unpinned']['encoder_ms_p50']:.2f}, "

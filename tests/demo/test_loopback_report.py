@@ -159,6 +159,7 @@ def test_summary_table_and_benchmark_markdown(tmp_path):
     result = {"fps": FPS, "seconds": 4.0, "runs": 3, "synthetic": med, "targets": {"synthetic": bench_checks(med)}}
     md = markdown(result)
     assert "| latency p50 (ms) | 6.50 met | <= 8 |" in md
+    assert "Whole frame by region" in md and f"face {20 * math.log10(255 / 10):.2f} (" in md
     assert "| face PSNR (dB) | 28.13 **not met** | >= 31 |" in md
     bundled = {**med, "bundle": 4}                       # the socket's limit is the run's own: 4000, or 2000 bundled
     md = markdown({**result, "synthetic_bundle4": bundled,
