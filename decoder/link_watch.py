@@ -29,6 +29,11 @@ from protocol.session import Delivery, DecoderSubscription
 log = logging.getLogger("decoder")
 
 SETUP_FEEDBACK_S = 1.0   # the setup still missing this long after it was first wanted: asked on the back channel
+SETUP_FEEDBACK_DATAGRAM_S = 0.3   # ... on a link that loses (UDP), where a setup query or its reply may simply be
+#                                   lost: the query waits 1 s for replies that will not come, so a late joiner
+#                                   whose query went missing drew nothing for ~1.5 s (the embedded default over
+#                                   UDP at 1 % loss and 20 ms delay: 39 frames never drawn, 2026-12-24). Asking
+#                                   too early costs one re-publication of the setup
 SILENT_S = 5.0           # exit_on_end: nothing for this long and no encoder token to be found: the session ended
 RESTART_SETUP_S = 3.0    # frames or the encoder's token seen, the setup still missing this long: a new session
 RESTART_STALL_S = 3.0    # an epoch followed, its encoder not gone, yet no frame in this session for this long
@@ -78,6 +83,7 @@ class LinkWatch:
         self.frames_here = self.samples_here = 0        # what this session delivered
         self._setup_wanted: float | None = None
         self._setup_asked = -SETUP_FEEDBACK_S
+        self._setup_feedback_s = SETUP_FEEDBACK_DATAGRAM_S if self.datagram else SETUP_FEEDBACK_S
 
     def arrived(self, d) -> None:
         now = time.monotonic()
@@ -163,14 +169,16 @@ class LinkWatch:
 
     def _setup(self, now: float) -> None:
         """The setup asked for by query (spaced by SETUP_RETRY) while it is missing, and after SETUP_FEEDBACK_S
-        on the back channel too (the queryables' declarations may be what was lost)."""
+        (SETUP_FEEDBACK_DATAGRAM_S on a link that loses) on the back channel too, as often while it stays
+        missing (the query, its reply or the queryables' declarations may be what was lost)."""
         if not self.decoder.receiver.setup_missing:
             self._setup_wanted = None
             return
         self.sub.request_setup_soon()
         if self._setup_wanted is None:
             self._setup_wanted = now
-        if now - self._setup_wanted >= SETUP_FEEDBACK_S and now - self._setup_asked >= SETUP_FEEDBACK_S:
+        wait = self._setup_feedback_s
+        if now - self._setup_wanted >= wait and now - self._setup_asked >= wait:
             self._setup_asked = now
             self._send(Feedback(FeedbackKind.SETUP), 0)
 
