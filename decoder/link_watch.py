@@ -83,7 +83,6 @@ class LinkWatch:
         self.frames_here = self.samples_here = 0        # what this session delivered
         self._setup_wanted: float | None = None
         self._setup_asked = -SETUP_FEEDBACK_S
-        self._setup_feedback_s = SETUP_FEEDBACK_DATAGRAM_S if self.datagram else SETUP_FEEDBACK_S
 
     def arrived(self, d) -> None:
         now = time.monotonic()
@@ -177,7 +176,7 @@ class LinkWatch:
         self.sub.request_setup_soon()
         if self._setup_wanted is None:
             self._setup_wanted = now
-        wait = self._setup_feedback_s
+        wait = SETUP_FEEDBACK_DATAGRAM_S if self.datagram else SETUP_FEEDBACK_S
         if now - self._setup_wanted >= wait and now - self._setup_asked >= wait:
             self._setup_asked = now
             self._send(Feedback(FeedbackKind.SETUP), 0)

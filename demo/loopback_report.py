@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from common.projection import FaceShape
-from common.quality import frame_regions, outline_mask, psnr, psnr_from_mse, ssim
+from common.quality import frame_regions, outline_mask, psnr_from_mse, ssim
 from decoder.report import percentiles
 from encoder.analysis_by_synthesis import face_residual
 
@@ -226,14 +226,17 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
         if image is None:
             break
         decoded = np.array(rendered[k])
-        frame_psnr[row_of[s]] = min(psnr(image, decoded), 200.0)
+        drawn = bool(np.all(np.isfinite(dparams[k])))     # else drawn blank: no face seen yet
+        mask = (outline_mask(shape.project(dparams[k], w, h), outline, (h, w)) if drawn   # the face a viewer sees
+                else np.zeros((h, w), bool))
+        parts = frame_regions(image, decoded, mask)       # the frame's squared error, by region
+        frame_psnr[row_of[s]] = min(psnr_from_mse(parts[:, 0].sum() / (3 * h * w)), 200.0)
         frame_ssim[row_of[s]] = ssim(image, decoded)
-        if not np.all(np.isfinite(dparams[k])):           # drawn blank: no face seen yet
+        if not drawn:
             if on_frame is not None:
-                on_frame(image, decoded, np.zeros((h, w), bool))
+                on_frame(image, decoded, mask)
             continue
-        mask = outline_mask(shape.project(dparams[k], w, h), outline, (h, w))   # the face a viewer sees
-        regions += frame_regions(image, decoded, mask)
+        regions += parts
         r = face_residual(image, decoded, mask)
         if r.valid:
             decoder_psnr[row_of[s]] = min(r.psnr_db, 200.0)

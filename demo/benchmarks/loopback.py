@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.quality import AROUND_FACE_FRACTION
 from demo.benchmarks.progress import Steps
 from demo.loopback_cli import embedded_default, loopback
 from demo.loopback_report import regions_line, target_checks
@@ -153,7 +154,7 @@ def markdown(result: dict) -> str:
             f"{r['encoder_ms_per_frame']['p50']:.2f} ({r['encoder_track_ms_per_frame']['p50']:.2f} / "
             f"{r['encoder_analysis_ms_per_frame']['p50']:.2f}) |")
     lines += ["", "Whole frame by region (PSNR of each region's mean squared error, dB; its share of the frame's "
-                  "error; around the face: a band 1/8 of the face's width): "
+                  f"error; around the face: a band {AROUND_FACE_FRACTION:g} of the face's width wide): "
               + "; ".join(f"{title}: {regions_line(result[k].get('frame_regions'))}" for k, title in runs) + "."]
     lines += ["", "Encoder ms/frame p50 of each run: " + ", ".join(f"{r['encoder_ms_p50']:.2f}"
                                                             for r in result.get("synthetic_runs", []))
