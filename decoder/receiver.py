@@ -28,6 +28,7 @@ log = logging.getLogger("decoder")
 EARLY_FRAMES = 256       # frames of a not-yet-described epoch kept until its info arrives
 INTRA_RETRY_S = 0.25     # while frames stay undecodable, an intra frame is asked for again this often
 ASKED_MEMORY = 256       # sequence numbers whose resend was asked for, remembered (the reorder window is 8)
+SEEN_MEMORY = 256        # frames whose message is remembered, to notice a second, different one
 RESEND_TRIES = 2         # a missing frame is asked for this many times at most ...
 RESEND_RETRY_S = 0.08    # ... this far apart (a round trip and a frame: the request or the resend may be lost)
 
@@ -164,6 +165,7 @@ class Receiver:
         self._pending = {}                # epoch id -> {message type: (message, Delivery)} that came before its info
         self._early: list = []            # frames messages that came before any info
         self._asked: dict[int, list] = {}  # seq -> [last asked, times] of frames asked for (oldest first)
+        self._seen: dict[int, bytes] = {}  # seq -> the bytes of the message placed there (oldest first)
         self._intra_asked: float | None = None   # when an intra frame was last asked for (None: decoding)
         self._now = 0.0
         self._handlers = {InfoMessage: self._on_info, TextureMessage: self._on_picture, SceneMessage: self._on_picture,
@@ -234,6 +236,7 @@ class Receiver:
         self.buffer.lost = 0
         self.buffer.reset()
         self._asked.clear()                             # the new epoch numbers its frames from 0
+        self._seen.clear()
         self.epoch = Epoch(info)
         self.stats = []
         self.report.epochs += 1
@@ -379,8 +382,30 @@ class Receiver:
             return
         transport_ms = (d.recv_time - d.sent_time) * 1e3 if d.sent_time is not None else None
         self.report.message(msg.count, len(msg.coded), len(d.data), transport_ms)
+        if self._second_message(seq, msg.count, d):
+            return
         self._decode(self.buffer.push(seq, (msg, d), d.recv_time, msg.count))
         self._ask_missing()
+
+    def _second_message(self, seq: int, count: int, d: Delivery) -> bool:
+        """Whether another message than this one was placed at one of its frames. A resend is the same bytes;
+        a different one means that one of the two is foreign or damaged and passed its check (1/256), and which
+        one cannot be told: the frames decoded from here on may be wrong, so the decoder waits for an intra
+        frame, and asks for one. Else remember this message's frames."""
+        frames = [(seq + k) & 0xFFFFFFFF for k in range(count)]
+        clash = next((s for s in frames if self._seen.get(s, d.data) != d.data), None)
+        if clash is not None:
+            self._reject(d, f"a second, different frames message at frame {clash} (one of the two another "
+                            "encoder epoch's, or damaged): waiting for an intra frame")
+            self.epoch.coder.distrust()
+            self._ask_intra(clash)
+            return True
+        for s in frames:
+            self._seen.pop(s, None)
+            self._seen[s] = d.data
+        while len(self._seen) > SEEN_MEMORY:
+            del self._seen[next(iter(self._seen))]
+        return False
 
     @property
     def setup_missing(self) -> bool:
@@ -428,6 +453,12 @@ class Receiver:
 
     # ------------------------------------------------------------------------------------- decoding
     def _decode(self, released) -> None:
+        for r in self.buffer.dropped:
+            self._reject(r.item[1], "frames placed ahead of the stream that nothing followed (another encoder "
+                                    "epoch's, or damaged)")
+            for k in range(r.span):                      # not placed after all: the real one may still come
+                self._seen.pop((r.seq + k) & 0xFFFFFFFF, None)
+        self.buffer.dropped.clear()
         out = self._out
         ep = self.epoch
         for r in released:

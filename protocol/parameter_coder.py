@@ -507,6 +507,12 @@ class ParameterDecoder(_SessionCoding):
         except CodingError:
             return None
 
+    def distrust(self) -> None:
+        """The state may hold a foreign or damaged message's values (two different messages came for one
+        frame): predicted frames are not decoded until the next intra frame."""
+        self.waiting_for_intra = True
+        self._model, self._last_ns = None, None
+
     # ---- decoding ---------------------------------------------------------------------------------
     def decode(self, msg: FramesMessage, seq: int) -> list[DecodedEntry]:
         """The frames of `msg` (whose first frame is `seq`, from `resolve`), in order; [] for a duplicate or a

@@ -1,12 +1,14 @@
 """The decoder's receiving state machine on real protocol messages: in-order decoding, reordering, gaps
 frozen until the next intra frame, epochs, early frames, rejections - no network needed."""
+import copy
+
 import numpy as np
 
-from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, Receiver, SceneArrived, SetupNeeded,
-                              TextureArrived)
+from decoder.receiver import (DecodedFrame, EncoderLeft, EpochStarted, IntraNeeded, Receiver, SceneArrived,
+                              SetupNeeded, TextureArrived)
 from decoder.report import DecoderReport
 from protocol.keys import MessageKind
-from protocol.messages import encode_message
+from protocol.messages import FramesMessage, ProtocolError, decode_message, encode_message
 from protocol.session import Delivery, Presence
 from protocol_material import coded_walk
 
@@ -228,3 +230,50 @@ def test_a_scene_the_encoder_announces_but_that_never_came_has_the_setup_asked_f
     assert kinds(feed_all(rx, [scene(2), stats(9, scene=2, appearance=0), stats(10, scene=2, appearance=0)])) == \
         ["scene", "setup"]
     assert rx.report.setup_missing == 3 and not rx.report.rejected
+
+
+def a_passing_foreign_message(info, seq, count, rng):
+    """Random coded bytes with the check that holds at frame `seq` of this epoch: what a foreign or damaged
+    message that passed its 8-bit check looks like (protocol/README.md, *Damaged and foreign messages*)."""
+    return encode_message(FramesMessage.make(info.epoch, seq, count, rng.bytes(int(rng.integers(1, 9)))))
+
+
+def test_a_foreign_message_placed_ahead_costs_the_real_stream_nothing():
+    """One that passed at a number 12 ahead is held (it follows nothing) and dropped when the real stream,
+    arriving in order, reaches it: no real frame is given up or dropped as late, all decode exactly."""
+    info, info_b, frames = session(period=100, n=60)
+    rx = Receiver(DecoderReport())
+    out = feed(rx, [d("info", info_b)] + [d("frames", f, t=i * 0.02) for i, (f, _) in enumerate(frames[:20])])
+    out += feed(rx, [d("frames", a_passing_foreign_message(info, 32, 8, np.random.default_rng(5)), t=0.39)])
+    out += feed(rx, [d("frames", f, t=i * 0.02) for i, (f, _) in enumerate(frames) if i >= 20])
+    out += [x for x in rx.flush() if isinstance(x, DecodedFrame)]
+    assert [f.seq for f in out] == list(range(60)) and not any(f.frozen for f in out)
+    assert all(np.array_equal(f.params, frames[f.seq][1]) for f in out)
+    assert rx.frames_lost == 0 and rx.buffer.late == 0
+    assert [r[:55] for r in rx.report.rejected] == ["frames placed ahead of the stream that nothing followed"]
+
+
+def test_a_second_different_message_for_a_frame_has_the_decoder_wait_for_an_intra_frame():
+    """A foreign message that passed at the very next number is decoded in the real one's place (the check
+    cannot tell). When the real one comes, the two differ: the decoder cannot tell which was foreign, so it
+    decodes no predicted frame until the next intra frame and asks for one; it never shows wrong values."""
+    info, info_b, frames = session(period=10, n=40)
+    rx = Receiver(DecoderReport())
+    out = feed(rx, [d("info", info_b)] + [d("frames", f, t=i * 0.02) for i, (f, _) in enumerate(frames[:12])])
+    rng = np.random.default_rng(3)
+    while True:                                           # one that decodes as a predicted frame
+        fake = a_passing_foreign_message(info, 12, 1, rng)
+        trial = copy.deepcopy(rx.epoch.coder)
+        try:
+            if trial.decode(decode_message(fake), 12)[0].q is not None:
+                break
+        except ProtocolError:
+            pass
+    events = feed_all(rx, [d("frames", fake, t=0.235)])
+    events += feed_all(rx, [d("frames", f, t=i * 0.02) for i, (f, _) in enumerate(frames) if i >= 12])
+    out += [x for x in events if isinstance(x, DecodedFrame)]
+    assert [f.seq for f in out] == list(range(40))
+    assert [x.seq for x in events if isinstance(x, IntraNeeded)][:1] == [12]
+    assert [f.seq for f in out if f.frozen] == list(range(13, 20))          # until the intra frame at 20
+    assert all(np.array_equal(f.params, frames[f.seq][1]) for f in out if f.seq != 12 and not f.frozen)
+    assert "a second, different frames message at frame 12" in " ".join(rx.report.rejected)

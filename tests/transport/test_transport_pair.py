@@ -162,7 +162,7 @@ GARBAGE = r'''
 import os, sys, time, zlib, random
 from protocol.session import build_config, open_session
 from protocol.messages import InfoMessage, encode_message
-ep, session, seconds = sys.argv[1], sys.argv[2], float(sys.argv[3])
+ep, session, seconds, stop = sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4]
 rng = random.Random(7)
 info = InfoMessage.create(["jaw_drop"], (64, 48), 25.0)
 good_info = encode_message(info)
@@ -173,10 +173,12 @@ with open_session(build_config(connect=[ep])) as z:
     pubs = {k: z.declare_publisher(f"mbvp/{session}/{k}") for k in ("info", "texture", "frames", "stats", "x")}
     print("garbage on", flush=True)
     end = time.monotonic() + seconds
-    while time.monotonic() < end:
+    while time.monotonic() < end and not os.path.exists(stop):
         for k, p in pubs.items():
-            choice = rng.randrange(6)
-            if choice == 0:
+            choice = rng.randrange(7)
+            if choice == 6:                                                  # a frames head, random check and bytes
+                p.put(bytes([0x80 | rng.randrange(32)]) + os.urandom(rng.randrange(1, 10)))
+            elif choice == 0:
                 p.put(os.urandom(rng.randrange(0, 64)))
             elif choice == 1:
                 p.put(good_info[:rng.randrange(len(good_info))])              # truncated
@@ -202,7 +204,7 @@ def test_garbage_on_the_session_keys_does_not_stop_the_decoder(tmp_path):
         dec = decoder(["--listen", ep], "noisy", tmp_path / "dec.log", "--exit-on-end", "--quiet",
                       "--report", str(tmp_path / "rep.json"), "--record", str(tmp_path / "dec.npz"))
         procs.append(dec)
-        junk = ChildProcess(["-c", GARBAGE, ep, "noisy", "4"], tmp_path / "junk.log")
+        junk = ChildProcess(["-c", GARBAGE, ep, "noisy", "30", str(tmp_path / "stop")], tmp_path / "junk.log")
         procs.append(junk)
         junk.wait_for("garbage on", 30)
         time.sleep(0.5)                                      # garbage before the session exists, then during it
@@ -210,12 +212,16 @@ def test_garbage_on_the_session_keys_does_not_stop_the_decoder(tmp_path):
                       "--wait-for-decoder", "20", "--record", str(tmp_path / "sent.npz"))
         procs.append(enc)
         assert enc.wait(60) == 0, enc.text()
-        assert dec.wait(30) == 0, dec.text()
+        assert dec.wait(30) == 0, dec.text()                 # garbage all along, after the encoder's end too
+        (tmp_path / "stop").touch()
         assert junk.wait(30) == 0, junk.text()
         rep = json.loads((tmp_path / "rep.json").read_text())
         # random bytes on the frames key that happen to pass the CRC-8 (1/256 per candidate position,
-        # protocol/README.md) are taken for frames: a few at most, each at most a bundle of 8
-        assert n <= rep["frames_received"] <= n + 16 and rep["frames_lost"] == 0 and rep["epochs"] == 1
+        # protocol/README.md) are counted as received frames: a few at most, each at most a bundle of 8 (those
+        # before the first real frame, which nothing places, wait for an intra frame). One placed ahead of the
+        # stream costs no real frame (decoder/jitter_buffer.py): none is counted lost
+        placed = rep["frames_received"] - rep["frames_waiting_intra"]
+        assert n <= placed <= n + 16 and rep["frames_lost"] == 0 and rep["epochs"] == 1
         assert sum(rep["rejected"].values()) > 50
         reasons = " ".join(rep["rejected"])
         for why in ("CRC", "truncated", "model checksum", "message on the", "check fails"):
