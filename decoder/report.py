@@ -107,7 +107,8 @@ class DecoderReport:
 
     def as_dict(self, frames_lost: int, frames_late: int = 0, fps_nominal: float | None = None) -> dict:
         n = self.frames_received
-        span = (self.last_capture - self.first_capture) if n > 1 else 0.0
+        # capture times are known only of frames placed and decoded: none when every one waited for an intra frame
+        span = (self.last_capture - self.first_capture) if n > 1 and self.first_capture is not None else 0.0
         fps = (n - 1) / span if span > 0 else (fps_nominal or 0.0)
         duration = n / fps if fps > 0 else 0.0     # n frames cover n frame periods of capture time
         finite = lambda x: float(x) if math.isfinite(x) else 0.0

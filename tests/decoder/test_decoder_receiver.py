@@ -277,3 +277,15 @@ def test_a_second_different_message_for_a_frame_has_the_decoder_wait_for_an_intr
     assert [f.seq for f in out if f.frozen] == list(range(13, 20))          # until the intra frame at 20
     assert all(np.array_equal(f.params, frames[f.seq][1]) for f in out if f.seq != 12 and not f.frozen)
     assert "a second, different frames message at frame 12" in " ".join(rx.report.rejected)
+
+
+def test_a_report_of_frames_that_all_waited_for_an_intra_frame():
+    """Frames of the followed epoch came, but none could be placed (its first, intra message lost): the report
+    counts them as waiting for an intra frame and has no capture span to take the rate from (the decoder
+    program crashed here on a lossy link, 2026-12-24)."""
+    info, info_b, frames = session(period=100, n=12)
+    rx = Receiver(DecoderReport())
+    assert feed(rx, [d("info", info_b)] + [d("frames", f, t=i * 0.04) for i, (f, _) in enumerate(frames) if i]) == []
+    rep = rx.report.as_dict(rx.frames_lost, fps_nominal=25.0)
+    assert (rep["frames_received"], rep["frames_waiting_intra"], rep["frames_rendered"]) == (11, 11, 0)
+    assert rep["fps"] == 25.0
