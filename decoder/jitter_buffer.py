@@ -25,8 +25,9 @@ from typing import Any
 
 @dataclass(frozen=True)
 class Released:
-    """A message leaving the buffer: its first sequence number, the payload pushed with it, how many frames
-    were given up just before it (0 when it follows its predecessor) and how many frames it holds."""
+    """A message leaving the buffer (or dropped unconfirmed, in `ReorderBuffer.dropped`): its first sequence
+    number, the payload pushed with it, how many frames were given up just before it (0 when it follows its
+    predecessor) and how many frames it holds."""
 
     seq: int
     item: Any
