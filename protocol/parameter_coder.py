@@ -508,8 +508,8 @@ class ParameterDecoder(_SessionCoding):
             return None
 
     def distrust(self) -> None:
-        """The state may hold a foreign or damaged message's values (two different messages came for one
-        frame): predicted frames are not decoded until the next intra frame."""
+        """The state may hold a foreign or damaged message's values (a corrupt message, or two different
+        messages for one frame): predicted frames are not decoded until the next intra frame."""
         self.waiting_for_intra = True
         self._model, self._last_ns = None, None
 
@@ -533,8 +533,7 @@ class ParameterDecoder(_SessionCoding):
         try:
             return self._decode_stream(msg, seq)
         except (CodingError, ProtocolError) as e:
-            self.waiting_for_intra = True
-            self._model, self._last_ns = None, None
+            self.distrust()                          # the model may hold what it decoded before the fault
             self.report, self.report_bytes = None, 0
             raise ProtocolError(f"frames {seq}..{seq + msg.count - 1}: {e}") from None
 
