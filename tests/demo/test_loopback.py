@@ -138,6 +138,25 @@ def test_side_by_side_video_has_every_decoded_frame_three_panels_wide(default_ru
     assert n == r["frames_received"]
 
 
+def test_the_appearance_ceilings_of_a_run(default_run, tmp_path):
+    """`demo ceiling` on the run's folder: the run's own decoded geometry and video, one row each."""
+    out, _ = default_run
+    ceiling = [PY, "-m", "demo", "ceiling"]
+    p = subprocess.run([*ceiling, out, "--train-s", "1", "--every", "1,4", "--modes", "2", "--lowpass", "8",
+                        "--json", tmp_path / "c.json"], cwd=REPO, capture_output=True, text=True, timeout=RUN_TIMEOUT)
+    assert p.returncode == 0, p.stderr
+    doc = json.loads((tmp_path / "c.json").read_text())
+    rows = {r["what"]: r["face_psnr_db"] for r in doc["rows"]}
+    assert doc["frames"] == 88 and len(rows) == 6 and "88 frames" in p.stdout
+    held, own = rows["held: the first frame's texture"], rows["the frame's own texture every 1 frames"]
+    assert held < rows["the frame's own texture every 4 frames"] < own       # the face's look changes
+    for args, words in [((tmp_path / "none",), "no loopback records"), ((out, "--every", "0"), "at least 1"),
+                        ((out, "--video", tmp_path / "gone.mp4"), "no such file")]:
+        p = subprocess.run([*ceiling, *map(str, args)], cwd=REPO, capture_output=True, text=True, timeout=120)
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1 and words in lines[0], p.stderr
+
+
 def test_lighting_change_is_answered_by_a_texture_refresh_the_decoder_follows(tmp_path):
     from demo.synth_cli import write_video
     from demo.synthetic import make_sequence
