@@ -13,7 +13,10 @@ could compute. The rows:
     first `train_s` seconds, each later frame drawn with its least-squares coefficients xi (Eq. 8): a person's
     appearance model with perfect, unquantised coefficients, measured on the frames it did not learn from;
   * held + RxR correction: the held texture plus the frame's difference to it low-passed to RxR texels (how much
-    of the change is shading).
+    of the change is shading);
+  * through AV1: the frame's own texture every N frames coded as one low-delay AV1 video in texture space at QP q
+    (protocol.scene_video's chain: no motion is left to code there), drawn as decoded; with its bit rate (the key
+    frame apart). Coded, not an oracle: what sending the texture itself costs.
 
 `python -m demo ceiling RUN` prints the table for the run folder of `demo loopback --out RUN`.
 """
@@ -161,9 +164,26 @@ def pca(textures: np.ndarray, modes: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, vt[:modes]
 
 
+def through_av1(textures: np.ndarray, every: int, qp: int) -> tuple[np.ndarray, int, int]:
+    """Every `every`-th texture coded in turn as one low-delay AV1 chain at `qp` (protocol.scene_video), each
+    decoded one held until the next: (the textures drawn (N, S, S, 3), key frame bytes, bytes of the rest)."""
+    from protocol.scene_video import SceneChainEncoder
+    n, size = len(textures), textures.shape[1]
+    chain = SceneChainEncoder(size, size, qp)
+    drawn = np.empty_like(textures)
+    try:
+        for k in range(0, n, every):
+            _, decoded = chain.encode(np.clip(np.rint(textures[k]), 0, 255).astype(np.uint8))
+            drawn[k:k + every] = decoded
+    finally:
+        chain.close()
+    return drawn, chain.key_bytes, chain.bytes - chain.key_bytes
+
+
 def ceilings(replay: Replay, every=DEFAULT_EVERY, modes=DEFAULT_MODES, train_s: float = DEFAULT_TRAIN_S,
-             lowpass=DEFAULT_LOWPASS) -> list[tuple[str, float]]:
-    """(what was drawn, face PSNR over the outline in dB) for each row of the module's list."""
+             lowpass=DEFAULT_LOWPASS, av1=()) -> list[tuple[str, float]]:
+    """(what was drawn, face PSNR over the outline in dB) for each row of the module's list; `av1`: (N, QP)
+    pairs to code through AV1."""
     t = replay.textures
     n, size = len(replay), t.shape[1]
     drawer = _Drawer(replay)
@@ -193,6 +213,11 @@ def ceilings(replay: Replay, every=DEFAULT_EVERY, modes=DEFAULT_MODES, train_s: 
                 low = cv2.resize(t[k] - t[0], (r, r), interpolation=cv2.INTER_AREA)
                 return t[0] + cv2.resize(low, (size, size), interpolation=cv2.INTER_LINEAR)
             rows.append((f"held + the frame's difference low-passed to {r}x{r} texels", drawer.psnr(corrected)))
+        seconds = n / replay.fps
+        for e, qp in av1:
+            drawn, key, rest = through_av1(t, e, qp)
+            rows.append((f"the frame's own texture every {e} frames through AV1 at QP {qp}: "
+                         f"{8 * rest / seconds:.0f} bit/s (key frame {key} B)", drawer.psnr(lambda k: drawn[k])))
     finally:
         drawer.close()
     return rows

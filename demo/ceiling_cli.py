@@ -22,6 +22,21 @@ def _ints(text: str) -> tuple[int, ...]:
     return values
 
 
+def _pairs(text: str) -> tuple[tuple[int, int], ...]:
+    """(N, QP) pairs from `N:QP,N:QP`."""
+    pairs = []
+    for part in (x.strip() for x in text.split(",") if x.strip()):
+        n, _, qp = part.partition(":")
+        try:
+            pair = int(n), int(qp)
+        except ValueError:
+            raise InputError(f"--av1 {text!r}: expected N:QP pairs separated by commas, e.g. 24:40") from None
+        if pair[0] < 1 or not 1 <= pair[1] <= 63:
+            raise InputError(f"--av1 {part!r}: N is at least 1 and QP lies between 1 and 63")
+        pairs.append(pair)
+    return tuple(pairs)
+
+
 def _parser() -> ArgumentParser:
     p = ArgumentParser(prog=PROG, description="Replay a loopback run's decoded geometry with textures the encoder "
                        "could send (the frame's own, refreshed every N frames; a PCA of the first seconds with "
@@ -42,6 +57,9 @@ def _parser() -> ArgumentParser:
                    help=f"seconds the PCA learns from (default {ac.DEFAULT_TRAIN_S:g})")
     p.add_argument("--lowpass", default=",".join(map(str, ac.DEFAULT_LOWPASS)), metavar="R,R",
                    help="corrections low-passed to R x R texels (default %(default)s)")
+    p.add_argument("--av1", default="", metavar="N:QP,N:QP",
+                   help="also the frame's own texture every N frames coded as a low-delay AV1 video in texture space "
+                        "at QP (1-63), with its bit rate, e.g. 24:40,24:30 (needs PyAV with SVT-AV1 and dav1d)")
     p.add_argument("--json", default=None, metavar="FILE", help="also write the rows as JSON")
     return p
 
@@ -54,9 +72,13 @@ def main(argv=None) -> int:
         raise InputError(f"--frames {args.frames}: expected at least 2")
     if not args.train_s > 0:
         raise InputError(f"--train-s {args.train_s:g}: expected a positive number of seconds")
-    every, modes, lowpass = _ints(args.every), _ints(args.modes), _ints(args.lowpass)
+    every, modes, lowpass, av1 = _ints(args.every), _ints(args.modes), _ints(args.lowpass), _pairs(args.av1)
+    if av1:
+        from protocol import scene_video
+        if not scene_video.available():
+            raise InputError("--av1 needs PyAV with the SVT-AV1 encoder and the dav1d decoder")
     replay = ac.load(args.run, args.video, args.size, args.frames)
-    rows = ac.ceilings(replay, every, modes, args.train_s, lowpass)
+    rows = ac.ceilings(replay, every, modes, args.train_s, lowpass, av1)
     print(f"{len(replay)} frames of {args.run}, textures {args.size}x{args.size}, face PSNR over the filled outline:")
     for what, db in rows:
         print(f"  {db:6.2f} dB  {what}")

@@ -44,3 +44,17 @@ def test_pca_is_orthonormal_and_centred():
     mean, basis = ac.pca(x, 3)
     assert basis.shape == (3, 48) and np.allclose(basis @ basis.T, np.eye(3), atol=1e-9)
     assert np.allclose(mean, x.reshape(12, -1).mean(0))
+
+
+def test_the_texture_through_av1_costs_bits_and_some_quality(alternating):
+    from protocol import scene_video
+    if not scene_video.available():
+        pytest.skip("this PyAV has no SVT-AV1 encoder or no dav1d decoder")
+    rows = ac.ceilings(alternating, every=(1,), modes=(), train_s=2.0, lowpass=(), av1=((1, 20), (2, 20)))
+    held, own = rows[0][1], rows[1][1]
+    (every1, coded1), (every2, coded2) = [r for r in rows if "through AV1" in r[0]]
+    assert "every 1 frames through AV1 at QP 20" in every1 and "every 2 frames" in every2
+    assert held + 3.0 < coded1 <= own + 0.01          # B's texture sent: most of its own gain, never more
+    assert coded2 < held + 0.5                         # every 2nd frame: B is drawn with A's texture again
+    rate = float(every1.split(": ")[1].split(" bit/s")[0])
+    assert rate > 0

@@ -151,7 +151,8 @@ def test_the_appearance_ceilings_of_a_run(default_run, tmp_path):
     held, own = rows["held: the first frame's texture"], rows["the frame's own texture every 1 frames"]
     assert held < rows["the frame's own texture every 4 frames"] < own       # the face's look changes
     for args, words in [((tmp_path / "none",), "no loopback records"), ((out, "--every", "0"), "at least 1"),
-                        ((out, "--video", tmp_path / "gone.mp4"), "no such file")]:
+                        ((out, "--video", tmp_path / "gone.mp4"), "no such file"),
+                        ((out, "--av1", "24:99"), "QP lies between 1 and 63")]:
         p = subprocess.run([*ceiling, *map(str, args)], cwd=REPO, capture_output=True, text=True, timeout=120)
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1 and words in lines[0], p.stderr
