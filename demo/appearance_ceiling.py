@@ -31,8 +31,10 @@ import numpy as np
 
 from common.errors import InputError
 from common.projection import FaceShape
-from common.quality import outline_mask, psnr_from_mse
+from common.quality import outline_mask, psnr_from_mse, residual_energy
 from common.warp import extract_texture
+from demo.loopback_report import recorded_shape
+from encoder.appearance_capture import pca
 
 DEFAULT_SIZE = 96               # the appearance model's usual texture size (encoder.appearance_capture)
 DEFAULT_EVERY = (1, 6, 24, 96)
@@ -82,9 +84,7 @@ def load(run: str | Path, video: str | Path | None = None, size: int = DEFAULT_S
         dec = np.load(run / "work" / "decoded.npz", allow_pickle=False)
     except (OSError, ValueError) as e:
         raise InputError(f"{run} holds no loopback records (work/sent.npz, work/decoded.npz): {e}") from None
-    names = [str(x) for x in sent["names"]]
-    shape = FaceShape(au_names=names[6:], su_names=[str(x) for x in sent["shape_names"]],
-                      sigma=np.asarray(sent["shape"], float))
+    shape = recorded_shape(sent)
     w, h = (int(x) for x in sent["image_size"])
     src_of = dict(zip(sent["seq"].tolist(), sent["source_index"].tolist()))
     wanted = {}                                   # source index -> decoded parameters (the face drawn)
@@ -148,20 +148,14 @@ class _Drawer:
             self.renderer.set_texture(np.clip(np.rint(texture_of(k)), 0, 255).astype(np.uint8))
             drawn, _ = self.renderer.render(r.vertices[k], r.depth[k], background=r.images[k])
             m = r.masks[k]
-            sse += float(((r.images[k][m].astype(np.float64) - drawn[m]) ** 2).sum()) / 3
-            n += float(m.sum())
+            if m.any():
+                count = float(np.count_nonzero(m))
+                sse += residual_energy(r.images[k], drawn, m) * count
+                n += count
         return psnr_from_mse(sse / n) if n else float("nan")
 
     def close(self) -> None:
         self.renderer.release()
-
-
-def pca(textures: np.ndarray, modes: int) -> tuple[np.ndarray, np.ndarray]:
-    """Mean (D,) and the first `modes` principal directions (K, D), orthonormal, of textures (N, ...) (Eq. 1)."""
-    x = textures.reshape(len(textures), -1).astype(np.float64)
-    mean = x.mean(0)
-    _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
-    return mean, vt[:modes]
 
 
 def through_av1(textures: np.ndarray, every: int, qp: int) -> tuple[np.ndarray, int, int]:
@@ -198,7 +192,7 @@ def ceilings(replay: Replay, every=DEFAULT_EVERY, modes=DEFAULT_MODES, train_s: 
         for k_modes in modes:
             if k_modes >= n_train:
                 continue
-            mean, basis = pca(t[:n_train], k_modes)
+            mean, basis, _ = pca(t[:n_train].reshape(n_train, -1).astype(np.float64), k_modes)
 
             def model_texture(k, mean=mean, basis=basis):
                 c = basis @ (t[k].reshape(-1) - mean)                    # Eq. 8 (orthonormal modes)

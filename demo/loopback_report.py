@@ -180,6 +180,13 @@ class RecordedSource:
         pass
 
 
+def recorded_shape(record) -> FaceShape:
+    """The person's model a parameter record (`encoder send --record`, `decoder --record`) was made with."""
+    names = [str(x) for x in record["names"]]
+    return FaceShape(au_names=names[6:], su_names=[str(x) for x in record["shape_names"]],
+                     sigma=np.asarray(record["shape"], float))
+
+
 def measure(files, source, truth=None, on_frame=None, live: bool = False, initialisation: str = "automatic"):
     """The report and Series of one loopback run. `source`: an open FrameSource of the input (read once,
     from its first frame); `truth`: a ParamTrack of the input or None; `on_frame(source_rgb, decoded_rgb,
@@ -201,8 +208,7 @@ def measure(files, source, truth=None, on_frame=None, live: bool = False, initia
     dseq = dec["seq"].astype(np.int64)
     dparams = np.asarray(dec["params"], float)
     rendered = decoded_frames(files.frames, len(dseq), w, h)
-    shape = FaceShape(au_names=names[6:], su_names=[str(x) for x in sent["shape_names"]],
-                      sigma=np.asarray(sent["shape"], float))
+    shape = recorded_shape(sent)
     decoder_psnr = np.full(n_sent, np.nan)
     decoder_ssim = np.full(n_sent, np.nan)
     frame_psnr = np.full(n_sent, np.nan)      # the whole picture (issue 16), every decoded frame

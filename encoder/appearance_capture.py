@@ -173,7 +173,7 @@ def fit_coefficients(model: AppearanceModel, frame: np.ndarray, vertices: np.nda
     return np.clip(model.coefficients_of_face(values), -APPEARANCE_LIMIT, APPEARANCE_LIMIT)
 
 
-def _pca(X: np.ndarray, k: int):
+def pca(X: np.ndarray, k: int):
     """Mean and the first `k` principal directions (unit rows) of the rows of X (n << dimension: through the
     n x n Gram matrix), with each one's standard deviation."""
     mean = X.mean(axis=0)
@@ -329,7 +329,7 @@ class Learning:
         (common.warp.fill_around)."""
         mask = normaliser((size, size), convention=self.convention).mask
         X = np.stack([_resized(t, size)[mask].reshape(-1) for t in textures]).astype(np.float64)
-        mean, modes, sigma = _pca(X, n_modes)
+        mean, modes, sigma = pca(X, n_modes)
         modes = modes * (sigma / APPEARANCE_STEPS_PER_SIGMA)[:, None]
         fill = lambda v: fill_around(v.reshape(-1, 3).astype(np.float32), mask)   # noqa: E731
         blur = MODE_BLUR_TEXELS * size / LEARN_SIZE

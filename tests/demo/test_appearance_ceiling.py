@@ -40,10 +40,10 @@ def test_a_change_of_light_is_mostly_caught_by_a_coarse_correction(alternating):
 
 
 def test_pca_is_orthonormal_and_centred():
-    x = np.random.default_rng(0).normal(size=(12, 4, 4, 3))
-    mean, basis = ac.pca(x, 3)
+    x = np.random.default_rng(0).normal(size=(12, 4, 4, 3)).reshape(12, -1)
+    mean, basis, _ = ac.pca(x, 3)                  # the encoder's own (encoder.appearance_capture)
     assert basis.shape == (3, 48) and np.allclose(basis @ basis.T, np.eye(3), atol=1e-9)
-    assert np.allclose(mean, x.reshape(12, -1).mean(0))
+    assert np.allclose(mean, x.mean(0))
 
 
 def test_the_texture_through_av1_costs_bits_and_some_quality(alternating):

@@ -13,7 +13,7 @@ from decoder.codec import AppearanceArrived
 from encoder import Encoder, EncoderConfig
 from encoder.analysis_by_synthesis import face_residual
 from encoder.appearance_capture import (LEARN_AT_S, MIN_MODE_TILE, MODE_SCALES, PICTURE_QUALITIES, RELEARN_EVERY_S,
-                                       SIZES, AppearanceLearner, LearningOutcome, _pca)
+                                       SIZES, AppearanceLearner, LearningOutcome, pca)
 from encoder.tracker import TrackerConfig
 from decoder import Decoder
 from protocol.keys import MessageKind
@@ -155,7 +155,7 @@ def test_a_steady_face_the_texture_already_shows_gets_no_model():
 def test_pca_through_the_gram_matrix_matches_the_svd():
     rng = np.random.default_rng(0)
     X = rng.normal(size=(30, 500)) @ np.diag(np.linspace(3, 0.1, 500))
-    mean, directions, sigma = _pca(X, 5)
+    mean, directions, sigma = pca(X, 5)
     _, sv, vt = np.linalg.svd(X - X.mean(0), full_matrices=False)
     assert np.allclose(np.abs(np.sum(directions * vt[:5], axis=1)), 1.0, atol=1e-9)
     assert np.allclose(sigma, sv[:5] / np.sqrt(30)) and np.allclose(mean, X.mean(0))
